@@ -1,0 +1,497 @@
+//! The swarm configuration: `config/default.toml` as typed structs, every default the paper
+//! leaves open in one file. Unknown keys are errors (a typo must not silently fall back to a
+//! default), and [`SwarmConfig::validate`] names the offending key.
+
+use crate::limits::{MAX_FOLLOWERS, MAX_OBSTACLES};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// A configuration that cannot be used; the message names the key.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config {path}: {source}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML for this schema (the message names key and line).
+    #[error("config {path} is malformed: {message}")]
+    Parse { path: String, message: String },
+    /// A value is out of its range.
+    #[error("config key `{key}`: {message}")]
+    Invalid { key: &'static str, message: String },
+}
+
+/// Arena and the leader's view of it.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ArenaConfig {
+    /// The arena is `[-half_size, half_size]^2` metres; the leader's 64x64 image covers it.
+    pub half_size: f64,
+}
+
+/// The seeded scenario generator.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioConfig {
+    /// Followers start uniformly in `[-start_half_size, start_half_size]^2`.
+    pub start_half_size: f64,
+    /// Minimum distance between two start positions.
+    pub min_start_separation: f64,
+    /// Static obstacles per scenario.
+    pub n_obstacles: usize,
+    /// Obstacle radius in metres.
+    pub obstacle_radius: f64,
+    /// Obstacle centres are drawn in `[-obstacle_half_size, obstacle_half_size]^2`.
+    pub obstacle_half_size: f64,
+    /// Minimum free gap between an obstacle's edge and the start box, the target pattern
+    /// and every other obstacle.
+    pub obstacle_clearance: f64,
+    /// The target is drawn from these points.
+    pub targets: Vec<[f64; 2]>,
+}
+
+/// Integration order of the point-mass physics.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Integration {
+    /// Original MPE: damp, add force, clip speed, then move with the NEW velocity.
+    Original,
+    /// PettingZoo >= v3 / MPE2: move with the OLD velocity, then damp, add force, clip.
+    PettingzooV3,
+}
+
+/// MPE-style physics constants.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PhysicsConfig {
+    /// Time step in seconds.
+    pub dt: f64,
+    /// Velocity damping per step.
+    pub damping: f64,
+    /// Contact force gain.
+    pub contact_force: f64,
+    /// Softness of the contact (softplus width), metres.
+    pub contact_margin: f64,
+    /// Follower mass in kg.
+    pub mass: f64,
+    /// Follower radius in metres.
+    pub agent_radius: f64,
+    /// Speed clip in m/s.
+    pub max_speed: f64,
+    /// Norm clip of the commanded acceleration in m/s^2 (MPE's action sensitivity).
+    pub max_accel: f64,
+    /// Integration order.
+    pub integration: Integration,
+}
+
+/// The desired pattern and the success test.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FormationConfig {
+    /// Radius of the regular polygon around the target.
+    pub radius: f64,
+    /// Success when the Hausdorff error is at most this, in metres.
+    pub success_error: f64,
+}
+
+/// Weights of the per-agent reward terms (used by the MAPPO training).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RewardConfig {
+    /// Weight of `-hausdorff_error`.
+    pub formation: f64,
+    /// Weight of `-distance(agent, its slot)`.
+    pub navigation: f64,
+    /// Weight of the obstacle-proximity penalty.
+    pub avoidance: f64,
+    /// Distance from an obstacle's edge below which the proximity penalty grows.
+    pub avoidance_margin: f64,
+    /// Penalty per contact (agent-agent or agent-obstacle) per step.
+    pub collision: f64,
+}
+
+/// Episode and lockstep timing.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LockstepConfig {
+    /// Episode cap in ticks.
+    pub max_ticks: u64,
+    /// The world waits this long for the actions of a tick before counting a miss (and
+    /// re-publishing the state as a heartbeat).
+    pub action_deadline_ms: u64,
+    /// A follower that misses this many deadlines in a row is declared dead.
+    pub missed_deadlines_to_dead: u32,
+    /// How long the world waits for every follower's first action.
+    pub startup_timeout_ms: u64,
+    /// Leader and followers exit with an error when no state arrives for this long.
+    pub world_timeout_ms: u64,
+    /// Ticks per second to pace the world at; 0 runs as fast as the followers answer.
+    pub pace_hz: f64,
+}
+
+/// The followers' local sensing.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SensorConfig {
+    /// Neighbours and obstacles within this distance are observed directly.
+    pub observation_radius: f64,
+}
+
+/// The leader's broadcast and the followers' use of it.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BroadcastConfig {
+    /// Scheme name (`raw`).
+    pub scheme: String,
+    /// The leader broadcasts every this many ticks.
+    pub every_ticks: u64,
+    /// A frame older than this many ticks is stale: the follower falls back to local sensing.
+    pub stale_ticks: u64,
+    /// Seed of the leader's ground texture.
+    pub texture_seed: u64,
+}
+
+/// Channel model.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum ChannelKind {
+    /// Additive white Gaussian noise.
+    Awgn,
+    /// Rayleigh block fading (one h ~ CN(0,1) per frame), equalised with known h, plus AWGN.
+    Rayleigh,
+}
+
+/// Each follower's receive channel.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ChannelConfig {
+    /// AWGN or Rayleigh.
+    pub kind: ChannelKind,
+    /// SNR per complex symbol in dB (signal power 1).
+    pub snr_db: f64,
+    /// Base seed; follower `k` draws its noise from `seed + k`.
+    pub seed: u64,
+}
+
+/// Obstacle extraction from the reconstructed image.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ExtractionConfig {
+    /// Pixels darker than this are obstacle pixels.
+    pub threshold: f32,
+    /// Connected components smaller than this many pixels are noise.
+    pub min_component_pixels: usize,
+    /// A broadcast obstacle within this distance of a locally seen one is the same obstacle.
+    pub fusion_distance: f64,
+}
+
+/// The classical formation + obstacle-avoidance controller (the non-learned baseline).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerConfig {
+    /// Controller name (`classical`).
+    pub kind: String,
+    /// Proportional gain towards the slot (1/s^2).
+    pub kp: f64,
+    /// Velocity damping gain (1/s).
+    pub kd: f64,
+    /// Cruise speed towards a far slot, m/s.
+    pub cruise_speed: f64,
+    /// Obstacles repel within this distance of their edge, metres.
+    pub obstacle_influence: f64,
+    /// Obstacle repulsion gain.
+    pub obstacle_gain: f64,
+    /// Neighbours repel within this centre distance, metres.
+    pub separation: f64,
+    /// Neighbour repulsion gain.
+    pub separation_gain: f64,
+}
+
+/// The launcher's demo run.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LaunchConfig {
+    /// Tick at which the launcher SIGKILLs one follower; 0 disables the kill.
+    pub kill_at_tick: u64,
+    /// Scenario seed of the demo.
+    pub seed: u64,
+}
+
+/// The whole configuration.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SwarmConfig {
+    pub arena: ArenaConfig,
+    pub scenario: ScenarioConfig,
+    pub physics: PhysicsConfig,
+    pub formation: FormationConfig,
+    pub reward: RewardConfig,
+    pub lockstep: LockstepConfig,
+    pub sensor: SensorConfig,
+    pub broadcast: BroadcastConfig,
+    pub channel: ChannelConfig,
+    pub extraction: ExtractionConfig,
+    pub controller: ControllerConfig,
+    pub launch: LaunchConfig,
+}
+
+/// The shipped defaults, compiled in so tests and tools need no file.
+pub const DEFAULT_TOML: &str = include_str!("../../config/default.toml");
+
+fn invalid(key: &'static str, message: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        key,
+        message: message.into(),
+    }
+}
+
+fn positive(key: &'static str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(invalid(key, format!("must be a finite number > 0, got {v}")))
+    }
+}
+
+fn non_negative(key: &'static str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        Err(invalid(key, format!("must be a finite number >= 0, got {v}")))
+    }
+}
+
+impl SwarmConfig {
+    /// The shipped defaults.
+    pub fn default_config() -> Self {
+        Self::from_toml_str(DEFAULT_TOML, "<built-in config/default.toml>")
+            .expect("the shipped config/default.toml is valid (tested)")
+    }
+
+    /// Parses and validates TOML text; `origin` names it in errors.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let cfg: SwarmConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: origin.to_string(),
+            message: e.to_string(),
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Reads, parses and validates a file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// Checks every range; the error names the first bad key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let a = &self.arena;
+        positive("arena.half_size", a.half_size)?;
+        let s = &self.scenario;
+        positive("scenario.start_half_size", s.start_half_size)?;
+        if s.start_half_size >= a.half_size {
+            return Err(invalid(
+                "scenario.start_half_size",
+                "the start box must lie inside the arena",
+            ));
+        }
+        non_negative("scenario.min_start_separation", s.min_start_separation)?;
+        if s.n_obstacles > MAX_OBSTACLES {
+            return Err(invalid(
+                "scenario.n_obstacles",
+                format!("at most {MAX_OBSTACLES} (the wire limit), got {}", s.n_obstacles),
+            ));
+        }
+        positive("scenario.obstacle_radius", s.obstacle_radius)?;
+        positive("scenario.obstacle_half_size", s.obstacle_half_size)?;
+        if s.obstacle_half_size + s.obstacle_radius > a.half_size {
+            return Err(invalid(
+                "scenario.obstacle_half_size",
+                "obstacles must fit inside the arena (half size + radius <= arena.half_size)",
+            ));
+        }
+        non_negative("scenario.obstacle_clearance", s.obstacle_clearance)?;
+        if s.targets.is_empty() {
+            return Err(invalid("scenario.targets", "needs at least one target point"));
+        }
+        for t in &s.targets {
+            let r = t[0].abs().max(t[1].abs()) + self.formation.radius;
+            if !(t[0].is_finite() && t[1].is_finite()) || r >= a.half_size {
+                return Err(invalid(
+                    "scenario.targets",
+                    format!("target {t:?} with its pattern must lie inside the arena"),
+                ));
+            }
+        }
+        let p = &self.physics;
+        positive("physics.dt", p.dt)?;
+        if !(0.0..1.0).contains(&p.damping) {
+            return Err(invalid("physics.damping", format!("must be in [0, 1), got {}", p.damping)));
+        }
+        non_negative("physics.contact_force", p.contact_force)?;
+        positive("physics.contact_margin", p.contact_margin)?;
+        positive("physics.mass", p.mass)?;
+        positive("physics.agent_radius", p.agent_radius)?;
+        positive("physics.max_speed", p.max_speed)?;
+        positive("physics.max_accel", p.max_accel)?;
+        let f = &self.formation;
+        positive("formation.radius", f.radius)?;
+        positive("formation.success_error", f.success_error)?;
+        let r = &self.reward;
+        for (k, v) in [
+            ("reward.formation", r.formation),
+            ("reward.navigation", r.navigation),
+            ("reward.avoidance", r.avoidance),
+            ("reward.avoidance_margin", r.avoidance_margin),
+            ("reward.collision", r.collision),
+        ] {
+            non_negative(k, v)?;
+        }
+        let l = &self.lockstep;
+        if l.max_ticks == 0 {
+            return Err(invalid("lockstep.max_ticks", "must be >= 1"));
+        }
+        if l.action_deadline_ms == 0 {
+            return Err(invalid("lockstep.action_deadline_ms", "must be >= 1"));
+        }
+        if l.missed_deadlines_to_dead == 0 {
+            return Err(invalid("lockstep.missed_deadlines_to_dead", "must be >= 1"));
+        }
+        if l.world_timeout_ms <= l.action_deadline_ms {
+            return Err(invalid(
+                "lockstep.world_timeout_ms",
+                "must exceed lockstep.action_deadline_ms (the world re-publishes once per deadline)",
+            ));
+        }
+        non_negative("lockstep.pace_hz", l.pace_hz)?;
+        positive("sensor.observation_radius", self.sensor.observation_radius)?;
+        let b = &self.broadcast;
+        if crate::SchemeId::from_name(&b.scheme).is_none() {
+            return Err(invalid(
+                "broadcast.scheme",
+                format!("unknown scheme {:?} (known: raw)", b.scheme),
+            ));
+        }
+        if b.every_ticks == 0 {
+            return Err(invalid("broadcast.every_ticks", "must be >= 1"));
+        }
+        if b.stale_ticks < b.every_ticks {
+            return Err(invalid(
+                "broadcast.stale_ticks",
+                "must be >= broadcast.every_ticks, or every frame would be stale",
+            ));
+        }
+        if !self.channel.snr_db.is_finite() {
+            return Err(invalid("channel.snr_db", "must be finite"));
+        }
+        let e = &self.extraction;
+        if !(e.threshold > 0.0 && e.threshold < 1.0) {
+            return Err(invalid("extraction.threshold", format!("must be in (0, 1), got {}", e.threshold)));
+        }
+        if e.min_component_pixels == 0 {
+            return Err(invalid("extraction.min_component_pixels", "must be >= 1"));
+        }
+        non_negative("extraction.fusion_distance", e.fusion_distance)?;
+        let c = &self.controller;
+        if c.kind != "classical" {
+            return Err(invalid(
+                "controller.kind",
+                format!("unknown controller {:?} (known: classical)", c.kind),
+            ));
+        }
+        for (k, v) in [
+            ("controller.kp", c.kp),
+            ("controller.kd", c.kd),
+            ("controller.cruise_speed", c.cruise_speed),
+            ("controller.obstacle_influence", c.obstacle_influence),
+            ("controller.separation", c.separation),
+        ] {
+            positive(k, v)?;
+        }
+        non_negative("controller.obstacle_gain", c.obstacle_gain)?;
+        non_negative("controller.separation_gain", c.separation_gain)?;
+        Ok(())
+    }
+
+    /// Checks a follower count against the config and the wire limit.
+    pub fn check_followers(&self, n: usize) -> Result<(), ConfigError> {
+        if n == 0 || n > MAX_FOLLOWERS {
+            return Err(invalid(
+                "followers",
+                format!("must be in 1..={MAX_FOLLOWERS}, got {n}"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_defaults_are_valid() {
+        let c = SwarmConfig::default_config();
+        assert_eq!(c.arena.half_size, 4.0);
+        assert_eq!(c.physics.dt, 0.1);
+        assert_eq!(c.scenario.n_obstacles, 6);
+    }
+
+    fn with(edit: impl Fn(&mut toml::Table)) -> Result<SwarmConfig, ConfigError> {
+        let mut t: toml::Table = toml::from_str(DEFAULT_TOML).unwrap();
+        edit(&mut t);
+        SwarmConfig::from_toml_str(&toml::to_string(&t).unwrap(), "test")
+    }
+
+    fn set(t: &mut toml::Table, section: &str, key: &str, v: toml::Value) {
+        t.get_mut(section)
+            .unwrap()
+            .as_table_mut()
+            .unwrap()
+            .insert(key.into(), v);
+    }
+
+    #[test]
+    fn bad_values_name_their_key() {
+        let cases: Vec<(&str, &str, toml::Value, &str)> = vec![
+            ("physics", "dt", toml::Value::Float(-0.1), "physics.dt"),
+            ("physics", "damping", toml::Value::Float(1.5), "physics.damping"),
+            ("scenario", "n_obstacles", toml::Value::Integer(99), "scenario.n_obstacles"),
+            ("broadcast", "scheme", toml::Value::String("jpeg".into()), "broadcast.scheme"),
+            ("lockstep", "world_timeout_ms", toml::Value::Integer(1), "lockstep.world_timeout_ms"),
+            ("extraction", "threshold", toml::Value::Float(2.0), "extraction.threshold"),
+            ("controller", "kind", toml::Value::String("magic".into()), "controller.kind"),
+        ];
+        for (section, key, v, name) in cases {
+            let err = with(|t| set(t, section, key, v.clone())).unwrap_err();
+            let msg = err.to_string();
+            assert!(msg.contains(name), "{msg} should name {name}");
+        }
+    }
+
+    #[test]
+    fn unknown_and_missing_keys_are_errors() {
+        let err = with(|t| set(t, "physics", "dtt", toml::Value::Float(0.1))).unwrap_err();
+        assert!(err.to_string().contains("dtt"), "{err}");
+        let err = with(|t| {
+            t.get_mut("physics").unwrap().as_table_mut().unwrap().remove("dt");
+        })
+        .unwrap_err();
+        assert!(err.to_string().contains("dt"), "{err}");
+        let err = with(|t| set(t, "physics", "integration", toml::Value::String("euler".into())))
+            .unwrap_err();
+        assert!(err.to_string().contains("integration") || err.to_string().contains("euler"), "{err}");
+    }
+
+    #[test]
+    fn missing_file_is_a_clear_error() {
+        let err = SwarmConfig::load(Path::new("/nonexistent/x.toml")).unwrap_err();
+        assert!(err.to_string().contains("/nonexistent/x.toml"));
+    }
+}

@@ -1,0 +1,125 @@
+//! The acceleration a follower sends back for one tick.
+
+use crate::limits::{FORMAT_VERSION, MAX_FOLLOWERS};
+use iceoryx2::prelude::ZeroCopySend;
+
+/// How the follower produced its action (bit set, carried in [`FollowerAction::mode`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ActionMode(pub u32);
+
+impl ActionMode {
+    /// Broadcast frames were stale or missing: obstacles came from local sensing only.
+    pub const FALLBACK: u32 = 1;
+    /// The classical (non-learned) controller produced the action.
+    pub const CLASSICAL: u32 = 2;
+    /// The learned formation policy produced the action.
+    pub const POLICY: u32 = 4;
+
+    /// Whether `flag` is set.
+    pub fn has(self, flag: u32) -> bool {
+        self.0 & flag != 0
+    }
+}
+
+/// One follower's answer to the world state of `tick`.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("sbc::FollowerAction")]
+pub struct FollowerAction {
+    /// [`FORMAT_VERSION`] of the sender.
+    pub format_version: u32,
+    /// Follower id, `0..MAX_FOLLOWERS`.
+    pub id: u32,
+    /// The world tick this action answers.
+    pub tick: u64,
+    /// Sender's wall clock (ns since the Unix epoch).
+    pub stamp_ns: u64,
+    /// Commanded acceleration in m/s^2 (the world clips its norm to `physics.max_accel`).
+    pub accel: [f64; 2],
+    /// [`ActionMode`] bits.
+    pub mode: u32,
+    /// Obstacles the follower currently believes in (for logs and evaluation).
+    pub n_obstacles_seen: u32,
+}
+
+/// Why a received action cannot be used.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ActionError {
+    /// The sender speaks another wire format.
+    #[error("action from follower {id} has format version {got}, this build speaks {FORMAT_VERSION}")]
+    Version { id: u32, got: u32 },
+    /// The id is outside this episode's followers.
+    #[error("action carries follower id {id}, but the episode has {n_followers} followers")]
+    Id { id: u32, n_followers: u32 },
+    /// The acceleration is NaN or infinite.
+    #[error("action from follower {id} for tick {tick} has a non-finite acceleration")]
+    NonFinite { id: u32, tick: u64 },
+}
+
+impl FollowerAction {
+    /// A fresh action in the current wire format.
+    pub fn new(id: u32, tick: u64, accel: [f64; 2], mode: u32) -> Self {
+        Self {
+            format_version: FORMAT_VERSION,
+            id,
+            tick,
+            stamp_ns: crate::services::now_ns(),
+            accel,
+            mode,
+            n_obstacles_seen: 0,
+        }
+    }
+
+    /// Checks version, id range and finiteness against an episode of `n_followers`.
+    pub fn validate(&self, n_followers: u32) -> Result<(), ActionError> {
+        if self.format_version != FORMAT_VERSION {
+            return Err(ActionError::Version {
+                id: self.id,
+                got: self.format_version,
+            });
+        }
+        if self.id >= n_followers || self.id as usize >= MAX_FOLLOWERS {
+            return Err(ActionError::Id {
+                id: self.id,
+                n_followers,
+            });
+        }
+        if !self.accel.iter().all(|a| a.is_finite()) {
+            return Err(ActionError::NonFinite {
+                id: self.id,
+                tick: self.tick,
+            });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layout_is_deliberate() {
+        assert_eq!(core::mem::size_of::<FollowerAction>(), 48);
+    }
+
+    #[test]
+    fn validate_names_the_problem() {
+        let a = FollowerAction::new(3, 7, [1.0, 2.0], ActionMode::CLASSICAL);
+        assert!(a.validate(4).is_ok());
+        assert_eq!(
+            a.validate(3),
+            Err(ActionError::Id {
+                id: 3,
+                n_followers: 3
+            })
+        );
+        let nan = FollowerAction::new(1, 7, [f64::NAN, 0.0], 0);
+        assert_eq!(nan.validate(4), Err(ActionError::NonFinite { id: 1, tick: 7 }));
+        let old = FollowerAction {
+            format_version: 0,
+            ..a
+        };
+        assert!(matches!(old.validate(4), Err(ActionError::Version { .. })));
+    }
+}

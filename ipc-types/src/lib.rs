@@ -1,0 +1,31 @@
+//! The contract every swarm process shares: wire types, service names and limits,
+//! the leader's camera footprint and the swarm configuration.
+//!
+//! Layout:
+//! - [`limits`]: the fixed sizes (followers, obstacles, image side, frame bytes) and the
+//!   wire format version.
+//! - [`world_state`], [`follower_action`], [`broadcast`]: one file per message on the wire.
+//! - [`services`]: instance names, service names, and the one place that creates or opens
+//!   every iceoryx2 service with the same limits.
+//! - [`footprint`]: the leader's camera footprint (pixel <-> world) and the grayscale image
+//!   type that crosses from the leader's renderer to the followers' decoders.
+//! - [`config`]: `config/default.toml` as typed, validated structs.
+//!
+//! Invariant: nothing here knows about physics, rendering or control; it only fixes what
+//! two processes must agree on.
+
+pub mod broadcast;
+pub mod config;
+pub mod follower_action;
+pub mod footprint;
+pub mod limits;
+pub mod services;
+pub mod world_state;
+
+pub use broadcast::{BroadcastHeader, SchemeId};
+pub use config::{ConfigError, SwarmConfig};
+pub use follower_action::{ActionMode, FollowerAction};
+pub use footprint::{Footprint, GrayImage};
+pub use limits::*;
+pub use services::{Instance, IpcError, SwarmNode};
+pub use world_state::WorldState;

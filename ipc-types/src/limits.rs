@@ -1,0 +1,22 @@
+//! Fixed sizes of the wire types. Changing one changes the memory layout: bump
+//! [`FORMAT_VERSION`] so that old and new processes refuse each other's frames.
+
+/// Wire format version carried in every message; a mismatch is a stale peer.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// Largest swarm a world can host (followers, not counting the leader).
+pub const MAX_FOLLOWERS: usize = 64;
+
+/// Largest number of obstacles in a scenario.
+pub const MAX_OBSTACLES: usize = 16;
+
+/// Side of the leader's square aerial image in pixels.
+pub const IMAGE_SIDE: usize = 64;
+
+/// Largest broadcast payload in bytes. The raw scheme needs 64*64/8 = 512 bytes; the learned
+/// schemes send far less. Room is left for schemes that send more (e.g. f32 symbols).
+pub const MAX_BROADCAST_BYTES: usize = 64 * 1024;
+
+/// Extra ports and nodes every service admits beyond the swarm's own: one per host for
+/// iceoryx2's zenoh tunnel (see ARCHITECTURE.md, "Spanning hosts") plus the launcher's monitor.
+pub const SPARE_PORTS: usize = 4;

@@ -1,0 +1,577 @@
+//! Instance names, service names, and the one place that creates or opens every iceoryx2
+//! service of a swarm with the same limits.
+//!
+//! Every service is created by whoever comes first (`open_or_create`) with the limits fixed
+//! here; an opener asking for other limits would fail, so no process builds a service itself.
+//! Each publish-subscribe service has a companion event service: a subscriber cannot be
+//! attached to a wait, so senders `notify()` after `send()` and receivers wait on the listener.
+//! Rules kept for the zenoh tunnel (`../shared/notes/cross-host.md`): no `max_publishers(1)`,
+//! spare ports on every service, no notifier created/dropped/dead events and no event deadline
+//! (deadlines live on the receiving side), liveness from payload heartbeats.
+
+use crate::broadcast::BroadcastHeader;
+use crate::follower_action::FollowerAction;
+use crate::limits::{MAX_BROADCAST_BYTES, MAX_FOLLOWERS, SPARE_PORTS};
+use crate::world_state::WorldState;
+use core::fmt::Debug;
+use core::time::Duration;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::node::NodeView;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+
+/// Processes per swarm besides the followers: world, leader, launcher monitor.
+const FIXED_PROCESSES: usize = 3;
+/// Ports of one kind a service admits: every process of the swarm plus the spares.
+const MAX_PORTS: usize = MAX_FOLLOWERS + FIXED_PROCESSES + SPARE_PORTS;
+/// Nodes a service admits: every process plus the spares.
+const MAX_NODES: usize = MAX_FOLLOWERS + FIXED_PROCESSES + 2 * SPARE_PORTS;
+/// Samples a subscriber buffers per publisher. Lockstep keeps at most a few in flight;
+/// the world re-publishes its state while waiting, so a little slack avoids losing actions.
+const SUBSCRIBER_BUFFER: usize = 8;
+/// First loan size of the broadcast slice; larger frames grow the segment (power of two).
+const INITIAL_FRAME_BYTES: usize = 1024;
+
+/// Errors of the IPC layer; each names the service or port it concerns.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    /// The instance name is not usable in file and service names.
+    #[error("invalid instance name {name:?}: use 1-24 characters from [A-Za-z0-9_-]")]
+    InstanceName { name: String },
+    /// The node (this process's iceoryx2 identity) could not be created.
+    #[error("cannot create iceoryx2 node {name:?}: {detail}")]
+    Node { name: String, detail: String },
+    /// A service could not be created or opened (usually: limits or types of a stale peer).
+    #[error("cannot open service {service:?}: {detail}")]
+    Service { service: String, detail: String },
+    /// A port (publisher, subscriber, notifier, listener) could not be created.
+    #[error("cannot create {port} on {service:?}: {detail}")]
+    Port {
+        port: &'static str,
+        service: String,
+        detail: String,
+    },
+    /// Sending, receiving, waiting or listing failed at run time.
+    #[error("{op} on {service:?} failed: {detail}")]
+    Io {
+        op: &'static str,
+        service: String,
+        detail: String,
+    },
+    /// A frame is longer than the broadcast limit.
+    #[error("broadcast frame of {len} bytes exceeds the limit of {MAX_BROADCAST_BYTES}")]
+    FrameTooLong { len: usize },
+}
+
+/// Name of one swarm on this machine: part of every service name and of the iceoryx2 file
+/// prefix, so two swarms (or two tests) never see each other.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Instance(String);
+
+impl Instance {
+    /// Validates an instance name.
+    pub fn new(name: &str) -> Result<Self, IpcError> {
+        let ok = !name.is_empty()
+            && name.len() <= 24
+            && name
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
+        if ok {
+            Ok(Self(name.to_string()))
+        } else {
+            Err(IpcError::InstanceName {
+                name: name.to_string(),
+            })
+        }
+    }
+
+    /// The name as given.
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+
+    /// Service name for a topic of this instance.
+    pub fn service_name(&self, topic: &str) -> String {
+        format!("sbc/{}/{topic}", self.0)
+    }
+
+    /// The iceoryx2 configuration of this instance: default settings with a file prefix of
+    /// its own, so node lists and stale-resource cleanup stay within the instance.
+    pub fn iceoryx_config(&self) -> Config {
+        let mut cfg = Config::default();
+        let prefix = format!("sbc_{}_", self.0);
+        // The instance name was validated above, so the prefix is a legal file name.
+        if let Ok(p) = FileName::new(prefix.as_bytes()) {
+            cfg.global.prefix = p;
+        }
+        cfg
+    }
+}
+
+/// The topics of a swarm; the service names are `sbc/<instance>/<topic>`.
+pub mod topic {
+    /// World ground truth, [`crate::WorldState`].
+    pub const WORLD_STATE: &str = "world/state";
+    /// Wake-ups for new world states.
+    pub const WORLD_STATE_EVENT: &str = "world/state-event";
+    /// Leader broadcast frames: `[u8]` behind a [`crate::BroadcastHeader`].
+    pub const BROADCAST: &str = "leader/broadcast";
+    /// Wake-ups for new broadcast frames.
+    pub const BROADCAST_EVENT: &str = "leader/broadcast-event";
+    /// Follower actions, one publisher per follower, [`crate::FollowerAction`].
+    pub const ACTION: &str = "followers/action";
+    /// Wake-ups for new actions.
+    pub const ACTION_EVENT: &str = "followers/action-event";
+}
+
+/// Node name of follower `id`.
+pub fn follower_node_name(id: usize) -> String {
+    format!("follower-{id}")
+}
+
+/// Wall clock in ns since the Unix epoch (0 if the clock is before it).
+pub fn now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+type Svc = ipc::Service;
+
+/// A process's iceoryx2 node within one swarm instance, and the factory of its ports.
+pub struct SwarmNode {
+    node: Node<Svc>,
+    instance: Instance,
+    config: Config,
+}
+
+/// Publisher plus notifier of one fixed-size message type.
+pub struct Outbox<T: Debug + Copy + ZeroCopySend + 'static> {
+    service: String,
+    publisher: Publisher<Svc, T, ()>,
+    notifier: Notifier<Svc>,
+}
+
+/// Subscriber plus listener of one fixed-size message type.
+pub struct Inbox<T: Debug + Copy + ZeroCopySend + 'static> {
+    service: String,
+    subscriber: Subscriber<Svc, T, ()>,
+    listener: Listener<Svc>,
+}
+
+/// The leader's broadcast sender.
+pub struct FrameOutbox {
+    service: String,
+    publisher: Publisher<Svc, [u8], BroadcastHeader>,
+    notifier: Notifier<Svc>,
+}
+
+/// A follower's broadcast receiver.
+pub struct FrameInbox {
+    service: String,
+    subscriber: Subscriber<Svc, [u8], BroadcastHeader>,
+    listener: Listener<Svc>,
+}
+
+fn err_service(service: &str, e: impl Debug) -> IpcError {
+    IpcError::Service {
+        service: service.to_string(),
+        detail: format!("{e:?}"),
+    }
+}
+
+fn err_port(port: &'static str, service: &str, e: impl Debug) -> IpcError {
+    IpcError::Port {
+        port,
+        service: service.to_string(),
+        detail: format!("{e:?}"),
+    }
+}
+
+fn err_io(op: &'static str, service: &str, e: impl Debug) -> IpcError {
+    IpcError::Io {
+        op,
+        service: service.to_string(),
+        detail: format!("{e:?}"),
+    }
+}
+
+impl SwarmNode {
+    /// Creates the node `name` in `instance`. Signal handling stays with the process (the
+    /// binaries install their own flags), and creation cleans up nodes of this instance that
+    /// died without cleaning up (e.g. after a `kill -9` of a whole swarm).
+    pub fn create(instance: &Instance, name: &str) -> Result<Self, IpcError> {
+        let config = instance.iceoryx_config();
+        let node_err = |detail: String| IpcError::Node {
+            name: name.to_string(),
+            detail,
+        };
+        let node_name = NodeName::new(name).map_err(|e| node_err(format!("{e:?}")))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Svc>()
+            .map_err(|e| node_err(format!("{e:?}")))?;
+        Ok(Self {
+            node,
+            instance: instance.clone(),
+            config,
+        })
+    }
+
+    /// The instance this node belongs to.
+    pub fn instance(&self) -> &Instance {
+        &self.instance
+    }
+
+    fn pubsub<T: Debug + Copy + ZeroCopySend + 'static>(
+        &self,
+        topic: &str,
+        history: usize,
+    ) -> Result<(String, publish_subscribe::PortFactory<Svc, T, ()>), IpcError> {
+        let name = self.instance.service_name(topic);
+        let sn = ServiceName::new(&name).map_err(|e| err_service(&name, e))?;
+        let f = self
+            .node
+            .service_builder(&sn)
+            .publish_subscribe::<T>()
+            .max_publishers(MAX_PORTS)
+            .max_subscribers(MAX_PORTS)
+            .max_nodes(MAX_NODES)
+            .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+            .history_size(history)
+            .open_or_create()
+            .map_err(|e| err_service(&name, e))?;
+        Ok((name, f))
+    }
+
+    fn frames(
+        &self,
+    ) -> Result<(String, publish_subscribe::PortFactory<Svc, [u8], BroadcastHeader>), IpcError>
+    {
+        let name = self.instance.service_name(topic::BROADCAST);
+        let sn = ServiceName::new(&name).map_err(|e| err_service(&name, e))?;
+        let f = self
+            .node
+            .service_builder(&sn)
+            .publish_subscribe::<[u8]>()
+            .user_header::<BroadcastHeader>()
+            .max_publishers(MAX_PORTS)
+            .max_subscribers(MAX_PORTS)
+            .max_nodes(MAX_NODES)
+            .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+            .history_size(1)
+            .open_or_create()
+            .map_err(|e| err_service(&name, e))?;
+        Ok((name, f))
+    }
+
+    fn event(&self, topic: &str) -> Result<(String, event::PortFactory<Svc>), IpcError> {
+        let name = self.instance.service_name(topic);
+        let sn = ServiceName::new(&name).map_err(|e| err_service(&name, e))?;
+        let f = self
+            .node
+            .service_builder(&sn)
+            .event()
+            .max_listeners(MAX_PORTS)
+            .max_notifiers(MAX_PORTS)
+            .max_nodes(MAX_NODES)
+            .open_or_create()
+            .map_err(|e| err_service(&name, e))?;
+        Ok((name, f))
+    }
+
+    fn outbox<T: Debug + Copy + ZeroCopySend + 'static>(
+        &self,
+        topic: &str,
+        event_topic: &str,
+        history: usize,
+    ) -> Result<Outbox<T>, IpcError> {
+        let (service, f) = self.pubsub::<T>(topic, history)?;
+        let publisher = f
+            .publisher_builder()
+            .create()
+            .map_err(|e| err_port("publisher", &service, e))?;
+        let (ev, e) = self.event(event_topic)?;
+        let notifier = e
+            .notifier_builder()
+            .create()
+            .map_err(|e| err_port("notifier", &ev, e))?;
+        Ok(Outbox {
+            service,
+            publisher,
+            notifier,
+        })
+    }
+
+    fn inbox<T: Debug + Copy + ZeroCopySend + 'static>(
+        &self,
+        topic: &str,
+        event_topic: &str,
+        history: usize,
+    ) -> Result<Inbox<T>, IpcError> {
+        let (service, f) = self.pubsub::<T>(topic, history)?;
+        let subscriber = f
+            .subscriber_builder()
+            .create()
+            .map_err(|e| err_port("subscriber", &service, e))?;
+        let (ev, e) = self.event(event_topic)?;
+        let listener = e
+            .listener_builder()
+            .create()
+            .map_err(|e| err_port("listener", &ev, e))?;
+        Ok(Inbox {
+            service,
+            subscriber,
+            listener,
+        })
+    }
+
+    /// The world's state sender. History 1: a late subscriber gets the latest state at once.
+    pub fn world_state_outbox(&self) -> Result<Outbox<WorldState>, IpcError> {
+        self.outbox(topic::WORLD_STATE, topic::WORLD_STATE_EVENT, 1)
+    }
+
+    /// A state receiver (leader, followers, launcher monitor).
+    pub fn world_state_inbox(&self) -> Result<Inbox<WorldState>, IpcError> {
+        self.inbox(topic::WORLD_STATE, topic::WORLD_STATE_EVENT, 1)
+    }
+
+    /// A follower's action sender.
+    pub fn action_outbox(&self) -> Result<Outbox<FollowerAction>, IpcError> {
+        self.outbox(topic::ACTION, topic::ACTION_EVENT, 0)
+    }
+
+    /// The world's action receiver.
+    pub fn action_inbox(&self) -> Result<Inbox<FollowerAction>, IpcError> {
+        self.inbox(topic::ACTION, topic::ACTION_EVENT, 0)
+    }
+
+    /// The leader's frame sender.
+    pub fn frame_outbox(&self) -> Result<FrameOutbox, IpcError> {
+        let (service, f) = self.frames()?;
+        let publisher = f
+            .publisher_builder()
+            .initial_max_slice_len(INITIAL_FRAME_BYTES)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(|e| err_port("publisher", &service, e))?;
+        let (ev, e) = self.event(topic::BROADCAST_EVENT)?;
+        let notifier = e
+            .notifier_builder()
+            .create()
+            .map_err(|e| err_port("notifier", &ev, e))?;
+        Ok(FrameOutbox {
+            service,
+            publisher,
+            notifier,
+        })
+    }
+
+    /// A follower's frame receiver.
+    pub fn frame_inbox(&self) -> Result<FrameInbox, IpcError> {
+        let (service, f) = self.frames()?;
+        let subscriber = f
+            .subscriber_builder()
+            .create()
+            .map_err(|e| err_port("subscriber", &service, e))?;
+        let (ev, e) = self.event(topic::BROADCAST_EVENT)?;
+        let listener = e
+            .listener_builder()
+            .create()
+            .map_err(|e| err_port("listener", &ev, e))?;
+        Ok(FrameInbox {
+            service,
+            subscriber,
+            listener,
+        })
+    }
+
+    /// Names of the nodes of this instance that died without cleaning up. Only meaningful on
+    /// one host: behind a tunnel a remote death shows up as missed deadlines instead.
+    pub fn dead_node_names(&self) -> Result<Vec<String>, IpcError> {
+        let mut dead = Vec::new();
+        Node::<Svc>::list(&self.config, |state| {
+            if let NodeState::Dead(view) = &state {
+                if let Some(details) = view.details() {
+                    dead.push(details.name().as_str().to_string());
+                }
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| err_io("node list", self.instance.as_str(), e))?;
+        Ok(dead)
+    }
+
+    /// Names of the live nodes of this instance.
+    pub fn alive_node_names(&self) -> Result<Vec<String>, IpcError> {
+        let mut alive = Vec::new();
+        Node::<Svc>::list(&self.config, |state| {
+            if let NodeState::Alive(view) = &state {
+                if let Some(details) = view.details() {
+                    alive.push(details.name().as_str().to_string());
+                }
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| err_io("node list", self.instance.as_str(), e))?;
+        Ok(alive)
+    }
+
+    /// Removes the resources of dead nodes of this instance; returns how many were cleaned.
+    /// Several survivors may race for the same node: losing that race is harmless.
+    pub fn cleanup_dead_nodes(&self) -> u64 {
+        Node::<Svc>::try_cleanup_dead_nodes(&self.config).cleanups
+    }
+}
+
+impl<T: Debug + Copy + ZeroCopySend + 'static> Outbox<T> {
+    /// Sends one message and wakes the receivers.
+    pub fn send(&self, value: T) -> Result<(), IpcError> {
+        self.publisher
+            .send_copy(value)
+            .map_err(|e| err_io("send", &self.service, e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| err_io("notify", &self.service, e))?;
+        Ok(())
+    }
+}
+
+impl<T: Debug + Copy + ZeroCopySend + 'static> Inbox<T> {
+    /// Waits up to `timeout` for a wake-up; returns whether one came. Samples may also be
+    /// there without a wake-up (history), so callers always drain after waiting.
+    pub fn wait(&self, timeout: Duration) -> Result<bool, IpcError> {
+        let mut woke = false;
+        self.listener
+            .timed_wait_all(|_| woke = true, timeout)
+            .map_err(|e| err_io("wait", &self.service, e))?;
+        Ok(woke)
+    }
+
+    /// Takes every message received so far, oldest first.
+    pub fn drain(&self) -> Result<Vec<T>, IpcError> {
+        let mut out = Vec::new();
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| err_io("receive", &self.service, e))?
+        {
+            out.push(*sample.payload());
+        }
+        Ok(out)
+    }
+}
+
+impl FrameOutbox {
+    /// Sends one frame: `header.len` is set from `payload`.
+    pub fn send(&self, mut header: BroadcastHeader, payload: &[u8]) -> Result<(), IpcError> {
+        if payload.len() > MAX_BROADCAST_BYTES {
+            return Err(IpcError::FrameTooLong { len: payload.len() });
+        }
+        header.len = payload.len() as u32;
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(payload.len())
+            .map_err(|e| err_io("loan", &self.service, e))?;
+        *sample.user_header_mut() = header;
+        let sample = sample.write_from_slice(payload);
+        sample
+            .send()
+            .map_err(|e| err_io("send", &self.service, e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| err_io("notify", &self.service, e))?;
+        Ok(())
+    }
+}
+
+impl FrameInbox {
+    /// Takes every frame received so far and returns the newest (header and bytes).
+    pub fn latest(&self) -> Result<Option<(BroadcastHeader, Vec<u8>)>, IpcError> {
+        let mut last = None;
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| err_io("receive", &self.service, e))?
+        {
+            last = Some((*sample.user_header(), sample.payload().to_vec()));
+        }
+        Ok(last)
+    }
+
+    /// Consumes pending wake-ups without blocking (frames are polled each tick).
+    pub fn clear_wakeups(&self) -> Result<(), IpcError> {
+        self.listener
+            .try_wait_all(|_| {})
+            .map_err(|e| err_io("wait", &self.service, e))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn instance_names_are_validated() {
+        assert!(Instance::new("swarm-1_a").is_ok());
+        assert!(matches!(
+            Instance::new("has space"),
+            Err(IpcError::InstanceName { .. })
+        ));
+        assert!(Instance::new("").is_err());
+        assert!(Instance::new(&"x".repeat(25)).is_err());
+        let i = Instance::new("t1").unwrap();
+        assert_eq!(i.service_name(topic::WORLD_STATE), "sbc/t1/world/state");
+    }
+
+    #[test]
+    fn two_instances_do_not_see_each_other() {
+        let a = Instance::new(&format!("ut-a-{}", std::process::id())).unwrap();
+        let b = Instance::new(&format!("ut-b-{}", std::process::id())).unwrap();
+        let na = SwarmNode::create(&a, "world").unwrap();
+        let nb = SwarmNode::create(&b, "world").unwrap();
+        let out_a = na.world_state_outbox().unwrap();
+        let in_a = na.world_state_inbox().unwrap();
+        let in_b = nb.world_state_inbox().unwrap();
+        let s = WorldState {
+            tick: 42,
+            ..Default::default()
+        };
+        out_a.send(s).unwrap();
+        assert!(in_a.wait(Duration::from_millis(200)).unwrap());
+        assert_eq!(in_a.drain().unwrap().last().map(|s| s.tick), Some(42));
+        assert!(in_b.drain().unwrap().is_empty());
+        assert!(na.alive_node_names().unwrap().contains(&"world".to_string()));
+    }
+
+    #[test]
+    fn frames_round_trip_with_header() {
+        let inst = Instance::new(&format!("ut-f-{}", std::process::id())).unwrap();
+        let node = SwarmNode::create(&inst, "leader").unwrap();
+        let out = node.frame_outbox().unwrap();
+        let inbox = node.frame_inbox().unwrap();
+        let payload: Vec<u8> = (0..3000u32).map(|i| (i % 251) as u8).collect();
+        let header = BroadcastHeader {
+            format_version: crate::FORMAT_VERSION,
+            scheme_id: 1,
+            tick: 5,
+            frame_id: 9,
+            ..Default::default()
+        };
+        out.send(header, &payload).unwrap();
+        let (h, bytes) = inbox.latest().unwrap().expect("frame");
+        assert_eq!(h.frame_id, 9);
+        assert_eq!(h.len as usize, payload.len());
+        assert_eq!(bytes, payload);
+        assert!(matches!(
+            out.send(header, &vec![0; MAX_BROADCAST_BYTES + 1]),
+            Err(IpcError::FrameTooLong { .. })
+        ));
+    }
+}
