@@ -10,6 +10,7 @@
 //! - [`footprint`]: the leader's camera footprint (pixel <-> world) and the grayscale image
 //!   type that crosses from the leader's renderer to the followers' decoders.
 //! - [`config`]: `config/default.toml` as typed, validated structs.
+//! - [`process`]: one log file per process and the termination flag.
 //!
 //! Invariant: nothing here knows about physics, rendering or control; it only fixes what
 //! two processes must agree on.
@@ -19,6 +20,7 @@ pub mod config;
 pub mod follower_action;
 pub mod footprint;
 pub mod limits;
+pub mod process;
 pub mod services;
 pub mod world_state;
 

@@ -1,0 +1,67 @@
+//! Plumbing every swarm process shares: one log file per process and a termination flag.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use tracing_subscriber::fmt::format::FmtSpan;
+use tracing_subscriber::EnvFilter;
+
+/// Why logging could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum LogInitError {
+    /// The log directory or file could not be created.
+    #[error("cannot create log file {path}: {source}")]
+    File {
+        path: String,
+        source: std::io::Error,
+    },
+}
+
+/// Sends this process's tracing output to `<log_dir>/<name>.log` (or stderr when `log_dir`
+/// is `None`). Lines are written unbuffered so that a SIGKILLed process still leaves every
+/// line it logged. `RUST_LOG` overrides the default level `info`. iceoryx2's own messages
+/// arrive through its `tracing` feature at warn level and above.
+pub fn init_logging(log_dir: Option<&Path>, name: &str) -> Result<Option<PathBuf>, LogInitError> {
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Warn);
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_target(false)
+        .with_span_events(FmtSpan::NONE);
+    match log_dir {
+        Some(dir) => {
+            let path = dir.join(format!("{name}.log"));
+            let err = |source| LogInitError::File {
+                path: path.display().to_string(),
+                source,
+            };
+            std::fs::create_dir_all(dir).map_err(err)?;
+            let file = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&path)
+                .map_err(err)?;
+            // try_init: a second call (tests) keeps the first subscriber.
+            let _ = builder
+                .with_ansi(false)
+                .with_writer(Arc::new(file))
+                .try_init();
+            Ok(Some(path))
+        }
+        None => {
+            let _ = builder.with_writer(std::io::stderr).try_init();
+            Ok(None)
+        }
+    }
+}
+
+/// A flag raised by SIGINT or SIGTERM. Processes poll it in their loops and shut down
+/// cleanly (iceoryx2's own signal handling is disabled, see `SwarmNode::create`).
+pub fn termination_flag() -> Arc<AtomicBool> {
+    let flag = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        // Registration fails only for forbidden signals, which these are not.
+        let _ = signal_hook::flag::register(sig, Arc::clone(&flag));
+    }
+    flag
+}

@@ -1,0 +1,138 @@
+//! `world run` drives a swarm over iceoryx2; `world replay` replays an action log headless.
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use ipc_types::{Instance, SwarmConfig};
+use std::path::PathBuf;
+use tracing::info;
+
+#[derive(Parser)]
+#[command(about = "The SemanticBC-DecAF world: physics and ground truth")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run the lockstep world for a swarm.
+    Run {
+        /// Configuration file.
+        #[arg(long, default_value = "config/default.toml")]
+        config: PathBuf,
+        /// Swarm instance name (separates swarms on one machine).
+        #[arg(long, default_value = "default")]
+        instance: String,
+        /// Followers in the episode.
+        #[arg(long)]
+        followers: usize,
+        /// Scenario seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Episode cap (default: lockstep.max_ticks).
+        #[arg(long)]
+        max_ticks: Option<u64>,
+        /// Where to write the recorded run (bincode).
+        #[arg(long)]
+        record: Option<PathBuf>,
+        /// Directory for world.log (default: stderr).
+        #[arg(long)]
+        log_dir: Option<PathBuf>,
+    },
+    /// Replay a JSON-lines action log and write JSON-lines states.
+    Replay {
+        /// Configuration file.
+        #[arg(long, default_value = "config/default.toml")]
+        config: PathBuf,
+        /// Scenario seed.
+        #[arg(long)]
+        seed: u64,
+        /// Input: one `{"tick":t,"accel":[[ax,ay],...]}` per line.
+        #[arg(long)]
+        actions: PathBuf,
+        /// Output: the scenario line, then one state per tick.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn main() -> Result<()> {
+    match Cli::parse().cmd {
+        Cmd::Run {
+            config,
+            instance,
+            followers,
+            seed,
+            max_ticks,
+            record,
+            log_dir,
+        } => {
+            ipc_types::process::init_logging(log_dir.as_deref(), "world")?;
+            let cfg = SwarmConfig::load(&config)?;
+            cfg.check_followers(followers)?;
+            let args = world::WorldArgs {
+                instance: Instance::new(&instance)?,
+                followers,
+                seed,
+                max_ticks,
+            };
+            let stop = ipc_types::process::termination_flag();
+            let rec = match world::run(&cfg, &args, &stop) {
+                Ok(r) => r,
+                Err(e) => {
+                    tracing::error!(error = %e, "world failed");
+                    return Err(e.into());
+                }
+            };
+            if let Some(path) = &record {
+                rec.save(path)
+                    .with_context(|| format!("writing the record {}", path.display()))?;
+            }
+            let s = &rec.summary;
+            let phases: Vec<String> = rec
+                .phases()
+                .iter()
+                .map(|p| match p.ticks_to_form() {
+                    Some(t) => format!("N={} formed after {t} ticks", p.size),
+                    None => format!("N={} not formed", p.size),
+                })
+                .collect();
+            info!(
+                ticks = s.ticks,
+                end = ?s.end,
+                alive = s.alive_at_end,
+                deaths = rec.deaths.len(),
+                ticks_per_s = format!("{:.0}", s.ticks_per_s),
+                rt_p50_us = format!("{:.0}", s.round_trip_us_p50),
+                rt_p99_us = format!("{:.0}", s.round_trip_us_p99),
+                agent_collisions = s.stats.agent_collisions,
+                obstacle_collisions = s.stats.obstacle_collisions,
+                min_separation = format!("{:.3}", s.stats.min_separation),
+                fallback_ticks = s.fallback_ticks,
+                phases = phases.join("; "),
+                "world summary"
+            );
+            Ok(())
+        }
+        Cmd::Replay {
+            config,
+            seed,
+            actions,
+            out,
+        } => {
+            let cfg = SwarmConfig::load(&config)?;
+            let input = std::fs::File::open(&actions)
+                .with_context(|| format!("opening the action log {}", actions.display()))?;
+            let output = std::fs::File::create(&out)
+                .with_context(|| format!("creating {}", out.display()))?;
+            let ticks = world::replay::replay(
+                &cfg,
+                seed,
+                std::io::BufReader::new(input),
+                std::io::BufWriter::new(output),
+            )?;
+            eprintln!("replayed {ticks} ticks into {}", out.display());
+            Ok(())
+        }
+    }
+}

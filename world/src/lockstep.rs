@@ -1,0 +1,294 @@
+//! The world process: publish state(t), collect the actions of tick t from every live
+//! follower with a deadline, declare followers dead, step, record.
+//!
+//! Liveness: a follower is dead when iceoryx2 lists its node as dead (same host: its process
+//! is gone) or when it misses `missed_deadlines_to_dead` deadlines in a row (any host, e.g.
+//! behind a tunnel). On every missed deadline the world re-publishes state(t): a heartbeat
+//! that keeps the others from timing out and lets a late joiner catch up.
+
+use crate::formation::formation_error;
+use crate::record::{Death, DeathReason, EndReason, Frame, RunRecord, WorldSummary, RECORD_FORMAT};
+use crate::scenario::{Scenario, ScenarioError};
+use crate::sim::Sim;
+use ipc_types::services::{follower_node_name, now_ns, Outbox};
+use ipc_types::world_state::STATE_FLAG_DONE;
+use ipc_types::{
+    ActionMode, Instance, IpcError, SwarmConfig, SwarmNode, WorldState, FORMAT_VERSION,
+    MAX_FOLLOWERS, MAX_OBSTACLES,
+};
+use nalgebra::Vector2;
+use std::collections::BTreeSet;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+use tracing::{debug, info, info_span, warn};
+
+/// What the world process is asked to run.
+#[derive(Debug, Clone)]
+pub struct WorldArgs {
+    /// Swarm instance.
+    pub instance: Instance,
+    /// Followers in the episode (ids `0..followers`).
+    pub followers: usize,
+    /// Scenario seed.
+    pub seed: u64,
+    /// Episode cap override (default `lockstep.max_ticks`).
+    pub max_ticks: Option<u64>,
+}
+
+/// Why the world could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum WorldError {
+    /// Shared-memory communication failed.
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    /// The scenario could not be drawn.
+    #[error(transparent)]
+    Scenario(#[from] ScenarioError),
+    /// Some followers never answered the first state.
+    #[error("followers {missing:?} did not answer within the start-up timeout of {timeout_ms} ms")]
+    Startup { missing: Vec<usize>, timeout_ms: u64 },
+    /// The request exceeds the wire limits.
+    #[error("{what}: {got} exceeds the wire limit of {limit}")]
+    Limit {
+        what: &'static str,
+        got: usize,
+        limit: usize,
+    },
+}
+
+/// Builds the wire state of the episode at its current tick.
+pub fn wire_state(sim: &Sim, flags: u32) -> WorldState {
+    let mut s = WorldState {
+        format_version: FORMAT_VERSION,
+        n_followers: sim.n_followers() as u32,
+        tick: sim.tick,
+        stamp_ns: now_ns(),
+        scenario_seed: sim.scenario.seed,
+        formation_size: sim.formation_size() as u32,
+        n_obstacles: sim.obstacles().len() as u32,
+        flags,
+        target: sim.scenario.target,
+        ..Default::default()
+    };
+    for (i, b) in sim.bodies.iter().enumerate() {
+        s.alive[i] = sim.alive[i] as u8;
+        s.pos[i] = [b.pos.x, b.pos.y];
+        s.vel[i] = [b.vel.x, b.vel.y];
+    }
+    for (k, o) in sim.obstacles().iter().enumerate() {
+        s.obstacles[k] = [o.pos[0], o.pos[1], o.radius];
+    }
+    s
+}
+
+fn frame(sim: &Sim, modes: &[u32]) -> Frame {
+    let live = sim.live_positions();
+    Frame {
+        tick: sim.tick,
+        pos: sim.bodies.iter().map(|b| [b.pos.x, b.pos.y]).collect(),
+        vel: sim.bodies.iter().map(|b| [b.vel.x, b.vel.y]).collect(),
+        alive: sim.alive.clone(),
+        formation_error: formation_error(
+            &live,
+            sim.scenario.target(),
+            sim.config().formation.radius,
+        ),
+        modes: modes.to_vec(),
+        reward: sim.rewards().iter().map(|r| r.total()).sum(),
+    }
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i]
+}
+
+/// Runs one episode over iceoryx2 until the cap, until every follower is gone, or until
+/// `stop` is raised. Returns the recorded run.
+pub fn run(cfg: &SwarmConfig, args: &WorldArgs, stop: &AtomicBool) -> Result<RunRecord, WorldError> {
+    let n = args.followers;
+    if n > MAX_FOLLOWERS {
+        return Err(WorldError::Limit {
+            what: "followers",
+            got: n,
+            limit: MAX_FOLLOWERS,
+        });
+    }
+    if cfg.scenario.n_obstacles > MAX_OBSTACLES {
+        return Err(WorldError::Limit {
+            what: "obstacles",
+            got: cfg.scenario.n_obstacles,
+            limit: MAX_OBSTACLES,
+        });
+    }
+    let max_ticks = args.max_ticks.unwrap_or(cfg.lockstep.max_ticks);
+    let scenario = Scenario::generate(cfg, args.seed, n)?;
+    let mut sim = Sim::new(cfg, scenario.clone());
+    let node = SwarmNode::create(&args.instance, "world")?;
+    let states = node.world_state_outbox()?;
+    let actions = node.action_inbox()?;
+    info!(
+        instance = args.instance.as_str(),
+        followers = n,
+        seed = args.seed,
+        target = ?scenario.target,
+        obstacles = scenario.obstacles.len(),
+        max_ticks,
+        "world up; waiting for followers"
+    );
+
+    let deadline = Duration::from_millis(cfg.lockstep.action_deadline_ms);
+    let startup_timeout = Duration::from_millis(cfg.lockstep.startup_timeout_ms);
+    let k_dead = cfg.lockstep.missed_deadlines_to_dead;
+    let pace = (cfg.lockstep.pace_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / cfg.lockstep.pace_hz));
+    let mut misses = vec![0u32; n];
+    let mut frames: Vec<Frame> = Vec::with_capacity(max_ticks as usize + 1);
+    let mut deaths: Vec<Death> = Vec::new();
+    let mut round_trips_us: Vec<f64> = Vec::with_capacity(max_ticks as usize);
+    let mut fallback_ticks = 0u64;
+    let started = Instant::now();
+    let mut loop_start = None;
+    let end;
+
+    'episode: loop {
+        let tick = sim.tick;
+        let _span = info_span!("tick", tick).entered();
+        let published = Instant::now();
+        let state = wire_state(&sim, 0);
+        states.send(state)?;
+        let mut pending: BTreeSet<usize> = sim.alive_ids().into_iter().collect();
+        let mut accel = vec![Vector2::zeros(); n];
+        let mut modes = vec![0u32; n];
+        let mut window = Instant::now();
+        while !pending.is_empty() {
+            if stop.load(Ordering::Relaxed) {
+                end = EndReason::Stopped;
+                break 'episode;
+            }
+            let left = deadline.saturating_sub(window.elapsed());
+            actions.wait(left.max(Duration::from_micros(50)))?;
+            for a in actions.drain()? {
+                if let Err(e) = a.validate(n as u32) {
+                    warn!(error = %e, "rejected action");
+                    continue;
+                }
+                let id = a.id as usize;
+                if a.tick != tick {
+                    debug!(agent = id, got = a.tick, "stale action ignored");
+                    continue;
+                }
+                if pending.remove(&id) {
+                    accel[id] = Vector2::new(a.accel[0], a.accel[1]);
+                    modes[id] = a.mode;
+                    misses[id] = 0;
+                }
+            }
+            if pending.is_empty() || window.elapsed() < deadline {
+                continue;
+            }
+            // Deadline missed: liveness check, then heartbeat.
+            let dead_nodes = node.dead_node_names().unwrap_or_else(|e| {
+                warn!(error = %e, "cannot list nodes");
+                Vec::new()
+            });
+            let in_startup = tick == 0;
+            let mut declared = Vec::new();
+            for &id in &pending {
+                let reason = if dead_nodes.contains(&follower_node_name(id)) {
+                    Some(DeathReason::NodeDead)
+                } else if !in_startup {
+                    misses[id] += 1;
+                    (misses[id] >= k_dead).then_some(DeathReason::MissedDeadlines(misses[id]))
+                } else {
+                    None
+                };
+                if let Some(reason) = reason {
+                    declared.push((id, reason));
+                }
+            }
+            for (id, reason) in declared {
+                warn!(agent = id, ?reason, formation_size = sim.formation_size() - 1, "follower declared dead");
+                pending.remove(&id);
+                sim.kill(id);
+                deaths.push(Death { id, tick, reason });
+            }
+            if in_startup && !pending.is_empty() && started.elapsed() > startup_timeout {
+                return Err(WorldError::Startup {
+                    missing: pending.into_iter().collect(),
+                    timeout_ms: cfg.lockstep.startup_timeout_ms,
+                });
+            }
+            if dead_nodes.iter().any(|d| d.starts_with("follower-") || d == "leader") {
+                let cleaned = node.cleanup_dead_nodes();
+                debug!(cleaned, "cleaned up dead nodes");
+            }
+            if !pending.is_empty() {
+                debug!(waiting_for = ?pending, "deadline missed; re-publishing state");
+                states.send(wire_state(&sim, 0))?;
+            }
+            window = Instant::now();
+        }
+        if tick == 0 {
+            info!(elapsed_ms = started.elapsed().as_millis() as u64, "every follower answered; lockstep starts");
+            loop_start = Some(Instant::now());
+        } else {
+            round_trips_us.push(published.elapsed().as_secs_f64() * 1e6);
+        }
+        fallback_ticks += modes.iter().filter(|m| ActionMode(**m).has(ActionMode::FALLBACK)).count() as u64;
+        frames.push(frame(&sim, &modes));
+        if sim.formation_size() == 0 {
+            end = EndReason::AllDead;
+            break;
+        }
+        sim.step(&accel);
+        if sim.tick >= max_ticks {
+            end = EndReason::MaxTicks;
+            break;
+        }
+        if let Some(p) = pace {
+            std::thread::sleep(p.saturating_sub(published.elapsed()));
+        }
+    }
+
+    // The final state tells everyone to exit; history 1 keeps it for late readers.
+    let last = frame(&sim, &vec![0; n]);
+    if frames.last().map(|f| f.tick) != Some(last.tick) {
+        frames.push(last);
+    }
+    send_done(&states, &sim);
+
+    let wall_s = loop_start.map(|t| t.elapsed().as_secs_f64()).unwrap_or(0.0);
+    let mut sorted = round_trips_us.clone();
+    sorted.sort_by(f64::total_cmp);
+    let summary = WorldSummary {
+        ticks: sim.tick,
+        n_followers: n,
+        alive_at_end: sim.formation_size(),
+        end,
+        wall_s,
+        ticks_per_s: if wall_s > 0.0 { sim.tick as f64 / wall_s } else { 0.0 },
+        round_trip_us_mean: sorted.iter().sum::<f64>() / sorted.len().max(1) as f64,
+        round_trip_us_p50: percentile(&sorted, 0.5),
+        round_trip_us_p99: percentile(&sorted, 0.99),
+        stats: sim.stats,
+        fallback_ticks,
+    };
+    Ok(RunRecord {
+        format: RECORD_FORMAT,
+        instance: args.instance.as_str().to_string(),
+        config: cfg.clone(),
+        scenario,
+        frames,
+        deaths,
+        summary,
+    })
+}
+
+fn send_done(states: &Outbox<WorldState>, sim: &Sim) {
+    if let Err(e) = states.send(wire_state(sim, STATE_FLAG_DONE)) {
+        warn!(error = %e, "could not publish the final state");
+    }
+}

@@ -1,0 +1,100 @@
+//! Per-agent reward terms (the paper's Eq. 5: formation + navigation + obstacle avoidance,
+//! plus a collision penalty). The weights live in `[reward]` of the config; the MAPPO
+//! training sums `total()`.
+
+use crate::formation::pattern;
+use crate::physics::Obstacle;
+use ipc_types::config::{RewardConfig, SwarmConfig};
+use nalgebra::Vector2;
+
+/// The reward of one agent at one step, by term (already weighted).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RewardTerms {
+    /// `-w_f * H`: shared by all agents, the Hausdorff formation error.
+    pub formation: f64,
+    /// `-w_n * d(agent, nearest pattern point)`: pulls each agent into the pattern.
+    pub navigation: f64,
+    /// `-w_a * sum_o max(0, 1 - gap_o / margin)`: grows as the agent nears an obstacle edge.
+    pub avoidance: f64,
+    /// `-w_c * contacts`: agents or obstacles overlapping this agent.
+    pub collision: f64,
+}
+
+impl RewardTerms {
+    /// Sum of the terms.
+    pub fn total(&self) -> f64 {
+        self.formation + self.navigation + self.avoidance + self.collision
+    }
+}
+
+/// Rewards of the live agents at `positions` (same order).
+pub fn rewards(
+    cfg: &SwarmConfig,
+    positions: &[Vector2<f64>],
+    obstacles: &[Obstacle],
+    target: Vector2<f64>,
+) -> Vec<RewardTerms> {
+    let w: &RewardConfig = &cfg.reward;
+    let r = cfg.physics.agent_radius;
+    let slots = pattern(positions.len(), target, cfg.formation.radius);
+    let h = crate::formation::hausdorff(positions, &slots);
+    positions
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let nearest = slots
+                .iter()
+                .map(|q| (p - q).norm())
+                .fold(f64::INFINITY, f64::min);
+            let mut proximity = 0.0;
+            let mut contacts = 0usize;
+            for o in obstacles {
+                let gap = (p - o.center()).norm() - o.radius - r;
+                if w.avoidance_margin > 0.0 && gap < w.avoidance_margin {
+                    proximity += 1.0 - gap.max(0.0) / w.avoidance_margin;
+                }
+                if gap < 0.0 {
+                    contacts += 1;
+                }
+            }
+            for (j, q) in positions.iter().enumerate() {
+                if j != i && (p - q).norm() < 2.0 * r {
+                    contacts += 1;
+                }
+            }
+            RewardTerms {
+                formation: -w.formation * h,
+                navigation: -w.navigation * nearest,
+                avoidance: -w.avoidance * proximity,
+                collision: -w.collision * contacts as f64,
+            }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn terms_by_hand() {
+        let cfg = SwarmConfig::default_config();
+        let t = Vector2::new(3.0, 3.0);
+        let mut pos = pattern(3, t, cfg.formation.radius);
+        // In formation, far from obstacles: every term is zero.
+        let far = [Obstacle { pos: [-3.0, -3.0], radius: 0.25 }];
+        for r in rewards(&cfg, &pos, &far, t) {
+            assert!(r.total().abs() < 1e-12);
+        }
+        // Agent 0 moved 0.2 m off its slot, touching an obstacle.
+        pos[0] += Vector2::new(0.2, 0.0);
+        let touch = [Obstacle { pos: [pos[0].x + 0.29, pos[0].y], radius: 0.25 }];
+        let r = rewards(&cfg, &pos, &touch, t);
+        assert!((r[0].navigation + cfg.reward.navigation * 0.2).abs() < 1e-9);
+        assert!((r[0].formation + cfg.reward.formation * 0.2).abs() < 1e-9);
+        assert_eq!(r[0].collision, -cfg.reward.collision);
+        assert!((r[0].avoidance + cfg.reward.avoidance).abs() < 1e-12, "{:?}", r[0]);
+        assert_eq!(r[1].collision, 0.0);
+        assert_eq!(r[1].formation, r[0].formation, "formation term is shared");
+    }
+}

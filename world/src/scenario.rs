@@ -1,0 +1,185 @@
+//! The seeded scenario generator: start positions, obstacles, target.
+//!
+//! Followers start uniformly in the start box with a minimum separation (rejection
+//! sampling). Obstacle centres are uniform in the obstacle square, rejected when closer than
+//! `radius + clearance` to the start box, `formation.radius + radius + clearance` to the
+//! target, or `2 * radius + clearance` to another obstacle. The target is drawn from the
+//! configured set. ChaCha8 keeps a seed's scenario identical across platforms and versions.
+
+use crate::physics::Obstacle;
+use ipc_types::SwarmConfig;
+use nalgebra::Vector2;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// Attempts per sample before the generator gives up (the config is then too crowded).
+const MAX_ATTEMPTS: usize = 100_000;
+
+/// One episode's layout.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Scenario {
+    /// The seed it was drawn from.
+    pub seed: u64,
+    /// Follower start positions.
+    pub start: Vec<[f64; 2]>,
+    /// Static obstacles.
+    pub obstacles: Vec<Obstacle>,
+    /// Centre of the target pattern.
+    pub target: [f64; 2],
+}
+
+/// The configuration leaves no room for the requested layout.
+#[derive(Debug, thiserror::Error)]
+#[error("cannot place {what} for seed {seed} after {MAX_ATTEMPTS} attempts: the configured area is too crowded")]
+pub struct ScenarioError {
+    /// What could not be placed.
+    pub what: String,
+    /// The seed.
+    pub seed: u64,
+}
+
+/// Distance from a point to the axis-aligned square `[-h, h]^2` (0 inside).
+fn distance_to_square(p: Vector2<f64>, h: f64) -> f64 {
+    let dx = (p.x.abs() - h).max(0.0);
+    let dy = (p.y.abs() - h).max(0.0);
+    (dx * dx + dy * dy).sqrt()
+}
+
+impl Scenario {
+    /// Draws the scenario of `seed` for `n_followers` followers.
+    pub fn generate(cfg: &SwarmConfig, seed: u64, n_followers: usize) -> Result<Self, ScenarioError> {
+        Self::generate_with(cfg, seed, n_followers, cfg.scenario.n_obstacles)
+    }
+
+    /// As [`Self::generate`] with another obstacle count (e.g. 0 for obstacle-free training).
+    pub fn generate_with(
+        cfg: &SwarmConfig,
+        seed: u64,
+        n_followers: usize,
+        n_obstacles: usize,
+    ) -> Result<Self, ScenarioError> {
+        let s = &cfg.scenario;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let fail = |what: String| ScenarioError { what, seed };
+
+        let t = s.targets[rng.random_range(0..s.targets.len())];
+        let target = Vector2::new(t[0], t[1]);
+
+        let mut start: Vec<Vector2<f64>> = Vec::with_capacity(n_followers);
+        for i in 0..n_followers {
+            let mut placed = false;
+            for _ in 0..MAX_ATTEMPTS {
+                let h = s.start_half_size;
+                let p = Vector2::new(rng.random_range(-h..=h), rng.random_range(-h..=h));
+                if start.iter().all(|q| (p - q).norm() >= s.min_start_separation) {
+                    start.push(p);
+                    placed = true;
+                    break;
+                }
+            }
+            if !placed {
+                return Err(fail(format!("follower {i} of {n_followers}")));
+            }
+        }
+
+        let r = s.obstacle_radius;
+        let keep_out_target = cfg.formation.radius + cfg.physics.agent_radius + r + s.obstacle_clearance;
+        let mut obstacles: Vec<Obstacle> = Vec::with_capacity(n_obstacles);
+        for i in 0..n_obstacles {
+            let mut placed = false;
+            for _ in 0..MAX_ATTEMPTS {
+                let h = s.obstacle_half_size;
+                let p = Vector2::new(rng.random_range(-h..=h), rng.random_range(-h..=h));
+                let ok = distance_to_square(p, s.start_half_size) >= r + s.obstacle_clearance
+                    && (p - target).norm() >= keep_out_target
+                    && obstacles
+                        .iter()
+                        .all(|o| (p - o.center()).norm() >= 2.0 * r + s.obstacle_clearance);
+                if ok {
+                    obstacles.push(Obstacle {
+                        pos: [p.x, p.y],
+                        radius: r,
+                    });
+                    placed = true;
+                    break;
+                }
+            }
+            if !placed {
+                return Err(fail(format!("obstacle {i} of {n_obstacles}")));
+            }
+        }
+
+        Ok(Self {
+            seed,
+            start: start.iter().map(|p| [p.x, p.y]).collect(),
+            obstacles,
+            target: [target.x, target.y],
+        })
+    }
+
+    /// The target as a vector.
+    pub fn target(&self) -> Vector2<f64> {
+        Vector2::new(self.target[0], self.target[1])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::formation::pattern;
+
+    #[test]
+    fn same_seed_same_scenario_other_seed_other() {
+        let cfg = SwarmConfig::default_config();
+        let a = Scenario::generate(&cfg, 11, 8).unwrap();
+        let b = Scenario::generate(&cfg, 11, 8).unwrap();
+        let c = Scenario::generate(&cfg, 12, 8).unwrap();
+        assert_eq!(a, b);
+        assert_ne!(a.start, c.start);
+    }
+
+    #[test]
+    fn scenarios_are_valid() {
+        let cfg = SwarmConfig::default_config();
+        let s = &cfg.scenario;
+        for seed in 0..200 {
+            for n in [1, 3, 8, 64] {
+                let sc = Scenario::generate(&cfg, seed, n).unwrap();
+                assert_eq!(sc.start.len(), n);
+                assert_eq!(sc.obstacles.len(), s.n_obstacles);
+                assert!(s.targets.contains(&sc.target));
+                for (i, p) in sc.start.iter().enumerate() {
+                    assert!(p[0].abs() <= s.start_half_size && p[1].abs() <= s.start_half_size);
+                    for q in &sc.start[i + 1..] {
+                        let d = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt();
+                        assert!(d >= s.min_start_separation);
+                    }
+                    for o in &sc.obstacles {
+                        let d = ((p[0] - o.pos[0]).powi(2) + (p[1] - o.pos[1]).powi(2)).sqrt();
+                        assert!(d > o.radius + cfg.physics.agent_radius, "start inside obstacle");
+                    }
+                }
+                let slots = pattern(n, sc.target(), cfg.formation.radius);
+                for (i, o) in sc.obstacles.iter().enumerate() {
+                    assert!(o.pos[0].abs() + o.radius <= cfg.arena.half_size);
+                    assert!(distance_to_square(o.center(), s.start_half_size) >= o.radius);
+                    for q in &slots {
+                        assert!((q - o.center()).norm() > o.radius + cfg.physics.agent_radius);
+                    }
+                    for p in &sc.obstacles[i + 1..] {
+                        assert!((p.center() - o.center()).norm() >= 2.0 * o.radius);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn impossible_layouts_are_errors() {
+        let mut cfg = SwarmConfig::default_config();
+        cfg.scenario.min_start_separation = 3.0;
+        let err = Scenario::generate(&cfg, 1, 8).unwrap_err();
+        assert!(err.to_string().contains("follower"));
+    }
+}
