@@ -1,1 +1,21 @@
+//! The follower process: a low-altitude UAV that receives the leader's broadcast through its
+//! own channel, finds the obstacles in the reconstructed image, fuses them with what it
+//! senses locally and decides its acceleration.
+//!
+//! Layout:
+//! - [`sensor`]: the sensor model, the only code that reads ground truth; obstacle fusion.
+//! - [`channel`]: AWGN / Rayleigh block fading, one seeded channel per follower.
+//! - [`scheme`]: the receive side of each broadcast scheme.
+//! - [`extract`]: connected components -> obstacle positions (the classical baseline).
+//! - [`controller`]: the classical formation + obstacle-avoidance controller.
+//! - [`agent`]: the follower's loop over iceoryx2.
+//!
+//! Invariant: a follower never reads another follower's state except through the sensor
+//! model's observation radius; the world's ground truth enters only through [`sensor`].
 
+pub mod agent;
+pub mod channel;
+pub mod controller;
+pub mod extract;
+pub mod scheme;
+pub mod sensor;

@@ -1,4 +1,10 @@
 //! The leader's broadcast: a byte slice (the encoded frame) behind this header.
+//!
+//! The bytes are the scheme's channel input in compact digital form; each follower maps
+//! them to channel symbols, passes them through its own channel and decodes. Wire formats:
+//! - [`SchemeId::Raw`]: the binarised semantic image, `side * side` bits row-major, most
+//!   significant bit first, 1 = obstacle pixel ([`pack_bits`] / [`unpack_bits`]); each bit is
+//!   one BPSK symbol (1 -> -1, 0 -> +1).
 
 use crate::limits::{FORMAT_VERSION, MAX_BROADCAST_BYTES};
 use iceoryx2::prelude::ZeroCopySend;
@@ -89,6 +95,25 @@ impl BroadcastHeader {
     }
 }
 
+/// Packs bits (true = 1) row-major, most significant bit first; the last byte is zero-padded.
+pub fn pack_bits(bits: &[bool]) -> Vec<u8> {
+    let mut out = vec![0u8; bits.len().div_ceil(8)];
+    for (i, &b) in bits.iter().enumerate() {
+        if b {
+            out[i / 8] |= 0x80 >> (i % 8);
+        }
+    }
+    out
+}
+
+/// Unpacks `n` bits written by [`pack_bits`]; `None` when `bytes` is too short.
+pub fn unpack_bits(bytes: &[u8], n: usize) -> Option<Vec<bool>> {
+    if bytes.len() * 8 < n {
+        return None;
+    }
+    Some((0..n).map(|i| bytes[i / 8] & (0x80 >> (i % 8)) != 0).collect())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -110,6 +135,11 @@ mod tests {
         assert!(matches!(h.validate(511), Err(FrameError::Length { .. })));
         let bad = BroadcastHeader { scheme_id: 77, ..h };
         assert_eq!(bad.validate(512), Err(FrameError::UnknownScheme(77)));
+        let bits: Vec<bool> = (0..13).map(|i| i % 3 == 0).collect();
+        let packed = pack_bits(&bits);
+        assert_eq!(packed, vec![0b1001_0010, 0b0100_1000]);
+        assert_eq!(unpack_bits(&packed, 13).unwrap(), bits);
+        assert!(unpack_bits(&packed, 17).is_none());
         for s in [SchemeId::Raw] {
             assert_eq!(SchemeId::from_name(s.name()), Some(s));
         }

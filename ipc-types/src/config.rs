@@ -193,10 +193,10 @@ pub struct ExtractionConfig {
 pub struct ControllerConfig {
     /// Controller name (`classical`).
     pub kind: String,
-    /// Proportional gain towards the slot (1/s^2).
+    /// Desired speed towards the slot per metre of distance (1/s), capped at `cruise_speed`.
     pub kp: f64,
-    /// Velocity damping gain (1/s).
-    pub kd: f64,
+    /// Fraction of the velocity error corrected per tick, in (0, 1] (1 = deadbeat).
+    pub velocity_gain: f64,
     /// Cruise speed towards a far slot, m/s.
     pub cruise_speed: f64,
     /// Obstacles repel within this distance of their edge, metres.
@@ -370,6 +370,12 @@ impl SwarmConfig {
             ));
         }
         non_negative("lockstep.pace_hz", l.pace_hz)?;
+        if l.pace_hz > 0.0 && 1000.0 / l.pace_hz >= l.world_timeout_ms as f64 {
+            return Err(invalid(
+                "lockstep.pace_hz",
+                "a paced tick must be shorter than lockstep.world_timeout_ms",
+            ));
+        }
         positive("sensor.observation_radius", self.sensor.observation_radius)?;
         let b = &self.broadcast;
         if crate::SchemeId::from_name(&b.scheme).is_none() {
@@ -407,12 +413,17 @@ impl SwarmConfig {
         }
         for (k, v) in [
             ("controller.kp", c.kp),
-            ("controller.kd", c.kd),
             ("controller.cruise_speed", c.cruise_speed),
             ("controller.obstacle_influence", c.obstacle_influence),
             ("controller.separation", c.separation),
         ] {
             positive(k, v)?;
+        }
+        if !(c.velocity_gain > 0.0 && c.velocity_gain <= 1.0) {
+            return Err(invalid(
+                "controller.velocity_gain",
+                format!("must be in (0, 1], got {}", c.velocity_gain),
+            ));
         }
         non_negative("controller.obstacle_gain", c.obstacle_gain)?;
         non_negative("controller.separation_gain", c.separation_gain)?;

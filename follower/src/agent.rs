@@ -1,0 +1,238 @@
+//! The follower process: for every world state, observe, take the newest broadcast frame
+//! through this follower's own channel and decoder, extract obstacles, fuse them with local
+//! sensing, and answer with an acceleration for the same tick.
+//!
+//! Fallback: when no frame arrived for `broadcast.stale_ticks` ticks (leader dead, or
+//! frames lost), obstacles come from local sensing only; the action carries
+//! `ActionMode::FALLBACK` and the switch is logged both ways.
+
+use crate::channel::Channel;
+use crate::controller::ClassicalController;
+use crate::extract::extract_obstacles;
+use crate::scheme::{decoder, ReceiveScheme};
+use crate::sensor::{fuse, observe, ObstacleEstimate, SensorError};
+use ipc_types::config::ChannelKind;
+use ipc_types::services::follower_node_name;
+use ipc_types::{
+    ActionMode, Footprint, FollowerAction, Instance, IpcError, SchemeId, SwarmConfig, SwarmNode,
+};
+use nalgebra::Vector2;
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+use tracing::{debug, info, info_span, warn};
+
+/// What one follower process runs.
+#[derive(Debug, Clone)]
+pub struct FollowerArgs {
+    /// Swarm instance.
+    pub instance: Instance,
+    /// Follower id.
+    pub id: usize,
+    /// Channel model.
+    pub channel: ChannelKind,
+    /// SNR of this follower's channel, dB.
+    pub snr_db: f64,
+    /// Seed of this follower's channel noise.
+    pub channel_seed: u64,
+}
+
+impl FollowerArgs {
+    /// Follower `id` with the configured channel (seed `channel.seed + id`).
+    pub fn from_config(cfg: &SwarmConfig, instance: Instance, id: usize) -> Self {
+        Self {
+            instance,
+            id,
+            channel: cfg.channel.kind,
+            snr_db: cfg.channel.snr_db,
+            channel_seed: cfg.channel.seed + id as u64,
+        }
+    }
+}
+
+/// Why a follower stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum FollowerError {
+    /// Shared-memory communication failed.
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    /// No state arrived for too long: the world is gone.
+    #[error("no world state for {waited_ms} ms (last tick {last_tick:?}): the world is gone")]
+    WorldSilent {
+        waited_ms: u64,
+        last_tick: Option<u64>,
+    },
+    /// The world declared this follower dead (it missed too many deadlines).
+    #[error("the world declared follower {id} dead at tick {tick}")]
+    DeclaredDead { id: usize, tick: u64 },
+    /// The episode has no follower with this id.
+    #[error("follower id {id} is outside the episode's {n_followers} followers")]
+    UnknownId { id: usize, n_followers: u32 },
+}
+
+/// What the follower did.
+#[derive(Debug, Clone, Default)]
+pub struct FollowerSummary {
+    /// Ticks answered.
+    pub ticks: u64,
+    /// Broadcast frames decoded.
+    pub frames: u64,
+    /// Frames rejected (version, scheme, length, decode errors).
+    pub rejected_frames: u64,
+    /// Ticks spent in fallback.
+    pub fallback_ticks: u64,
+    /// Times the follower entered fallback.
+    pub fallback_entries: u64,
+    /// Mean decode + extraction time per frame, microseconds.
+    pub mean_decode_us: f64,
+    /// Mean controller time per tick, microseconds.
+    pub mean_act_us: f64,
+}
+
+/// The newest decoded broadcast.
+struct Belief {
+    tick: u64,
+    obstacles: Vec<ObstacleEstimate>,
+}
+
+/// Runs follower `args.id` until the world ends the episode, the world goes silent, the
+/// world declares us dead, or `stop` is raised.
+pub fn run(cfg: &SwarmConfig, args: &FollowerArgs, stop: &AtomicBool) -> Result<FollowerSummary, FollowerError> {
+    let id = args.id;
+    let node = SwarmNode::create(&args.instance, &follower_node_name(id))?;
+    let states = node.world_state_inbox()?;
+    let frames = node.frame_inbox()?;
+    let actions = node.action_outbox()?;
+    let mut channel = Channel::new(args.channel, args.snr_db, args.channel_seed);
+    let mut decoders: HashMap<SchemeId, Box<dyn ReceiveScheme>> = HashMap::new();
+    let footprint = Footprint::new(Vector2::zeros(), cfg.arena.half_size);
+    let controller = ClassicalController::new(cfg);
+    info!(agent = id, instance = args.instance.as_str(), channel = ?args.channel, snr_db = args.snr_db, "follower up");
+
+    let startup = Duration::from_millis(cfg.lockstep.startup_timeout_ms);
+    let silent = Duration::from_millis(cfg.lockstep.world_timeout_ms);
+    let mut s = FollowerSummary::default();
+    let mut last: Option<(u64, FollowerAction)> = None;
+    let mut last_heard = Instant::now();
+    let mut belief: Option<Belief> = None;
+    let mut last_frame_id: Option<u64> = None;
+    let mut in_fallback = false;
+    let (mut decode_time, mut act_time) = (Duration::ZERO, Duration::ZERO);
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            info!(agent = id, "termination requested");
+            break;
+        }
+        states.wait(Duration::from_millis(50))?;
+        let Some(state) = states.drain()?.into_iter().last() else {
+            let limit = if last.is_some() { silent } else { startup };
+            if last_heard.elapsed() > limit {
+                return Err(FollowerError::WorldSilent {
+                    waited_ms: last_heard.elapsed().as_millis() as u64,
+                    last_tick: last.map(|l| l.0),
+                });
+            }
+            continue;
+        };
+        last_heard = Instant::now();
+        if let Err(e) = state.validate() {
+            warn!(agent = id, error = %e, "rejected world state");
+            continue;
+        }
+        if state.is_done() {
+            info!(agent = id, tick = state.tick, "world finished the episode");
+            break;
+        }
+        if id >= state.n_followers as usize {
+            return Err(FollowerError::UnknownId { id, n_followers: state.n_followers });
+        }
+        let tick = state.tick;
+        if let Some((t, action)) = last {
+            if t == tick {
+                // Heartbeat re-publish of a state we already answered: answer again in case
+                // our action was lost (tunnels drop samples).
+                actions.send(action)?;
+                continue;
+            }
+        }
+        let _span = info_span!("tick", tick, agent = id).entered();
+        let obs = match observe(cfg, &state, id) {
+            Ok(o) => o,
+            Err(SensorError::NotAlive { .. }) => return Err(FollowerError::DeclaredDead { id, tick }),
+            Err(e) => {
+                warn!(error = %e, "cannot observe");
+                continue;
+            }
+        };
+
+        // Newest broadcast frame, if it is new.
+        frames.clear_wakeups()?;
+        if let Some((header, payload)) = frames.latest()? {
+            let fresh = last_frame_id != Some(header.frame_id) && header.tick <= tick;
+            if fresh {
+                last_frame_id = Some(header.frame_id);
+                let t0 = Instant::now();
+                let decoded = header
+                    .validate(payload.len())
+                    .map_err(|e| e.to_string())
+                    .and_then(|scheme| {
+                        decoders
+                            .entry(scheme)
+                            .or_insert_with(|| decoder(scheme))
+                            .decode(&payload, &mut channel)
+                            .map_err(|e| e.to_string())
+                    });
+                match decoded {
+                    Ok(image) => {
+                        let obstacles = extract_obstacles(
+                            &image,
+                            &footprint,
+                            cfg.extraction.threshold,
+                            cfg.extraction.min_component_pixels,
+                        );
+                        debug!(frame = header.frame_id, obstacles = obstacles.len(), "frame decoded");
+                        belief = Some(Belief { tick: header.tick, obstacles });
+                        s.frames += 1;
+                        decode_time += t0.elapsed();
+                    }
+                    Err(e) => {
+                        s.rejected_frames += 1;
+                        warn!(frame = header.frame_id, error = %e, "rejected broadcast frame");
+                    }
+                }
+            }
+        }
+        let stale = belief
+            .as_ref()
+            .is_none_or(|b| tick > b.tick + cfg.broadcast.stale_ticks);
+        if stale != in_fallback {
+            if stale {
+                s.fallback_entries += 1;
+                warn!(last_frame_tick = ?belief.as_ref().map(|b| b.tick), "fallback: broadcast stale, using local sensing only");
+            } else {
+                info!("broadcast back: using fused obstacles");
+            }
+            in_fallback = stale;
+        }
+        let obstacles = match (&belief, stale) {
+            (Some(b), false) => fuse(&obs.local_obstacles, &b.obstacles, cfg.extraction.fusion_distance),
+            _ => obs.local_obstacles.clone(),
+        };
+        let t0 = Instant::now();
+        let a = controller.act(&obs, &obstacles);
+        act_time += t0.elapsed();
+        let mut mode = ActionMode::CLASSICAL;
+        if stale {
+            mode |= ActionMode::FALLBACK;
+            s.fallback_ticks += 1;
+        }
+        let mut action = FollowerAction::new(id as u32, tick, [a.x, a.y], mode);
+        action.n_obstacles_seen = obstacles.len() as u32;
+        actions.send(action)?;
+        last = Some((tick, action));
+        s.ticks += 1;
+    }
+    s.mean_decode_us = decode_time.as_secs_f64() * 1e6 / s.frames.max(1) as f64;
+    s.mean_act_us = act_time.as_secs_f64() * 1e6 / s.ticks.max(1) as f64;
+    Ok(s)
+}

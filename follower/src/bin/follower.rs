@@ -1,0 +1,75 @@
+//! `follower`: one low-altitude UAV of the swarm.
+
+use anyhow::Result;
+use clap::{Parser, ValueEnum};
+use follower::agent::FollowerArgs;
+use ipc_types::config::ChannelKind;
+use ipc_types::{Instance, SwarmConfig};
+use std::path::PathBuf;
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ChannelArg {
+    Awgn,
+    Rayleigh,
+}
+
+#[derive(Parser)]
+#[command(about = "A SemanticBC-DecAF follower")]
+struct Cli {
+    /// Configuration file.
+    #[arg(long, default_value = "config/default.toml")]
+    config: PathBuf,
+    /// Swarm instance name.
+    #[arg(long, default_value = "default")]
+    instance: String,
+    /// Follower id (0-based).
+    #[arg(long)]
+    id: usize,
+    /// Channel model (default: channel.kind).
+    #[arg(long, value_enum)]
+    channel: Option<ChannelArg>,
+    /// SNR in dB (default: channel.snr_db).
+    #[arg(long, allow_negative_numbers = true)]
+    snr_db: Option<f64>,
+    /// Directory for follower-<id>.log (default: stderr).
+    #[arg(long)]
+    log_dir: Option<PathBuf>,
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    ipc_types::process::init_logging(cli.log_dir.as_deref(), &format!("follower-{}", cli.id))?;
+    let cfg = SwarmConfig::load(&cli.config)?;
+    let mut args = FollowerArgs::from_config(&cfg, Instance::new(&cli.instance)?, cli.id);
+    if let Some(c) = cli.channel {
+        args.channel = match c {
+            ChannelArg::Awgn => ChannelKind::Awgn,
+            ChannelArg::Rayleigh => ChannelKind::Rayleigh,
+        };
+    }
+    if let Some(snr) = cli.snr_db {
+        anyhow::ensure!(snr.is_finite(), "--snr-db must be finite, got {snr}");
+        args.snr_db = snr;
+    }
+    let stop = ipc_types::process::termination_flag();
+    match follower::agent::run(&cfg, &args, &stop) {
+        Ok(s) => {
+            tracing::info!(
+                agent = cli.id,
+                ticks = s.ticks,
+                frames = s.frames,
+                rejected_frames = s.rejected_frames,
+                fallback_ticks = s.fallback_ticks,
+                fallback_entries = s.fallback_entries,
+                mean_decode_us = format!("{:.0}", s.mean_decode_us),
+                mean_act_us = format!("{:.1}", s.mean_act_us),
+                "follower summary"
+            );
+            Ok(())
+        }
+        Err(e) => {
+            tracing::error!(agent = cli.id, error = %e, "follower failed");
+            Err(e.into())
+        }
+    }
+}

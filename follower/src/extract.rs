@@ -1,0 +1,88 @@
+//! Classical obstacle extraction from the reconstructed image: threshold, 8-connected
+//! components, size filter, centroid, pixel -> world through the leader's footprint. The
+//! baseline that the learned detector replaces.
+
+use crate::sensor::ObstacleEstimate;
+use ipc_types::{Footprint, GrayImage};
+use nalgebra::Vector2;
+
+/// Obstacles found in `image`: components of pixels darker than `threshold` with at least
+/// `min_pixels` pixels; radius from the area (`sqrt(area / pi)`).
+pub fn extract_obstacles(
+    image: &GrayImage,
+    footprint: &Footprint,
+    threshold: f32,
+    min_pixels: usize,
+) -> Vec<ObstacleEstimate> {
+    let side = image.side;
+    let dark: Vec<bool> = image.pixels.iter().map(|v| *v < threshold).collect();
+    let mut seen = vec![false; side * side];
+    let mut out = Vec::new();
+    let mut stack = Vec::new();
+    for start in 0..side * side {
+        if !dark[start] || seen[start] {
+            continue;
+        }
+        seen[start] = true;
+        stack.push(start);
+        let (mut count, mut su, mut sv) = (0usize, 0.0f64, 0.0f64);
+        while let Some(i) = stack.pop() {
+            let (row, col) = (i / side, i % side);
+            count += 1;
+            su += col as f64 + 0.5;
+            sv += row as f64 + 0.5;
+            for dr in -1i64..=1 {
+                for dc in -1i64..=1 {
+                    let (r, c) = (row as i64 + dr, col as i64 + dc);
+                    if r < 0 || c < 0 || r as usize >= side || c as usize >= side {
+                        continue;
+                    }
+                    let j = r as usize * side + c as usize;
+                    if dark[j] && !seen[j] {
+                        seen[j] = true;
+                        stack.push(j);
+                    }
+                }
+            }
+        }
+        if count >= min_pixels {
+            let centroid = Vector2::new(su / count as f64, sv / count as f64);
+            out.push(ObstacleEstimate {
+                center: footprint.pixel_to_world(centroid),
+                radius: (count as f64 / std::f64::consts::PI).sqrt() * footprint.metres_per_pixel(),
+            });
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn components_centroids_and_noise_filter() {
+        let f = Footprint::new(Vector2::zeros(), 4.0);
+        let mut img = GrayImage::filled(64, 1.0);
+        // A 4x4 block at cols 10..14, rows 20..24: centroid (12, 22) in pixel coordinates.
+        for r in 20..24 {
+            for c in 10..14 {
+                img.set(c, r, 0.0);
+            }
+        }
+        // A diagonal pair (8-connected) of 2 pixels: noise, filtered out.
+        img.set(40, 40, 0.0);
+        img.set(41, 41, 0.0);
+        // A 2x2 block: kept with min_pixels 4.
+        for (c, r) in [(50, 5), (51, 5), (50, 6), (51, 6)] {
+            img.set(c, r, 0.0);
+        }
+        let obs = extract_obstacles(&img, &f, 0.5, 4);
+        assert_eq!(obs.len(), 2);
+        let a = f.pixel_to_world(Vector2::new(12.0, 22.0));
+        assert!((obs[0].center - a).norm() < 1e-12 || (obs[1].center - a).norm() < 1e-12);
+        let block = obs.iter().find(|o| (o.center - a).norm() < 1e-9).unwrap();
+        assert!((block.radius - (16.0 / std::f64::consts::PI).sqrt() * 0.125).abs() < 1e-12);
+        assert_eq!(extract_obstacles(&img, &f, 0.5, 2).len(), 3);
+    }
+}

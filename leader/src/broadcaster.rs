@@ -1,0 +1,150 @@
+//! The leader process: watch ground truth, photograph the arena, extract the semantic
+//! image, encode and broadcast it every `broadcast.every_ticks` ticks.
+
+use crate::preprocess::semantic_image;
+use crate::render::{AerialCamera, Disc};
+use crate::scheme::{encoder, BroadcastScheme};
+use ipc_types::services::now_ns;
+use ipc_types::{
+    BroadcastHeader, Footprint, Instance, IpcError, SchemeId, SwarmConfig, SwarmNode, WorldState,
+    FORMAT_VERSION,
+};
+use nalgebra::Vector2;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+use tracing::{info, info_span, warn};
+
+/// Why the leader stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum LeaderError {
+    /// Shared-memory communication failed.
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    /// No state arrived for too long: the world is gone.
+    #[error("no world state for {waited_ms} ms (last tick {last_tick:?}): the world is gone")]
+    WorldSilent {
+        waited_ms: u64,
+        last_tick: Option<u64>,
+    },
+}
+
+/// What the leader did.
+#[derive(Debug, Clone, Default)]
+pub struct LeaderSummary {
+    /// Frames sent.
+    pub frames: u64,
+    /// Last world tick seen.
+    pub last_tick: u64,
+    /// Mean time to render + preprocess + encode a frame, microseconds.
+    pub mean_frame_us: f64,
+    /// Bytes per frame of the last frame.
+    pub frame_bytes: usize,
+    /// States rejected as malformed.
+    pub rejected_states: u64,
+}
+
+/// The camera over the configured arena.
+pub fn camera(cfg: &SwarmConfig) -> AerialCamera {
+    AerialCamera::new(
+        Footprint::new(Vector2::zeros(), cfg.arena.half_size),
+        cfg.broadcast.texture_seed,
+    )
+}
+
+/// What the camera sees in a world state.
+pub fn scene(cfg: &SwarmConfig, s: &WorldState) -> (Vec<Disc>, Vec<Disc>) {
+    let obstacles = s.obstacles[..s.n_obstacles as usize]
+        .iter()
+        .map(|o| Disc {
+            center: Vector2::new(o[0], o[1]),
+            radius: o[2],
+        })
+        .collect();
+    let followers = s
+        .alive_ids()
+        .map(|i| Disc {
+            center: Vector2::new(s.pos[i][0], s.pos[i][1]),
+            radius: cfg.physics.agent_radius,
+        })
+        .collect();
+    (obstacles, followers)
+}
+
+/// Runs the leader until the world says the episode is done, the world goes silent, or
+/// `stop` is raised.
+pub fn run(
+    cfg: &SwarmConfig,
+    instance: &Instance,
+    stop: &AtomicBool,
+) -> Result<LeaderSummary, LeaderError> {
+    let node = SwarmNode::create(instance, "leader")?;
+    let states = node.world_state_inbox()?;
+    let frames = node.frame_outbox()?;
+    let scheme_id = SchemeId::from_name(&cfg.broadcast.scheme).unwrap_or(SchemeId::Raw);
+    let mut scheme: Box<dyn BroadcastScheme> = encoder(scheme_id);
+    let cam = camera(cfg);
+    info!(instance = instance.as_str(), scheme = scheme_id.name(), "leader up");
+
+    let startup = Duration::from_millis(cfg.lockstep.startup_timeout_ms);
+    let silent = Duration::from_millis(cfg.lockstep.world_timeout_ms);
+    let mut summary = LeaderSummary::default();
+    let mut last_tick: Option<u64> = None;
+    let mut last_heard = Instant::now();
+    let mut frame_time = Duration::ZERO;
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            info!("termination requested");
+            break;
+        }
+        states.wait(Duration::from_millis(50))?;
+        let Some(state) = states.drain()?.into_iter().last() else {
+            let limit = if last_tick.is_some() { silent } else { startup };
+            if last_heard.elapsed() > limit {
+                return Err(LeaderError::WorldSilent {
+                    waited_ms: last_heard.elapsed().as_millis() as u64,
+                    last_tick,
+                });
+            }
+            continue;
+        };
+        last_heard = Instant::now();
+        if let Err(e) = state.validate() {
+            summary.rejected_states += 1;
+            warn!(error = %e, "rejected world state");
+            continue;
+        }
+        if state.is_done() {
+            info!(tick = state.tick, "world finished the episode");
+            break;
+        }
+        if last_tick == Some(state.tick) || state.tick % cfg.broadcast.every_ticks != 0 {
+            last_tick = Some(state.tick);
+            continue;
+        }
+        last_tick = Some(state.tick);
+        let _span = info_span!("tick", tick = state.tick).entered();
+        let t0 = Instant::now();
+        let (obstacles, followers) = scene(cfg, &state);
+        let sem = semantic_image(&cam.render(&obstacles, &followers));
+        let bytes = scheme.encode(&sem);
+        frame_time += t0.elapsed();
+        let header = BroadcastHeader {
+            format_version: FORMAT_VERSION,
+            scheme_id: scheme.id() as u32,
+            tick: state.tick,
+            frame_id: summary.frames,
+            stamp_ns: now_ns(),
+            len: 0,
+            reserved: 0,
+        };
+        frames.send(header, &bytes)?;
+        summary.frames += 1;
+        summary.frame_bytes = bytes.len();
+        summary.last_tick = state.tick;
+        if summary.frames == 1 {
+            info!(bytes = bytes.len(), "first frame broadcast");
+        }
+    }
+    summary.mean_frame_us = frame_time.as_secs_f64() * 1e6 / summary.frames.max(1) as f64;
+    Ok(summary)
+}
