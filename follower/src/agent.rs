@@ -2,8 +2,8 @@
 //! through this follower's own channel and decoder, extract obstacles, fuse them with local
 //! sensing, and answer with an acceleration for the same tick.
 //!
-//! Fallback: when no frame arrived for `broadcast.stale_ticks` ticks (leader dead, or
-//! frames lost), obstacles come from local sensing only; the action carries
+//! Fallback: when the newest frame is older than `broadcast.stale_ticks` ticks and
+//! `broadcast.stale_ms` milliseconds (leader dead, or frames lost), obstacles come from local sensing only; the action carries
 //! `ActionMode::FALLBACK` and the switch is logged both ways.
 
 use crate::channel::Channel;
@@ -14,7 +14,7 @@ use crate::sensor::{fuse, observe, ObstacleEstimate, SensorError};
 use ipc_types::config::ChannelKind;
 use ipc_types::services::follower_node_name;
 use ipc_types::{
-    ActionMode, Footprint, FollowerAction, Instance, IpcError, SchemeId, SwarmConfig, SwarmNode,
+    ActionMode, FollowerAction, Footprint, Instance, IpcError, SchemeId, SwarmConfig, SwarmNode,
 };
 use nalgebra::Vector2;
 use std::collections::HashMap;
@@ -92,12 +92,17 @@ pub struct FollowerSummary {
 /// The newest decoded broadcast.
 struct Belief {
     tick: u64,
+    received: Instant,
     obstacles: Vec<ObstacleEstimate>,
 }
 
 /// Runs follower `args.id` until the world ends the episode, the world goes silent, the
 /// world declares us dead, or `stop` is raised.
-pub fn run(cfg: &SwarmConfig, args: &FollowerArgs, stop: &AtomicBool) -> Result<FollowerSummary, FollowerError> {
+pub fn run(
+    cfg: &SwarmConfig,
+    args: &FollowerArgs,
+    stop: &AtomicBool,
+) -> Result<FollowerSummary, FollowerError> {
     let id = args.id;
     let node = SwarmNode::create(&args.instance, &follower_node_name(id))?;
     let states = node.world_state_inbox()?;
@@ -144,7 +149,10 @@ pub fn run(cfg: &SwarmConfig, args: &FollowerArgs, stop: &AtomicBool) -> Result<
             break;
         }
         if id >= state.n_followers as usize {
-            return Err(FollowerError::UnknownId { id, n_followers: state.n_followers });
+            return Err(FollowerError::UnknownId {
+                id,
+                n_followers: state.n_followers,
+            });
         }
         let tick = state.tick;
         if let Some((t, action)) = last {
@@ -158,7 +166,9 @@ pub fn run(cfg: &SwarmConfig, args: &FollowerArgs, stop: &AtomicBool) -> Result<
         let _span = info_span!("tick", tick, agent = id).entered();
         let obs = match observe(cfg, &state, id) {
             Ok(o) => o,
-            Err(SensorError::NotAlive { .. }) => return Err(FollowerError::DeclaredDead { id, tick }),
+            Err(SensorError::NotAlive { .. }) => {
+                return Err(FollowerError::DeclaredDead { id, tick })
+            }
             Err(e) => {
                 warn!(error = %e, "cannot observe");
                 continue;
@@ -190,8 +200,16 @@ pub fn run(cfg: &SwarmConfig, args: &FollowerArgs, stop: &AtomicBool) -> Result<
                             cfg.extraction.threshold,
                             cfg.extraction.min_component_pixels,
                         );
-                        debug!(frame = header.frame_id, obstacles = obstacles.len(), "frame decoded");
-                        belief = Some(Belief { tick: header.tick, obstacles });
+                        debug!(
+                            frame = header.frame_id,
+                            obstacles = obstacles.len(),
+                            "frame decoded"
+                        );
+                        belief = Some(Belief {
+                            tick: header.tick,
+                            received: Instant::now(),
+                            obstacles,
+                        });
                         s.frames += 1;
                         decode_time += t0.elapsed();
                     }
@@ -202,9 +220,10 @@ pub fn run(cfg: &SwarmConfig, args: &FollowerArgs, stop: &AtomicBool) -> Result<
                 }
             }
         }
-        let stale = belief
-            .as_ref()
-            .is_none_or(|b| tick > b.tick + cfg.broadcast.stale_ticks);
+        let stale_after = Duration::from_millis(cfg.broadcast.stale_ms);
+        let stale = belief.as_ref().is_none_or(|b| {
+            tick > b.tick + cfg.broadcast.stale_ticks && b.received.elapsed() > stale_after
+        });
         if stale != in_fallback {
             if stale {
                 s.fallback_entries += 1;
@@ -215,7 +234,11 @@ pub fn run(cfg: &SwarmConfig, args: &FollowerArgs, stop: &AtomicBool) -> Result<
             in_fallback = stale;
         }
         let obstacles = match (&belief, stale) {
-            (Some(b), false) => fuse(&obs.local_obstacles, &b.obstacles, cfg.extraction.fusion_distance),
+            (Some(b), false) => fuse(
+                &obs.local_obstacles,
+                &b.obstacles,
+                cfg.extraction.fusion_distance,
+            ),
             _ => obs.local_obstacles.clone(),
         };
         let t0 = Instant::now();

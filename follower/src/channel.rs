@@ -80,13 +80,27 @@ mod tests {
         for snr in [-5.0, 0.0, 5.0, 12.0] {
             let mut ch = Channel::new(ChannelKind::Awgn, snr, 3);
             let x: Vec<Complex<f64>> = (0..200_000)
-                .map(|i| if i % 2 == 0 { Complex::new(1.0, 0.0) } else { Complex::new(0.0, -1.0) })
+                .map(|i| {
+                    if i % 2 == 0 {
+                        Complex::new(1.0, 0.0)
+                    } else {
+                        Complex::new(0.0, -1.0)
+                    }
+                })
                 .collect();
             let (y, h) = ch.transmit(&x);
             assert_eq!(h, Complex::new(1.0, 0.0));
-            let noise: f64 = x.iter().zip(&y).map(|(a, b)| (b - a).norm_sqr()).sum::<f64>() / x.len() as f64;
+            let noise: f64 = x
+                .iter()
+                .zip(&y)
+                .map(|(a, b)| (b - a).norm_sqr())
+                .sum::<f64>()
+                / x.len() as f64;
             let measured = 10.0 * (1.0 / noise).log10();
-            assert!((measured - snr).abs() < 0.05, "asked {snr} dB, measured {measured:.3}");
+            assert!(
+                (measured - snr).abs() < 0.05,
+                "asked {snr} dB, measured {measured:.3}"
+            );
         }
     }
 
@@ -100,7 +114,9 @@ mod tests {
             let (y, h) = ch.transmit(&x);
             power += h.norm_sqr();
             // At 100 dB the equaliser gives back x.
-            assert!(y.iter().all(|v| (v - Complex::new(1.0, 0.0)).norm() < 1e-3 / h.norm().max(1e-3)));
+            assert!(y
+                .iter()
+                .all(|v| (v - Complex::new(1.0, 0.0)).norm() < 1e-3 / h.norm().max(1e-3)));
         }
         let mean = power / frames as f64;
         assert!((mean - 1.0).abs() < 0.03, "E|h|^2 = {mean}");

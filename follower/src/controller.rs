@@ -56,7 +56,11 @@ impl ClassicalController {
     }
 
     /// The desired velocity before it is turned into an acceleration.
-    pub fn desired_velocity(&self, obs: &LocalObservation, obstacles: &[ObstacleEstimate]) -> Vector2<f64> {
+    pub fn desired_velocity(
+        &self,
+        obs: &LocalObservation,
+        obstacles: &[ObstacleEstimate],
+    ) -> Vector2<f64> {
         let c = &self.c;
         let to_slot = self.slot(obs) - obs.pos;
         let dist = to_slot.norm();
@@ -153,10 +157,16 @@ mod tests {
         let cfg = SwarmConfig::default_config();
         let c = ClassicalController::new(&cfg);
         let o = obs(Vector2::zeros(), Vector2::new(3.0, 0.0));
-        let blocker = ObstacleEstimate { center: Vector2::new(0.35, 0.01), radius: 0.25 };
+        let blocker = ObstacleEstimate {
+            center: Vector2::new(0.35, 0.01),
+            radius: 0.25,
+        };
         let v = c.desired_velocity(&o, &[blocker]);
         let n = (o.pos - blocker.center).normalize();
-        assert!(v.dot(&-n) < 0.05, "no longer heads into the obstacle: {v:?}");
+        assert!(
+            v.dot(&-n) < 0.05,
+            "no longer heads into the obstacle: {v:?}"
+        );
         assert!(v.norm() > 0.2, "keeps moving: {v:?}");
     }
 
@@ -166,9 +176,18 @@ mod tests {
         let cfg = SwarmConfig::default_config();
         let c = ClassicalController::new(&cfg);
         let target = Vector2::new(3.0, 0.0);
-        let blocker = ObstacleEstimate { center: Vector2::new(1.5, 0.0), radius: 0.25 };
-        let obstacle = world::physics::Obstacle { pos: [1.5, 0.0], radius: 0.25 };
-        let mut body = [world::physics::Body { pos: Vector2::zeros(), vel: Vector2::zeros() }];
+        let blocker = ObstacleEstimate {
+            center: Vector2::new(1.5, 0.0),
+            radius: 0.25,
+        };
+        let obstacle = world::physics::Obstacle {
+            pos: [1.5, 0.0],
+            radius: 0.25,
+        };
+        let mut body = [world::physics::Body {
+            pos: Vector2::zeros(),
+            vel: Vector2::zeros(),
+        }];
         let mut min_gap = f64::INFINITY;
         for _ in 0..200 {
             let mut o = obs(body[0].pos, target);
@@ -178,7 +197,11 @@ mod tests {
             world::physics::step(&cfg.physics, &mut body, &[obstacle], &[f]);
             min_gap = min_gap.min((body[0].pos - blocker.center).norm() - 0.3);
         }
-        assert!((body[0].pos - target).norm() < 0.05, "ended at {:?}", body[0].pos);
+        assert!(
+            (body[0].pos - target).norm() < 0.05,
+            "ended at {:?}",
+            body[0].pos
+        );
         assert!(min_gap > 0.0, "touched the obstacle: gap {min_gap}");
     }
 
@@ -187,7 +210,11 @@ mod tests {
         let cfg = SwarmConfig::default_config();
         let c = ClassicalController::new(&cfg);
         let mut o = obs(Vector2::new(3.0, 0.0), Vector2::new(3.0, 0.0));
-        o.neighbours = vec![Neighbour { id: 1, rel_pos: Vector2::new(0.1, 0.0), rel_vel: Vector2::zeros() }];
+        o.neighbours = vec![Neighbour {
+            id: 1,
+            rel_pos: Vector2::new(0.1, 0.0),
+            rel_vel: Vector2::zeros(),
+        }];
         let v = c.desired_velocity(&o, &[]);
         assert!(v.x < 0.0);
     }

@@ -65,7 +65,11 @@ pub enum SensorError {
 }
 
 /// Builds follower `id`'s observation from ground truth.
-pub fn observe(cfg: &SwarmConfig, state: &WorldState, id: usize) -> Result<LocalObservation, SensorError> {
+pub fn observe(
+    cfg: &SwarmConfig,
+    state: &WorldState,
+    id: usize,
+) -> Result<LocalObservation, SensorError> {
     state.validate()?;
     if !state.is_alive(id) {
         return Err(SensorError::NotAlive {
@@ -157,10 +161,18 @@ mod tests {
     fn sees_only_what_is_near_and_alive() {
         let cfg = SwarmConfig::default_config();
         let o = observe(&cfg, &state(), 0).unwrap();
-        assert_eq!(o.neighbours.len(), 1, "dead follower 1 and far follower 3 are unseen");
+        assert_eq!(
+            o.neighbours.len(),
+            1,
+            "dead follower 1 and far follower 3 are unseen"
+        );
         assert_eq!(o.neighbours[0].id, 2);
         assert_eq!(o.neighbours[0].rel_vel, Vector2::new(1.0, 0.0));
-        assert_eq!(o.local_obstacles.len(), 1, "edge of obstacle 0 is 0.85 m away");
+        assert_eq!(
+            o.local_obstacles.len(),
+            1,
+            "edge of obstacle 0 is 0.85 m away"
+        );
         assert_eq!(o.target_rel, Vector2::new(3.0, 3.0));
         assert_eq!((o.formation_size, o.rank), (3, 0));
         assert_eq!(observe(&cfg, &state(), 3).unwrap().rank, 2);
@@ -175,10 +187,19 @@ mod tests {
 
     #[test]
     fn fusion_prefers_local_and_adds_the_rest() {
-        let l = [ObstacleEstimate { center: Vector2::new(1.0, 0.0), radius: 0.25 }];
+        let l = [ObstacleEstimate {
+            center: Vector2::new(1.0, 0.0),
+            radius: 0.25,
+        }];
         let b = [
-            ObstacleEstimate { center: Vector2::new(1.05, 0.02), radius: 0.2 },
-            ObstacleEstimate { center: Vector2::new(-2.0, 1.0), radius: 0.25 },
+            ObstacleEstimate {
+                center: Vector2::new(1.05, 0.02),
+                radius: 0.2,
+            },
+            ObstacleEstimate {
+                center: Vector2::new(-2.0, 1.0),
+                radius: 0.25,
+            },
         ];
         let f = fuse(&l, &b, 0.3);
         assert_eq!(f.len(), 2);

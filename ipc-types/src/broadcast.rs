@@ -111,7 +111,11 @@ pub fn unpack_bits(bytes: &[u8], n: usize) -> Option<Vec<bool>> {
     if bytes.len() * 8 < n {
         return None;
     }
-    Some((0..n).map(|i| bytes[i / 8] & (0x80 >> (i % 8)) != 0).collect())
+    Some(
+        (0..n)
+            .map(|i| bytes[i / 8] & (0x80 >> (i % 8)) != 0)
+            .collect(),
+    )
 }
 
 #[cfg(test)]

@@ -147,8 +147,12 @@ pub struct BroadcastConfig {
     pub scheme: String,
     /// The leader broadcasts every this many ticks.
     pub every_ticks: u64,
-    /// A frame older than this many ticks is stale: the follower falls back to local sensing.
+    /// A follower falls back to local sensing when its newest frame is older than
+    /// `stale_ticks` ticks AND arrived more than `stale_ms` ago: the tick rule matters when
+    /// the world is paced, the wall-clock rule when it runs faster than the leader renders.
     pub stale_ticks: u64,
+    /// See `stale_ticks`.
+    pub stale_ms: u64,
     /// Seed of the leader's ground texture.
     pub texture_seed: u64,
 }
@@ -251,7 +255,10 @@ fn positive(key: &'static str, v: f64) -> Result<(), ConfigError> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
-        Err(invalid(key, format!("must be a finite number > 0, got {v}")))
+        Err(invalid(
+            key,
+            format!("must be a finite number > 0, got {v}"),
+        ))
     }
 }
 
@@ -259,7 +266,10 @@ fn non_negative(key: &'static str, v: f64) -> Result<(), ConfigError> {
     if v.is_finite() && v >= 0.0 {
         Ok(())
     } else {
-        Err(invalid(key, format!("must be a finite number >= 0, got {v}")))
+        Err(invalid(
+            key,
+            format!("must be a finite number >= 0, got {v}"),
+        ))
     }
 }
 
@@ -305,7 +315,10 @@ impl SwarmConfig {
         if s.n_obstacles > MAX_OBSTACLES {
             return Err(invalid(
                 "scenario.n_obstacles",
-                format!("at most {MAX_OBSTACLES} (the wire limit), got {}", s.n_obstacles),
+                format!(
+                    "at most {MAX_OBSTACLES} (the wire limit), got {}",
+                    s.n_obstacles
+                ),
             ));
         }
         positive("scenario.obstacle_radius", s.obstacle_radius)?;
@@ -318,7 +331,10 @@ impl SwarmConfig {
         }
         non_negative("scenario.obstacle_clearance", s.obstacle_clearance)?;
         if s.targets.is_empty() {
-            return Err(invalid("scenario.targets", "needs at least one target point"));
+            return Err(invalid(
+                "scenario.targets",
+                "needs at least one target point",
+            ));
         }
         for t in &s.targets {
             let r = t[0].abs().max(t[1].abs()) + self.formation.radius;
@@ -332,7 +348,10 @@ impl SwarmConfig {
         let p = &self.physics;
         positive("physics.dt", p.dt)?;
         if !(0.0..1.0).contains(&p.damping) {
-            return Err(invalid("physics.damping", format!("must be in [0, 1), got {}", p.damping)));
+            return Err(invalid(
+                "physics.damping",
+                format!("must be in [0, 1), got {}", p.damping),
+            ));
         }
         non_negative("physics.contact_force", p.contact_force)?;
         positive("physics.contact_margin", p.contact_margin)?;
@@ -393,12 +412,18 @@ impl SwarmConfig {
                 "must be >= broadcast.every_ticks, or every frame would be stale",
             ));
         }
+        if b.stale_ms == 0 {
+            return Err(invalid("broadcast.stale_ms", "must be >= 1"));
+        }
         if !self.channel.snr_db.is_finite() {
             return Err(invalid("channel.snr_db", "must be finite"));
         }
         let e = &self.extraction;
         if !(e.threshold > 0.0 && e.threshold < 1.0) {
-            return Err(invalid("extraction.threshold", format!("must be in (0, 1), got {}", e.threshold)));
+            return Err(invalid(
+                "extraction.threshold",
+                format!("must be in (0, 1), got {}", e.threshold),
+            ));
         }
         if e.min_component_pixels == 0 {
             return Err(invalid("extraction.min_component_pixels", "must be >= 1"));
@@ -472,12 +497,42 @@ mod tests {
     fn bad_values_name_their_key() {
         let cases: Vec<(&str, &str, toml::Value, &str)> = vec![
             ("physics", "dt", toml::Value::Float(-0.1), "physics.dt"),
-            ("physics", "damping", toml::Value::Float(1.5), "physics.damping"),
-            ("scenario", "n_obstacles", toml::Value::Integer(99), "scenario.n_obstacles"),
-            ("broadcast", "scheme", toml::Value::String("jpeg".into()), "broadcast.scheme"),
-            ("lockstep", "world_timeout_ms", toml::Value::Integer(1), "lockstep.world_timeout_ms"),
-            ("extraction", "threshold", toml::Value::Float(2.0), "extraction.threshold"),
-            ("controller", "kind", toml::Value::String("magic".into()), "controller.kind"),
+            (
+                "physics",
+                "damping",
+                toml::Value::Float(1.5),
+                "physics.damping",
+            ),
+            (
+                "scenario",
+                "n_obstacles",
+                toml::Value::Integer(99),
+                "scenario.n_obstacles",
+            ),
+            (
+                "broadcast",
+                "scheme",
+                toml::Value::String("jpeg".into()),
+                "broadcast.scheme",
+            ),
+            (
+                "lockstep",
+                "world_timeout_ms",
+                toml::Value::Integer(1),
+                "lockstep.world_timeout_ms",
+            ),
+            (
+                "extraction",
+                "threshold",
+                toml::Value::Float(2.0),
+                "extraction.threshold",
+            ),
+            (
+                "controller",
+                "kind",
+                toml::Value::String("magic".into()),
+                "controller.kind",
+            ),
         ];
         for (section, key, v, name) in cases {
             let err = with(|t| set(t, section, key, v.clone())).unwrap_err();
@@ -491,13 +546,27 @@ mod tests {
         let err = with(|t| set(t, "physics", "dtt", toml::Value::Float(0.1))).unwrap_err();
         assert!(err.to_string().contains("dtt"), "{err}");
         let err = with(|t| {
-            t.get_mut("physics").unwrap().as_table_mut().unwrap().remove("dt");
+            t.get_mut("physics")
+                .unwrap()
+                .as_table_mut()
+                .unwrap()
+                .remove("dt");
         })
         .unwrap_err();
         assert!(err.to_string().contains("dt"), "{err}");
-        let err = with(|t| set(t, "physics", "integration", toml::Value::String("euler".into())))
-            .unwrap_err();
-        assert!(err.to_string().contains("integration") || err.to_string().contains("euler"), "{err}");
+        let err = with(|t| {
+            set(
+                t,
+                "physics",
+                "integration",
+                toml::Value::String("euler".into()),
+            )
+        })
+        .unwrap_err();
+        assert!(
+            err.to_string().contains("integration") || err.to_string().contains("euler"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -46,7 +46,9 @@ pub struct FollowerAction {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ActionError {
     /// The sender speaks another wire format.
-    #[error("action from follower {id} has format version {got}, this build speaks {FORMAT_VERSION}")]
+    #[error(
+        "action from follower {id} has format version {got}, this build speaks {FORMAT_VERSION}"
+    )]
     Version { id: u32, got: u32 },
     /// The id is outside this episode's followers.
     #[error("action carries follower id {id}, but the episode has {n_followers} followers")]
@@ -115,7 +117,10 @@ mod tests {
             })
         );
         let nan = FollowerAction::new(1, 7, [f64::NAN, 0.0], 0);
-        assert_eq!(nan.validate(4), Err(ActionError::NonFinite { id: 1, tick: 7 }));
+        assert_eq!(
+            nan.validate(4),
+            Err(ActionError::NonFinite { id: 1, tick: 7 })
+        );
         let old = FollowerAction {
             format_version: 0,
             ..a

@@ -108,6 +108,8 @@ mod tests {
         assert!((f.pixel_to_world(f.world_to_pixel(p)) - p).norm() < 1e-12);
         // An offset footprint maps its centre to the image centre.
         let g = Footprint::new(Vector2::new(1.0, 2.0), 2.0);
-        assert!((g.world_to_pixel(Vector2::new(1.0, 2.0)) - Vector2::new(32.0, 32.0)).norm() < 1e-12);
+        assert!(
+            (g.world_to_pixel(Vector2::new(1.0, 2.0)) - Vector2::new(32.0, 32.0)).norm() < 1e-12
+        );
     }
 }

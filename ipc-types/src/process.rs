@@ -20,10 +20,12 @@ pub enum LogInitError {
 /// Sends this process's tracing output to `<log_dir>/<name>.log` (or stderr when `log_dir`
 /// is `None`). Lines are written unbuffered so that a SIGKILLed process still leaves every
 /// line it logged. `RUST_LOG` overrides the default level `info`. iceoryx2's own messages
-/// arrive through its `tracing` feature at warn level and above.
+/// arrive through its `tracing` feature at error level.
 pub fn init_logging(log_dir: Option<&Path>, name: &str) -> Result<Option<PathBuf>, LogInitError> {
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Warn);
+    // iceoryx2's warnings dump whole port structs (e.g. when a peer has just exited); its
+    // errors are what an operator needs.
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_target(false)

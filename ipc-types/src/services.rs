@@ -15,11 +15,11 @@ use crate::limits::{MAX_BROADCAST_BYTES, MAX_FOLLOWERS, SPARE_PORTS};
 use crate::world_state::WorldState;
 use core::fmt::Debug;
 use core::time::Duration;
+use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 
@@ -252,8 +252,13 @@ impl SwarmNode {
 
     fn frames(
         &self,
-    ) -> Result<(String, publish_subscribe::PortFactory<Svc, [u8], BroadcastHeader>), IpcError>
-    {
+    ) -> Result<
+        (
+            String,
+            publish_subscribe::PortFactory<Svc, [u8], BroadcastHeader>,
+        ),
+        IpcError,
+    > {
         let name = self.instance.service_name(topic::BROADCAST);
         let sn = ServiceName::new(&name).map_err(|e| err_service(&name, e))?;
         let f = self
@@ -547,7 +552,10 @@ mod tests {
         assert!(in_a.wait(Duration::from_millis(200)).unwrap());
         assert_eq!(in_a.drain().unwrap().last().map(|s| s.tick), Some(42));
         assert!(in_b.drain().unwrap().is_empty());
-        assert!(na.alive_node_names().unwrap().contains(&"world".to_string()));
+        assert!(na
+            .alive_node_names()
+            .unwrap()
+            .contains(&"world".to_string()));
     }
 
     #[test]

@@ -71,7 +71,9 @@ pub enum StateError {
     #[error("world state has format version {got}, this build speaks {FORMAT_VERSION}")]
     Version { got: u32 },
     /// Counts exceed the fixed arrays.
-    #[error("world state counts out of range: n_followers {n_followers}, n_obstacles {n_obstacles}")]
+    #[error(
+        "world state counts out of range: n_followers {n_followers}, n_obstacles {n_obstacles}"
+    )]
     Counts { n_followers: u32, n_obstacles: u32 },
     /// A position, velocity, obstacle or target is NaN or infinite.
     #[error("world state for tick {tick} holds a non-finite value in {field}")]

@@ -83,7 +83,11 @@ pub fn run(
     let scheme_id = SchemeId::from_name(&cfg.broadcast.scheme).unwrap_or(SchemeId::Raw);
     let mut scheme: Box<dyn BroadcastScheme> = encoder(scheme_id);
     let cam = camera(cfg);
-    info!(instance = instance.as_str(), scheme = scheme_id.name(), "leader up");
+    info!(
+        instance = instance.as_str(),
+        scheme = scheme_id.name(),
+        "leader up"
+    );
 
     let startup = Duration::from_millis(cfg.lockstep.startup_timeout_ms);
     let silent = Duration::from_millis(cfg.lockstep.world_timeout_ms);

@@ -36,7 +36,11 @@ pub fn semantic_image(aerial: &RgbImage) -> GrayImage {
             }
             // Majority of the neighbourhood, but a pixel never flips on a tie against itself.
             let me = mask[row * side + col];
-            let obstacle = if me { 2 * votes + 1 > total } else { 2 * votes > total + 1 };
+            let obstacle = if me {
+                2 * votes + 1 > total
+            } else {
+                2 * votes > total + 1
+            };
             if obstacle {
                 out.set(col, row, 0.0);
             }
@@ -56,10 +60,19 @@ mod tests {
     fn semantic_image_keeps_roofs_drops_ground_and_markers() {
         let cam = AerialCamera::new(Footprint::new(Vector2::zeros(), 4.0), 7);
         let obstacles = [
-            Disc { center: Vector2::new(1.0, -1.0), radius: 0.25 },
-            Disc { center: Vector2::new(-2.5, 3.0), radius: 0.25 },
+            Disc {
+                center: Vector2::new(1.0, -1.0),
+                radius: 0.25,
+            },
+            Disc {
+                center: Vector2::new(-2.5, 3.0),
+                radius: 0.25,
+            },
         ];
-        let followers = [Disc { center: Vector2::new(0.0, 0.0), radius: 0.05 }];
+        let followers = [Disc {
+            center: Vector2::new(0.0, 0.0),
+            radius: 0.05,
+        }];
         let sem = semantic_image(&cam.render(&obstacles, &followers));
         let dark = sem.pixels.iter().filter(|v| **v == 0.0).count();
         // Each roof covers pi * 2^2 ~ 12.6 px.

@@ -108,12 +108,43 @@ impl AerialCamera {
     pub fn render(&self, obstacles: &[Disc], followers: &[Disc]) -> RgbImage {
         let side = self.footprint.side;
         let m = self.footprint.metres_per_pixel();
-        let mut pixels = Vec::with_capacity(side * side);
         let shadow = Vector2::new(SHADOW_OFFSET[0], SHADOW_OFFSET[1]);
+        let mut pixels = self.ground.clone();
+        // Only pixels under a disc, its shadow or a marker need supersampling; mark them by
+        // bounding box so the cost is per covered pixel, not per pixel and disc.
+        let mut touched = vec![false; side * side];
+        let shadows = obstacles.iter().map(|o| Disc {
+            center: o.center + shadow,
+            radius: o.radius,
+        });
+        for d in obstacles
+            .iter()
+            .copied()
+            .chain(shadows)
+            .chain(followers.iter().copied())
+        {
+            let lo = self
+                .footprint
+                .world_to_pixel(d.center + Vector2::new(-d.radius, d.radius));
+            let hi = self
+                .footprint
+                .world_to_pixel(d.center + Vector2::new(d.radius, -d.radius));
+            let clamp = |v: f64| (v.max(0.0) as usize).min(side - 1);
+            for row in clamp(lo.y.floor())..=clamp(hi.y.floor()) {
+                for col in clamp(lo.x.floor())..=clamp(hi.x.floor()) {
+                    touched[row * side + col] = true;
+                }
+            }
+        }
         for row in 0..side {
             for col in 0..side {
+                if !touched[row * side + col] {
+                    continue;
+                }
                 let ground = self.ground[row * side + col];
-                let corner = self.footprint.pixel_to_world(Vector2::new(col as f64, row as f64));
+                let corner = self
+                    .footprint
+                    .pixel_to_world(Vector2::new(col as f64, row as f64));
                 let mut acc = [0.0f32; 3];
                 for sy in 0..SUPERSAMPLE {
                     for sx in 0..SUPERSAMPLE {
@@ -128,7 +159,7 @@ impl AerialCamera {
                     }
                 }
                 let s = (SUPERSAMPLE * SUPERSAMPLE) as f32;
-                pixels.push([acc[0] / s, acc[1] / s, acc[2] / s]);
+                pixels[row * side + col] = [acc[0] / s, acc[1] / s, acc[2] / s];
             }
         }
         RgbImage { side, pixels }

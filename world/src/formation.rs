@@ -20,8 +20,8 @@ pub fn pattern(n: usize, target: Vector2<f64>, radius: f64) -> Vec<Vector2<f64>>
         ],
         _ => (0..n)
             .map(|k| {
-                let a = std::f64::consts::FRAC_PI_2
-                    + 2.0 * std::f64::consts::PI * k as f64 / n as f64;
+                let a =
+                    std::f64::consts::FRAC_PI_2 + 2.0 * std::f64::consts::PI * k as f64 / n as f64;
                 target + radius * Vector2::new(a.cos(), a.sin())
             })
             .collect(),
@@ -61,7 +61,10 @@ mod tests {
             let p = pattern(n, t, 0.5);
             assert_eq!(p.len(), n);
             let c: Vector2<f64> = p.iter().sum::<Vector2<f64>>() / n as f64;
-            assert!((c - t).norm() < 1e-9, "pattern for {n} is centred on the target");
+            assert!(
+                (c - t).norm() < 1e-9,
+                "pattern for {n} is centred on the target"
+            );
             if n >= 2 {
                 for q in &p {
                     assert!(((q - t).norm() - 0.5).abs() < 1e-12);
@@ -75,7 +78,11 @@ mod tests {
     #[test]
     fn hausdorff_on_known_sets() {
         let a = [Vector2::new(0.0, 0.0), Vector2::new(1.0, 0.0)];
-        let b = [Vector2::new(0.0, 0.0), Vector2::new(1.0, 0.0), Vector2::new(0.0, 3.0)];
+        let b = [
+            Vector2::new(0.0, 0.0),
+            Vector2::new(1.0, 0.0),
+            Vector2::new(0.0, 3.0),
+        ];
         assert_eq!(directed_hausdorff(&a, &b), 0.0);
         assert_eq!(directed_hausdorff(&b, &a), 3.0);
         assert_eq!(hausdorff(&a, &b), 3.0);

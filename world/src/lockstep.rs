@@ -46,7 +46,10 @@ pub enum WorldError {
     Scenario(#[from] ScenarioError),
     /// Some followers never answered the first state.
     #[error("followers {missing:?} did not answer within the start-up timeout of {timeout_ms} ms")]
-    Startup { missing: Vec<usize>, timeout_ms: u64 },
+    Startup {
+        missing: Vec<usize>,
+        timeout_ms: u64,
+    },
     /// The request exceeds the wire limits.
     #[error("{what}: {got} exceeds the wire limit of {limit}")]
     Limit {
@@ -108,7 +111,11 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 
 /// Runs one episode over iceoryx2 until the cap, until every follower is gone, or until
 /// `stop` is raised. Returns the recorded run.
-pub fn run(cfg: &SwarmConfig, args: &WorldArgs, stop: &AtomicBool) -> Result<RunRecord, WorldError> {
+pub fn run(
+    cfg: &SwarmConfig,
+    args: &WorldArgs,
+    stop: &AtomicBool,
+) -> Result<RunRecord, WorldError> {
     let n = args.followers;
     if n > MAX_FOLLOWERS {
         return Err(WorldError::Limit {
@@ -143,7 +150,8 @@ pub fn run(cfg: &SwarmConfig, args: &WorldArgs, stop: &AtomicBool) -> Result<Run
     let deadline = Duration::from_millis(cfg.lockstep.action_deadline_ms);
     let startup_timeout = Duration::from_millis(cfg.lockstep.startup_timeout_ms);
     let k_dead = cfg.lockstep.missed_deadlines_to_dead;
-    let pace = (cfg.lockstep.pace_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / cfg.lockstep.pace_hz));
+    let pace =
+        (cfg.lockstep.pace_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / cfg.lockstep.pace_hz));
     let mut misses = vec![0u32; n];
     let mut frames: Vec<Frame> = Vec::with_capacity(max_ticks as usize + 1);
     let mut deaths: Vec<Death> = Vec::new();
@@ -210,7 +218,12 @@ pub fn run(cfg: &SwarmConfig, args: &WorldArgs, stop: &AtomicBool) -> Result<Run
                 }
             }
             for (id, reason) in declared {
-                warn!(agent = id, ?reason, formation_size = sim.formation_size() - 1, "follower declared dead");
+                warn!(
+                    agent = id,
+                    ?reason,
+                    formation_size = sim.formation_size() - 1,
+                    "follower declared dead"
+                );
                 pending.remove(&id);
                 sim.kill(id);
                 deaths.push(Death { id, tick, reason });
@@ -221,7 +234,10 @@ pub fn run(cfg: &SwarmConfig, args: &WorldArgs, stop: &AtomicBool) -> Result<Run
                     timeout_ms: cfg.lockstep.startup_timeout_ms,
                 });
             }
-            if dead_nodes.iter().any(|d| d.starts_with("follower-") || d == "leader") {
+            if dead_nodes
+                .iter()
+                .any(|d| d.starts_with("follower-") || d == "leader")
+            {
                 let cleaned = node.cleanup_dead_nodes();
                 debug!(cleaned, "cleaned up dead nodes");
             }
@@ -232,12 +248,18 @@ pub fn run(cfg: &SwarmConfig, args: &WorldArgs, stop: &AtomicBool) -> Result<Run
             window = Instant::now();
         }
         if tick == 0 {
-            info!(elapsed_ms = started.elapsed().as_millis() as u64, "every follower answered; lockstep starts");
+            info!(
+                elapsed_ms = started.elapsed().as_millis() as u64,
+                "every follower answered; lockstep starts"
+            );
             loop_start = Some(Instant::now());
         } else {
             round_trips_us.push(published.elapsed().as_secs_f64() * 1e6);
         }
-        fallback_ticks += modes.iter().filter(|m| ActionMode(**m).has(ActionMode::FALLBACK)).count() as u64;
+        fallback_ticks += modes
+            .iter()
+            .filter(|m| ActionMode(**m).has(ActionMode::FALLBACK))
+            .count() as u64;
         frames.push(frame(&sim, &modes));
         if sim.formation_size() == 0 {
             end = EndReason::AllDead;
@@ -269,7 +291,11 @@ pub fn run(cfg: &SwarmConfig, args: &WorldArgs, stop: &AtomicBool) -> Result<Run
         alive_at_end: sim.formation_size(),
         end,
         wall_s,
-        ticks_per_s: if wall_s > 0.0 { sim.tick as f64 / wall_s } else { 0.0 },
+        ticks_per_s: if wall_s > 0.0 {
+            sim.tick as f64 / wall_s
+        } else {
+            0.0
+        },
         round_trip_us_mean: sorted.iter().sum::<f64>() / sorted.len().max(1) as f64,
         round_trip_us_p50: percentile(&sorted, 0.5),
         round_trip_us_p99: percentile(&sorted, 0.99),

@@ -154,7 +154,10 @@ mod tests {
                 vel: Vector2::new(0.4, 0.0),
             }];
             step(&c, &mut b, &[], &[Vector2::new(1.0, 2.0)]);
-            assert!((b[0].vel - Vector2::new(0.4, 0.2)).norm() < 1e-12, "{mode:?}");
+            assert!(
+                (b[0].vel - Vector2::new(0.4, 0.2)).norm() < 1e-12,
+                "{mode:?}"
+            );
             assert!((b[0].pos - expect_pos).norm() < 1e-12, "{mode:?}");
         }
     }
@@ -205,6 +208,9 @@ mod tests {
         let c = cfg(Integration::Original);
         let f = action_force(&c, Vector2::new(30.0, 40.0));
         assert!((f.norm() - c.max_accel * c.mass).abs() < 1e-12);
-        assert_eq!(action_force(&c, Vector2::new(1.0, 0.0)), Vector2::new(1.0, 0.0));
+        assert_eq!(
+            action_force(&c, Vector2::new(1.0, 0.0)),
+            Vector2::new(1.0, 0.0)
+        );
     }
 }

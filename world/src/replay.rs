@@ -52,7 +52,11 @@ pub enum ReplayError {
     Parse { line: usize, detail: String },
     /// Ticks must be 0, 1, 2, ...
     #[error("actions line {line}: expected tick {expected}, got {got}")]
-    Tick { line: usize, expected: u64, got: u64 },
+    Tick {
+        line: usize,
+        expected: u64,
+        got: u64,
+    },
     /// Every line needs one pair per follower, as many as in the first line.
     #[error("actions line {line}: {got} accelerations, expected {expected}")]
     Count {
@@ -105,7 +109,12 @@ pub fn replay(
         })?;
         if sim.is_none() {
             let sc = Scenario::generate(cfg, seed, a.accel.len())?;
-            write_json(&mut out, &ScenarioLine { scenario: sc.clone() })?;
+            write_json(
+                &mut out,
+                &ScenarioLine {
+                    scenario: sc.clone(),
+                },
+            )?;
             let s = Sim::new(cfg, sc);
             write_json(&mut out, &state_line(&s))?;
             sim = Some(s);
@@ -159,9 +168,18 @@ mod tests {
     #[test]
     fn bad_lines_are_named() {
         let cfg = SwarmConfig::default_config();
-        let run = |s: &str| replay(&cfg, 1, s.as_bytes(), Vec::new()).unwrap_err().to_string();
-        assert!(run("{\"tick\":0,\"accel\":[[1,0]]}\n{\"tick\":5,\"accel\":[[1,0]]}").contains("line 2"));
-        assert!(run("{\"tick\":0,\"accel\":[[1,0]]}\n{\"tick\":1,\"accel\":[]}").contains("expected 1"));
+        let run = |s: &str| {
+            replay(&cfg, 1, s.as_bytes(), Vec::new())
+                .unwrap_err()
+                .to_string()
+        };
+        assert!(
+            run("{\"tick\":0,\"accel\":[[1,0]]}\n{\"tick\":5,\"accel\":[[1,0]]}")
+                .contains("line 2")
+        );
+        assert!(
+            run("{\"tick\":0,\"accel\":[[1,0]]}\n{\"tick\":1,\"accel\":[]}").contains("expected 1")
+        );
         assert!(run("not json").contains("line 1"));
         assert!(run("").contains("empty"));
     }

@@ -82,18 +82,28 @@ mod tests {
         let t = Vector2::new(3.0, 3.0);
         let mut pos = pattern(3, t, cfg.formation.radius);
         // In formation, far from obstacles: every term is zero.
-        let far = [Obstacle { pos: [-3.0, -3.0], radius: 0.25 }];
+        let far = [Obstacle {
+            pos: [-3.0, -3.0],
+            radius: 0.25,
+        }];
         for r in rewards(&cfg, &pos, &far, t) {
             assert!(r.total().abs() < 1e-12);
         }
         // Agent 0 moved 0.2 m off its slot, touching an obstacle.
         pos[0] += Vector2::new(0.2, 0.0);
-        let touch = [Obstacle { pos: [pos[0].x + 0.29, pos[0].y], radius: 0.25 }];
+        let touch = [Obstacle {
+            pos: [pos[0].x + 0.29, pos[0].y],
+            radius: 0.25,
+        }];
         let r = rewards(&cfg, &pos, &touch, t);
         assert!((r[0].navigation + cfg.reward.navigation * 0.2).abs() < 1e-9);
         assert!((r[0].formation + cfg.reward.formation * 0.2).abs() < 1e-9);
         assert_eq!(r[0].collision, -cfg.reward.collision);
-        assert!((r[0].avoidance + cfg.reward.avoidance).abs() < 1e-12, "{:?}", r[0]);
+        assert!(
+            (r[0].avoidance + cfg.reward.avoidance).abs() < 1e-12,
+            "{:?}",
+            r[0]
+        );
         assert_eq!(r[1].collision, 0.0);
         assert_eq!(r[1].formation, r[0].formation, "formation term is shared");
     }

@@ -48,7 +48,11 @@ fn distance_to_square(p: Vector2<f64>, h: f64) -> f64 {
 
 impl Scenario {
     /// Draws the scenario of `seed` for `n_followers` followers.
-    pub fn generate(cfg: &SwarmConfig, seed: u64, n_followers: usize) -> Result<Self, ScenarioError> {
+    pub fn generate(
+        cfg: &SwarmConfig,
+        seed: u64,
+        n_followers: usize,
+    ) -> Result<Self, ScenarioError> {
         Self::generate_with(cfg, seed, n_followers, cfg.scenario.n_obstacles)
     }
 
@@ -72,7 +76,10 @@ impl Scenario {
             for _ in 0..MAX_ATTEMPTS {
                 let h = s.start_half_size;
                 let p = Vector2::new(rng.random_range(-h..=h), rng.random_range(-h..=h));
-                if start.iter().all(|q| (p - q).norm() >= s.min_start_separation) {
+                if start
+                    .iter()
+                    .all(|q| (p - q).norm() >= s.min_start_separation)
+                {
                     start.push(p);
                     placed = true;
                     break;
@@ -84,7 +91,8 @@ impl Scenario {
         }
 
         let r = s.obstacle_radius;
-        let keep_out_target = cfg.formation.radius + cfg.physics.agent_radius + r + s.obstacle_clearance;
+        let keep_out_target =
+            cfg.formation.radius + cfg.physics.agent_radius + r + s.obstacle_clearance;
         let mut obstacles: Vec<Obstacle> = Vec::with_capacity(n_obstacles);
         for i in 0..n_obstacles {
             let mut placed = false;
@@ -157,7 +165,10 @@ mod tests {
                     }
                     for o in &sc.obstacles {
                         let d = ((p[0] - o.pos[0]).powi(2) + (p[1] - o.pos[1]).powi(2)).sqrt();
-                        assert!(d > o.radius + cfg.physics.agent_radius, "start inside obstacle");
+                        assert!(
+                            d > o.radius + cfg.physics.agent_radius,
+                            "start inside obstacle"
+                        );
                     }
                 }
                 let slots = pattern(n, sc.target(), cfg.formation.radius);

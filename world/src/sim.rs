@@ -93,7 +93,10 @@ impl Sim {
 
     /// Positions of the live followers (ascending id).
     pub fn live_positions(&self) -> Vec<Vector2<f64>> {
-        self.alive_ids().iter().map(|&i| self.bodies[i].pos).collect()
+        self.alive_ids()
+            .iter()
+            .map(|&i| self.bodies[i].pos)
+            .collect()
     }
 
     /// The obstacles.
@@ -139,9 +142,16 @@ impl Sim {
         let mut live: Vec<Body> = ids.iter().map(|&i| self.bodies[i]).collect();
         let forces: Vec<Vector2<f64>> = ids
             .iter()
-            .map(|&i| physics::action_force(&self.cfg.physics, accel.get(i).copied().unwrap_or_default()))
+            .map(|&i| {
+                physics::action_force(&self.cfg.physics, accel.get(i).copied().unwrap_or_default())
+            })
             .collect();
-        physics::step(&self.cfg.physics, &mut live, &self.scenario.obstacles, &forces);
+        physics::step(
+            &self.cfg.physics,
+            &mut live,
+            &self.scenario.obstacles,
+            &forces,
+        );
         for (k, &i) in ids.iter().enumerate() {
             self.bodies[i] = live[k];
         }

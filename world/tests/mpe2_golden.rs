@@ -43,7 +43,10 @@ fn matches_mpe2_in_both_integration_orders() {
             .unwrap()
             .iter()
             .zip(fx["init_vel"].as_array().unwrap())
-            .map(|(p, v)| Body { pos: v2(p), vel: v2(v) })
+            .map(|(p, v)| Body {
+                pos: v2(p),
+                vel: v2(v),
+            })
             .collect();
         let expect = &fx["modes"][mode];
         let mut worst = 0.0f64;

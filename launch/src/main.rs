@@ -1,0 +1,219 @@
+//! `swarm`: run the swarm as real processes, or benchmark its lockstep.
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use ipc_types::{Instance, SwarmConfig};
+use launch::report::RunReport;
+use launch::supervisor::{self, KillPlan, SwarmSpec};
+use std::path::{Path, PathBuf};
+use world::record::RunRecord;
+
+#[derive(Parser)]
+#[command(about = "SemanticBC-DecAF: launch the swarm, benchmark it")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(clap::Args, Clone)]
+struct Common {
+    /// Configuration file passed to every process.
+    #[arg(long, default_value = "config/default.toml")]
+    config: PathBuf,
+    /// Directory with the world, leader and follower binaries (default: next to `swarm`).
+    #[arg(long)]
+    bin_dir: Option<PathBuf>,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Start world, leader and followers; kill one follower mid-run; summarise and plot.
+    Run {
+        #[command(flatten)]
+        common: Common,
+        /// Number of followers.
+        #[arg(long, default_value_t = 8)]
+        followers: usize,
+        /// Scenario seed (default: launch.seed).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// World tick at which one follower is SIGKILLed (default: launch.kill_at_tick).
+        #[arg(long)]
+        kill_at_tick: Option<u64>,
+        /// Which follower to kill (default: the middle id).
+        #[arg(long)]
+        kill_id: Option<usize>,
+        /// Do not kill anyone.
+        #[arg(long)]
+        no_kill: bool,
+        /// Run without a leader (followers on local sensing only).
+        #[arg(long)]
+        no_leader: bool,
+        /// Episode cap (default: lockstep.max_ticks).
+        #[arg(long)]
+        max_ticks: Option<u64>,
+        /// Swarm instance name: swarms with different names never see each other.
+        #[arg(long, default_value = "swarm")]
+        instance: String,
+        /// Run directory (default: runs/<run-id>).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// Run id used for the default run directory.
+        #[arg(long)]
+        run_id: Option<String>,
+    },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        which: BenchCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// Lockstep ticks per second and state->action round trip per swarm size.
+    Lockstep {
+        #[command(flatten)]
+        common: Common,
+        /// Swarm sizes, comma separated.
+        #[arg(long, value_delimiter = ',', default_value = "1,8,32,64")]
+        followers: Vec<usize>,
+        /// Ticks per size.
+        #[arg(long, default_value_t = 1000)]
+        ticks: u64,
+        /// Output directory for logs and lockstep.csv.
+        #[arg(long, default_value = "runs/bench-lockstep")]
+        out: PathBuf,
+    },
+}
+
+fn bin_dir(common: &Common) -> Result<PathBuf> {
+    match &common.bin_dir {
+        Some(d) => Ok(d.clone()),
+        None => Ok(std::env::current_exe()?
+            .parent()
+            .context("the swarm binary has no parent directory")?
+            .to_path_buf()),
+    }
+}
+
+fn default_run_id() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    format!("run-{secs}")
+}
+
+fn base_spec(common: &Common, followers: usize, run_dir: PathBuf) -> Result<SwarmSpec> {
+    let config = SwarmConfig::load(&common.config)?;
+    config.check_followers(followers)?;
+    Ok(SwarmSpec {
+        bin_dir: bin_dir(common)?,
+        config_path: common.config.clone(),
+        seed: config.launch.seed,
+        config,
+        instance: Instance::new("swarm")?,
+        followers,
+        run_dir,
+        kill: None,
+        max_ticks: None,
+        leader: true,
+        progress: true,
+    })
+}
+
+fn write_figures(rec: &RunRecord, run_dir: &Path) -> Result<()> {
+    launch::plot::draw_trajectory(rec, &run_dir.join("trajectory.png"))?;
+    launch::plot::write_csv(rec, &run_dir.join("trajectory.csv"))?;
+    Ok(())
+}
+
+#[tokio::main(flavor = "current_thread")]
+async fn main() -> Result<()> {
+    match Cli::parse().cmd {
+        Cmd::Run {
+            common,
+            followers,
+            seed,
+            kill_at_tick,
+            kill_id,
+            no_kill,
+            no_leader,
+            max_ticks,
+            instance,
+            run_dir,
+            run_id,
+        } => {
+            let run_dir = run_dir.unwrap_or_else(|| {
+                PathBuf::from("runs").join(run_id.unwrap_or_else(default_run_id))
+            });
+            let mut spec = base_spec(&common, followers, run_dir.clone())?;
+            ipc_types::process::init_logging(Some(&run_dir.join("logs")), "swarm")?;
+            spec.instance = Instance::new(&instance)?;
+            spec.seed = seed.unwrap_or(spec.seed);
+            spec.max_ticks = max_ticks;
+            spec.leader = !no_leader;
+            let tick = kill_at_tick.unwrap_or(spec.config.launch.kill_at_tick);
+            if !no_kill && tick > 0 {
+                let id = kill_id.unwrap_or(followers / 2);
+                anyhow::ensure!(
+                    id < followers,
+                    "--kill-id {id} is not a follower (0..{followers})"
+                );
+                anyhow::ensure!(
+                    followers >= 2,
+                    "killing the only follower leaves no swarm: use --no-kill"
+                );
+                spec.kill = Some(KillPlan { tick, id });
+            }
+            println!(
+                "starting world, leader and {followers} followers (instance {}, logs in {})",
+                spec.instance.as_str(),
+                run_dir.join("logs").display()
+            );
+            let outcome = supervisor::run(&spec).await?;
+            let rec = RunRecord::load(&outcome.record_path).with_context(|| {
+                format!(
+                    "the world left no record; see {}",
+                    run_dir.join("logs/world.log").display()
+                )
+            })?;
+            write_figures(&rec, &run_dir)?;
+            let report = RunReport::new(&rec, &outcome);
+            std::fs::write(
+                run_dir.join("summary.json"),
+                serde_json::to_string_pretty(&report)?,
+            )?;
+            let text = report.text();
+            tracing::info!(success = report.success, "run summary\n{text}");
+            println!("{text}");
+            println!(
+                "  trajectory: {}\n  logs: {}",
+                run_dir.join("trajectory.png").display(),
+                run_dir.join("logs").display()
+            );
+            if !report.success {
+                std::process::exit(1);
+            }
+            Ok(())
+        }
+        Cmd::Bench {
+            which:
+                BenchCmd::Lockstep {
+                    common,
+                    followers,
+                    ticks,
+                    out,
+                },
+        } => {
+            ipc_types::process::init_logging(Some(&out), "bench")?;
+            let max = followers.iter().copied().max().unwrap_or(1);
+            let base = base_spec(&common, max, out.clone())?;
+            let rows = launch::bench::lockstep(&base, &followers, ticks, &out).await?;
+            println!("{}", launch::bench::table(&rows));
+            println!("csv: {}", out.join("lockstep.csv").display());
+            Ok(())
+        }
+    }
+}

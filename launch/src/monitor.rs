@@ -1,0 +1,67 @@
+//! The launcher's view of the run: a read-only subscriber to the world state, on a blocking
+//! thread (iceoryx2 ports are not `Send`), forwarding progress through a watch channel.
+
+use ipc_types::{Instance, SwarmNode};
+use nalgebra::Vector2;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::watch;
+
+/// What the launcher knows of the running episode.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Progress {
+    /// Latest world tick seen.
+    pub tick: u64,
+    /// Live followers.
+    pub formation_size: usize,
+    /// Hausdorff error of the live followers.
+    pub formation_error: f64,
+    /// The world announced the end of the episode.
+    pub done: bool,
+    /// At least one state was seen.
+    pub started: bool,
+}
+
+/// Starts the monitor; it ends when the episode is done or `stop` is raised.
+pub fn spawn(
+    instance: Instance,
+    formation_radius: f64,
+    stop: Arc<AtomicBool>,
+) -> (
+    watch::Receiver<Progress>,
+    tokio::task::JoinHandle<Result<(), ipc_types::IpcError>>,
+) {
+    let (tx, rx) = watch::channel(Progress::default());
+    let handle = tokio::task::spawn_blocking(move || {
+        let node = SwarmNode::create(&instance, "monitor")?;
+        let states = node.world_state_inbox()?;
+        while !stop.load(Ordering::Relaxed) {
+            states.wait(Duration::from_millis(50))?;
+            let Some(s) = states.drain()?.into_iter().last() else {
+                continue;
+            };
+            if s.validate().is_err() {
+                continue;
+            }
+            let live: Vec<Vector2<f64>> = s
+                .alive_ids()
+                .map(|i| Vector2::new(s.pos[i][0], s.pos[i][1]))
+                .collect();
+            let target = Vector2::new(s.target[0], s.target[1]);
+            let p = Progress {
+                tick: s.tick,
+                formation_size: s.formation_size as usize,
+                formation_error: world::formation::formation_error(&live, target, formation_radius),
+                done: s.is_done(),
+                started: true,
+            };
+            let _ = tx.send(p);
+            if p.done {
+                break;
+            }
+        }
+        Ok(())
+    });
+    (rx, handle)
+}

@@ -1,0 +1,140 @@
+//! The run's summary: what `swarm run` prints and writes to `summary.json`.
+
+use crate::supervisor::{KillEvent, SwarmOutcome};
+use serde::Serialize;
+use world::record::{DeathReason, RunRecord};
+
+/// The numbers a user looks at after a run.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct RunReport {
+    /// Followers at the start.
+    pub followers: usize,
+    /// Scenario seed.
+    pub seed: u64,
+    /// Broadcast scheme.
+    pub scheme: String,
+    /// Channel model and SNR.
+    pub channel: String,
+    /// Ticks from the start until the first formation of all followers.
+    pub ticks_to_formation: Option<u64>,
+    /// The injected fault.
+    pub killed: Option<KillEvent>,
+    /// Tick at which the world declared the killed follower dead, and how it knew.
+    pub declared_dead: Option<(u64, String)>,
+    /// Ticks from the death until the survivors formed their pattern.
+    pub ticks_to_reform: Option<u64>,
+    /// Follower-follower contact onsets.
+    pub agent_collisions: u64,
+    /// Follower-obstacle contact onsets.
+    pub obstacle_collisions: u64,
+    /// Smallest centre distance between two live followers, metres.
+    pub min_separation: f64,
+    /// Smallest follower-obstacle edge gap, metres (negative: contact).
+    pub min_obstacle_gap: f64,
+    /// Follower-ticks in broadcast fallback.
+    pub fallback_ticks: u64,
+    /// Ticks stepped.
+    pub ticks: u64,
+    /// Lockstep ticks per second.
+    pub ticks_per_s: f64,
+    /// Round trip state -> all actions, median, microseconds.
+    pub round_trip_us_p50: f64,
+    /// Round trip, 99th percentile, microseconds.
+    pub round_trip_us_p99: f64,
+    /// Both formations reached (or the one, without a kill) and the world exited cleanly.
+    pub success: bool,
+}
+
+impl RunReport {
+    /// Builds the report from the world's record and the supervisor's outcome.
+    pub fn new(rec: &RunRecord, outcome: &SwarmOutcome) -> Self {
+        let phases = rec.phases();
+        let ticks_to_formation = phases.first().and_then(|p| p.ticks_to_form());
+        let death = outcome
+            .killed
+            .and_then(|k| rec.deaths.iter().find(|d| d.id == k.id));
+        let declared_dead = death.map(|d| {
+            let how = match &d.reason {
+                DeathReason::NodeDead => "node dead".to_string(),
+                DeathReason::MissedDeadlines(k) => format!("missed {k} deadlines"),
+            };
+            (d.tick, how)
+        });
+        let ticks_to_reform = death.and_then(|d| {
+            phases
+                .iter()
+                .find(|p| p.start_tick == d.tick)
+                .and_then(|p| p.ticks_to_form())
+        });
+        let s = &rec.summary;
+        let world_ok = outcome.world.map(|st| st.success()).unwrap_or(false);
+        let success = world_ok
+            && !outcome.interrupted
+            && ticks_to_formation.is_some()
+            && (outcome.killed.is_none() || ticks_to_reform.is_some());
+        let c = &rec.config;
+        Self {
+            followers: s.n_followers,
+            seed: rec.scenario.seed,
+            scheme: c.broadcast.scheme.clone(),
+            channel: format!("{:?} {} dB", c.channel.kind, c.channel.snr_db),
+            ticks_to_formation,
+            killed: outcome.killed,
+            declared_dead,
+            ticks_to_reform,
+            agent_collisions: s.stats.agent_collisions,
+            obstacle_collisions: s.stats.obstacle_collisions,
+            min_separation: s.stats.min_separation,
+            min_obstacle_gap: s.stats.min_obstacle_gap,
+            fallback_ticks: s.fallback_ticks,
+            ticks: s.ticks,
+            ticks_per_s: s.ticks_per_s,
+            round_trip_us_p50: s.round_trip_us_p50,
+            round_trip_us_p99: s.round_trip_us_p99,
+            success,
+        }
+    }
+
+    /// The human-readable summary.
+    pub fn text(&self) -> String {
+        let n = self.followers;
+        let ticks = |t: Option<u64>| t.map_or("NOT reached".to_string(), |t| format!("{t} ticks"));
+        let mut out = format!(
+            "swarm: {n} followers, seed {}, scheme {}, channel {}\n  formation for {n}: {}\n",
+            self.seed,
+            self.scheme,
+            self.channel,
+            ticks(self.ticks_to_formation)
+        );
+        if let Some(k) = self.killed {
+            out += &format!("  SIGKILL follower {} at tick {}", k.id, k.tick);
+            match &self.declared_dead {
+                Some((t, how)) => out += &format!("; world declared it dead at tick {t} ({how})\n"),
+                None => out += "; the world never declared it dead\n",
+            }
+            out += &format!(
+                "  re-formed for {}: {}\n",
+                n - 1,
+                ticks(self.ticks_to_reform)
+            );
+        }
+        out += &format!(
+            "  collisions: {} follower-follower, {} follower-obstacle; min separation {:.3} m, min obstacle gap {:.3} m\n",
+            self.agent_collisions, self.obstacle_collisions, self.min_separation, self.min_obstacle_gap
+        );
+        out += &format!(
+            "  fallbacks: {} follower-ticks without fresh broadcast\n",
+            self.fallback_ticks
+        );
+        out += &format!(
+            "  lockstep: {} ticks at {:.0} ticks/s, round trip p50 {:.0} us, p99 {:.0} us\n",
+            self.ticks, self.ticks_per_s, self.round_trip_us_p50, self.round_trip_us_p99
+        );
+        out += if self.success {
+            "  result: OK"
+        } else {
+            "  result: FAILED"
+        };
+        out
+    }
+}

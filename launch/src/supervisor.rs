@@ -1,0 +1,319 @@
+//! Spawns, watches and reaps the processes of one swarm: world, leader, followers.
+//!
+//! Children get the run's log directory and instance; their stderr is appended to their own
+//! log file so that even a panic is kept. The supervisor SIGKILLs one follower at the planned
+//! tick (fault injection), forwards Ctrl-C/SIGTERM as SIGTERM, SIGKILLs whatever is still
+//! running a grace period later, and reaps every child so no process is left behind.
+
+use crate::monitor::{self, Progress};
+use ipc_types::{Instance, SwarmConfig};
+use nix::sys::signal::{kill, Signal};
+use nix::unistd::Pid;
+use std::path::{Path, PathBuf};
+use std::process::{ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::process::{Child, Command};
+use tracing::{info, warn};
+
+/// Grace period between SIGTERM and SIGKILL, and after the world's exit for the others.
+const GRACE: Duration = Duration::from_secs(3);
+
+/// Kill one follower when the world reaches a tick.
+#[derive(Debug, Clone, Copy)]
+pub struct KillPlan {
+    /// World tick at which to kill.
+    pub tick: u64,
+    /// Follower id.
+    pub id: usize,
+}
+
+/// What to run.
+#[derive(Debug, Clone)]
+pub struct SwarmSpec {
+    /// Directory holding the `world`, `leader` and `follower` binaries.
+    pub bin_dir: PathBuf,
+    /// The configuration file passed to every process.
+    pub config_path: PathBuf,
+    /// The parsed configuration.
+    pub config: SwarmConfig,
+    /// Swarm instance.
+    pub instance: Instance,
+    /// Followers.
+    pub followers: usize,
+    /// Scenario seed.
+    pub seed: u64,
+    /// Run directory: `logs/`, `trajectory.bin`, figures.
+    pub run_dir: PathBuf,
+    /// Fault injection.
+    pub kill: Option<KillPlan>,
+    /// Episode cap override.
+    pub max_ticks: Option<u64>,
+    /// Whether to start the leader.
+    pub leader: bool,
+    /// Print progress lines to stdout.
+    pub progress: bool,
+}
+
+/// A follower the supervisor killed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct KillEvent {
+    /// Follower id.
+    pub id: usize,
+    /// World tick the monitor had seen when the signal was sent.
+    pub tick: u64,
+}
+
+/// How the run went, process by process.
+#[derive(Debug)]
+pub struct SwarmOutcome {
+    /// The world's exit status.
+    pub world: Option<ExitStatus>,
+    /// The leader's exit status (None if not started).
+    pub leader: Option<ExitStatus>,
+    /// Each follower's exit status.
+    pub followers: Vec<Option<ExitStatus>>,
+    /// The injected fault, if it happened.
+    pub killed: Option<KillEvent>,
+    /// Ctrl-C or SIGTERM stopped the run.
+    pub interrupted: bool,
+    /// Where the world wrote its record.
+    pub record_path: PathBuf,
+}
+
+/// Why the run could not be started.
+#[derive(Debug, thiserror::Error)]
+pub enum SuperviseError {
+    /// A binary is missing.
+    #[error("binary {0} not found: build the workspace first (cargo build --release)")]
+    MissingBinary(PathBuf),
+    /// The run directory could not be created.
+    #[error("cannot prepare the run directory {path}: {source}")]
+    RunDir {
+        path: String,
+        source: std::io::Error,
+    },
+    /// A process could not be spawned.
+    #[error("cannot start {name}: {source}")]
+    Spawn {
+        name: String,
+        source: std::io::Error,
+    },
+}
+
+struct Proc {
+    name: String,
+    child: Child,
+    status: Option<ExitStatus>,
+}
+
+impl Proc {
+    fn pid(&self) -> Option<Pid> {
+        self.child.id().map(|p| Pid::from_raw(p as i32))
+    }
+
+    fn signal(&self, sig: Signal) {
+        if self.status.is_none() {
+            if let Some(pid) = self.pid() {
+                let _ = kill(pid, sig);
+            }
+        }
+    }
+
+    fn poll(&mut self) {
+        if self.status.is_none() {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                info!(process = %self.name, status = %s, "process exited");
+                self.status = Some(s);
+            }
+        }
+    }
+}
+
+fn spawn(
+    spec: &SwarmSpec,
+    logs: &Path,
+    name: &str,
+    binary: &str,
+    args: &[String],
+) -> Result<Proc, SuperviseError> {
+    let path = spec.bin_dir.join(binary);
+    if !path.is_file() {
+        return Err(SuperviseError::MissingBinary(path));
+    }
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(logs.join(format!("{name}.log")))
+        .map_err(|source| SuperviseError::RunDir {
+            path: logs.display().to_string(),
+            source,
+        })?;
+    let child = Command::new(&path)
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::from(log))
+        .kill_on_drop(true)
+        .spawn()
+        .map_err(|source| SuperviseError::Spawn {
+            name: name.to_string(),
+            source,
+        })?;
+    info!(process = name, pid = child.id(), "spawned");
+    Ok(Proc {
+        name: name.to_string(),
+        child,
+        status: None,
+    })
+}
+
+/// Runs the swarm to the end of its episode.
+pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
+    let logs = spec.run_dir.join("logs");
+    std::fs::create_dir_all(&logs).map_err(|source| SuperviseError::RunDir {
+        path: logs.display().to_string(),
+        source,
+    })?;
+    let record_path = spec.run_dir.join("trajectory.bin");
+    let common = |extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
+        v.extend([
+            "--config".into(),
+            spec.config_path.display().to_string(),
+            "--instance".into(),
+            spec.instance.as_str().into(),
+            "--log-dir".into(),
+            logs.display().to_string(),
+        ]);
+        v
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let (mut progress, monitor) = monitor::spawn(
+        spec.instance.clone(),
+        spec.config.formation.radius,
+        Arc::clone(&stop),
+    );
+
+    let mut world_args = common(&["run"]);
+    world_args.extend([
+        "--followers".into(),
+        spec.followers.to_string(),
+        "--seed".into(),
+        spec.seed.to_string(),
+        "--record".into(),
+        record_path.display().to_string(),
+    ]);
+    if let Some(t) = spec.max_ticks {
+        world_args.extend(["--max-ticks".into(), t.to_string()]);
+    }
+    let mut world = spawn(spec, &logs, "world", "world", &world_args)?;
+    let mut leader = if spec.leader {
+        Some(spawn(spec, &logs, "leader", "leader", &common(&[]))?)
+    } else {
+        None
+    };
+    let mut followers = Vec::with_capacity(spec.followers);
+    for k in 0..spec.followers {
+        let mut a = common(&[]);
+        a.extend(["--id".into(), k.to_string()]);
+        followers.push(spawn(
+            spec,
+            &logs,
+            &format!("follower-{k}"),
+            "follower",
+            &a,
+        )?);
+    }
+
+    let mut sigterm =
+        tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+    let mut killed = None;
+    let mut interrupted = false;
+    let mut last_report = 0u64;
+    let mut ticker = tokio::time::interval(Duration::from_millis(20));
+    loop {
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => { interrupted = true; }
+            _ = async { match sigterm.as_mut() { Some(s) => { s.recv().await; } None => std::future::pending().await } } => { interrupted = true; }
+            _ = ticker.tick() => {}
+        }
+        if interrupted {
+            warn!("interrupted: stopping every process");
+            break;
+        }
+        let p: Progress = *progress.borrow_and_update();
+        if let (Some(plan), None) = (spec.kill, killed) {
+            if p.started && p.tick >= plan.tick {
+                if let Some(f) = followers.get_mut(plan.id) {
+                    f.signal(Signal::SIGKILL);
+                    warn!(
+                        agent = plan.id,
+                        tick = p.tick,
+                        "fault injection: SIGKILL sent to follower"
+                    );
+                    if spec.progress {
+                        println!("tick {:>4}: SIGKILL follower {}", p.tick, plan.id);
+                    }
+                    killed = Some(KillEvent {
+                        id: plan.id,
+                        tick: p.tick,
+                    });
+                }
+            }
+        }
+        if spec.progress && p.started && p.tick >= last_report + 50 {
+            last_report = p.tick - p.tick % 50;
+            println!(
+                "tick {:>4}: {} followers alive, formation error {:.3} m",
+                p.tick, p.formation_size, p.formation_error
+            );
+        }
+        world.poll();
+        for f in followers.iter_mut() {
+            f.poll();
+        }
+        if let Some(l) = leader.as_mut() {
+            l.poll();
+        }
+        if world.status.is_some() {
+            break;
+        }
+    }
+
+    // Shutdown: SIGTERM to whoever is left (all of them when interrupted), then reap with a
+    // grace period, then SIGKILL.
+    let mut procs: Vec<&mut Proc> = std::iter::once(&mut world)
+        .chain(leader.as_mut())
+        .chain(followers.iter_mut())
+        .collect();
+    if interrupted {
+        for p in procs.iter() {
+            p.signal(Signal::SIGTERM);
+        }
+    }
+    let deadline = tokio::time::Instant::now() + GRACE;
+    for p in procs.iter_mut() {
+        if p.status.is_none() {
+            match tokio::time::timeout_at(deadline, p.child.wait()).await {
+                Ok(Ok(s)) => p.status = Some(s),
+                _ => {
+                    warn!(process = %p.name, "still running after the grace period: SIGKILL");
+                    let _ = p.child.kill().await;
+                    p.status = p.child.wait().await.ok();
+                }
+            }
+        }
+    }
+    stop.store(true, Ordering::Relaxed);
+    let _ = monitor.await;
+    Ok(SwarmOutcome {
+        world: world.status,
+        leader: leader.and_then(|l| l.status),
+        followers: followers.iter().map(|f| f.status).collect(),
+        killed,
+        interrupted,
+        record_path,
+    })
+}
