@@ -400,32 +400,12 @@ impl SwarmNode {
     /// Names of the nodes of this instance that died without cleaning up. Only meaningful on
     /// one host: behind a tunnel a remote death shows up as missed deadlines instead.
     pub fn dead_node_names(&self) -> Result<Vec<String>, IpcError> {
-        let mut dead = Vec::new();
-        Node::<Svc>::list(&self.config, |state| {
-            if let NodeState::Dead(view) = &state {
-                if let Some(details) = view.details() {
-                    dead.push(details.name().as_str().to_string());
-                }
-            }
-            CallbackProgression::Continue
-        })
-        .map_err(|e| err_io("node list", self.instance.as_str(), e))?;
-        Ok(dead)
+        Ok(list_nodes(&self.instance)?.dead)
     }
 
     /// Names of the live nodes of this instance.
     pub fn alive_node_names(&self) -> Result<Vec<String>, IpcError> {
-        let mut alive = Vec::new();
-        Node::<Svc>::list(&self.config, |state| {
-            if let NodeState::Alive(view) = &state {
-                if let Some(details) = view.details() {
-                    alive.push(details.name().as_str().to_string());
-                }
-            }
-            CallbackProgression::Continue
-        })
-        .map_err(|e| err_io("node list", self.instance.as_str(), e))?;
-        Ok(alive)
+        Ok(list_nodes(&self.instance)?.alive)
     }
 
     /// Removes the resources of dead nodes of this instance; returns how many were cleaned.
@@ -433,6 +413,39 @@ impl SwarmNode {
     pub fn cleanup_dead_nodes(&self) -> u64 {
         Node::<Svc>::try_cleanup_dead_nodes(&self.config).cleanups
     }
+}
+
+/// The nodes of an instance by state.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct NodeList {
+    /// Names of live nodes.
+    pub alive: Vec<String>,
+    /// Names of nodes whose process died without cleaning up.
+    pub dead: Vec<String>,
+}
+
+/// Lists the nodes of `instance` without creating one (creating a node would clean up the
+/// dead ones first).
+pub fn list_nodes(instance: &Instance) -> Result<NodeList, IpcError> {
+    let mut list = NodeList::default();
+    Node::<Svc>::list(&instance.iceoryx_config(), |state| {
+        match &state {
+            NodeState::Alive(view) => {
+                if let Some(d) = view.details() {
+                    list.alive.push(d.name().as_str().to_string());
+                }
+            }
+            NodeState::Dead(view) => {
+                if let Some(d) = view.details() {
+                    list.dead.push(d.name().as_str().to_string());
+                }
+            }
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => {}
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| err_io("node list", instance.as_str(), e))?;
+    Ok(list)
 }
 
 impl<T: Debug + Copy + ZeroCopySend + 'static> Outbox<T> {

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Build (release) and run the swarm: one world, one leader and N followers as separate
+# processes over iceoryx2 shared memory. One follower is SIGKILLed mid-run (see
+# config/default.toml, [launch]); the others re-form the pattern for N-1.
+#
+#   launch/swarm.sh [N] [extra `swarm run` options, e.g. --seed 3 --no-kill]
+#
+# Leaves runs/<run-id>/: logs/<process>.log, trajectory.png, trajectory.csv,
+# trajectory.bin (the world's record) and summary.json. Exit 0 when both formations were
+# reached.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+n="${1:-8}"
+shift || true
+if ! [[ "$n" =~ ^[0-9]+$ ]]; then
+    echo "usage: launch/swarm.sh [N] [swarm run options]   (N: number of followers, got '$n')" >&2
+    exit 2
+fi
+command -v cargo >/dev/null || { echo "cargo not found: install Rust (https://rustup.rs)" >&2; exit 2; }
+if ! command -v clang >/dev/null && ! ldconfig -p 2>/dev/null | grep -q libclang; then
+    # iceoryx2's POSIX layer is generated with bindgen, which needs libclang.
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+        apt-get update -qq && apt-get install -y -qq libclang-dev >/dev/null
+    else
+        echo "libclang is needed to build iceoryx2 (e.g. apt-get install libclang-dev)" >&2
+        exit 2
+    fi
+fi
+cargo build --release --workspace --bins --quiet
+run_id="$(date +%Y%m%d-%H%M%S)-n${n}"
+exec target/release/swarm run --followers "$n" --run-id "$run_id" "$@"

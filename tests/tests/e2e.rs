@@ -1,0 +1,287 @@
+//! End-to-end: the real binaries as separate processes over iceoryx2.
+
+use ipc_types::ActionMode;
+use std::time::{Duration, Instant};
+use swarm_tests::*;
+
+/// A paced world (100 ticks/s) so that faults land mid-run and wall-clock timeouts matter.
+const PACED: &[(&str, &str)] = &[("pace_hz = 0.0", "pace_hz = 100.0")];
+
+fn summary(dir: &std::path::Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary.json");
+    serde_json::from_str(&text).unwrap()
+}
+
+#[test]
+fn three_followers_reach_the_formation() {
+    let _g = serial();
+    let dir = scratch("three");
+    let (status, out) = run_launcher(&[
+        "--followers",
+        "3",
+        "--no-kill",
+        "--max-ticks",
+        "400",
+        "--instance",
+        &instance("three"),
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(status.success(), "{out}");
+    let s = summary(&dir);
+    assert_eq!(s["success"], true, "{out}");
+    assert!(s["ticks_to_formation"].as_u64().unwrap() < 300);
+    assert_eq!(s["obstacle_collisions"], 0);
+    assert!(dir.join("trajectory.png").metadata().unwrap().len() > 10_000);
+    assert!(
+        std::fs::read_to_string(dir.join("trajectory.csv"))
+            .unwrap()
+            .lines()
+            .count()
+            > 3 * 300
+    );
+    // One log per process, each with its summary line.
+    for (name, line) in [
+        ("world", "world summary"),
+        ("leader", "leader summary"),
+        ("follower-0", "follower summary"),
+        ("follower-2", "follower summary"),
+        ("swarm", "run summary"),
+    ] {
+        let log = std::fs::read_to_string(dir.join("logs").join(format!("{name}.log"))).unwrap();
+        assert!(log.contains(line), "{name}.log lacks {line:?}:\n{log}");
+    }
+}
+
+#[test]
+fn sigkilled_follower_leads_to_the_formation_for_two() {
+    let _g = serial();
+    let dir = scratch("kill1");
+    let (status, out) = run_launcher(&[
+        "--followers",
+        "3",
+        "--kill-at-tick",
+        "200",
+        "--kill-id",
+        "1",
+        "--max-ticks",
+        "500",
+        "--instance",
+        &instance("kill1"),
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(status.success(), "{out}");
+    let s = summary(&dir);
+    assert_eq!(s["killed"]["id"], 1);
+    assert!(s["declared_dead"][0].as_u64().unwrap() >= 200);
+    let reform = s["ticks_to_reform"].as_u64().expect("re-formed");
+    assert!(reform <= 150, "re-forming for 2 took {reform} ticks");
+    let world = std::fs::read_to_string(dir.join("logs/world.log")).unwrap();
+    assert!(world.contains("follower declared dead"), "{world}");
+    assert!(
+        world.contains("agent=1"),
+        "span/event fields name the agent: {world}"
+    );
+}
+
+#[test]
+fn killed_leader_makes_followers_fall_back_and_still_form() {
+    let _g = serial();
+    let dir = scratch("leader");
+    let cfg = config_with(&dir, PACED);
+    let mut swarm = Swarm::start(&instance("leader"), &dir, &cfg, 3, 2, 400, true);
+    swarm.wait_tick(20, Duration::from_secs(30));
+    Swarm::sigkill(&mut swarm.leader);
+    let (w, _, f) = swarm.wait_all(Duration::from_secs(30));
+    assert!(w.expect("world exited").success(), "{}", swarm.log("world"));
+    assert!(
+        f.iter().all(|s| s.is_some_and(|s| s.success())),
+        "followers: {f:?}"
+    );
+    let rec = swarm.record();
+    // Before the kill the followers used the broadcast; after it they fell back.
+    let fallback = |f: &world::record::Frame| {
+        f.modes
+            .iter()
+            .all(|m| ActionMode(*m).has(ActionMode::FALLBACK))
+    };
+    assert!(rec
+        .frames
+        .iter()
+        .filter(|f| f.tick > 5 && f.tick < 20)
+        .all(|f| !fallback(f)));
+    assert!(rec
+        .frames
+        .iter()
+        .filter(|f| f.tick > 150 && f.tick < 399)
+        .all(fallback));
+    let phases = rec.phases();
+    assert!(
+        phases[0].formed_tick.is_some(),
+        "formation reached on local sensing"
+    );
+    let log = swarm.log("follower-0");
+    assert!(log.contains("fallback: broadcast stale"), "{log}");
+}
+
+#[test]
+fn killed_world_makes_every_other_process_exit_nonzero_within_two_seconds() {
+    let _g = serial();
+    let dir = scratch("world");
+    let cfg = config_with(&dir, PACED);
+    let mut swarm = Swarm::start(&instance("world"), &dir, &cfg, 3, 3, 2000, true);
+    swarm.wait_tick(20, Duration::from_secs(30));
+    let t0 = Instant::now();
+    Swarm::sigkill(&mut swarm.world);
+    let l = Swarm::wait(&mut swarm.leader, Duration::from_secs(5)).expect("leader exited");
+    let f: Vec<_> = swarm
+        .followers
+        .iter_mut()
+        .map(|c| Swarm::wait(c, Duration::from_secs(5)).expect("follower exited"))
+        .collect();
+    let took = t0.elapsed();
+    assert!(took < Duration::from_secs(2), "took {took:?}");
+    assert!(!l.success() && f.iter().all(|s| !s.success()));
+    for name in ["leader", "follower-0", "follower-1", "follower-2"] {
+        let log = swarm.log(name);
+        assert!(log.contains("the world is gone"), "{name}: {log}");
+    }
+}
+
+#[test]
+fn two_swarms_with_different_instances_run_at_once() {
+    let _g = serial();
+    let (a, b) = (scratch("twoa"), scratch("twob"));
+    let (ia, ib) = (instance("twoa"), instance("twob"));
+    let (da, db) = (
+        a.to_str().unwrap().to_string(),
+        b.to_str().unwrap().to_string(),
+    );
+    let ta = std::thread::spawn(move || {
+        run_launcher(&[
+            "--followers",
+            "2",
+            "--no-kill",
+            "--max-ticks",
+            "400",
+            "--seed",
+            "4",
+            "--instance",
+            &ia,
+            "--run-dir",
+            &da,
+        ])
+    });
+    let tb = std::thread::spawn(move || {
+        run_launcher(&[
+            "--followers",
+            "3",
+            "--no-kill",
+            "--max-ticks",
+            "400",
+            "--seed",
+            "5",
+            "--instance",
+            &ib,
+            "--run-dir",
+            &db,
+        ])
+    });
+    let (ra, rb) = (ta.join().unwrap(), tb.join().unwrap());
+    assert!(ra.0.success(), "{}", ra.1);
+    assert!(rb.0.success(), "{}", rb.1);
+    let (sa, sb) = (summary(&a), summary(&b));
+    assert_eq!(
+        (sa["followers"].as_u64(), sb["followers"].as_u64()),
+        (Some(2), Some(3))
+    );
+    assert_eq!(
+        (sa["seed"].as_u64(), sb["seed"].as_u64()),
+        (Some(4), Some(5))
+    );
+}
+
+#[test]
+fn relaunch_after_everything_was_sigkilled_works() {
+    let _g = serial();
+    let dir = scratch("relaunch");
+    let cfg = config_with(&dir, PACED);
+    let name = instance("relaunch");
+    let swarm = Swarm::start(&name, &dir, &cfg, 3, 6, 2000, true);
+    swarm.wait_tick(20, Duration::from_secs(30));
+    swarm.abandon();
+    // Every process died without cleaning up: its node is left behind as dead.
+    let inst = ipc_types::Instance::new(&name).unwrap();
+    let stale = ipc_types::services::list_nodes(&inst).unwrap();
+    for n in ["world", "leader", "follower-0", "follower-2"] {
+        assert!(
+            stale.dead.contains(&n.to_string()),
+            "{n} not left dead: {stale:?}"
+        );
+    }
+    let dir2 = scratch("relaunch2");
+    let mut swarm = Swarm::start(&name, &dir2, &cfg, 3, 6, 300, true);
+    let (w, l, f) = swarm.wait_all(Duration::from_secs(60));
+    assert!(w.expect("world exited").success(), "{}", swarm.log("world"));
+    assert!(l.is_some_and(|s| s.success()));
+    assert!(f.iter().all(|s| s.is_some_and(|s| s.success())));
+    assert!(swarm.record().phases()[0].formed_tick.is_some());
+    assert!(
+        swarm.monitor().dead_node_names().unwrap().is_empty(),
+        "stale nodes were cleaned up"
+    );
+}
+
+#[test]
+fn bad_cli_and_config_values_are_clear_errors() {
+    let _g = serial();
+    let dir = scratch("badcfg");
+    let bad = dir.join("bad.toml");
+    let text = std::fs::read_to_string(workspace_root().join("config/default.toml")).unwrap();
+    std::fs::write(&bad, text.replace("dt = 0.1", "dt = -1.0")).unwrap();
+    for (bin, args) in [
+        (
+            "world",
+            vec!["run", "--followers", "3", "--config", bad.to_str().unwrap()],
+        ),
+        ("leader", vec!["--config", bad.to_str().unwrap()]),
+        (
+            "follower",
+            vec!["--id", "0", "--config", bad.to_str().unwrap()],
+        ),
+    ] {
+        let out = std::process::Command::new(bin_dir().join(bin))
+            .args(&args)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success());
+        assert!(err.contains("physics.dt"), "{bin}: {err}");
+    }
+    let cfg = workspace_root().join("config/default.toml");
+    for (args, needle) in [
+        (vec!["run", "--followers", "0"], "followers"),
+        (vec!["run", "--followers", "65"], "followers"),
+        (
+            vec!["run", "--followers", "3", "--instance", "bad name"],
+            "instance",
+        ),
+    ] {
+        let out = std::process::Command::new(bin_dir().join("world"))
+            .args(&args)
+            .args(["--config", cfg.to_str().unwrap()])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(needle),
+            "{args:?}: {err}"
+        );
+    }
+    let missing = std::process::Command::new(bin_dir().join("world"))
+        .args(["run", "--followers", "3", "--config", "/nonexistent.toml"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("/nonexistent.toml"));
+}
