@@ -18,12 +18,12 @@ pub enum SchemeId {
 }
 
 impl SchemeId {
+    /// Every scheme this build knows.
+    pub const ALL: &'static [SchemeId] = &[SchemeId::Raw];
+
     /// Parses the wire value.
     pub fn from_wire(v: u32) -> Option<Self> {
-        match v {
-            1 => Some(Self::Raw),
-            _ => None,
-        }
+        Self::ALL.iter().copied().find(|s| *s as u32 == v)
     }
 
     /// The name used in configs, CLIs and logs.
@@ -35,10 +35,7 @@ impl SchemeId {
 
     /// Parses a config/CLI name.
     pub fn from_name(s: &str) -> Option<Self> {
-        match s {
-            "raw" => Some(Self::Raw),
-            _ => None,
-        }
+        Self::ALL.iter().copied().find(|id| id.name() == s)
     }
 }
 
@@ -144,7 +141,7 @@ mod tests {
         assert_eq!(packed, vec![0b1001_0010, 0b0100_1000]);
         assert_eq!(unpack_bits(&packed, 13).unwrap(), bits);
         assert!(unpack_bits(&packed, 17).is_none());
-        for s in [SchemeId::Raw] {
+        for &s in SchemeId::ALL {
             assert_eq!(SchemeId::from_name(s.name()), Some(s));
         }
     }

@@ -141,6 +141,7 @@ pub fn now_ns() -> u64 {
 }
 
 type Svc = ipc::Service;
+type FrameFactory = publish_subscribe::PortFactory<Svc, [u8], BroadcastHeader>;
 
 /// A process's iceoryx2 node within one swarm instance, and the factory of its ports.
 pub struct SwarmNode {
@@ -250,15 +251,7 @@ impl SwarmNode {
         Ok((name, f))
     }
 
-    fn frames(
-        &self,
-    ) -> Result<
-        (
-            String,
-            publish_subscribe::PortFactory<Svc, [u8], BroadcastHeader>,
-        ),
-        IpcError,
-    > {
+    fn frames(&self) -> Result<(String, FrameFactory), IpcError> {
         let name = self.instance.service_name(topic::BROADCAST);
         let sn = ServiceName::new(&name).map_err(|e| err_service(&name, e))?;
         let f = self

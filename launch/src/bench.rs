@@ -4,7 +4,7 @@ use crate::supervisor::{self, SwarmSpec};
 use anyhow::{Context, Result};
 use ipc_types::Instance;
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::Path;
 use world::record::RunRecord;
 
 /// One row of the table.
@@ -25,7 +25,7 @@ pub async fn lockstep(
     base: &SwarmSpec,
     sizes: &[usize],
     ticks: u64,
-    out_dir: &PathBuf,
+    out_dir: &Path,
 ) -> Result<Vec<BenchRow>> {
     let mut rows = Vec::new();
     for &n in sizes {
