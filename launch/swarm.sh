@@ -17,15 +17,6 @@ if ! [[ "$n" =~ ^[0-9]+$ ]]; then
     exit 2
 fi
 command -v cargo >/dev/null || { echo "cargo not found: install Rust (https://rustup.rs)" >&2; exit 2; }
-if ! command -v clang >/dev/null && ! ldconfig -p 2>/dev/null | grep -q libclang; then
-    # iceoryx2's POSIX layer is generated with bindgen, which needs libclang.
-    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
-        apt-get update -qq && apt-get install -y -qq libclang-dev >/dev/null
-    else
-        echo "libclang is needed to build iceoryx2 (e.g. apt-get install libclang-dev)" >&2
-        exit 2
-    fi
-fi
 cargo build --release --workspace --bins --quiet
 run_id="$(date +%Y%m%d-%H%M%S)-n${n}"
 exec target/release/swarm run --followers "$n" --run-id "$run_id" "$@"

@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# The project's test command: formatting, lints, the binaries the end-to-end tests spawn,
+# then every test of the workspace (unit, cross-check fixtures, real multi-process runs).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+command -v cargo >/dev/null || { echo "cargo not found: install Rust (https://rustup.rs)" >&2; exit 2; }
+for c in rustfmt clippy; do
+    if ! cargo "${c/rustfmt/fmt}" --version >/dev/null 2>&1; then
+        rustup component add "$c"
+    fi
+done
+cargo fmt --all -- --check
+cargo clippy --workspace --all-targets -- -D warnings
+cargo build --workspace --bins
+cargo test --workspace
