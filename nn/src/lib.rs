@@ -1,0 +1,94 @@
+//! Fast CPU convolutions for candle: the neural building blocks shared by the leader, the
+//! followers and the training code.
+//!
+//! candle 0.11's CPU `conv_transpose2d` is a direct kernel parallel only over output channels,
+//! conv2d's input gradient goes through it, and its reductions over non-last axes (every
+//! conv-bias and BatchNorm backward) are single-threaded. This crate replaces those paths with
+//! candle [`CustomOp`](candle_core::CustomOp2)s built on im2col/col2im and the `gemm` crate
+//! (the version candle's own matmul uses), parallel over batch and space with rayon, in f32
+//! and f64, each with a backward pass; and wraps them in layers with candle-nn's API and
+//! parameter names, so model code reads as with candle-nn and loads the same safetensors.
+//!
+//! # Layout
+//! - [`conv`]: [`Conv2d`], [`ConvTranspose2d`] and their configs and `VarBuilder` constructors.
+//! - [`batch_norm`]: [`BatchNorm`] (training mode with batch statistics and running-stat
+//!   updates, eval mode with running statistics).
+//! - [`ops`]: the `CustomOp`s and the functions applying them (`conv2d`, `conv_transpose2d`,
+//!   `batch_norm_train`, `channel_affine`, `channel_stats`).
+//! - `kernels`: slice-level im2col/col2im, the GEMM-based primitives, per-channel reductions.
+//! - `gemm`: the one safe wrapper around `gemm::gemm`, which holds all of the crate's `unsafe`.
+//! - [`error`]: [`NnError`].
+//!
+//! # Threads
+//! The ops use the current rayon pool; candle's own ops read `RAYON_NUM_THREADS` on every
+//! matmul and, when it is unset, re-read `/proc/cpuinfo` each time (70-120 us per call). Call
+//! [`set_threads`] at the start of `main`, before any other thread exists, or set
+//! `RAYON_NUM_THREADS` in the environment.
+//!
+//! # Example
+//! ```
+//! use candle_core::{DType, Device, Module, ModuleT, Tensor};
+//! use candle_nn::{VarBuilder, VarMap};
+//!
+//! let vm = VarMap::new();
+//! let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+//! let cfg = nn::Conv2dConfig { padding: 1, stride: 2, ..Default::default() };
+//! let conv = nn::conv2d_no_bias(1, 16, 4, cfg, vb.pp("c0"))?;
+//! let bn = nn::batch_norm(16, Default::default(), vb.pp("bn0"))?;
+//! let x = Tensor::zeros((2, 1, 64, 64), DType::F32, &Device::Cpu)?;
+//! let y = bn.forward_t(&conv.forward(&x)?, true)?.relu()?;
+//! assert_eq!(y.dims(), &[2, 16, 32, 32]);
+//! # Ok::<(), candle_core::Error>(())
+//! ```
+
+pub mod batch_norm;
+pub mod conv;
+pub mod error;
+mod gemm;
+mod kernels;
+pub mod ops;
+
+pub use batch_norm::{batch_norm, BatchNorm, BatchNormConfig};
+pub use conv::{
+    conv2d, conv2d_no_bias, conv_transpose2d, conv_transpose2d_no_bias, Conv2d, Conv2dConfig,
+    ConvTranspose2d, ConvTranspose2dConfig,
+};
+pub use error::NnError;
+
+/// The element types the kernels support: f32 (training and inference) and f64 (gradient
+/// checks by finite differences). Sealed: `gemm::gemm` panics on any other type.
+pub trait Elem: candle_core::WithDType + sealed::Sealed {}
+impl Elem for f32 {}
+impl Elem for f64 {}
+mod sealed {
+    pub trait Sealed {}
+    impl Sealed for f32 {}
+    impl Sealed for f64 {}
+}
+
+/// Fixes the thread count of candle and of this crate to `n`: sets `RAYON_NUM_THREADS` (read
+/// by candle on every matmul) and builds rayon's global pool with `n` threads.
+///
+/// Call it first thing in `main`, before any thread is spawned: changing the environment
+/// while other threads may read it is a data race in libc. Fails if the global pool already
+/// exists with another size (rayon's pool can be built only once per process).
+pub fn set_threads(n: usize) -> Result<(), NnError> {
+    let n = n.max(1);
+    std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    match rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build_global()
+    {
+        Ok(()) => Ok(()),
+        Err(_) if rayon::current_num_threads() == n => Ok(()),
+        Err(e) => Err(NnError::ThreadPool {
+            requested: n,
+            msg: e.to_string(),
+        }),
+    }
+}
+
+/// Threads the ops of this crate will use (the size of the current rayon pool).
+pub fn threads() -> usize {
+    rayon::current_num_threads()
+}
