@@ -67,3 +67,16 @@ pub fn termination_flag() -> Arc<AtomicBool> {
     }
     flag
 }
+
+/// Turns a binary's result into its exit status, printing the error chain on one line.
+/// Printing `Debug` (what `main() -> Result` does) would also symbolise a backtrace when
+/// `RUST_BACKTRACE` is set, which can take a second: too slow for "exit within 2 s".
+pub fn exit_status<E: std::fmt::Display>(result: Result<(), E>) -> std::process::ExitCode {
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -162,7 +162,14 @@ pub struct Inbox<T: Debug + Copy + ZeroCopySend + 'static> {
     service: String,
     subscriber: Subscriber<Svc, T, ()>,
     listener: Listener<Svc>,
+    failed_waits: core::cell::Cell<u32>,
 }
+
+/// Consecutive failed waits tolerated before a wait error is reported. A signal (SIGINT,
+/// SIGTERM, SIGCHLD in the launcher) interrupts the listener's socket read, which iceoryx2
+/// 0.9.3 reports as `InternalFailure`; callers drain and re-check their stop flag anyway, so
+/// an interrupted wait is just an early return. A persistent failure still surfaces.
+const MAX_FAILED_WAITS: u32 = 100;
 
 /// The leader's broadcast sender.
 pub struct FrameOutbox {
@@ -327,6 +334,7 @@ impl SwarmNode {
             service,
             subscriber,
             listener,
+            failed_waits: core::cell::Cell::new(0),
         })
     }
 
@@ -459,10 +467,21 @@ impl<T: Debug + Copy + ZeroCopySend + 'static> Inbox<T> {
     /// there without a wake-up (history), so callers always drain after waiting.
     pub fn wait(&self, timeout: Duration) -> Result<bool, IpcError> {
         let mut woke = false;
-        self.listener
-            .timed_wait_all(|_| woke = true, timeout)
-            .map_err(|e| err_io("wait", &self.service, e))?;
-        Ok(woke)
+        match self.listener.timed_wait_all(|_| woke = true, timeout) {
+            Ok(()) => {
+                self.failed_waits.set(0);
+                Ok(woke)
+            }
+            Err(e) => {
+                let n = self.failed_waits.get() + 1;
+                self.failed_waits.set(n);
+                if n >= MAX_FAILED_WAITS {
+                    Err(err_io("wait", &self.service, e))
+                } else {
+                    Ok(false)
+                }
+            }
+        }
     }
 
     /// Takes every message received so far, oldest first.

@@ -6,6 +6,7 @@
 //! - [`report`]: the run summary.
 //! - [`plot`]: `trajectory.png` and its CSV.
 //! - [`bench`]: the lockstep benchmark.
+//! - [`render`]: pictures of what the leader sees and the followers reconstruct.
 //!
 //! Invariant: only this crate uses tokio; it composes the other crates and never steps the
 //! physics or decides an action itself.
@@ -13,5 +14,6 @@
 pub mod bench;
 pub mod monitor;
 pub mod plot;
+pub mod render;
 pub mod report;
 pub mod supervisor;

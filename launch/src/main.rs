@@ -62,6 +62,28 @@ enum Cmd {
         #[arg(long)]
         run_id: Option<String>,
     },
+    /// Pictures of the leader's aerial and semantic image and the raw scheme's reconstructions.
+    Render {
+        #[command(flatten)]
+        common: Common,
+        /// Scenario seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Followers drawn at their start positions.
+        #[arg(long, default_value_t = 8)]
+        followers: usize,
+        /// SNRs (dB) of the AWGN reconstructions, comma separated.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "0,5,10",
+            allow_negative_numbers = true
+        )]
+        snr_db: Vec<f64>,
+        /// Output directory.
+        #[arg(long, default_value = "results/render")]
+        out: PathBuf,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -129,8 +151,17 @@ fn write_figures(rec: &RunRecord, run_dir: &Path) -> Result<()> {
     Ok(())
 }
 
-#[tokio::main(flavor = "current_thread")]
-async fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build();
+    match runtime {
+        Ok(rt) => ipc_types::process::exit_status(rt.block_on(run())),
+        Err(e) => ipc_types::process::exit_status(Err(e)),
+    }
+}
+
+async fn run() -> Result<()> {
     match Cli::parse().cmd {
         Cmd::Run {
             common,
@@ -193,8 +224,30 @@ async fn main() -> Result<()> {
                 run_dir.join("trajectory.png").display(),
                 run_dir.join("logs").display()
             );
+            if outcome.interrupted {
+                // The conventional status of a command stopped by SIGINT.
+                std::process::exit(130);
+            }
             if !report.success {
                 std::process::exit(1);
+            }
+            Ok(())
+        }
+        Cmd::Render {
+            common,
+            seed,
+            followers,
+            snr_db,
+            out,
+        } => {
+            let cfg = SwarmConfig::load(&common.config)?;
+            cfg.check_followers(followers)?;
+            anyhow::ensure!(
+                snr_db.iter().all(|s| s.is_finite()),
+                "--snr-db values must be finite"
+            );
+            for f in launch::render::render(&cfg, seed, followers, &snr_db, &out)? {
+                println!("{}", f.display());
             }
             Ok(())
         }

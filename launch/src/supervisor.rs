@@ -169,6 +169,15 @@ fn spawn(
     })
 }
 
+async fn recv(s: &mut Option<tokio::signal::unix::Signal>) {
+    match s.as_mut() {
+        Some(s) => {
+            s.recv().await;
+        }
+        None => std::future::pending().await,
+    }
+}
+
 /// Runs the swarm to the end of its episode.
 pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     let logs = spec.run_dir.join("logs");
@@ -227,16 +236,18 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         )?);
     }
 
-    let mut sigterm =
-        tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+    // Created once, before the loop: a signal stream only sees signals sent after it exists.
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut sigint = signal(SignalKind::interrupt()).ok();
+    let mut sigterm = signal(SignalKind::terminate()).ok();
     let mut killed = None;
     let mut interrupted = false;
     let mut last_report = 0u64;
     let mut ticker = tokio::time::interval(Duration::from_millis(20));
     loop {
         tokio::select! {
-            _ = tokio::signal::ctrl_c() => { interrupted = true; }
-            _ = async { match sigterm.as_mut() { Some(s) => { s.recv().await; } None => std::future::pending().await } } => { interrupted = true; }
+            _ = recv(&mut sigint) => { interrupted = true; }
+            _ = recv(&mut sigterm) => { interrupted = true; }
             _ = ticker.tick() => {}
         }
         if interrupted {

@@ -282,3 +282,22 @@ pub fn run_launcher(args: &[&str]) -> (ExitStatus, String) {
         String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr),
     )
 }
+
+/// Pids of processes whose command line contains `needle` as one argument.
+pub fn processes_with_arg(needle: &str) -> Vec<u32> {
+    let mut pids = Vec::new();
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return pids;
+    };
+    for entry in dir.flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        if let Ok(cmd) = std::fs::read(entry.path().join("cmdline")) {
+            if cmd.split(|b| *b == 0).any(|a| a == needle.as_bytes()) {
+                pids.push(pid);
+            }
+        }
+    }
+    pids
+}

@@ -285,3 +285,66 @@ fn bad_cli_and_config_values_are_clear_errors() {
         .unwrap();
     assert!(String::from_utf8_lossy(&missing.stderr).contains("/nonexistent.toml"));
 }
+
+#[test]
+fn sigint_to_the_launcher_stops_every_process() {
+    let _g = serial();
+    let dir = scratch("sigint");
+    let cfg = config_with(&dir, PACED);
+    let name = instance("sigint");
+    let mut launcher = std::process::Command::new(bin_dir().join("swarm"))
+        .args([
+            "run",
+            "--bin-dir",
+            bin_dir().to_str().unwrap(),
+            "--followers",
+            "3",
+            "--no-kill",
+        ])
+        .args(["--max-ticks", "100000", "--config", cfg.to_str().unwrap()])
+        .args(["--instance", &name, "--run-dir", dir.to_str().unwrap()])
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(dir.join("launcher.err")).unwrap())
+        .spawn()
+        .unwrap();
+    // Wait until the swarm is running: world, leader and three followers alive.
+    let inst = ipc_types::Instance::new(&name).unwrap();
+    let t0 = Instant::now();
+    while ipc_types::services::list_nodes(&inst).unwrap().alive.len() < 6 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "swarm did not start"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(processes_with_arg(&name).len(), 6, "launcher + 5 children");
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(launcher.id() as i32),
+        nix::sys::signal::Signal::SIGINT,
+    )
+    .unwrap();
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = launcher.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "launcher did not stop"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let err = std::fs::read_to_string(dir.join("launcher.err")).unwrap();
+    assert_eq!(status.code(), Some(130), "{err}");
+    assert!(
+        processes_with_arg(&name).is_empty(),
+        "processes left behind: {:?}",
+        processes_with_arg(&name)
+    );
+    let nodes = ipc_types::services::list_nodes(&inst).unwrap();
+    assert!(nodes.alive.is_empty() && nodes.dead.is_empty(), "{nodes:?}");
+    // The world stopped cleanly and still left its record.
+    let rec = world::RunRecord::load(&dir.join("trajectory.bin")).unwrap();
+    assert_eq!(rec.summary.end, world::record::EndReason::Stopped);
+}

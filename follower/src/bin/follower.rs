@@ -36,7 +36,11 @@ struct Cli {
     log_dir: Option<PathBuf>,
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    ipc_types::process::exit_status(run())
+}
+
+fn run() -> Result<()> {
     let cli = Cli::parse();
     ipc_types::process::init_logging(cli.log_dir.as_deref(), &format!("follower-{}", cli.id))?;
     let cfg = SwarmConfig::load(&cli.config)?;

@@ -19,7 +19,11 @@ struct Cli {
     log_dir: Option<PathBuf>,
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    ipc_types::process::exit_status(run())
+}
+
+fn run() -> Result<()> {
     let cli = Cli::parse();
     ipc_types::process::init_logging(cli.log_dir.as_deref(), "leader")?;
     let cfg = SwarmConfig::load(&cli.config)?;

@@ -56,7 +56,11 @@ enum Cmd {
     },
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    ipc_types::process::exit_status(run())
+}
+
+fn run() -> Result<()> {
     match Cli::parse().cmd {
         Cmd::Run {
             config,
