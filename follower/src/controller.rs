@@ -16,7 +16,7 @@
 use crate::sensor::{LocalObservation, ObstacleEstimate};
 use ipc_types::config::{ControllerConfig, SwarmConfig};
 use nalgebra::Vector2;
-use world::formation::pattern;
+use world::formation::slot;
 
 /// The classical controller.
 #[derive(Debug, Clone)]
@@ -50,9 +50,12 @@ impl ClassicalController {
 
     /// This follower's slot in the current pattern.
     pub fn slot(&self, obs: &LocalObservation) -> Vector2<f64> {
-        let target = obs.pos + obs.target_rel;
-        let slots = pattern(obs.formation_size.max(1), target, self.formation_radius);
-        slots[obs.rank.min(slots.len() - 1)]
+        slot(
+            obs.formation_size,
+            obs.rank,
+            obs.pos + obs.target_rel,
+            self.formation_radius,
+        )
     }
 
     /// The desired velocity before it is turned into an acceleration.

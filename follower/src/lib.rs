@@ -8,6 +8,8 @@
 //! - [`scheme`]: the receive side of each broadcast scheme.
 //! - [`extract`]: connected components -> obstacle positions (the classical baseline).
 //! - [`controller`]: the classical formation + obstacle-avoidance controller.
+//! - [`observation`]: the formation policy's input vector.
+//! - [`policy`]: the learned formation policy (MAPPO actor) and its weight files.
 //! - [`agent`]: the follower's loop over iceoryx2.
 //!
 //! Invariant: a follower never reads another follower's state except through the sensor
@@ -17,5 +19,7 @@ pub mod agent;
 pub mod channel;
 pub mod controller;
 pub mod extract;
+pub mod observation;
+pub mod policy;
 pub mod scheme;
 pub mod sensor;

@@ -28,6 +28,13 @@ pub fn pattern(n: usize, target: Vector2<f64>, radius: f64) -> Vec<Vector2<f64>>
     }
 }
 
+/// The slot of the follower of `rank` (its index among the live ids, ascending) in the
+/// pattern for `n`: the membership rule every follower can apply alone.
+pub fn slot(n: usize, rank: usize, target: Vector2<f64>, radius: f64) -> Vector2<f64> {
+    let p = pattern(n.max(1), target, radius);
+    p[rank.min(p.len() - 1)]
+}
+
 /// Directed Hausdorff distance `max_{p in a} min_{q in b} |p - q|` (0 for empty `a`,
 /// infinite for empty `b` and non-empty `a`).
 pub fn directed_hausdorff(a: &[Vector2<f64>], b: &[Vector2<f64>]) -> f64 {

@@ -12,7 +12,8 @@ use nalgebra::Vector2;
 pub struct RewardTerms {
     /// `-w_f * H`: shared by all agents, the Hausdorff formation error.
     pub formation: f64,
-    /// `-w_n * d(agent, nearest pattern point)`: pulls each agent into the pattern.
+    /// `-w_n * d(agent, its slot)`: the slot by rank among the live ids
+    /// ([`crate::formation::slot`]), the same rule the followers use.
     pub navigation: f64,
     /// `-w_a * sum_o max(0, 1 - gap_o / margin)`: grows as the agent nears an obstacle edge.
     pub avoidance: f64,
@@ -27,7 +28,7 @@ impl RewardTerms {
     }
 }
 
-/// Rewards of the live agents at `positions` (same order).
+/// Rewards of the live agents at `positions` (ascending id, so index = rank).
 pub fn rewards(
     cfg: &SwarmConfig,
     positions: &[Vector2<f64>],
@@ -42,10 +43,7 @@ pub fn rewards(
         .iter()
         .enumerate()
         .map(|(i, p)| {
-            let nearest = slots
-                .iter()
-                .map(|q| (p - q).norm())
-                .fold(f64::INFINITY, f64::min);
+            let to_slot = (p - slots[i]).norm();
             let mut proximity = 0.0;
             let mut contacts = 0usize;
             for o in obstacles {
@@ -64,7 +62,7 @@ pub fn rewards(
             }
             RewardTerms {
                 formation: -w.formation * h,
-                navigation: -w.navigation * nearest,
+                navigation: -w.navigation * to_slot,
                 avoidance: -w.avoidance * proximity,
                 collision: -w.collision * contacts as f64,
             }

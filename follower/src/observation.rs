@@ -1,0 +1,172 @@
+//! The formation policy's input vector, built the same way in training and in the follower
+//! process (from a [`LocalObservation`] and the obstacles the follower believes in).
+//!
+//! Layout (f32, `OBS_DIM` = 66), positions in metres relative to the follower, velocities in
+//! m/s, neighbours and obstacles nearest first, zero-padded with a 0/1 mask:
+//!
+//! | range | features | part |
+//! |---|---|---|
+//! | 0..2 | own velocity | both |
+//! | 2..4 | target - own position, / [`TARGET_SCALE`] | formation |
+//! | 4..6 | slot - own position, norm clipped to [`SLOT_CLIP`] | formation |
+//! | 6..41 | 7 neighbours x (rel pos, rel vel, mask) | formation |
+//! | 41 | formation size / 8 | formation |
+//! | 42..66 | 6 obstacles x (rel pos, radius, mask) | obstacle |
+//!
+//! The formation-and-navigation part of the actor reads `FORMATION_RANGE`, the obstacle part
+//! reads `OBSTACLE_RANGE` (own velocity plus the obstacles).
+
+use crate::sensor::{LocalObservation, ObstacleEstimate};
+use nalgebra::Vector2;
+use std::ops::Range;
+use world::formation::slot;
+
+/// Neighbours in the vector: the largest swarm of the paper (8) minus one.
+pub const MAX_NEIGHBOURS: usize = 7;
+/// Obstacles in the vector (the scenario's obstacle count).
+pub const MAX_OBSTACLES: usize = 6;
+/// Features per neighbour.
+pub const NEIGHBOUR_FEATURES: usize = 5;
+/// Features per obstacle.
+pub const OBSTACLE_FEATURES: usize = 4;
+/// Largest swarm the formation-size feature is scaled by.
+pub const MAX_SWARM: f32 = 8.0;
+/// The target offset is divided by this (the arena half size) to keep it near [-2, 2].
+pub const TARGET_SCALE: f32 = 4.0;
+/// Beyond this distance only the slot's direction matters.
+pub const SLOT_CLIP: f64 = 2.0;
+
+const NEIGHBOURS_AT: usize = 6;
+const SIZE_AT: usize = NEIGHBOURS_AT + MAX_NEIGHBOURS * NEIGHBOUR_FEATURES;
+const OBSTACLES_AT: usize = SIZE_AT + 1;
+/// Length of the vector.
+pub const OBS_DIM: usize = OBSTACLES_AT + MAX_OBSTACLES * OBSTACLE_FEATURES;
+/// Features of the formation-and-navigation part.
+pub const FORMATION_RANGE: Range<usize> = 0..OBSTACLES_AT;
+/// Features of the obstacle part, after the own velocity (0..2) which it also reads.
+pub const OBSTACLE_RANGE: Range<usize> = OBSTACLES_AT..OBS_DIM;
+
+/// The policy's view of which obstacles exist.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ObstacleSource {
+    /// DecAF: only the obstacles within the observation radius.
+    Local,
+    /// SemanticBC-DecAF: the global estimates from the broadcast, fused with local sensing.
+    Broadcast,
+}
+
+/// Builds the vector. `obstacles` are world-frame estimates (local only, or fused).
+pub fn build(
+    obs: &LocalObservation,
+    obstacles: &[ObstacleEstimate],
+    formation_radius: f64,
+) -> [f32; OBS_DIM] {
+    let mut v = [0f32; OBS_DIM];
+    v[0] = obs.vel.x as f32;
+    v[1] = obs.vel.y as f32;
+    v[2] = obs.target_rel.x as f32 / TARGET_SCALE;
+    v[3] = obs.target_rel.y as f32 / TARGET_SCALE;
+    let target = obs.pos + obs.target_rel;
+    let mut to_slot = slot(obs.formation_size, obs.rank, target, formation_radius) - obs.pos;
+    if to_slot.norm() > SLOT_CLIP {
+        to_slot *= SLOT_CLIP / to_slot.norm();
+    }
+    v[4] = to_slot.x as f32;
+    v[5] = to_slot.y as f32;
+    for (k, n) in obs.neighbours.iter().take(MAX_NEIGHBOURS).enumerate() {
+        let at = NEIGHBOURS_AT + k * NEIGHBOUR_FEATURES;
+        v[at..at + NEIGHBOUR_FEATURES].copy_from_slice(&[
+            n.rel_pos.x as f32,
+            n.rel_pos.y as f32,
+            n.rel_vel.x as f32,
+            n.rel_vel.y as f32,
+            1.0,
+        ]);
+    }
+    v[SIZE_AT] = obs.formation_size as f32 / MAX_SWARM;
+    let gap = |o: &ObstacleEstimate| (o.center - obs.pos).norm() - o.radius;
+    let mut sorted: Vec<&ObstacleEstimate> = obstacles.iter().collect();
+    sorted.sort_by(|a, b| gap(a).total_cmp(&gap(b)));
+    for (k, o) in sorted.into_iter().take(MAX_OBSTACLES).enumerate() {
+        let rel: Vector2<f64> = o.center - obs.pos;
+        let at = OBSTACLES_AT + k * OBSTACLE_FEATURES;
+        v[at..at + OBSTACLE_FEATURES].copy_from_slice(&[
+            rel.x as f32,
+            rel.y as f32,
+            o.radius as f32,
+            1.0,
+        ]);
+    }
+    v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sensor::Neighbour;
+
+    fn obs(neighbours: usize) -> LocalObservation {
+        LocalObservation {
+            id: 2,
+            tick: 0,
+            pos: Vector2::new(1.0, 1.0),
+            vel: Vector2::new(0.5, -0.5),
+            neighbours: (0..neighbours)
+                .map(|k| Neighbour {
+                    id: k,
+                    rel_pos: Vector2::new(0.1 * (k + 1) as f64, 0.0),
+                    rel_vel: Vector2::new(0.0, 1.0),
+                })
+                .collect(),
+            local_obstacles: vec![],
+            target_rel: Vector2::new(2.0, 2.0),
+            formation_size: 3,
+            rank: 0,
+        }
+    }
+
+    #[test]
+    fn layout_padding_and_masks() {
+        assert_eq!(OBS_DIM, 66);
+        assert_eq!(FORMATION_RANGE, 0..42);
+        assert_eq!(OBSTACLE_RANGE, 42..66);
+        let far = ObstacleEstimate {
+            center: Vector2::new(-2.0, 1.0),
+            radius: 0.25,
+        };
+        let near = ObstacleEstimate {
+            center: Vector2::new(1.5, 1.0),
+            radius: 0.25,
+        };
+        let v = build(&obs(2), &[far, near], 0.5);
+        assert_eq!(&v[0..4], &[0.5, -0.5, 0.5, 0.5]);
+        // Slot of rank 0 in the triangle around (3, 3): (3, 3.5); offset (2, 2.5) clipped to 2 m.
+        let s = Vector2::new(v[4] as f64, v[5] as f64);
+        assert!((s.norm() - SLOT_CLIP).abs() < 1e-6);
+        assert!((s.normalize() - Vector2::new(2.0, 2.5).normalize()).norm() < 1e-6);
+        // Two neighbours, then zero padding with mask 0.
+        assert_eq!(&v[6..11], &[0.1, 0.0, 0.0, 1.0, 1.0]);
+        assert_eq!(v[11 + 4], 1.0);
+        assert!(v[16..41].iter().all(|x| *x == 0.0));
+        assert_eq!(v[41], 3.0 / 8.0);
+        // Obstacles nearest first: `near` (edge 0.25 m away) before `far`.
+        assert_eq!(&v[42..46], &[0.5, 0.0, 0.25, 1.0]);
+        assert_eq!(&v[46..50], &[-3.0, 0.0, 0.25, 1.0]);
+        assert!(v[50..].iter().all(|x| *x == 0.0));
+    }
+
+    #[test]
+    fn extra_neighbours_and_obstacles_are_cut_nearest_first() {
+        let many: Vec<ObstacleEstimate> = (0..9)
+            .map(|k| ObstacleEstimate {
+                center: Vector2::new(1.0 + k as f64, 1.0),
+                radius: 0.2,
+            })
+            .collect();
+        let v = build(&obs(10), &many, 0.5);
+        assert!(v[6..41].chunks(5).all(|c| c[4] == 1.0), "7 neighbours kept");
+        assert_eq!(v[6], 0.1, "nearest neighbour first");
+        assert!(v[42..66].chunks(4).all(|c| c[3] == 1.0));
+        assert_eq!(v[42], 0.0, "nearest obstacle first");
+    }
+}
