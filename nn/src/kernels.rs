@@ -169,6 +169,22 @@ fn col2im<T: Elem>(g: &Geom, col: &[T], img: &mut [T], par: bool) {
     }
 }
 
+/// Runs `f` on a buffer of `len` elements with arbitrary contents, reusing this thread's
+/// scratch allocation: a fresh multi-megabyte `Vec` per call is an mmap, page faults and an
+/// munmap with TLB shootdowns every time (seen as ~15% of a training step). If the buffer is
+/// already borrowed (a nested call on the same thread), a temporary one is used instead.
+fn with_scratch<T: Elem, R>(len: usize, f: impl FnOnce(&mut [T]) -> R) -> R {
+    T::scratch().with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buf) => {
+            if buf.len() < len {
+                buf.resize(len, T::zero());
+            }
+            f(&mut buf[..len])
+        }
+        Err(_) => f(&mut vec![T::zero(); len]),
+    })
+}
+
 fn threads() -> usize {
     rayon::current_num_threads()
 }
@@ -184,38 +200,39 @@ pub(crate) fn im2col_gemm<T: Elem>(
 ) {
     let (r, l) = (g.r(), g.l());
     let nb = out.len() / (m * l).max(1);
-    let item = |img_n: &[T], out_n: &mut [T], col: &mut Vec<T>, nt: usize| {
+    let item = |img_n: &[T], out_n: &mut [T], nt: usize| {
         if let Some(b) = bias {
             for (row, bv) in out_n.chunks_mut(l).zip(b) {
                 row.fill(*bv);
             }
         }
-        // A 1x1, stride-1, unpadded convolution's im2col is the image itself.
-        let direct = g.kh == 1 && g.kw == 1 && g.stride == 1 && g.pad == 0;
-        let colv: &[T] = if direct {
-            img_n
-        } else {
-            col.resize(r * l, T::zero());
-            im2col(g, img_n, col, nt > 1);
-            col
+        let gemm = |colv: &[T], out_n: &mut [T]| {
+            matmul(
+                MatMut::rows(out_n, m, l),
+                bias.is_some(),
+                MatRef::rows(a, m, r),
+                MatRef::rows(colv, r, l),
+                nt,
+            )
         };
-        matmul(
-            MatMut::rows(out_n, m, l),
-            bias.is_some(),
-            MatRef::rows(a, m, r),
-            MatRef::rows(colv, r, l),
-            nt,
-        );
+        // A 1x1, stride-1, unpadded convolution's im2col is the image itself.
+        if g.kh == 1 && g.kw == 1 && g.stride == 1 && g.pad == 0 {
+            gemm(img_n, out_n);
+        } else {
+            with_scratch(r * l, |col| {
+                im2col(g, img_n, col, nt > 1);
+                gemm(col, out_n);
+            });
+        }
     };
     let nt = threads();
     if nb >= nt && nt > 1 {
         img.par_chunks(g.img_len())
             .zip(out.par_chunks_mut(m * l))
-            .for_each_init(Vec::new, |col, (i, o)| item(i, o, col, 1));
+            .for_each(|(i, o)| item(i, o, 1));
     } else {
-        let mut col = Vec::new();
         for (i, o) in img.chunks(g.img_len()).zip(out.chunks_mut(m * l)) {
-            item(i, o, &mut col, nt);
+            item(i, o, nt);
         }
     }
 }
@@ -231,31 +248,31 @@ pub(crate) fn gemm_col2im<T: Elem>(
     img: &mut [T],
 ) {
     let (r, l, hw) = (g.r(), g.l(), g.h * g.w);
-    let item = |mat_n: &[T], img_n: &mut [T], col: &mut Vec<T>, nt: usize| {
+    let item = |mat_n: &[T], img_n: &mut [T], nt: usize| {
         match bias {
             Some(b) => img_n.chunks_mut(hw).zip(b).for_each(|(c, bv)| c.fill(*bv)),
             None => img_n.fill(T::zero()),
         }
-        col.resize(r * l, T::zero());
-        matmul(
-            MatMut::rows(col, r, l),
-            false,
-            MatRef::transposed(a, r, m),
-            MatRef::rows(mat_n, m, l),
-            nt,
-        );
-        col2im(g, col, img_n, nt > 1);
+        with_scratch(r * l, |col| {
+            matmul(
+                MatMut::rows(col, r, l),
+                false,
+                MatRef::transposed(a, r, m),
+                MatRef::rows(mat_n, m, l),
+                nt,
+            );
+            col2im(g, col, img_n, nt > 1);
+        });
     };
     let nb = img.len() / g.img_len().max(1);
     let nt = threads();
     if nb >= nt && nt > 1 {
         mat.par_chunks(m * l)
             .zip(img.par_chunks_mut(g.img_len()))
-            .for_each_init(Vec::new, |col, (x, y)| item(x, y, col, 1));
+            .for_each(|(x, y)| item(x, y, 1));
     } else {
-        let mut col = Vec::new();
         for (x, y) in mat.chunks(m * l).zip(img.chunks_mut(g.img_len())) {
-            item(x, y, &mut col, nt);
+            item(x, y, nt);
         }
     }
 }
@@ -266,24 +283,25 @@ pub(crate) fn filter_grad<T: Elem>(g: &Geom, img: &[T], mat: &[T], m: usize) -> 
     let nb = mat.len() / (m * l).max(1);
     // Accumulate items [lo, hi) into `acc`; `first` decides whether gemm overwrites.
     let run = |lo: usize, hi: usize, acc: &mut [T], nt: usize| {
-        let mut col = vec![T::zero(); r * l];
         let direct = g.kh == 1 && g.kw == 1 && g.stride == 1 && g.pad == 0;
-        for n in lo..hi {
-            let img_n = &img[n * g.img_len()..(n + 1) * g.img_len()];
-            let colv: &[T] = if direct {
-                img_n
-            } else {
-                im2col(g, img_n, &mut col, nt > 1);
-                &col
-            };
-            matmul(
-                MatMut::rows(acc, m, r),
-                n > lo,
-                MatRef::rows(&mat[n * m * l..(n + 1) * m * l], m, l),
-                MatRef::transposed(colv, l, r),
-                nt,
-            );
-        }
+        with_scratch(if direct { 0 } else { r * l }, |col| {
+            for n in lo..hi {
+                let img_n = &img[n * g.img_len()..(n + 1) * g.img_len()];
+                let colv: &[T] = if direct {
+                    img_n
+                } else {
+                    im2col(g, img_n, col, nt > 1);
+                    col
+                };
+                matmul(
+                    MatMut::rows(acc, m, r),
+                    n > lo,
+                    MatRef::rows(&mat[n * m * l..(n + 1) * m * l], m, l),
+                    MatRef::transposed(colv, l, r),
+                    nt,
+                );
+            }
+        })
     };
     let nt = threads();
     let mut out = vec![T::zero(); m * r];
@@ -399,6 +417,35 @@ pub(crate) fn channel_affine<T: Elem>(
                         *o = *x * pc + rc;
                     }
                 }
+            }
+        });
+    out
+}
+
+/// Elements per parallel task of the elementwise kernels (big enough to amortise a task).
+const CHUNK: usize = 1 << 14;
+
+/// `max(x, 0)`.
+pub(crate) fn relu<T: Elem>(x: &[T]) -> Vec<T> {
+    let mut out = vec![T::zero(); x.len()];
+    out.par_chunks_mut(CHUNK)
+        .zip(x.par_chunks(CHUNK))
+        .for_each(|(o, x)| {
+            for (o, x) in o.iter_mut().zip(x) {
+                *o = if *x > T::zero() { *x } else { T::zero() };
+            }
+        });
+    out
+}
+
+/// `dy` where the ReLU output `y` is positive, else 0.
+pub(crate) fn relu_bwd<T: Elem>(dy: &[T], y: &[T]) -> Vec<T> {
+    let mut out = vec![T::zero(); dy.len()];
+    out.par_chunks_mut(CHUNK)
+        .zip(dy.par_chunks(CHUNK).zip(y.par_chunks(CHUNK)))
+        .for_each(|(o, (d, y))| {
+            for ((o, d), y) in o.iter_mut().zip(d).zip(y) {
+                *o = if *y > T::zero() { *d } else { T::zero() };
             }
         });
     out

@@ -17,7 +17,7 @@
 //!   `batch_norm_train`, `channel_affine`, `channel_stats`).
 //! - `kernels`: slice-level im2col/col2im, the GEMM-based primitives, per-channel reductions.
 //! - `gemm`: the one safe wrapper around `gemm::gemm`, which holds all of the crate's `unsafe`.
-//! - [`error`]: [`NnError`].
+//! - [`error`]: the error type, [`NnError`].
 //!
 //! # Threads
 //! The ops use the current rayon pool; candle's own ops read `RAYON_NUM_THREADS` on every
@@ -61,9 +61,28 @@ pub trait Elem: candle_core::WithDType + sealed::Sealed {}
 impl Elem for f32 {}
 impl Elem for f64 {}
 mod sealed {
-    pub trait Sealed {}
-    impl Sealed for f32 {}
-    impl Sealed for f64 {}
+    use std::cell::RefCell;
+    use std::thread::LocalKey;
+
+    thread_local! {
+        static SCRATCH_F32: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+        static SCRATCH_F64: RefCell<Vec<f64>> = const { RefCell::new(Vec::new()) };
+    }
+
+    pub trait Sealed: Sized + 'static {
+        /// This thread's reusable im2col buffer for the type.
+        fn scratch() -> &'static LocalKey<RefCell<Vec<Self>>>;
+    }
+    impl Sealed for f32 {
+        fn scratch() -> &'static LocalKey<RefCell<Vec<f32>>> {
+            &SCRATCH_F32
+        }
+    }
+    impl Sealed for f64 {
+        fn scratch() -> &'static LocalKey<RefCell<Vec<f64>>> {
+            &SCRATCH_F64
+        }
+    }
 }
 
 /// Fixes the thread count of candle and of this crate to `n`: sets `RAYON_NUM_THREADS` (read
@@ -85,6 +104,22 @@ pub fn set_threads(n: usize) -> Result<(), NnError> {
             requested: n,
             msg: e.to_string(),
         }),
+    }
+}
+
+/// Runs `f` on a thread of rayon's global pool and waits for it.
+///
+/// On 2 cores with a 2-thread pool, a model run from `main` has three busy threads: `main`
+/// doing candle's serial ops and two workers that spin for a while after each parallel op,
+/// taking a core from `main`. Inside `install` the model runs on a worker itself, so the pool
+/// is the only set of threads. Already on a worker, `f` just runs.
+pub fn install<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        f()
+    } else {
+        // `join` called from outside the pool moves the whole call onto a worker and blocks
+        // the caller until it is done.
+        rayon::join(f, || ()).0
     }
 }
 

@@ -10,6 +10,7 @@
 //! | [`conv_transpose2d`] | GEMM + col2im | im2col + GEMM (= `conv2d`) | [`filter_grad`] | channel sum |
 //! | [`batch_norm_train`] | stats + per-channel affine | two-pass closed form | channel sums | channel sums |
 //! | [`channel_affine`] | `x a_c + b_c` | `dy a_c` | `sum dy x` | `sum dy` |
+//! | [`relu`] | `max(x, 0)` | `dy [y > 0]` | | |
 //!
 //! [`filter_grad`]: crate::kernels
 
@@ -800,7 +801,78 @@ impl CustomOp3 for ChannelAffineOp {
 }
 
 // ---------------------------------------------------------------------------------------------
+// ReLU
+
+/// `max(x, 0)`, one parallel pass each way. candle's own relu backward builds a zeros tensor,
+/// a comparison, a dtype cast and a product (four full-resolution passes and allocations),
+/// which at (32, 8, 64, 64) costs more than the convolution next to it.
+struct ReluOp;
+
+impl ReluOp {
+    const NAME: &'static str = "nn-relu";
+    fn fwd<T: Elem>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let out = kernels::relu(slice::<T>(Self::NAME, s, l)?);
+        Ok((T::to_cpu_storage_owned(out), l.shape().clone()))
+    }
+}
+
+impl CustomOp1 for ReluOp {
+    fn name(&self) -> &'static str {
+        Self::NAME
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        dispatch!(Self::NAME, s, self.fwd(s, l))
+    }
+    fn bwd(&self, _x: &Tensor, y: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(dy.contiguous()?.apply_op2_no_bwd(y, &ReluBwdOp)?))
+    }
+}
+
+/// `(dy, y) -> dy [y > 0]`, forward only.
+struct ReluBwdOp;
+
+impl ReluBwdOp {
+    const NAME: &'static str = "nn-relu-bwd";
+    fn fwd<T: Elem>(
+        &self,
+        dy: (&CpuStorage, &Layout),
+        y: (&CpuStorage, &Layout),
+    ) -> Result<(CpuStorage, Shape)> {
+        if dy.1.dims() != y.1.dims() {
+            return Err(shape_err(Self::NAME, "gradient and output shapes differ"));
+        }
+        let out = kernels::relu_bwd(
+            slice::<T>(Self::NAME, dy.0, dy.1)?,
+            slice(Self::NAME, y.0, y.1)?,
+        );
+        Ok((T::to_cpu_storage_owned(out), dy.1.shape().clone()))
+    }
+}
+
+impl CustomOp2 for ReluBwdOp {
+    fn name(&self) -> &'static str {
+        Self::NAME
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        dispatch!(Self::NAME, s1, self.fwd((s1, l1), (s2, l2)))
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
 // public functions
+
+/// `max(x, 0)` elementwise, any shape, with a one-pass parallel backward (same values and
+/// gradient as `Tensor::relu`, whose gradient at exactly 0 is 1 where this one's is 0).
+pub fn relu(x: &Tensor) -> Result<Tensor> {
+    check_cpu(ReluOp::NAME, &[x])?;
+    x.contiguous()?.apply_op1(ReluOp)
+}
 
 /// 2-D convolution, the same maths and shapes as `Tensor::conv2d` (groups 1):
 /// x (N, C, H, W), w (O, C, KH, KW), optional bias (O) -> (N, O, OH, OW) with

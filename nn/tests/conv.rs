@@ -149,7 +149,7 @@ fn random_cases(seed: u64, count: usize) -> Vec<Case> {
 }
 
 fn conv_ok(c: &Case) -> bool {
-    c.h + 2 * c.p >= c.d * (c.k - 1) + 1 && c.w + 2 * c.p >= c.d * (c.k - 1) + 1
+    c.h + 2 * c.p > c.d * (c.k - 1) && c.w + 2 * c.p > c.d * (c.k - 1)
 }
 
 /// candle 0.11.1's conv2d backward derives the output padding of its input gradient from the
@@ -403,5 +403,21 @@ fn illegal_shapes_are_errors_not_panics() -> Result<()> {
         nn::ops::conv2d(&xi, &w3.to_dtype(DType::U32)?, None, 1, 1, 1).is_err(),
         "integer dtype"
     );
+    Ok(())
+}
+
+#[test]
+fn relu_matches_candle() -> Result<()> {
+    for dtype in [DType::F32, DType::F64] {
+        let x = rand_t(&mut rng(13), (3, 5, 7, 9), dtype)?;
+        let xv = Var::from_tensor(&x)?;
+        let r = rand_t(&mut rng(14), x.shape(), dtype)?;
+        let g0 = (xv.as_tensor().relu()? * &r)?.sum_all()?.backward()?;
+        let dx0 = g0.get(xv.as_tensor()).unwrap().clone();
+        let y1 = nn::ops::relu(xv.as_tensor())?;
+        assert_close("relu fwd", &y1, &x.relu()?, 0.0);
+        let g1 = (y1 * &r)?.sum_all()?.backward()?;
+        assert_close("relu bwd", g1.get(xv.as_tensor()).unwrap(), &dx0, 0.0);
+    }
     Ok(())
 }

@@ -42,13 +42,35 @@ enum Conv {
 }
 
 impl Conv {
-    fn new(kind: Kind, cin: usize, cout: usize, k: usize, stride: usize, pad: usize, vb: VarBuilder) -> Result<Self> {
+    fn new(
+        kind: Kind,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         Ok(match kind {
             Kind::Candle => {
-                let cfg = candle_nn::Conv2dConfig { padding: pad, stride, ..Default::default() };
+                let cfg = candle_nn::Conv2dConfig {
+                    padding: pad,
+                    stride,
+                    ..Default::default()
+                };
                 Conv::C(candle_nn::conv2d(cin, cout, k, cfg, vb)?)
             }
-            Kind::Nn => Conv::N(nn::conv2d(cin, cout, k, nn::Conv2dConfig { padding: pad, stride, dilation: 1 }, vb)?),
+            Kind::Nn => Conv::N(nn::conv2d(
+                cin,
+                cout,
+                k,
+                nn::Conv2dConfig {
+                    padding: pad,
+                    stride,
+                    dilation: 1,
+                },
+                vb,
+            )?),
         })
     }
 }
@@ -71,11 +93,21 @@ impl ConvT {
     fn new(kind: Kind, cin: usize, cout: usize, vb: VarBuilder) -> Result<Self> {
         Ok(match kind {
             Kind::Candle => {
-                let cfg = candle_nn::ConvTranspose2dConfig { padding: 1, output_padding: 1, stride: 2, dilation: 1 };
+                let cfg = candle_nn::ConvTranspose2dConfig {
+                    padding: 1,
+                    output_padding: 1,
+                    stride: 2,
+                    dilation: 1,
+                };
                 ConvT::C(candle_nn::conv_transpose2d(cin, cout, 3, cfg, vb)?)
             }
             Kind::Nn => {
-                let cfg = nn::ConvTranspose2dConfig { padding: 1, output_padding: 1, stride: 2, dilation: 1 };
+                let cfg = nn::ConvTranspose2dConfig {
+                    padding: 1,
+                    output_padding: 1,
+                    stride: 2,
+                    dilation: 1,
+                };
                 ConvT::N(nn::conv_transpose2d(cin, cout, 3, cfg, vb)?)
             }
         })
@@ -99,7 +131,11 @@ enum Bn {
 impl Bn {
     fn new(kind: Kind, c: usize, vb: VarBuilder) -> Result<Self> {
         Ok(match kind {
-            Kind::Candle => Bn::C(candle_nn::batch_norm(c, candle_nn::BatchNormConfig::default(), vb)?),
+            Kind::Candle => Bn::C(candle_nn::batch_norm(
+                c,
+                candle_nn::BatchNormConfig::default(),
+                vb,
+            )?),
             Kind::Nn => Bn::N(nn::batch_norm(c, nn::BatchNormConfig::default(), vb)?),
         })
     }
@@ -114,7 +150,16 @@ impl ModuleT for Bn {
     }
 }
 
+/// ReLU: candle's for the candle model, this crate's for the nn one.
+fn relu(kind: Kind, x: &Tensor) -> candle_core::Result<Tensor> {
+    match kind {
+        Kind::Candle => x.relu(),
+        Kind::Nn => nn::ops::relu(x),
+    }
+}
+
 struct Encoder {
+    kind: Kind,
     convs: Vec<(Conv, Bn)>,
     fc: candle_nn::Linear,
 }
@@ -130,18 +175,23 @@ impl Encoder {
                 ))
             })
             .collect::<Result<_>>()?;
-        Ok(Self { convs, fc: candle_nn::linear(1024, 256, vb.pp("fc"))? })
+        Ok(Self {
+            kind,
+            convs,
+            fc: candle_nn::linear(1024, 256, vb.pp("fc"))?,
+        })
     }
     fn forward_t(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
         let mut h = x.clone();
         for (c, b) in &self.convs {
-            h = b.forward_t(&c.forward(&h)?, train)?.relu()?;
+            h = relu(self.kind, &b.forward_t(&c.forward(&h)?, train)?)?;
         }
         self.fc.forward(&h.flatten_from(1)?)
     }
 }
 
 struct Decoder {
+    kind: Kind,
     fc: candle_nn::Linear,
     ups: Vec<(ConvT, Bn)>,
     out: Conv,
@@ -158,13 +208,18 @@ impl Decoder {
                 ))
             })
             .collect::<Result<_>>()?;
-        Ok(Self { fc: candle_nn::linear(256, 1024, vb.pp("fc"))?, ups, out: Conv::new(kind, 8, 1, 3, 1, 1, vb.pp("out"))? })
+        Ok(Self {
+            kind,
+            fc: candle_nn::linear(256, 1024, vb.pp("fc"))?,
+            ups,
+            out: Conv::new(kind, 8, 1, 3, 1, 1, vb.pp("out"))?,
+        })
     }
     /// Logits (N, 1, 64, 64).
     fn forward_t(&self, z: &Tensor, train: bool) -> candle_core::Result<Tensor> {
         let mut h = self.fc.forward(z)?.reshape(((), 64, 4, 4))?;
         for (t, b) in &self.ups {
-            h = b.forward_t(&t.forward(&h)?, train)?.relu()?;
+            h = relu(self.kind, &b.forward_t(&t.forward(&h)?, train)?)?;
         }
         self.out.forward(&h)
     }
@@ -198,7 +253,11 @@ fn masks(n: usize, seed: u64) -> Result<Tensor> {
     let mut v = vec![0f32; n * 64 * 64];
     for img in v.chunks_mut(64 * 64) {
         for _ in 0..6 {
-            let (cy, cx, rad) = (r.random_range(0..64) as f32, r.random_range(0..64) as f32, r.random_range(2.0..6.0f32));
+            let (cy, cx, rad) = (
+                r.random_range(0..64) as f32,
+                r.random_range(0..64) as f32,
+                r.random_range(2.0..6.0f32),
+            );
             for (i, p) in img.iter_mut().enumerate() {
                 let (y, x) = ((i / 64) as f32, (i % 64) as f32);
                 if (y - cy).powi(2) + (x - cx).powi(2) <= rad * rad {
@@ -227,7 +286,13 @@ fn median_ms(warm: usize, iters: usize, mut f: impl FnMut() -> Result<()>) -> Re
 
 fn train_step_ms(kind: Kind, quick: bool) -> Result<f64> {
     let m = Codec::new(kind)?;
-    let mut opt = candle_nn::AdamW::new(m.vm.all_vars(), candle_nn::ParamsAdamW { lr: 1e-3, ..Default::default() })?;
+    let mut opt = candle_nn::AdamW::new(
+        m.vm.all_vars(),
+        candle_nn::ParamsAdamW {
+            lr: 1e-3,
+            ..Default::default()
+        },
+    )?;
     let x = masks(32, 1)?;
     let iters = match (kind, quick) {
         (_, true) => 2,
@@ -236,7 +301,9 @@ fn train_step_ms(kind: Kind, quick: bool) -> Result<f64> {
     };
     median_ms(1, iters, || {
         let logits = m.dec.forward_t(&m.enc.forward_t(&x, true)?, true)?;
-        let mse = (candle_nn::ops::sigmoid(&logits)? - &x)?.sqr()?.mean_all()?;
+        let mse = (candle_nn::ops::sigmoid(&logits)? - &x)?
+            .sqr()?
+            .mean_all()?;
         let loss = (mse + bce_with_logits(&logits, &x)?)?;
         opt.backward_step(&loss)?;
         Ok(())
@@ -247,7 +314,13 @@ fn infer_ms(kind: Kind, quick: bool) -> Result<(f64, f64)> {
     let m = Codec::new(kind)?;
     let x = masks(1, 2)?;
     let z = m.enc.forward_t(&x, false)?;
-    let iters = if quick { 5 } else if kind == Kind::Candle { 60 } else { 400 };
+    let iters = if quick {
+        5
+    } else if kind == Kind::Candle {
+        60
+    } else {
+        400
+    };
     let dec = median_ms(3, iters, || {
         candle_nn::ops::sigmoid(&m.dec.forward_t(&z, false)?)?;
         Ok(())
@@ -260,10 +333,20 @@ fn infer_ms(kind: Kind, quick: bool) -> Result<(f64, f64)> {
 }
 
 /// Forward and backward ms of one layer on input shape `shape` (train mode).
-fn layer_ms(f: &dyn Fn(&Tensor) -> candle_core::Result<Tensor>, shape: (usize, usize, usize, usize), quick: bool) -> Result<(f64, f64)> {
+fn layer_ms(
+    f: &dyn Fn(&Tensor) -> candle_core::Result<Tensor>,
+    shape: (usize, usize, usize, usize),
+    quick: bool,
+) -> Result<(f64, f64)> {
     let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(3);
     let n = shape.0 * shape.1 * shape.2 * shape.3;
-    let x = Var::from_vec((0..n).map(|_| r.random_range(-1.0..1.0f32)).collect::<Vec<_>>(), shape, &Device::Cpu)?;
+    let x = Var::from_vec(
+        (0..n)
+            .map(|_| r.random_range(-1.0..1.0f32))
+            .collect::<Vec<_>>(),
+        shape,
+        &Device::Cpu,
+    )?;
     let y = f(x.as_tensor())?;
     let rr = Tensor::rand(-1f32, 1f32, y.shape(), &Device::Cpu)?;
     let iters = if quick { 2 } else { 7 };
@@ -280,20 +363,32 @@ fn layer_ms(f: &dyn Fn(&Tensor) -> candle_core::Result<Tensor>, shape: (usize, u
 
 fn part_train(quick: bool) -> Result<()> {
     if std::env::args().any(|a| a == "--only-nn") {
-        println!("nn training step: {:.1} ms", train_step_ms(Kind::Nn, quick)?);
+        println!(
+            "nn training step: {:.1} ms",
+            train_step_ms(Kind::Nn, quick)?
+        );
         return Ok(());
     }
     let c = train_step_ms(Kind::Candle, quick)?;
     let n = train_step_ms(Kind::Nn, quick)?;
-    println!("| training step, batch 32, 2 threads | {c:.1} ms | {n:.1} ms | {:.1}x | 63 ms |", c / n);
+    println!(
+        "| training step, batch 32, 2 threads | {c:.1} ms | {n:.1} ms | {:.1}x | 63 ms |",
+        c / n
+    );
     Ok(())
 }
 
 fn part_infer(quick: bool) -> Result<()> {
     let (cd, ce) = infer_ms(Kind::Candle, quick)?;
     let (nd, ne) = infer_ms(Kind::Nn, quick)?;
-    println!("| decoder forward, batch 1, 1 thread | {cd:.2} ms | {nd:.2} ms | {:.1}x | 0.87 ms |", cd / nd);
-    println!("| encoder forward, batch 1, 1 thread | {ce:.2} ms | {ne:.2} ms | {:.1}x | 0.74 ms |", ce / ne);
+    println!(
+        "| decoder forward, batch 1, 1 thread | {cd:.2} ms | {nd:.2} ms | {:.1}x | 0.87 ms |",
+        cd / nd
+    );
+    println!(
+        "| encoder forward, batch 1, 1 thread | {ce:.2} ms | {ne:.2} ms | {:.1}x | 0.74 ms |",
+        ce / ne
+    );
     Ok(())
 }
 
@@ -305,23 +400,42 @@ fn part_layers(quick: bool) -> Result<()> {
     let mut side = 64;
     for i in 0..4 {
         let s = (b, ench[i], side, side);
-        let conv = |m: &Codec| -> (f64, f64) { layer_ms(&|x| m.enc.convs[i].0.forward(x), s, quick).unwrap() };
-        rows.push((format!("enc conv{i} {}->{} k4 s2 @{side}", ench[i], ench[i + 1]), [conv(&mc), conv(&mn)]));
+        let conv = |m: &Codec| -> (f64, f64) {
+            layer_ms(&|x| m.enc.convs[i].0.forward(x), s, quick).unwrap()
+        };
+        rows.push((
+            format!("enc conv{i} {}->{} k4 s2 @{side}", ench[i], ench[i + 1]),
+            [conv(&mc), conv(&mn)],
+        ));
         side /= 2;
         let s = (b, ench[i + 1], side, side);
         let bn = |m: &Codec| layer_ms(&|x| m.enc.convs[i].1.forward_t(x, true), s, quick).unwrap();
-        rows.push((format!("enc bn{i} {}@{side}", ench[i + 1]), [bn(&mc), bn(&mn)]));
+        rows.push((
+            format!("enc bn{i} {}@{side}", ench[i + 1]),
+            [bn(&mc), bn(&mn)],
+        ));
     }
     let dech = [64, 64, 32, 16, 8];
     let mut side = 4;
     for i in 0..4 {
         let s = (b, dech[i], side, side);
         let t = |m: &Codec| layer_ms(&|x| m.dec.ups[i].0.forward(x), s, quick).unwrap();
-        rows.push((format!("dec convT{i} {}->{} k3 s2 @{side}->{}", dech[i], dech[i + 1], side * 2), [t(&mc), t(&mn)]));
+        rows.push((
+            format!(
+                "dec convT{i} {}->{} k3 s2 @{side}->{}",
+                dech[i],
+                dech[i + 1],
+                side * 2
+            ),
+            [t(&mc), t(&mn)],
+        ));
         side *= 2;
         let s = (b, dech[i + 1], side, side);
         let bn = |m: &Codec| layer_ms(&|x| m.dec.ups[i].1.forward_t(x, true), s, quick).unwrap();
-        rows.push((format!("dec bn{i} {}@{side}", dech[i + 1]), [bn(&mc), bn(&mn)]));
+        rows.push((
+            format!("dec bn{i} {}@{side}", dech[i + 1]),
+            [bn(&mc), bn(&mn)],
+        ));
     }
     let o = |m: &Codec| layer_ms(&|x| m.dec.out.forward(x), (b, 8, 64, 64), quick).unwrap();
     rows.push(("dec out conv 8->1 k3 @64".into(), [o(&mc), o(&mn)]));
@@ -332,14 +446,19 @@ fn part_layers(quick: bool) -> Result<()> {
             *t += v;
         }
     }
-    println!("| **sum** | {:.1} | {:.1} | {:.1} | {:.1} |", tot[0], tot[1], tot[2], tot[3]);
+    println!(
+        "| **sum** | {:.1} | {:.1} | {:.1} | {:.1} |",
+        tot[0], tot[1], tot[2], tot[3]
+    );
     Ok(())
 }
 
 fn child(part: &str, threads: usize, quick: bool) -> Result<()> {
     let exe = std::env::current_exe()?;
     let mut cmd = std::process::Command::new(exe);
-    cmd.arg("--part").arg(part).env("RAYON_NUM_THREADS", threads.to_string());
+    cmd.arg("--part")
+        .arg(part)
+        .env("RAYON_NUM_THREADS", threads.to_string());
     if quick {
         cmd.arg("--quick");
     }
@@ -356,14 +475,22 @@ fn main() -> Result<()> {
     if let Some(i) = args.iter().position(|a| a == "--part") {
         let threads: usize = std::env::var("RAYON_NUM_THREADS")?.parse()?;
         nn::set_threads(threads)?;
-        return match args.get(i + 1).map(String::as_str) {
+        // Run on a pool thread so the pool's threads are the only busy ones (see nn::install).
+        let part = args.get(i + 1).cloned();
+        let install = !args.iter().any(|a| a == "--no-install");
+        let run = move || match part.as_deref() {
             Some("train") => part_train(quick),
             Some("infer") => part_infer(quick),
             Some("layers") => part_layers(quick),
             p => bail!("unknown part {p:?}"),
         };
+        return if install { nn::install(run) } else { run() };
     }
-    println!("| | {} | {} | speed-up | PyTorch 2.15 |", Kind::Candle.name(), Kind::Nn.name());
+    println!(
+        "| | {} | {} | speed-up | PyTorch 2.15 |",
+        Kind::Candle.name(),
+        Kind::Nn.name()
+    );
     println!("|---|---|---|---|---|");
     child("train", 2, quick)?;
     child("infer", 1, quick)?;
