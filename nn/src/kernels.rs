@@ -324,6 +324,29 @@ pub(crate) fn filter_grad<T: Elem>(g: &Geom, img: &[T], mat: &[T], m: usize) -> 
     out
 }
 
+/// `(sum f(a_i, b_i).0, sum f(a_i, b_i).1)` in f64 with 8 independent accumulators per sum:
+/// one sequential f64 sum is bound by the add latency (~4 cycles an element, 3 ms for a
+/// (32, 8, 64, 64) BatchNorm backward); eight lanes let the compiler vectorise it.
+fn lane_sums<T: Elem>(a: &[T], b: &[T], f: impl Fn(f64, f64) -> (f64, f64)) -> (f64, f64) {
+    let (mut s, mut q) = ([0.0f64; 8], [0.0f64; 8]);
+    let (ac, bc) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ar, br) = (ac.remainder(), bc.remainder());
+    for (ca, cb) in ac.zip(bc) {
+        for k in 0..8 {
+            let (u, v) = f(ca[k].to_f64(), cb[k].to_f64());
+            s[k] += u;
+            q[k] += v;
+        }
+    }
+    let (mut s, mut q) = (s.iter().sum::<f64>(), q.iter().sum::<f64>());
+    for (x, y) in ar.iter().zip(br) {
+        let (u, v) = f(x.to_f64(), y.to_f64());
+        s += u;
+        q += v;
+    }
+    (s, q)
+}
+
 /// Per-channel sums over batch and space of `dy` and, with `x`, of `dy * x`, for `(N, C, L)`
 /// tensors. Accumulated in f64 (an f32 sum over 10^5 elements would lose digits).
 pub(crate) fn channel_sums<T: Elem>(
@@ -340,15 +363,10 @@ pub(crate) fn channel_sums<T: Elem>(
         .with_min_len(4)
         .map(|i| {
             let d = &dy[i * l..(i + 1) * l];
-            let s: f64 = d.iter().map(|v| v.to_f64()).sum();
-            let sx = match x {
-                Some(x) => {
-                    let xs = &x[i * l..(i + 1) * l];
-                    d.iter().zip(xs).map(|(a, b)| a.to_f64() * b.to_f64()).sum()
-                }
-                None => 0.0,
-            };
-            (s, sx)
+            match x {
+                Some(x) => lane_sums(d, &x[i * l..(i + 1) * l], |a, b| (a, a * b)),
+                None => lane_sums(d, d, |a, _| (a, 0.0)),
+            }
         })
         .collect();
     let (mut s, mut sx) = (vec![0.0; c], vec![0.0; c]);
@@ -367,10 +385,8 @@ pub(crate) fn channel_stats<T: Elem>(x: &[T], c: usize, l: usize) -> (Vec<f64>, 
         .into_par_iter()
         .with_min_len(4)
         .map(|i| {
-            x[i * l..(i + 1) * l].iter().fold((0.0, 0.0), |(s, q), v| {
-                let v = v.to_f64();
-                (s + v, q + v * v)
-            })
+            let x = &x[i * l..(i + 1) * l];
+            lane_sums(x, x, |a, _| (a, a * a))
         })
         .collect();
     let count = (slabs / c.max(1) * l) as f64;

@@ -270,7 +270,18 @@ fn masks(n: usize, seed: u64) -> Result<Tensor> {
 }
 
 /// Median wall time of `f` in ms over `iters` runs after `warm` unmeasured ones.
-fn median_ms(warm: usize, iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+fn median_ms(warm: usize, iters: usize, f: impl FnMut() -> Result<()>) -> Result<f64> {
+    Ok(times_ms(warm, iters, f)?[iters / 2])
+}
+
+/// Fastest run (the per-layer rows: on 2 shared cores a median of a few runs still moves by
+/// 2x when another process wakes up; the minimum is the layer's own cost).
+fn min_ms(warm: usize, iters: usize, f: impl FnMut() -> Result<()>) -> Result<f64> {
+    Ok(times_ms(warm, iters, f)?[0])
+}
+
+/// Sorted wall times of `f` in ms.
+fn times_ms(warm: usize, iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<Vec<f64>> {
     for _ in 0..warm {
         f()?;
     }
@@ -281,7 +292,7 @@ fn median_ms(warm: usize, iters: usize, mut f: impl FnMut() -> Result<()>) -> Re
         })
         .collect::<Result<_>>()?;
     t.sort_by(|a, b| a.total_cmp(b));
-    Ok(t[t.len() / 2])
+    Ok(t)
 }
 
 fn train_step_ms(kind: Kind, quick: bool) -> Result<f64> {
@@ -349,16 +360,23 @@ fn layer_ms(
     )?;
     let y = f(x.as_tensor())?;
     let rr = Tensor::rand(-1f32, 1f32, y.shape(), &Device::Cpu)?;
-    let iters = if quick { 2 } else { 7 };
-    let fwd = median_ms(1, iters, || {
+    let iters = if quick { 2 } else { 9 };
+    let fwd = min_ms(1, iters, || {
         f(x.as_tensor())?;
         Ok(())
     })?;
-    let both = median_ms(1, iters, || {
+    let both = min_ms(1, iters, || {
         (f(x.as_tensor())? * &rr)?.sum_all()?.backward()?;
         Ok(())
     })?;
-    Ok((fwd, (both - fwd).max(0.0)))
+    // The cost of the probe loss itself (product, sum and their backward), paid by both
+    // implementations alike, is measured on a leaf of the output's shape and subtracted.
+    let z = Var::from_tensor(&y.detach())?;
+    let probe = min_ms(1, iters, || {
+        (z.as_tensor() * &rr)?.sum_all()?.backward()?;
+        Ok(())
+    })?;
+    Ok((fwd, (both - fwd - probe).max(0.0)))
 }
 
 fn part_train(quick: bool) -> Result<()> {
@@ -495,7 +513,7 @@ fn main() -> Result<()> {
     child("train", 2, quick)?;
     child("infer", 1, quick)?;
     println!();
-    println!("Per layer, batch 32, 2 threads, training mode (ms; backward = forward+backward - forward):");
+    println!("Per layer, batch 32, 2 threads, training mode (fastest of 9 runs, ms; backward = forward+backward of sum(layer(x) r), minus forward, minus that probe loss alone):");
     println!();
     println!("| layer | candle fwd | candle bwd | nn fwd | nn bwd |");
     println!("|---|---|---|---|---|");
