@@ -9,7 +9,7 @@
 //! and initialised as in `candle_nn::batch_norm`; the running statistics are `Var`s of the
 //! `VarMap`, updated in place and saved with it.
 
-use candle_core::{DType, ModuleT, Result, Tensor, Var};
+use candle_core::{ModuleT, Result, Tensor, Var};
 use candle_nn::{Init, VarBuilder};
 
 use crate::ops;
@@ -126,7 +126,6 @@ pub fn batch_norm(
     } else {
         None
     };
-    let _ = DType::F32;
     Ok(BatchNorm {
         // From a VarMap these are already variables, so `from_tensor` shares their storage
         // and the in-place updates land in the map (and in its checkpoints).

@@ -14,7 +14,7 @@
 //! - [`batch_norm`]: [`BatchNorm`] (training mode with batch statistics and running-stat
 //!   updates, eval mode with running statistics).
 //! - [`ops`]: the `CustomOp`s and the functions applying them (`conv2d`, `conv_transpose2d`,
-//!   `batch_norm_train`, `channel_affine`, `channel_stats`).
+//!   `batch_norm_train`, `channel_affine`, `channel_stats`, `relu`).
 //! - `kernels`: slice-level im2col/col2im, the GEMM-based primitives, per-channel reductions.
 //! - `gemm`: the one safe wrapper around `gemm::gemm`, which holds all of the crate's `unsafe`.
 //! - [`error`]: the error type, [`NnError`].

@@ -9,7 +9,7 @@
 //! - per layer at batch 32 on 2 threads: forward, and backward (forward + backward minus
 //!   forward) of `sum(layer(x) * r)`.
 //!
-//! Usage: `cargo run --release -p nn --bin nn-bench [-- --quick]`. Each part runs in a child
+//! Usage: `cargo bench -p nn --bench codec [-- --quick]`. Each part runs in a child
 //! process of its own with `RAYON_NUM_THREADS` set, because rayon's pool size is fixed per
 //! process and candle reads that variable on every matmul. Prints Markdown tables.
 
