@@ -23,7 +23,14 @@
 //! The ops use the current rayon pool; candle's own ops read `RAYON_NUM_THREADS` on every
 //! matmul and, when it is unset, re-read `/proc/cpuinfo` each time (70-120 us per call). Call
 //! [`set_threads`] at the start of `main`, before any other thread exists, or set
-//! `RAYON_NUM_THREADS` in the environment.
+//! `RAYON_NUM_THREADS` in the environment; then run the model inside [`install`] so that the
+//! pool's threads are the only busy ones (on 2 shared cores, three runs each of the codec's
+//! training step: 79-102 ms inside, 109-136 ms outside).
+//!
+//! # Speed (`cargo bench -p nn --bench codec`, 2 shared cores)
+//! The 64x64 codec of issue 6: training step at batch 32 on 2 threads 436 ms with candle's
+//! layers, 71 ms with these (PyTorch 63 ms); decoder forward at batch 1 on 1 thread 2.6 ms vs
+//! 0.31 ms (PyTorch 0.87 ms); encoder 0.74 ms vs 0.29 ms.
 //!
 //! # Example
 //! ```
@@ -36,7 +43,7 @@
 //! let conv = nn::conv2d_no_bias(1, 16, 4, cfg, vb.pp("c0"))?;
 //! let bn = nn::batch_norm(16, Default::default(), vb.pp("bn0"))?;
 //! let x = Tensor::zeros((2, 1, 64, 64), DType::F32, &Device::Cpu)?;
-//! let y = bn.forward_t(&conv.forward(&x)?, true)?.relu()?;
+//! let y = nn::ops::relu(&bn.forward_t(&conv.forward(&x)?, true)?)?;
 //! assert_eq!(y.dims(), &[2, 16, 32, 32]);
 //! # Ok::<(), candle_core::Error>(())
 //! ```
