@@ -6,6 +6,8 @@
 //! - [`report`]: the run summary.
 //! - [`plot`]: `trajectory.png` and its CSV.
 //! - [`bench`]: the lockstep benchmark.
+//! - [`train`]: `swarm train policy` (MAPPO teachers and distillation).
+//! - [`progress`]: progress lines for long jobs.
 //! - [`render`]: pictures of what the leader sees and the followers reconstruct.
 //!
 //! Invariant: only this crate uses tokio; it composes the other crates and never steps the
@@ -14,6 +16,8 @@
 pub mod bench;
 pub mod monitor;
 pub mod plot;
+pub mod progress;
 pub mod render;
 pub mod report;
 pub mod supervisor;
+pub mod train;

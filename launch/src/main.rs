@@ -84,10 +84,54 @@ enum Cmd {
         #[arg(long, default_value = "results/render")]
         out: PathBuf,
     },
+    /// Train learned models.
+    Train {
+        #[command(subcommand)]
+        which: TrainCmd,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
         which: BenchCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum TrainCmd {
+    /// MAPPO teachers per swarm size (stages a, b, c) and the distilled hybrid policy.
+    Policy {
+        #[command(flatten)]
+        common: Common,
+        /// Swarm sizes with a teacher each.
+        #[arg(long, value_delimiter = ',', default_value = "3,4,5,6,7,8")]
+        sizes: Vec<usize>,
+        /// Obstacle sources to train: semantic (broadcast estimates) and/or decaf (local).
+        #[arg(long, value_delimiter = ',', default_value = "semantic,decaf")]
+        sources: Vec<String>,
+        /// Iterations of stages a, b, c.
+        #[arg(long, value_delimiter = ',', num_args = 3)]
+        iterations: Option<Vec<usize>>,
+        /// Parallel episodes per iteration.
+        #[arg(long)]
+        n_envs: Option<usize>,
+        /// Steps per training episode.
+        #[arg(long)]
+        horizon: Option<u64>,
+        /// Seed of scenarios, initialisation and sampling.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Threads for candle and the kernels.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Where the shipped weights go.
+        #[arg(long, default_value = "models/policy")]
+        out: PathBuf,
+        /// Checkpoints (resume by running the same command again).
+        #[arg(long, default_value = "runs/train-policy")]
+        work: PathBuf,
+        /// Per-iteration CSVs.
+        #[arg(long, default_value = "results/policy/training")]
+        results: PathBuf,
     },
 }
 
@@ -248,6 +292,56 @@ async fn run() -> Result<()> {
             );
             for f in launch::render::render(&cfg, seed, followers, &snr_db, &out)? {
                 println!("{}", f.display());
+            }
+            Ok(())
+        }
+        Cmd::Train {
+            which:
+                TrainCmd::Policy {
+                    common,
+                    sizes,
+                    sources,
+                    iterations,
+                    n_envs,
+                    horizon,
+                    seed,
+                    threads,
+                    out,
+                    work,
+                    results,
+                },
+        } => {
+            nn::set_threads(threads)?;
+            ipc_types::process::init_logging(Some(&work), "train-policy")?;
+            let cfg = SwarmConfig::load(&common.config)?;
+            let mut tc = launch::train::PolicyTrainConfig { sizes, seed, ..Default::default() };
+            for &n in &tc.sizes {
+                anyhow::ensure!((1..=8).contains(&n), "--sizes: {n} is outside 1..=8 (the observation holds 7 neighbours)");
+            }
+            if let Some(it) = iterations {
+                tc.iterations = [it[0], it[1], it[2]];
+            }
+            if let Some(e) = n_envs {
+                anyhow::ensure!(e > 0, "--n-envs must be >= 1");
+                tc.n_envs = e;
+            }
+            if let Some(h) = horizon {
+                anyhow::ensure!(h > 0, "--horizon must be >= 1");
+                tc.horizon = h;
+            }
+            for s in &sources {
+                let source = match s.as_str() {
+                    "semantic" => follower::observation::ObstacleSource::Broadcast,
+                    "decaf" => follower::observation::ObstacleSource::Local,
+                    other => anyhow::bail!("--sources: unknown source {other:?} (semantic, decaf)"),
+                };
+                let evals = launch::train::train_source(&cfg, &tc, source, &out, &work, &results)?;
+                for e in evals {
+                    println!(
+                        "{s} hybrid N={}: success {:.2}, mean steps {:.0}, obstacle collisions {:.2}",
+                        e.n, e.success_rate, e.mean_steps, e.obstacle_collision_rate
+                    );
+                }
             }
             Ok(())
         }

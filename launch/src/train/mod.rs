@@ -1,0 +1,474 @@
+//! `swarm train policy`: one MAPPO teacher per swarm size through the paper's three stages,
+//! then policy distillation into one hybrid policy that serves every size, for each obstacle
+//! source (DecAF: local sensing only; SemanticBC-DecAF: broadcast estimates).
+//!
+//! Layout: [`env`] (vectorised in-process episodes), [`mappo`] (the learner), this file
+//! (stages, teachers, distillation, files, CSVs).
+
+pub mod env;
+pub mod mappo;
+
+use crate::progress::Progress;
+use anyhow::{Context, Result};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use env::{EnvSpec, VecEnv};
+use follower::observation::{ObstacleSource, OBS_DIM};
+use follower::policy::{self, FormationPolicy, PolicyManifest};
+use ipc_types::SwarmConfig;
+use mappo::{Learner, PpoConfig, Stage, UpdateStats};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Everything `swarm train policy` needs; dumped into every manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyTrainConfig {
+    /// Swarm sizes with a teacher each.
+    pub sizes: Vec<usize>,
+    /// Parallel episodes per iteration.
+    pub n_envs: usize,
+    /// Steps per training episode.
+    pub horizon: u64,
+    /// Iterations of stages a, b, c.
+    pub iterations: [usize; 3],
+    /// PPO settings.
+    pub ppo: PpoConfig,
+    /// Noise (m) on broadcast obstacle estimates during training.
+    pub estimate_noise_m: f64,
+    /// Distillation: teacher iterations of experience per size.
+    pub distill_iterations: usize,
+    /// Distillation: passes over the buffer.
+    pub distill_epochs: usize,
+    /// Distillation learning rate.
+    pub distill_lr: f64,
+    /// Seed of everything (scenarios, initialisation, sampling).
+    pub seed: u64,
+}
+
+impl Default for PolicyTrainConfig {
+    fn default() -> Self {
+        Self {
+            sizes: (3..=8).collect(),
+            n_envs: 32,
+            horizon: 150,
+            iterations: [60, 40, 40],
+            ppo: PpoConfig::default(),
+            estimate_noise_m: 0.05,
+            distill_iterations: 4,
+            distill_epochs: 30,
+            distill_lr: 1e-3,
+            seed: 1,
+        }
+    }
+}
+
+/// One CSV row per iteration.
+#[derive(Debug, Clone, Serialize)]
+pub struct IterationRow {
+    /// Stage name.
+    pub stage: String,
+    /// Iteration within the stage.
+    pub iteration: usize,
+    /// Agent-steps so far in this teacher's training.
+    pub agent_steps: u64,
+    /// `charts/episodic_return`: mean over episodes of the per-agent return.
+    pub episodic_return: f64,
+    /// Episodes that reached the formation.
+    pub success_rate: f64,
+    /// Mean formation error at the end of the episodes (m).
+    pub final_error: f64,
+    /// Episodes with a follower-obstacle contact.
+    pub obstacle_collision_rate: f64,
+    /// `charts/SPS` in agent-steps per second (rollout + update).
+    pub sps: f64,
+    /// Update statistics.
+    #[serde(flatten)]
+    pub update: UpdateStats,
+}
+
+/// Source name used in paths.
+pub fn source_name(s: ObstacleSource) -> &'static str {
+    match s {
+        ObstacleSource::Local => "decaf",
+        ObstacleSource::Broadcast => "semantic",
+    }
+}
+
+fn episode_row(stage: Stage, iteration: usize, agent_steps: u64, eps: &[env::EpisodeStats], secs: f64, samples: usize, u: UpdateStats) -> IterationRow {
+    let n = eps.len().max(1) as f64;
+    IterationRow {
+        stage: stage.name().into(),
+        iteration,
+        agent_steps,
+        episodic_return: eps.iter().map(|e| e.ret).sum::<f64>() / n,
+        success_rate: eps.iter().filter(|e| e.formed_at.is_some()).count() as f64 / n,
+        final_error: eps.iter().map(|e| e.final_error).sum::<f64>() / n,
+        obstacle_collision_rate: eps.iter().filter(|e| e.obstacle_collisions > 0).count() as f64 / n,
+        sps: samples as f64 / secs.max(1e-9),
+        update: u,
+    }
+}
+
+/// Appends rows to a CSV, writing the header first when the file is new.
+pub fn append_csv(path: &Path, header: &str, line: &str) -> Result<()> {
+    let new = !path.exists();
+    if let Some(d) = path.parent() {
+        std::fs::create_dir_all(d)?;
+    }
+    let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
+    if new {
+        writeln!(f, "{header}")?;
+    }
+    writeln!(f, "{line}")?;
+    Ok(())
+}
+
+const ITER_HEADER: &str = "stage,iteration,agent_steps,episodic_return,success_rate,final_error,obstacle_collision_rate,sps,policy_loss,value_loss,entropy,approx_kl,clipfrac,explained_variance";
+
+fn iter_line(r: &IterationRow) -> String {
+    let u = &r.update;
+    format!(
+        "{},{},{},{:.4},{:.3},{:.4},{:.3},{:.0},{:.5},{:.5},{:.4},{:.5},{:.4},{:.4}",
+        r.stage, r.iteration, r.agent_steps, r.episodic_return, r.success_rate, r.final_error,
+        r.obstacle_collision_rate, r.sps, u.policy_loss, u.value_loss, u.entropy, u.approx_kl,
+        u.clipfrac, u.explained_variance
+    )
+}
+
+fn stage_paths(work: &Path, stage: Stage) -> (PathBuf, PathBuf, PathBuf) {
+    (
+        work.join(format!("{}-actor.safetensors", stage.name())),
+        work.join(format!("{}-critic.safetensors", stage.name())),
+        work.join(format!("{}-state.json", stage.name())),
+    )
+}
+
+#[derive(Serialize, Deserialize)]
+struct StageState {
+    vnorm: mappo::ValueNorm,
+    agent_steps: u64,
+    last: Option<f64>,
+}
+
+/// Trains (or resumes) the teacher for `n` followers and `source`; returns its learner and
+/// the final iteration row.
+pub fn train_teacher(
+    cfg: &SwarmConfig,
+    tc: &PolicyTrainConfig,
+    n: usize,
+    source: ObstacleSource,
+    work: &Path,
+    csv: &Path,
+    progress: &Progress,
+) -> Result<(Learner, Option<IterationRow>)> {
+    let seed = tc.seed.wrapping_mul(1000).wrapping_add(n as u64);
+    let mut learner = Learner::new(cfg.physics.max_accel, tc.ppo.clone(), seed)?;
+    let mut agent_steps = 0u64;
+    let mut last_row = None;
+    std::fs::create_dir_all(work)?;
+    for (k, stage) in Stage::ALL.into_iter().enumerate() {
+        let (actor_p, critic_p, state_p) = stage_paths(work, stage);
+        if actor_p.exists() && critic_p.exists() && state_p.exists() {
+            learner.actor_vm.load(&actor_p).with_context(|| format!("resuming {}", actor_p.display()))?;
+            learner.critic_vm.load(&critic_p).with_context(|| format!("resuming {}", critic_p.display()))?;
+            let st: StageState = serde_json::from_str(&std::fs::read_to_string(&state_p)?)?;
+            learner.vnorm = st.vnorm;
+            agent_steps = st.agent_steps;
+            progress.println(&format!("teacher {n} ({}): {} done, resumed", source_name(source), stage.name()));
+            continue;
+        }
+        let spec = EnvSpec {
+            n_agents: n,
+            n_obstacles: if stage.obstacles_on() { cfg.scenario.n_obstacles } else { 0 },
+            horizon: tc.horizon,
+            source,
+            estimate_noise_m: tc.estimate_noise_m,
+        };
+        let env_seed = seed.wrapping_mul(7919).wrapping_add(k as u64 * 1_000_003);
+        let mut env = VecEnv::new(cfg, spec, tc.n_envs, env_seed)?;
+        for it in 0..tc.iterations[k] {
+            let t0 = Instant::now();
+            let r = learner.collect(&mut env, stage)?;
+            let u = learner.update(&r, stage)?;
+            agent_steps += r.len() as u64;
+            let row = episode_row(stage, it, agent_steps, &r.episodes, t0.elapsed().as_secs_f64(), r.len(), u);
+            append_csv(csv, ITER_HEADER, &iter_line(&row))?;
+            progress.tick(&format!(
+                "teacher {n} {} {} it {it}: return {:.2}, success {:.2}, error {:.3} m, {:.0} sps",
+                source_name(source), stage.name(), row.episodic_return, row.success_rate, row.final_error, row.sps
+            ));
+            last_row = Some(row);
+        }
+        learner.actor_vm.save(&actor_p)?;
+        learner.critic_vm.save(&critic_p)?;
+        let st = StageState { vnorm: learner.vnorm, agent_steps, last: last_row.as_ref().map(|r| r.success_rate) };
+        std::fs::write(&state_p, serde_json::to_string(&st)?)?;
+    }
+    Ok((learner, last_row))
+}
+
+/// Distils the teachers into one hybrid policy by MSE on their mean actions over their own
+/// experience. Returns the hybrid's parameters and the per-epoch loss.
+pub fn distill(
+    cfg: &SwarmConfig,
+    tc: &PolicyTrainConfig,
+    teachers: &mut [(usize, Learner)],
+    source: ObstacleSource,
+    csv: &Path,
+    progress: &Progress,
+) -> Result<(VarMap, Vec<f64>)> {
+    // Experience buffers: the teachers act (sampled actions, for state coverage) in
+    // obstacle environments; the labels are their mean actions.
+    let mut obs: Vec<f32> = Vec::new();
+    let mut labels: Vec<f32> = Vec::new();
+    for (n, teacher) in teachers.iter_mut() {
+        let spec = EnvSpec {
+            n_agents: *n,
+            n_obstacles: cfg.scenario.n_obstacles,
+            horizon: tc.horizon,
+            source,
+            estimate_noise_m: tc.estimate_noise_m,
+        };
+        let mut env = VecEnv::new(cfg, spec, tc.n_envs, tc.seed.wrapping_mul(31).wrapping_add(*n as u64 + 500))?;
+        for _ in 0..tc.distill_iterations {
+            let r = teacher.collect(&mut env, Stage::Joint)?;
+            let (o, m) = r.observations_and_means();
+            obs.extend_from_slice(o);
+            labels.extend_from_slice(m);
+        }
+        progress.println(&format!("distill {}: buffer of teacher {n} collected ({} samples so far)", source_name(source), labels.len() / 2));
+    }
+    let vm = VarMap::new();
+    let hybrid = FormationPolicy::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), cfg.physics.max_accel)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ 0xD157);
+    mappo::orthogonal_init(&vm, &mut rng)?;
+    let mut opt = AdamW::new(vm.all_vars(), ParamsAdamW { lr: tc.distill_lr, weight_decay: 0.0, ..Default::default() })?;
+    let n = labels.len() / 2;
+    let mut idx: Vec<usize> = (0..n).collect();
+    let mut losses = Vec::new();
+    for epoch in 0..tc.distill_epochs {
+        idx.shuffle(&mut rng);
+        let (mut sum, mut batches) = (0f64, 0f64);
+        for chunk in idx.chunks(4096) {
+            let b = chunk.len();
+            let x: Vec<f32> = chunk.iter().flat_map(|&i| obs[i * OBS_DIM..(i + 1) * OBS_DIM].iter().copied()).collect();
+            let y: Vec<f32> = chunk.iter().flat_map(|&i| labels[i * 2..i * 2 + 2].iter().copied()).collect();
+            let x = Tensor::from_vec(x, (b, OBS_DIM), &Device::Cpu)?;
+            let y = Tensor::from_vec(y, (b, 2), &Device::Cpu)?;
+            let loss = (hybrid.forward(&x, true)? - y)?.sqr()?.mean_all()?;
+            opt.backward_step(&loss)?;
+            sum += loss.to_scalar::<f32>()? as f64;
+            batches += 1.0;
+        }
+        let l = sum / batches.max(1.0);
+        losses.push(l);
+        append_csv(csv, "epoch,action_mse", &format!("{epoch},{l:.6}"))?;
+        progress.tick(&format!("distill {} epoch {epoch}: action MSE {l:.5}", source_name(source)));
+    }
+    // The hybrid's exploration noise is irrelevant when deployed; keep the teachers' mean.
+    let mean_log_std: Vec<f32> = {
+        let mut acc = vec![0f32; 2];
+        for (_, t) in teachers.iter() {
+            for (a, v) in acc.iter_mut().zip(t.actor.log_std.to_vec1::<f32>()?) {
+                *a += v / teachers.len() as f32;
+            }
+        }
+        acc
+    };
+    if let Some(var) = vm.data().lock().expect("var map lock").get("log_std") {
+        var.set(&Tensor::from_vec(mean_log_std, 2, &Device::Cpu)?)?;
+    }
+    Ok((vm, losses))
+}
+
+/// Writes a policy with its manifest.
+pub fn save_policy(vm: &VarMap, stem: &Path, kind: &str, tc: &PolicyTrainConfig, accel_scale: f64, metrics: serde_json::Value) -> Result<()> {
+    let manifest = PolicyManifest {
+        kind: kind.into(),
+        obs_dim: OBS_DIM,
+        hidden: follower::policy::HIDDEN,
+        accel_scale,
+        training: serde_json::to_value(tc)?,
+        metrics,
+    };
+    policy::save(vm, &manifest, stem)?;
+    Ok(())
+}
+
+/// How a policy did on fresh seeded episodes (deterministic actions).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct EvalStats {
+    /// Followers.
+    pub n: usize,
+    /// Episodes.
+    pub episodes: usize,
+    /// Fraction that reached the formation within the cap.
+    pub success_rate: f64,
+    /// Mean ticks to formation over the successful episodes.
+    pub mean_steps: f64,
+    /// Fraction with a follower-obstacle contact.
+    pub obstacle_collision_rate: f64,
+}
+
+/// Runs `episodes` episodes of `n` followers (obstacles on) for `horizon` ticks with the
+/// policy's mean action.
+pub fn evaluate(
+    cfg: &SwarmConfig,
+    policy: &FormationPolicy,
+    n: usize,
+    source: ObstacleSource,
+    episodes: usize,
+    horizon: u64,
+    estimate_noise_m: f64,
+    seed: u64,
+) -> Result<EvalStats> {
+    let spec = EnvSpec { n_agents: n, n_obstacles: cfg.scenario.n_obstacles, horizon, source, estimate_noise_m };
+    let mut env = VecEnv::new(cfg, spec, episodes, seed)?;
+    let m = episodes * n;
+    for _ in 0..horizon {
+        let (obs, _) = env.observe();
+        let flat: Vec<f32> = obs.iter().flatten().copied().collect();
+        let mean: Vec<f32> = policy.forward(&Tensor::from_vec(flat, (m, OBS_DIM), &Device::Cpu)?, true)?.flatten_all()?.to_vec1()?;
+        let accel: Vec<nalgebra::Vector2<f64>> = mean
+            .chunks(2)
+            .map(|a| nalgebra::Vector2::new(a[0] as f64, a[1] as f64) * policy.accel_scale)
+            .collect();
+        env.step(&accel)?;
+    }
+    let eps = env.finish()?;
+    let ok: Vec<u64> = eps.iter().filter_map(|e| e.formed_at).collect();
+    Ok(EvalStats {
+        n,
+        episodes,
+        success_rate: ok.len() as f64 / episodes as f64,
+        mean_steps: ok.iter().sum::<u64>() as f64 / ok.len().max(1) as f64,
+        obstacle_collision_rate: eps.iter().filter(|e| e.obstacle_collisions > 0).count() as f64 / episodes as f64,
+    })
+}
+
+/// Trains every teacher and the hybrid for `source`; writes them under `out/<source>/`.
+pub fn train_source(cfg: &SwarmConfig, tc: &PolicyTrainConfig, source: ObstacleSource, out: &Path, work: &Path, results: &Path) -> Result<Vec<EvalStats>> {
+    let name = source_name(source);
+    let total = tc.sizes.len() as u64 * tc.iterations.iter().sum::<usize>() as u64 + tc.distill_epochs as u64;
+    let progress = Progress::new(total);
+    let t0 = Instant::now();
+    let mut teachers = Vec::new();
+    for &n in &tc.sizes {
+        let (learner, last) = train_teacher(cfg, tc, n, source, &work.join(name).join(format!("teacher-{n}")), &results.join(name).join(format!("teacher-{n}.csv")), &progress)?;
+        let metrics = serde_json::json!({ "final_iteration": last.map(|r| serde_json::json!({
+            "episodic_return": r.episodic_return, "success_rate": r.success_rate, "final_error": r.final_error,
+        })) });
+        save_policy(&learner.actor_vm, &out.join(name).join(format!("teacher-{n}")), &format!("teacher-{n}"), tc, cfg.physics.max_accel, metrics)?;
+        teachers.push((n, learner));
+    }
+    let teacher_s = t0.elapsed().as_secs_f64();
+    let (vm, losses) = distill(cfg, tc, &mut teachers, source, &results.join(name).join("distill.csv"), &progress)?;
+    progress.finish();
+    let hybrid = FormationPolicy::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), cfg.physics.max_accel)?;
+    let mut evals = Vec::new();
+    for &n in &tc.sizes {
+        let e = evaluate(cfg, &hybrid, n, source, 20, cfg.lockstep.max_ticks, tc.estimate_noise_m, tc.seed.wrapping_add(90_000 + n as u64))?;
+        progress.println(&format!("hybrid {name} N={n}: success {:.2}, mean steps {:.0}, obstacle collisions {:.2}", e.success_rate, e.mean_steps, e.obstacle_collision_rate));
+        evals.push(e);
+    }
+    let metrics = serde_json::json!({
+        "distill_final_action_mse": losses.last(),
+        "teacher_training_s": teacher_s,
+        "total_training_s": t0.elapsed().as_secs_f64(),
+        "evaluation_20_episodes": evals,
+    });
+    save_policy(&vm, &out.join(name).join("hybrid"), "hybrid", tc, cfg.physics.max_accel, metrics)?;
+    Ok(evals)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Var;
+
+    fn tiny() -> (SwarmConfig, PolicyTrainConfig) {
+        let cfg = SwarmConfig::default_config();
+        let tc = PolicyTrainConfig {
+            sizes: vec![3],
+            n_envs: 8,
+            horizon: 40,
+            iterations: [12, 1, 1],
+            ppo: PpoConfig { minibatch: 512, epochs: 4, lr: 1e-3, critic_lr: 1e-3, ..Default::default() },
+            distill_iterations: 1,
+            distill_epochs: 15,
+            ..Default::default()
+        };
+        (cfg, tc)
+    }
+
+    #[test]
+    fn clipped_surrogate_on_a_toy_case() {
+        let ratio = Var::new(&[1.5f32, 0.5, 1.1], &Device::Cpu).unwrap();
+        let adv = Tensor::new(&[1.0f32, -1.0, 2.0], &Device::Cpu).unwrap();
+        let loss = mappo::clipped_surrogate_loss(ratio.as_tensor(), &adv, 0.2).unwrap();
+        // min(1.5, 1.2) = 1.2; min(-0.5, -0.8) = -0.8; min(2.2, 2.2) = 2.2 -> loss -(2.6)/3.
+        assert!((loss.to_scalar::<f32>().unwrap() + 2.6 / 3.0).abs() < 1e-6);
+        let g = loss.backward().unwrap();
+        let g: Vec<f32> = g.get(ratio.as_tensor()).unwrap().to_vec1().unwrap();
+        // Clipped entries carry no gradient; the unclipped one gets -A/3.
+        assert_eq!(g[0], 0.0);
+        assert_eq!(g[1], 0.0);
+        assert!((g[2] + 2.0 / 3.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn stage_b_updates_only_the_obstacle_part() {
+        let (cfg, tc) = tiny();
+        let mut l = Learner::new(5.0, tc.ppo.clone(), 3).unwrap();
+        let spec = EnvSpec { n_agents: 3, n_obstacles: 6, horizon: 10, source: ObstacleSource::Broadcast, estimate_noise_m: 0.05 };
+        let mut env = VecEnv::new(&cfg, spec, 4, 5).unwrap();
+        let snapshot = |l: &Learner| -> Vec<(String, Vec<f32>)> {
+            let d = l.actor_vm.data().lock().unwrap();
+            let mut v: Vec<(String, Vec<f32>)> = d.iter().map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap())).collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v
+        };
+        let before = snapshot(&l);
+        let r = l.collect(&mut env, Stage::Obstacle).unwrap();
+        l.update(&r, Stage::Obstacle).unwrap();
+        for ((name, a), (_, b)) in before.iter().zip(snapshot(&l)) {
+            if name.starts_with("obstacle.") {
+                assert_ne!(a, &b, "{name} was trained");
+            } else {
+                assert_eq!(a, &b, "{name} is frozen in stage b");
+            }
+        }
+    }
+
+    #[test]
+    fn short_training_improves_return_and_distillation_lowers_the_mse() {
+        let (cfg, tc) = tiny();
+        let dir = std::env::temp_dir().join(format!("train-test-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let progress = Progress::new(0);
+        let (learner, _) = train_teacher(&cfg, &tc, 3, ObstacleSource::Local, &dir.join("w"), &dir.join("t.csv"), &progress).unwrap();
+        let csv = std::fs::read_to_string(dir.join("t.csv")).unwrap();
+        let returns: Vec<f64> = csv
+            .lines()
+            .skip(1)
+            .filter(|l| l.starts_with("a-formation"))
+            .map(|l| l.split(',').nth(3).unwrap().parse().unwrap())
+            .collect();
+        assert_eq!(returns.len(), 12);
+        let first = returns[..3].iter().sum::<f64>() / 3.0;
+        let last = returns[9..].iter().sum::<f64>() / 3.0;
+        assert!(last > first, "return should improve: first {first:.3}, last {last:.3}: {returns:?}");
+        let mut teachers = vec![(3usize, learner)];
+        let (_, losses) = distill(&cfg, &tc, &mut teachers, ObstacleSource::Local, &dir.join("d.csv"), &progress).unwrap();
+        assert!(losses.last().unwrap() < &(losses[0] * 0.5), "{losses:?}");
+        // Resume: a second call finds every stage done and trains nothing.
+        let lines = std::fs::read_to_string(dir.join("t.csv")).unwrap().lines().count();
+        train_teacher(&cfg, &tc, 3, ObstacleSource::Local, &dir.join("w"), &dir.join("t.csv"), &progress).unwrap();
+        assert_eq!(std::fs::read_to_string(dir.join("t.csv")).unwrap().lines().count(), lines);
+    }
+}
