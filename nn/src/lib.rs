@@ -28,9 +28,10 @@
 //! training step: 79-102 ms inside, 109-136 ms outside).
 //!
 //! # Speed (`cargo bench -p nn --bench codec`, 2 shared cores)
-//! The 64x64 codec of issue 6: training step at batch 32 on 2 threads 436 ms with candle's
-//! layers, 71 ms with these (PyTorch 63 ms); decoder forward at batch 1 on 1 thread 2.6 ms vs
-//! 0.31 ms (PyTorch 0.87 ms); encoder 0.74 ms vs 0.29 ms.
+//! The 64x64 codec of issue 6 (two runs on a quiet machine): training step at batch 32 on 2
+//! threads 350-436 ms with candle's layers, 59-71 ms with these (PyTorch 63 ms); decoder
+//! forward at batch 1 on 1 thread 2.5-2.6 ms vs 0.31 ms (PyTorch 0.87 ms); encoder 0.71-0.74
+//! ms vs 0.29 ms. Under load from other processes every number can double.
 //!
 //! # Example
 //! ```
