@@ -9,8 +9,10 @@
 use crate::channel::Channel;
 use crate::controller::ClassicalController;
 use crate::extract::extract_obstacles;
+use crate::observation::ObstacleSource;
+use crate::policy::FormationPolicy;
 use crate::scheme::{decoder, ReceiveScheme};
-use crate::sensor::{fuse, observe, ObstacleEstimate, SensorError};
+use crate::sensor::{fuse, observe, LocalObservation, ObstacleEstimate, SensorError};
 use ipc_types::config::ChannelKind;
 use ipc_types::services::follower_node_name;
 use ipc_types::{
@@ -18,6 +20,7 @@ use ipc_types::{
 };
 use nalgebra::Vector2;
 use std::collections::HashMap;
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 use tracing::{debug, info, info_span, warn};
@@ -65,6 +68,9 @@ pub enum FollowerError {
     /// The world declared this follower dead (it missed too many deadlines).
     #[error("the world declared follower {id} dead at tick {tick}")]
     DeclaredDead { id: usize, tick: u64 },
+    /// The learned policy cannot be loaded or failed.
+    #[error(transparent)]
+    Policy(#[from] crate::policy::PolicyError),
     /// The episode has no follower with this id.
     #[error("follower id {id} is outside the episode's {n_followers} followers")]
     UnknownId { id: usize, n_followers: u32 },
@@ -89,6 +95,60 @@ pub struct FollowerSummary {
     pub mean_act_us: f64,
 }
 
+/// The decision maker: the classical baseline or the learned policy.
+enum Controller {
+    Classical(ClassicalController),
+    Policy {
+        policy: FormationPolicy,
+        source: ObstacleSource,
+        formation_radius: f64,
+    },
+}
+
+impl Controller {
+    fn from_config(cfg: &SwarmConfig) -> Result<Self, FollowerError> {
+        if cfg.controller.kind == "policy" {
+            let (policy, manifest, _) = crate::policy::load(Path::new(&cfg.controller.policy))?;
+            let source = if cfg.controller.obstacle_source == "local" {
+                ObstacleSource::Local
+            } else {
+                ObstacleSource::Broadcast
+            };
+            info!(policy = %cfg.controller.policy, kind = %manifest.kind, ?source, "learned policy loaded");
+            Ok(Self::Policy {
+                policy,
+                source,
+                formation_radius: cfg.formation.radius,
+            })
+        } else {
+            Ok(Self::Classical(ClassicalController::new(cfg)))
+        }
+    }
+
+    /// The acceleration and the mode bits saying who decided.
+    fn act(
+        &self,
+        obs: &LocalObservation,
+        obstacles: &[ObstacleEstimate],
+    ) -> Result<(Vector2<f64>, u32), FollowerError> {
+        match self {
+            Self::Classical(c) => Ok((c.act(obs, obstacles), ActionMode::CLASSICAL)),
+            Self::Policy {
+                policy,
+                source,
+                formation_radius,
+            } => {
+                let seen = match source {
+                    ObstacleSource::Local => &obs.local_obstacles[..],
+                    ObstacleSource::Broadcast => obstacles,
+                };
+                let v = crate::observation::build(obs, seen, *formation_radius);
+                Ok((policy.act(&v)?, ActionMode::POLICY))
+            }
+        }
+    }
+}
+
 /// The newest decoded broadcast.
 struct Belief {
     tick: u64,
@@ -111,7 +171,7 @@ pub fn run(
     let mut channel = Channel::new(args.channel, args.snr_db, args.channel_seed);
     let mut decoders: HashMap<SchemeId, Box<dyn ReceiveScheme>> = HashMap::new();
     let footprint = Footprint::new(Vector2::zeros(), cfg.arena.half_size);
-    let controller = ClassicalController::new(cfg);
+    let controller = Controller::from_config(cfg)?;
     info!(agent = id, instance = args.instance.as_str(), channel = ?args.channel, snr_db = args.snr_db, "follower up");
 
     let startup = Duration::from_millis(cfg.lockstep.startup_timeout_ms);
@@ -242,9 +302,8 @@ pub fn run(
             _ => obs.local_obstacles.clone(),
         };
         let t0 = Instant::now();
-        let a = controller.act(&obs, &obstacles);
+        let (a, mut mode) = controller.act(&obs, &obstacles)?;
         act_time += t0.elapsed();
-        let mut mode = ActionMode::CLASSICAL;
         if stale {
             mode |= ActionMode::FALLBACK;
             s.fallback_ticks += 1;

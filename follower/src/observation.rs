@@ -1,7 +1,7 @@
 //! The formation policy's input vector, built the same way in training and in the follower
 //! process (from a [`LocalObservation`] and the obstacles the follower believes in).
 //!
-//! Layout (f32, `OBS_DIM` = 66), positions in metres relative to the follower, velocities in
+//! Layout (f32, `OBS_DIM` = 68), positions in metres relative to the follower, velocities in
 //! m/s, neighbours and obstacles nearest first, zero-padded with a 0/1 mask:
 //!
 //! | range | features | part |
@@ -9,9 +9,10 @@
 //! | 0..2 | own velocity | both |
 //! | 2..4 | target - own position, / [`TARGET_SCALE`] | formation |
 //! | 4..6 | slot - own position, norm clipped to [`SLOT_CLIP`] | formation |
-//! | 6..41 | 7 neighbours x (rel pos, rel vel, mask) | formation |
-//! | 41 | formation size / 8 | formation |
-//! | 42..66 | 6 obstacles x (rel pos, radius, mask) | obstacle |
+//! | 6..8 | the same times [`SLOT_FINE_GAIN`], clipped to [-1, 1]: resolves the last few cm | formation |
+//! | 8..43 | 7 neighbours x (rel pos, rel vel, mask) | formation |
+//! | 43 | formation size / 8 | formation |
+//! | 44..68 | 6 obstacles x (rel pos, radius, mask) | obstacle |
 //!
 //! The formation-and-navigation part of the actor reads `FORMATION_RANGE`, the obstacle part
 //! reads `OBSTACLE_RANGE` (own velocity plus the obstacles).
@@ -35,8 +36,10 @@ pub const MAX_SWARM: f32 = 8.0;
 pub const TARGET_SCALE: f32 = 4.0;
 /// Beyond this distance only the slot's direction matters.
 pub const SLOT_CLIP: f64 = 2.0;
+/// Gain of the fine slot feature: saturates 0.1 m from the slot (the success tolerance).
+pub const SLOT_FINE_GAIN: f64 = 10.0;
 
-const NEIGHBOURS_AT: usize = 6;
+const NEIGHBOURS_AT: usize = 8;
 const SIZE_AT: usize = NEIGHBOURS_AT + MAX_NEIGHBOURS * NEIGHBOUR_FEATURES;
 const OBSTACLES_AT: usize = SIZE_AT + 1;
 /// Length of the vector.
@@ -68,6 +71,8 @@ pub fn build(
     v[3] = obs.target_rel.y as f32 / TARGET_SCALE;
     let target = obs.pos + obs.target_rel;
     let mut to_slot = slot(obs.formation_size, obs.rank, target, formation_radius) - obs.pos;
+    v[6] = (to_slot.x * SLOT_FINE_GAIN).clamp(-1.0, 1.0) as f32;
+    v[7] = (to_slot.y * SLOT_FINE_GAIN).clamp(-1.0, 1.0) as f32;
     if to_slot.norm() > SLOT_CLIP {
         to_slot *= SLOT_CLIP / to_slot.norm();
     }
@@ -127,9 +132,9 @@ mod tests {
 
     #[test]
     fn layout_padding_and_masks() {
-        assert_eq!(OBS_DIM, 66);
-        assert_eq!(FORMATION_RANGE, 0..42);
-        assert_eq!(OBSTACLE_RANGE, 42..66);
+        assert_eq!(OBS_DIM, 68);
+        assert_eq!(FORMATION_RANGE, 0..44);
+        assert_eq!(OBSTACLE_RANGE, 44..68);
         let far = ObstacleEstimate {
             center: Vector2::new(-2.0, 1.0),
             radius: 0.25,
@@ -144,15 +149,30 @@ mod tests {
         let s = Vector2::new(v[4] as f64, v[5] as f64);
         assert!((s.norm() - SLOT_CLIP).abs() < 1e-6);
         assert!((s.normalize() - Vector2::new(2.0, 2.5).normalize()).norm() < 1e-6);
+        assert_eq!(
+            &v[6..8],
+            &[1.0, 1.0],
+            "fine slot feature saturates far away"
+        );
         // Two neighbours, then zero padding with mask 0.
-        assert_eq!(&v[6..11], &[0.1, 0.0, 0.0, 1.0, 1.0]);
-        assert_eq!(v[11 + 4], 1.0);
-        assert!(v[16..41].iter().all(|x| *x == 0.0));
-        assert_eq!(v[41], 3.0 / 8.0);
+        assert_eq!(&v[8..13], &[0.1, 0.0, 0.0, 1.0, 1.0]);
+        assert_eq!(v[13 + 4], 1.0);
+        assert!(v[18..43].iter().all(|x| *x == 0.0));
+        assert_eq!(v[43], 3.0 / 8.0);
         // Obstacles nearest first: `near` (edge 0.25 m away) before `far`.
-        assert_eq!(&v[42..46], &[0.5, 0.0, 0.25, 1.0]);
-        assert_eq!(&v[46..50], &[-3.0, 0.0, 0.25, 1.0]);
-        assert!(v[50..].iter().all(|x| *x == 0.0));
+        assert_eq!(&v[44..48], &[0.5, 0.0, 0.25, 1.0]);
+        assert_eq!(&v[48..52], &[-3.0, 0.0, 0.25, 1.0]);
+        assert!(v[52..].iter().all(|x| *x == 0.0));
+        // Near the slot the fine feature resolves centimetres.
+        let mut at = obs(0);
+        at.pos = Vector2::new(3.0, 3.5 - 0.03);
+        at.target_rel = Vector2::new(3.0, 3.0) - at.pos;
+        let w = build(&at, &[], 0.5);
+        assert!(
+            (w[7] - 0.3).abs() < 1e-5 && w[6].abs() < 1e-6,
+            "{:?}",
+            &w[4..8]
+        );
     }
 
     #[test]
@@ -164,9 +184,9 @@ mod tests {
             })
             .collect();
         let v = build(&obs(10), &many, 0.5);
-        assert!(v[6..41].chunks(5).all(|c| c[4] == 1.0), "7 neighbours kept");
-        assert_eq!(v[6], 0.1, "nearest neighbour first");
-        assert!(v[42..66].chunks(4).all(|c| c[3] == 1.0));
-        assert_eq!(v[42], 0.0, "nearest obstacle first");
+        assert!(v[8..43].chunks(5).all(|c| c[4] == 1.0), "7 neighbours kept");
+        assert_eq!(v[8], 0.1, "nearest neighbour first");
+        assert!(v[44..68].chunks(4).all(|c| c[3] == 1.0));
+        assert_eq!(v[44], 0.0, "nearest obstacle first");
     }
 }

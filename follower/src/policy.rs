@@ -2,7 +2,7 @@
 //! formation-and-navigation part, an obstacle-avoidance part and an output part.
 //!
 //! Shapes (B = batch, H = [`HIDDEN`]):
-//! - formation part: `x[:, FORMATION_RANGE]` (B, 42) -> Linear -> tanh -> Linear -> tanh -> (B, H)
+//! - formation part: `x[:, FORMATION_RANGE]` (B, 44) -> Linear -> tanh -> Linear -> tanh -> (B, H)
 //! - obstacle part: `[x[:, 0..2], x[:, OBSTACLE_RANGE]]` (B, 26) -> same shape -> (B, H); in
 //!   training stage (a) its output is held at zero
 //! - output part: concat (B, 2H) -> Linear -> tanh -> Linear -> mean (B, 2)

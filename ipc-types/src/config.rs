@@ -110,6 +110,9 @@ pub struct RewardConfig {
     pub avoidance_margin: f64,
     /// Penalty per contact (agent-agent or agent-obstacle) per step.
     pub collision: f64,
+    /// Bonus per agent per step while the swarm is in formation (Hausdorff error at most
+    /// `formation.success_error`): the precision the success test asks for.
+    pub formed_bonus: f64,
 }
 
 /// Episode and lockstep timing.
@@ -195,8 +198,13 @@ pub struct ExtractionConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ControllerConfig {
-    /// Controller name (`classical`).
+    /// `classical` (the non-learned baseline) or `policy` (the learned formation policy).
     pub kind: String,
+    /// Weights of the learned policy: `<stem>.safetensors` + `<stem>.json`.
+    pub policy: String,
+    /// Obstacles the learned policy is given: `broadcast` (SemanticBC-DecAF: global
+    /// estimates fused with local sensing) or `local` (DecAF: local sensing only).
+    pub obstacle_source: String,
     /// Desired speed towards the slot per metre of distance (1/s), capped at `cruise_speed`.
     pub kp: f64,
     /// Fraction of the velocity error corrected per tick, in (0, 1] (1 = deadbeat).
@@ -369,6 +377,7 @@ impl SwarmConfig {
             ("reward.avoidance", r.avoidance),
             ("reward.avoidance_margin", r.avoidance_margin),
             ("reward.collision", r.collision),
+            ("reward.formed_bonus", r.formed_bonus),
         ] {
             non_negative(k, v)?;
         }
@@ -430,10 +439,25 @@ impl SwarmConfig {
         }
         non_negative("extraction.fusion_distance", e.fusion_distance)?;
         let c = &self.controller;
-        if c.kind != "classical" {
+        if c.kind != "classical" && c.kind != "policy" {
             return Err(invalid(
                 "controller.kind",
-                format!("unknown controller {:?} (known: classical)", c.kind),
+                format!("unknown controller {:?} (known: classical, policy)", c.kind),
+            ));
+        }
+        if c.kind == "policy" && c.policy.is_empty() {
+            return Err(invalid(
+                "controller.policy",
+                "a policy controller needs a weight file stem",
+            ));
+        }
+        if c.obstacle_source != "broadcast" && c.obstacle_source != "local" {
+            return Err(invalid(
+                "controller.obstacle_source",
+                format!(
+                    "unknown source {:?} (known: broadcast, local)",
+                    c.obstacle_source
+                ),
             ));
         }
         for (k, v) in [

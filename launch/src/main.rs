@@ -89,6 +89,11 @@ enum Cmd {
         #[command(subcommand)]
         which: TrainCmd,
     },
+    /// Evaluate learned models.
+    Eval {
+        #[command(subcommand)]
+        which: EvalCmd,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -109,7 +114,7 @@ enum TrainCmd {
         #[arg(long, value_delimiter = ',', default_value = "semantic,decaf")]
         sources: Vec<String>,
         /// Iterations of stages a, b, c.
-        #[arg(long, value_delimiter = ',', num_args = 3)]
+        #[arg(long, value_delimiter = ',')]
         iterations: Option<Vec<usize>>,
         /// Parallel episodes per iteration.
         #[arg(long)]
@@ -132,6 +137,34 @@ enum TrainCmd {
         /// Per-iteration CSVs.
         #[arg(long, default_value = "results/policy/training")]
         results: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+enum EvalCmd {
+    /// Success rate and steps to formation of a policy on fresh seeded episodes (in-process,
+    /// broadcast estimates modelled as Gaussian noise on the true obstacle positions).
+    Policy {
+        #[command(flatten)]
+        common: Common,
+        /// Policy stem (`<stem>.safetensors` + `<stem>.json`).
+        #[arg(long, default_value = "models/policy/semantic/hybrid")]
+        policy: PathBuf,
+        /// Obstacle source: semantic or decaf.
+        #[arg(long, default_value = "semantic")]
+        source: String,
+        /// Swarm sizes.
+        #[arg(long, value_delimiter = ',', default_value = "3,4,5,6,7,8")]
+        sizes: Vec<usize>,
+        /// Episodes per size.
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+        /// Noise (m) on broadcast estimates.
+        #[arg(long, default_value_t = 0.05)]
+        noise: f64,
+        /// First scenario seed (training uses seeds far below 1e9).
+        #[arg(long, default_value_t = 1_000_000_000)]
+        seed: u64,
     },
 }
 
@@ -314,11 +347,22 @@ async fn run() -> Result<()> {
             nn::set_threads(threads)?;
             ipc_types::process::init_logging(Some(&work), "train-policy")?;
             let cfg = SwarmConfig::load(&common.config)?;
-            let mut tc = launch::train::PolicyTrainConfig { sizes, seed, ..Default::default() };
+            let mut tc = launch::train::PolicyTrainConfig {
+                sizes,
+                seed,
+                ..Default::default()
+            };
             for &n in &tc.sizes {
-                anyhow::ensure!((1..=8).contains(&n), "--sizes: {n} is outside 1..=8 (the observation holds 7 neighbours)");
+                anyhow::ensure!(
+                    (1..=8).contains(&n),
+                    "--sizes: {n} is outside 1..=8 (the observation holds 7 neighbours)"
+                );
             }
             if let Some(it) = iterations {
+                anyhow::ensure!(
+                    it.len() == 3,
+                    "--iterations takes three counts (stages a,b,c), got {it:?}"
+                );
                 tc.iterations = [it[0], it[1], it[2]];
             }
             if let Some(e) = n_envs {
@@ -342,6 +386,48 @@ async fn run() -> Result<()> {
                         e.n, e.success_rate, e.mean_steps, e.obstacle_collision_rate
                     );
                 }
+            }
+            Ok(())
+        }
+        Cmd::Eval {
+            which:
+                EvalCmd::Policy {
+                    common,
+                    policy,
+                    source,
+                    sizes,
+                    episodes,
+                    noise,
+                    seed,
+                },
+        } => {
+            nn::set_threads(2)?;
+            let cfg = SwarmConfig::load(&common.config)?;
+            let source = match source.as_str() {
+                "semantic" => follower::observation::ObstacleSource::Broadcast,
+                "decaf" => follower::observation::ObstacleSource::Local,
+                other => anyhow::bail!("--source: unknown source {other:?} (semantic, decaf)"),
+            };
+            anyhow::ensure!(episodes > 0, "--episodes must be >= 1");
+            let (p, manifest, _) = follower::policy::load(&policy)?;
+            println!("policy {} ({})", policy.display(), manifest.kind);
+            println!("| N | episodes | success | mean steps | obstacle collisions |\n|---:|---:|---:|---:|---:|");
+            for n in sizes {
+                anyhow::ensure!((1..=8).contains(&n), "--sizes: {n} is outside 1..=8");
+                let e = launch::train::evaluate(
+                    &cfg,
+                    &p,
+                    n,
+                    source,
+                    episodes,
+                    cfg.lockstep.max_ticks,
+                    noise,
+                    seed,
+                )?;
+                println!(
+                    "| {n} | {episodes} | {:.2} | {:.0} | {:.2} |",
+                    e.success_rate, e.mean_steps, e.obstacle_collision_rate
+                );
             }
             Ok(())
         }

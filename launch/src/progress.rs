@@ -13,7 +13,11 @@ impl Progress {
     /// A reporter for `total` steps (0 if unknown).
     pub fn new(total: u64) -> Self {
         let bar = std::io::stderr().is_terminal().then(|| {
-            let b = if total > 0 { ProgressBar::new(total) } else { ProgressBar::new_spinner() };
+            let b = if total > 0 {
+                ProgressBar::new(total)
+            } else {
+                ProgressBar::new_spinner()
+            };
             b.set_style(
                 ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")
                     .unwrap_or_else(|_| ProgressStyle::default_bar())

@@ -19,12 +19,14 @@ pub struct RewardTerms {
     pub avoidance: f64,
     /// `-w_c * contacts`: agents or obstacles overlapping this agent.
     pub collision: f64,
+    /// `+b` while the swarm is in formation (shared).
+    pub formed: f64,
 }
 
 impl RewardTerms {
     /// Sum of the terms.
     pub fn total(&self) -> f64 {
-        self.formation + self.navigation + self.avoidance + self.collision
+        self.formation + self.navigation + self.avoidance + self.collision + self.formed
     }
 }
 
@@ -39,6 +41,11 @@ pub fn rewards(
     let r = cfg.physics.agent_radius;
     let slots = pattern(positions.len(), target, cfg.formation.radius);
     let h = crate::formation::hausdorff(positions, &slots);
+    let formed = if !positions.is_empty() && h <= cfg.formation.success_error {
+        w.formed_bonus
+    } else {
+        0.0
+    };
     positions
         .iter()
         .enumerate()
@@ -65,6 +72,7 @@ pub fn rewards(
                 navigation: -w.navigation * to_slot,
                 avoidance: -w.avoidance * proximity,
                 collision: -w.collision * contacts as f64,
+                formed,
             }
         })
         .collect()
@@ -79,13 +87,13 @@ mod tests {
         let cfg = SwarmConfig::default_config();
         let t = Vector2::new(3.0, 3.0);
         let mut pos = pattern(3, t, cfg.formation.radius);
-        // In formation, far from obstacles: every term is zero.
+        // In formation, far from obstacles: only the formed bonus.
         let far = [Obstacle {
             pos: [-3.0, -3.0],
             radius: 0.25,
         }];
         for r in rewards(&cfg, &pos, &far, t) {
-            assert!(r.total().abs() < 1e-12);
+            assert!((r.total() - cfg.reward.formed_bonus).abs() < 1e-12);
         }
         // Agent 0 moved 0.2 m off its slot, touching an obstacle.
         pos[0] += Vector2::new(0.2, 0.0);
@@ -104,5 +112,6 @@ mod tests {
         );
         assert_eq!(r[1].collision, 0.0);
         assert_eq!(r[1].formation, r[0].formation, "formation term is shared");
+        assert_eq!(r[0].formed, 0.0, "0.2 m off is not formed");
     }
 }

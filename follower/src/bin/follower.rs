@@ -41,6 +41,9 @@ fn main() -> std::process::ExitCode {
 }
 
 fn run() -> Result<()> {
+    // One thread: many followers share two cores, and candle must not probe /proc/cpuinfo
+    // on every matmul (see nn::set_threads).
+    nn::set_threads(1)?;
     let cli = Cli::parse();
     ipc_types::process::init_logging(cli.log_dir.as_deref(), &format!("follower-{}", cli.id))?;
     let cfg = SwarmConfig::load(&cli.config)?;

@@ -80,7 +80,12 @@ impl VecEnv {
     }
 
     fn fresh(&mut self) -> anyhow::Result<Sim> {
-        let sc = Scenario::generate_with(&self.cfg, self.next_seed, self.spec.n_agents, self.spec.n_obstacles)?;
+        let sc = Scenario::generate_with(
+            &self.cfg,
+            self.next_seed,
+            self.spec.n_agents,
+            self.spec.n_obstacles,
+        )?;
         self.next_seed += 1;
         Ok(Sim::new(&self.cfg, sc))
     }
@@ -115,11 +120,18 @@ impl VecEnv {
                             .iter()
                             .map(|ob| ObstacleEstimate {
                                 center: ob.center()
-                                    + Vector2::new(noise.sample(&mut self.rng), noise.sample(&mut self.rng)),
+                                    + Vector2::new(
+                                        noise.sample(&mut self.rng),
+                                        noise.sample(&mut self.rng),
+                                    ),
                                 radius: ob.radius,
                             })
                             .collect();
-                        fuse(&o.local_obstacles, &est, self.cfg.extraction.fusion_distance)
+                        fuse(
+                            &o.local_obstacles,
+                            &est,
+                            self.cfg.extraction.fusion_distance,
+                        )
                     }
                 };
                 let v = observation::build(&o, &obstacles, self.cfg.formation.radius);
@@ -137,7 +149,10 @@ impl VecEnv {
     /// agent's reward. Episodes run until [`Self::finish`].
     pub fn step(&mut self, accel: &[Vector2<f64>]) -> anyhow::Result<Vec<f32>> {
         let n = self.spec.n_agents;
-        anyhow::ensure!(accel.len() == self.sims.len() * n, "one acceleration per agent");
+        anyhow::ensure!(
+            accel.len() == self.sims.len() * n,
+            "one acceleration per agent"
+        );
         let mut rewards = Vec::with_capacity(accel.len());
         for (e, sim) in self.sims.iter_mut().enumerate() {
             sim.step(&accel[e * n..(e + 1) * n]);
@@ -178,9 +193,20 @@ fn global_state(sim: &Sim) -> [f32; GLOBAL_DIM] {
     for (k, &i) in sim.alive_ids().iter().take(8).enumerate() {
         let b = sim.bodies[i];
         let p = (b.pos - t) / 4.0;
-        g[k * 5..k * 5 + 5].copy_from_slice(&[p.x as f32, p.y as f32, b.vel.x as f32, b.vel.y as f32, 1.0]);
+        g[k * 5..k * 5 + 5].copy_from_slice(&[
+            p.x as f32,
+            p.y as f32,
+            b.vel.x as f32,
+            b.vel.y as f32,
+            1.0,
+        ]);
     }
-    for (k, o) in sim.obstacles().iter().take(observation::MAX_OBSTACLES).enumerate() {
+    for (k, o) in sim
+        .obstacles()
+        .iter()
+        .take(observation::MAX_OBSTACLES)
+        .enumerate()
+    {
         let p = (o.center() - t) / 4.0;
         let at = 40 + k * 4;
         g[at..at + 4].copy_from_slice(&[p.x as f32, p.y as f32, o.radius as f32, 1.0]);

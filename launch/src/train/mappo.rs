@@ -112,7 +112,11 @@ pub struct ValueNorm {
 
 impl Default for ValueNorm {
     fn default() -> Self {
-        Self { mean: 0.0, var: 1.0, count: 0.0 }
+        Self {
+            mean: 0.0,
+            var: 1.0,
+            count: 0.0,
+        }
     }
 }
 
@@ -151,9 +155,19 @@ impl ValueNorm {
 /// Generalised advantage estimation over `t_len` steps of `m` parallel agents (index
 /// `t * m + i`). `values` has `t_len + 1` rows (the last is the bootstrap value); no episode
 /// ends inside the rollout. Returns (advantages, returns).
-pub fn gae(rewards: &[f32], values: &[f32], m: usize, gamma: f64, lambda: f64) -> (Vec<f32>, Vec<f32>) {
+pub fn gae(
+    rewards: &[f32],
+    values: &[f32],
+    m: usize,
+    gamma: f64,
+    lambda: f64,
+) -> (Vec<f32>, Vec<f32>) {
     let t_len = rewards.len() / m;
-    assert_eq!(values.len(), (t_len + 1) * m, "values need one bootstrap row");
+    assert_eq!(
+        values.len(),
+        (t_len + 1) * m,
+        "values need one bootstrap row"
+    );
     let mut adv = vec![0f32; rewards.len()];
     let mut last = vec![0f64; m];
     for t in (0..t_len).rev() {
@@ -169,7 +183,11 @@ pub fn gae(rewards: &[f32], values: &[f32], m: usize, gamma: f64, lambda: f64) -
 }
 
 /// PPO's clipped surrogate as a loss: `-mean(min(r A, clip(r, 1 - c, 1 + c) A))`.
-pub fn clipped_surrogate_loss(ratio: &Tensor, adv: &Tensor, clip: f64) -> candle_core::Result<Tensor> {
+pub fn clipped_surrogate_loss(
+    ratio: &Tensor,
+    adv: &Tensor,
+    clip: f64,
+) -> candle_core::Result<Tensor> {
     let s1 = (ratio * adv)?;
     let s2 = (ratio.clamp(1.0 - clip, 1.0 + clip)? * adv)?;
     s1.minimum(&s2)?.mean_all()?.neg()
@@ -216,7 +234,11 @@ pub fn orthogonal_init(vm: &VarMap, rng: &mut ChaCha8Rng) -> candle_core::Result
             let n = rows.max(cols);
             let g = DMatrix::<f64>::from_fn(n, n, |_, _| rng.sample(StandardNormal));
             let q = g.qr().q();
-            let gain = if name.starts_with("mean.") { 0.01 } else { 5.0 / 3.0 };
+            let gain = if name.starts_with("mean.") {
+                0.01
+            } else {
+                5.0 / 3.0
+            };
             let w: Vec<f32> = (0..rows)
                 .flat_map(|r| (0..cols).map(move |c| (r, c)))
                 .map(|(r, c)| (gain * q[(r, c)]) as f32)
@@ -295,7 +317,11 @@ fn t2(data: &[f32], rows: usize, cols: usize) -> candle_core::Result<Tensor> {
     Tensor::from_slice(data, (rows, cols), &Device::Cpu)
 }
 
-fn clip_grads(grads: &mut candle_core::backprop::GradStore, vars: &[Var], max_norm: f64) -> candle_core::Result<()> {
+fn clip_grads(
+    grads: &mut candle_core::backprop::GradStore,
+    vars: &[Var],
+    max_norm: f64,
+) -> candle_core::Result<()> {
     let mut sq = 0f64;
     for v in vars {
         if let Some(g) = grads.get(v.as_tensor()) {
@@ -319,12 +345,27 @@ impl Learner {
     pub fn new(accel_scale: f64, ppo: PpoConfig, seed: u64) -> candle_core::Result<Self> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let actor_vm = VarMap::new();
-        let actor = FormationPolicy::new(VarBuilder::from_varmap(&actor_vm, DType::F32, &Device::Cpu), accel_scale)?;
+        let actor = FormationPolicy::new(
+            VarBuilder::from_varmap(&actor_vm, DType::F32, &Device::Cpu),
+            accel_scale,
+        )?;
         let critic_vm = VarMap::new();
-        let critic = Critic::new(VarBuilder::from_varmap(&critic_vm, DType::F32, &Device::Cpu))?;
+        let critic = Critic::new(VarBuilder::from_varmap(
+            &critic_vm,
+            DType::F32,
+            &Device::Cpu,
+        ))?;
         orthogonal_init(&actor_vm, &mut rng)?;
         orthogonal_init(&critic_vm, &mut rng)?;
-        Ok(Self { actor_vm, actor, critic_vm, critic, vnorm: ValueNorm::default(), rng, ppo })
+        Ok(Self {
+            actor_vm,
+            actor,
+            critic_vm,
+            critic,
+            vnorm: ValueNorm::default(),
+            rng,
+            ppo,
+        })
     }
 
     /// The hyper-parameters.
@@ -363,7 +404,10 @@ impl Learner {
         for t in 0..=steps {
             let (obs, critic_in) = env.observe();
             let flat_c: Vec<f32> = critic_in.iter().flatten().copied().collect();
-            let v: Vec<f32> = self.critic.forward(&t2(&flat_c, m, CRITIC_DIM)?)?.to_vec1()?;
+            let v: Vec<f32> = self
+                .critic
+                .forward(&t2(&flat_c, m, CRITIC_DIM)?)?
+                .to_vec1()?;
             r.values_norm.extend(&v);
             if t == steps {
                 break;
@@ -393,7 +437,11 @@ impl Learner {
             rewards.extend(env.step(&accel)?);
         }
         r.episodes = env.finish()?;
-        let raw_values: Vec<f32> = r.values_norm.iter().map(|v| self.vnorm.denormalize(*v)).collect();
+        let raw_values: Vec<f32> = r
+            .values_norm
+            .iter()
+            .map(|v| self.vnorm.denormalize(*v))
+            .collect();
         let (adv, ret) = gae(&rewards, &raw_values, m, self.ppo.gamma, self.ppo.lambda);
         r.values_norm.truncate(steps * m);
         r.adv = adv;
@@ -406,18 +454,43 @@ impl Learner {
         let p = self.ppo.clone();
         let n = r.len();
         let vars = self.trainable(stage);
-        let mut opt_a = AdamW::new(vars.clone(), ParamsAdamW { lr: p.lr, weight_decay: 0.0, eps: 1e-5, ..Default::default() })?;
+        let mut opt_a = AdamW::new(
+            vars.clone(),
+            ParamsAdamW {
+                lr: p.lr,
+                weight_decay: 0.0,
+                eps: 1e-5,
+                ..Default::default()
+            },
+        )?;
         let cvars = self.critic_vm.all_vars();
-        let mut opt_c = AdamW::new(cvars.clone(), ParamsAdamW { lr: p.critic_lr, weight_decay: 0.0, eps: 1e-5, ..Default::default() })?;
+        let mut opt_c = AdamW::new(
+            cvars.clone(),
+            ParamsAdamW {
+                lr: p.critic_lr,
+                weight_decay: 0.0,
+                eps: 1e-5,
+                ..Default::default()
+            },
+        )?;
         // Normalised advantages; returns normalised with the updated statistics.
         let am = r.adv.iter().map(|a| *a as f64).sum::<f64>() / n as f64;
-        let asd = (r.adv.iter().map(|a| (*a as f64 - am).powi(2)).sum::<f64>() / n as f64).sqrt() + 1e-8;
-        let adv: Vec<f32> = r.adv.iter().map(|a| ((*a as f64 - am) / asd) as f32).collect();
+        let asd =
+            (r.adv.iter().map(|a| (*a as f64 - am).powi(2)).sum::<f64>() / n as f64).sqrt() + 1e-8;
+        let adv: Vec<f32> = r
+            .adv
+            .iter()
+            .map(|a| ((*a as f64 - am) / asd) as f32)
+            .collect();
         // Old predictions in the old normalisation, mapped into the new one.
         let old = self.vnorm;
         self.vnorm.update(&r.ret);
         let ret_n: Vec<f32> = r.ret.iter().map(|x| self.vnorm.normalize(*x)).collect();
-        let old_v: Vec<f32> = r.values_norm.iter().map(|v| self.vnorm.normalize(old.denormalize(*v))).collect();
+        let old_v: Vec<f32> = r
+            .values_norm
+            .iter()
+            .map(|v| self.vnorm.normalize(old.denormalize(*v)))
+            .collect();
 
         let mut idx: Vec<usize> = (0..n).collect();
         let mut stats = UpdateStats::default();
@@ -427,7 +500,10 @@ impl Learner {
             for chunk in idx.chunks(p.minibatch.max(1)) {
                 let b = chunk.len();
                 let gather = |src: &[f32], w: usize| -> Vec<f32> {
-                    chunk.iter().flat_map(|&i| src[i * w..(i + 1) * w].iter().copied()).collect()
+                    chunk
+                        .iter()
+                        .flat_map(|&i| src[i * w..(i + 1) * w].iter().copied())
+                        .collect()
                 };
                 let obs = t2(&gather(&r.obs, OBS_DIM), b, OBS_DIM)?;
                 let cin = t2(&gather(&r.critic_in, CRITIC_DIM), b, CRITIC_DIM)?;
@@ -439,8 +515,12 @@ impl Learner {
 
                 let mean = self.actor.forward(&obs, stage.obstacles_on())?;
                 let log_std = &self.actor.log_std;
-                let z = act.broadcast_sub(&mean)?.broadcast_div(&log_std.exp()?.unsqueeze(0)?)?;
-                let logp = ((z.sqr()?.sum(D::Minus1)? * -0.5)?.broadcast_sub(&log_std.sum_all()?)? - LN_2PI)?;
+                let z = act
+                    .broadcast_sub(&mean)?
+                    .broadcast_div(&log_std.exp()?.unsqueeze(0)?)?;
+                let logp = ((z.sqr()?.sum(D::Minus1)? * -0.5)?
+                    .broadcast_sub(&log_std.sum_all()?)?
+                    - LN_2PI)?;
                 let ratio = (&logp - &old_logp)?.exp()?;
                 let policy_loss = clipped_surrogate_loss(&ratio, &a_t, p.clip)?;
                 let entropy = (log_std.sum_all()? + (1.0 + LN_2PI))?;
@@ -451,7 +531,10 @@ impl Learner {
 
                 let v = self.critic.forward(&cin)?;
                 let v_clip = (&oldv_t + (&v - &oldv_t)?.clamp(-p.clip, p.clip)?)?;
-                let vl = (&v - &ret_t)?.sqr()?.maximum(&(&v_clip - &ret_t)?.sqr()?)?.mean_all()?;
+                let vl = (&v - &ret_t)?
+                    .sqr()?
+                    .maximum(&(&v_clip - &ret_t)?.sqr()?)?
+                    .mean_all()?;
                 let mut gc = vl.backward()?;
                 clip_grads(&mut gc, &cvars, p.max_grad_norm)?;
                 opt_c.step(&gc)?;
@@ -459,22 +542,46 @@ impl Learner {
                 let lr: Vec<f32> = (&old_logp - &logp)?.to_vec1()?;
                 let rv: Vec<f32> = ratio.to_vec1()?;
                 stats.approx_kl += lr.iter().map(|x| *x as f64).sum::<f64>() / b as f64;
-                stats.clipfrac += rv.iter().filter(|x| (**x as f64 - 1.0).abs() > p.clip).count() as f64 / b as f64;
+                stats.clipfrac += rv
+                    .iter()
+                    .filter(|x| (**x as f64 - 1.0).abs() > p.clip)
+                    .count() as f64
+                    / b as f64;
                 stats.policy_loss += policy_loss.to_scalar::<f32>()? as f64;
                 stats.value_loss += vl.to_scalar::<f32>()? as f64;
                 stats.entropy += entropy.to_scalar::<f32>()? as f64;
                 batches += 1.0;
             }
         }
-        for s in [&mut stats.policy_loss, &mut stats.value_loss, &mut stats.entropy, &mut stats.approx_kl, &mut stats.clipfrac] {
+        for s in [
+            &mut stats.policy_loss,
+            &mut stats.value_loss,
+            &mut stats.entropy,
+            &mut stats.approx_kl,
+            &mut stats.clipfrac,
+        ] {
             *s /= batches.max(1.0);
         }
         // Explained variance of the old value predictions.
-        let old_raw: Vec<f64> = r.values_norm.iter().map(|v| old.denormalize(*v) as f64).collect();
+        let old_raw: Vec<f64> = r
+            .values_norm
+            .iter()
+            .map(|v| old.denormalize(*v) as f64)
+            .collect();
         let rm = r.ret.iter().map(|x| *x as f64).sum::<f64>() / n as f64;
         let var_r = r.ret.iter().map(|x| (*x as f64 - rm).powi(2)).sum::<f64>() / n as f64;
-        let var_e = r.ret.iter().zip(&old_raw).map(|(x, v)| (*x as f64 - v).powi(2)).sum::<f64>() / n as f64;
-        stats.explained_variance = if var_r > 0.0 { 1.0 - var_e / var_r } else { 0.0 };
+        let var_e = r
+            .ret
+            .iter()
+            .zip(&old_raw)
+            .map(|(x, v)| (*x as f64 - v).powi(2))
+            .sum::<f64>()
+            / n as f64;
+        stats.explained_variance = if var_r > 0.0 {
+            1.0 - var_e / var_r
+        } else {
+            0.0
+        };
         Ok(stats)
     }
 }
@@ -491,7 +598,13 @@ mod tests {
         assert_eq!(adv, vec![2.5, 0.0]);
         assert_eq!(ret, vec![3.5, 3.0]);
         // Two agents interleaved behave independently.
-        let (adv2, _) = gae(&[2.0, 2.0, 1.0, 1.0], &[1.0, 1.0, 3.0, 3.0, 4.0, 4.0], 2, 0.5, 0.5);
+        let (adv2, _) = gae(
+            &[2.0, 2.0, 1.0, 1.0],
+            &[1.0, 1.0, 3.0, 3.0, 4.0, 4.0],
+            2,
+            0.5,
+            0.5,
+        );
         assert_eq!(adv2, vec![2.5, 2.5, 0.0, 0.0]);
     }
 
@@ -515,9 +628,13 @@ mod tests {
             n.sort();
             n
         };
-        assert!(names(Stage::Formation).iter().all(|n| !n.starts_with("obstacle.")));
+        assert!(names(Stage::Formation)
+            .iter()
+            .all(|n| !n.starts_with("obstacle.")));
         assert!(names(Stage::Formation).contains(&"log_std".to_string()));
-        assert!(names(Stage::Obstacle).iter().all(|n| n.starts_with("obstacle.")));
+        assert!(names(Stage::Obstacle)
+            .iter()
+            .all(|n| n.starts_with("obstacle.")));
         assert_eq!(names(Stage::Joint).len(), l.actor_vm.all_vars().len());
     }
 }

@@ -99,7 +99,15 @@ pub fn source_name(s: ObstacleSource) -> &'static str {
     }
 }
 
-fn episode_row(stage: Stage, iteration: usize, agent_steps: u64, eps: &[env::EpisodeStats], secs: f64, samples: usize, u: UpdateStats) -> IterationRow {
+fn episode_row(
+    stage: Stage,
+    iteration: usize,
+    agent_steps: u64,
+    eps: &[env::EpisodeStats],
+    secs: f64,
+    samples: usize,
+    u: UpdateStats,
+) -> IterationRow {
     let n = eps.len().max(1) as f64;
     IterationRow {
         stage: stage.name().into(),
@@ -108,7 +116,8 @@ fn episode_row(stage: Stage, iteration: usize, agent_steps: u64, eps: &[env::Epi
         episodic_return: eps.iter().map(|e| e.ret).sum::<f64>() / n,
         success_rate: eps.iter().filter(|e| e.formed_at.is_some()).count() as f64 / n,
         final_error: eps.iter().map(|e| e.final_error).sum::<f64>() / n,
-        obstacle_collision_rate: eps.iter().filter(|e| e.obstacle_collisions > 0).count() as f64 / n,
+        obstacle_collision_rate: eps.iter().filter(|e| e.obstacle_collisions > 0).count() as f64
+            / n,
         sps: samples as f64 / secs.max(1e-9),
         update: u,
     }
@@ -120,7 +129,10 @@ pub fn append_csv(path: &Path, header: &str, line: &str) -> Result<()> {
     if let Some(d) = path.parent() {
         std::fs::create_dir_all(d)?;
     }
-    let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)?;
     if new {
         writeln!(f, "{header}")?;
     }
@@ -134,13 +146,35 @@ fn iter_line(r: &IterationRow) -> String {
     let u = &r.update;
     format!(
         "{},{},{},{:.4},{:.3},{:.4},{:.3},{:.0},{:.5},{:.5},{:.4},{:.5},{:.4},{:.4}",
-        r.stage, r.iteration, r.agent_steps, r.episodic_return, r.success_rate, r.final_error,
-        r.obstacle_collision_rate, r.sps, u.policy_loss, u.value_loss, u.entropy, u.approx_kl,
-        u.clipfrac, u.explained_variance
+        r.stage,
+        r.iteration,
+        r.agent_steps,
+        r.episodic_return,
+        r.success_rate,
+        r.final_error,
+        r.obstacle_collision_rate,
+        r.sps,
+        u.policy_loss,
+        u.value_loss,
+        u.entropy,
+        u.approx_kl,
+        u.clipfrac,
+        u.explained_variance
     )
 }
 
+/// Checkpoint files of a stage. Stage a has no obstacles, so it is the same for both
+/// sources: its checkpoint lives one level up and is trained once per swarm size.
 fn stage_paths(work: &Path, stage: Stage) -> (PathBuf, PathBuf, PathBuf) {
+    let work = match (
+        stage,
+        work.parent().and_then(|p| p.parent()),
+        work.file_name(),
+    ) {
+        (Stage::Formation, Some(root), Some(teacher)) => root.join("shared").join(teacher),
+        _ => work.to_path_buf(),
+    };
+    std::fs::create_dir_all(&work).ok();
     (
         work.join(format!("{}-actor.safetensors", stage.name())),
         work.join(format!("{}-critic.safetensors", stage.name())),
@@ -174,17 +208,31 @@ pub fn train_teacher(
     for (k, stage) in Stage::ALL.into_iter().enumerate() {
         let (actor_p, critic_p, state_p) = stage_paths(work, stage);
         if actor_p.exists() && critic_p.exists() && state_p.exists() {
-            learner.actor_vm.load(&actor_p).with_context(|| format!("resuming {}", actor_p.display()))?;
-            learner.critic_vm.load(&critic_p).with_context(|| format!("resuming {}", critic_p.display()))?;
+            learner
+                .actor_vm
+                .load(&actor_p)
+                .with_context(|| format!("resuming {}", actor_p.display()))?;
+            learner
+                .critic_vm
+                .load(&critic_p)
+                .with_context(|| format!("resuming {}", critic_p.display()))?;
             let st: StageState = serde_json::from_str(&std::fs::read_to_string(&state_p)?)?;
             learner.vnorm = st.vnorm;
             agent_steps = st.agent_steps;
-            progress.println(&format!("teacher {n} ({}): {} done, resumed", source_name(source), stage.name()));
+            progress.println(&format!(
+                "teacher {n} ({}): {} done, resumed",
+                source_name(source),
+                stage.name()
+            ));
             continue;
         }
         let spec = EnvSpec {
             n_agents: n,
-            n_obstacles: if stage.obstacles_on() { cfg.scenario.n_obstacles } else { 0 },
+            n_obstacles: if stage.obstacles_on() {
+                cfg.scenario.n_obstacles
+            } else {
+                0
+            },
             horizon: tc.horizon,
             source,
             estimate_noise_m: tc.estimate_noise_m,
@@ -196,17 +244,34 @@ pub fn train_teacher(
             let r = learner.collect(&mut env, stage)?;
             let u = learner.update(&r, stage)?;
             agent_steps += r.len() as u64;
-            let row = episode_row(stage, it, agent_steps, &r.episodes, t0.elapsed().as_secs_f64(), r.len(), u);
+            let row = episode_row(
+                stage,
+                it,
+                agent_steps,
+                &r.episodes,
+                t0.elapsed().as_secs_f64(),
+                r.len(),
+                u,
+            );
             append_csv(csv, ITER_HEADER, &iter_line(&row))?;
             progress.tick(&format!(
                 "teacher {n} {} {} it {it}: return {:.2}, success {:.2}, error {:.3} m, {:.0} sps",
-                source_name(source), stage.name(), row.episodic_return, row.success_rate, row.final_error, row.sps
+                source_name(source),
+                stage.name(),
+                row.episodic_return,
+                row.success_rate,
+                row.final_error,
+                row.sps
             ));
             last_row = Some(row);
         }
         learner.actor_vm.save(&actor_p)?;
         learner.critic_vm.save(&critic_p)?;
-        let st = StageState { vnorm: learner.vnorm, agent_steps, last: last_row.as_ref().map(|r| r.success_rate) };
+        let st = StageState {
+            vnorm: learner.vnorm,
+            agent_steps,
+            last: last_row.as_ref().map(|r| r.success_rate),
+        };
         std::fs::write(&state_p, serde_json::to_string(&st)?)?;
     }
     Ok((learner, last_row))
@@ -234,20 +299,39 @@ pub fn distill(
             source,
             estimate_noise_m: tc.estimate_noise_m,
         };
-        let mut env = VecEnv::new(cfg, spec, tc.n_envs, tc.seed.wrapping_mul(31).wrapping_add(*n as u64 + 500))?;
+        let mut env = VecEnv::new(
+            cfg,
+            spec,
+            tc.n_envs,
+            tc.seed.wrapping_mul(31).wrapping_add(*n as u64 + 500),
+        )?;
         for _ in 0..tc.distill_iterations {
             let r = teacher.collect(&mut env, Stage::Joint)?;
             let (o, m) = r.observations_and_means();
             obs.extend_from_slice(o);
             labels.extend_from_slice(m);
         }
-        progress.println(&format!("distill {}: buffer of teacher {n} collected ({} samples so far)", source_name(source), labels.len() / 2));
+        progress.println(&format!(
+            "distill {}: buffer of teacher {n} collected ({} samples so far)",
+            source_name(source),
+            labels.len() / 2
+        ));
     }
     let vm = VarMap::new();
-    let hybrid = FormationPolicy::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), cfg.physics.max_accel)?;
+    let hybrid = FormationPolicy::new(
+        VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+        cfg.physics.max_accel,
+    )?;
     let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ 0xD157);
     mappo::orthogonal_init(&vm, &mut rng)?;
-    let mut opt = AdamW::new(vm.all_vars(), ParamsAdamW { lr: tc.distill_lr, weight_decay: 0.0, ..Default::default() })?;
+    let mut opt = AdamW::new(
+        vm.all_vars(),
+        ParamsAdamW {
+            lr: tc.distill_lr,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
     let n = labels.len() / 2;
     let mut idx: Vec<usize> = (0..n).collect();
     let mut losses = Vec::new();
@@ -256,8 +340,14 @@ pub fn distill(
         let (mut sum, mut batches) = (0f64, 0f64);
         for chunk in idx.chunks(4096) {
             let b = chunk.len();
-            let x: Vec<f32> = chunk.iter().flat_map(|&i| obs[i * OBS_DIM..(i + 1) * OBS_DIM].iter().copied()).collect();
-            let y: Vec<f32> = chunk.iter().flat_map(|&i| labels[i * 2..i * 2 + 2].iter().copied()).collect();
+            let x: Vec<f32> = chunk
+                .iter()
+                .flat_map(|&i| obs[i * OBS_DIM..(i + 1) * OBS_DIM].iter().copied())
+                .collect();
+            let y: Vec<f32> = chunk
+                .iter()
+                .flat_map(|&i| labels[i * 2..i * 2 + 2].iter().copied())
+                .collect();
             let x = Tensor::from_vec(x, (b, OBS_DIM), &Device::Cpu)?;
             let y = Tensor::from_vec(y, (b, 2), &Device::Cpu)?;
             let loss = (hybrid.forward(&x, true)? - y)?.sqr()?.mean_all()?;
@@ -268,7 +358,10 @@ pub fn distill(
         let l = sum / batches.max(1.0);
         losses.push(l);
         append_csv(csv, "epoch,action_mse", &format!("{epoch},{l:.6}"))?;
-        progress.tick(&format!("distill {} epoch {epoch}: action MSE {l:.5}", source_name(source)));
+        progress.tick(&format!(
+            "distill {} epoch {epoch}: action MSE {l:.5}",
+            source_name(source)
+        ));
     }
     // The hybrid's exploration noise is irrelevant when deployed; keep the teachers' mean.
     let mean_log_std: Vec<f32> = {
@@ -287,7 +380,14 @@ pub fn distill(
 }
 
 /// Writes a policy with its manifest.
-pub fn save_policy(vm: &VarMap, stem: &Path, kind: &str, tc: &PolicyTrainConfig, accel_scale: f64, metrics: serde_json::Value) -> Result<()> {
+pub fn save_policy(
+    vm: &VarMap,
+    stem: &Path,
+    kind: &str,
+    tc: &PolicyTrainConfig,
+    accel_scale: f64,
+    metrics: serde_json::Value,
+) -> Result<()> {
     let manifest = PolicyManifest {
         kind: kind.into(),
         obs_dim: OBS_DIM,
@@ -313,6 +413,8 @@ pub struct EvalStats {
     pub mean_steps: f64,
     /// Fraction with a follower-obstacle contact.
     pub obstacle_collision_rate: f64,
+    /// Mean per-agent return.
+    pub mean_return: f64,
 }
 
 /// Runs `episodes` episodes of `n` followers (obstacles on) for `horizon` ticks with the
@@ -327,13 +429,22 @@ pub fn evaluate(
     estimate_noise_m: f64,
     seed: u64,
 ) -> Result<EvalStats> {
-    let spec = EnvSpec { n_agents: n, n_obstacles: cfg.scenario.n_obstacles, horizon, source, estimate_noise_m };
+    let spec = EnvSpec {
+        n_agents: n,
+        n_obstacles: cfg.scenario.n_obstacles,
+        horizon,
+        source,
+        estimate_noise_m,
+    };
     let mut env = VecEnv::new(cfg, spec, episodes, seed)?;
     let m = episodes * n;
     for _ in 0..horizon {
         let (obs, _) = env.observe();
         let flat: Vec<f32> = obs.iter().flatten().copied().collect();
-        let mean: Vec<f32> = policy.forward(&Tensor::from_vec(flat, (m, OBS_DIM), &Device::Cpu)?, true)?.flatten_all()?.to_vec1()?;
+        let mean: Vec<f32> = policy
+            .forward(&Tensor::from_vec(flat, (m, OBS_DIM), &Device::Cpu)?, true)?
+            .flatten_all()?
+            .to_vec1()?;
         let accel: Vec<nalgebra::Vector2<f64>> = mean
             .chunks(2)
             .map(|a| nalgebra::Vector2::new(a[0] as f64, a[1] as f64) * policy.accel_scale)
@@ -347,33 +458,80 @@ pub fn evaluate(
         episodes,
         success_rate: ok.len() as f64 / episodes as f64,
         mean_steps: ok.iter().sum::<u64>() as f64 / ok.len().max(1) as f64,
-        obstacle_collision_rate: eps.iter().filter(|e| e.obstacle_collisions > 0).count() as f64 / episodes as f64,
+        obstacle_collision_rate: eps.iter().filter(|e| e.obstacle_collisions > 0).count() as f64
+            / episodes as f64,
+        mean_return: eps.iter().map(|e| e.ret).sum::<f64>() / episodes as f64,
     })
 }
 
 /// Trains every teacher and the hybrid for `source`; writes them under `out/<source>/`.
-pub fn train_source(cfg: &SwarmConfig, tc: &PolicyTrainConfig, source: ObstacleSource, out: &Path, work: &Path, results: &Path) -> Result<Vec<EvalStats>> {
+pub fn train_source(
+    cfg: &SwarmConfig,
+    tc: &PolicyTrainConfig,
+    source: ObstacleSource,
+    out: &Path,
+    work: &Path,
+    results: &Path,
+) -> Result<Vec<EvalStats>> {
     let name = source_name(source);
-    let total = tc.sizes.len() as u64 * tc.iterations.iter().sum::<usize>() as u64 + tc.distill_epochs as u64;
+    let total = tc.sizes.len() as u64 * tc.iterations.iter().sum::<usize>() as u64
+        + tc.distill_epochs as u64;
     let progress = Progress::new(total);
     let t0 = Instant::now();
     let mut teachers = Vec::new();
     for &n in &tc.sizes {
-        let (learner, last) = train_teacher(cfg, tc, n, source, &work.join(name).join(format!("teacher-{n}")), &results.join(name).join(format!("teacher-{n}.csv")), &progress)?;
+        let (learner, last) = train_teacher(
+            cfg,
+            tc,
+            n,
+            source,
+            &work.join(name).join(format!("teacher-{n}")),
+            &results.join(name).join(format!("teacher-{n}.csv")),
+            &progress,
+        )?;
         let metrics = serde_json::json!({ "final_iteration": last.map(|r| serde_json::json!({
             "episodic_return": r.episodic_return, "success_rate": r.success_rate, "final_error": r.final_error,
         })) });
-        save_policy(&learner.actor_vm, &out.join(name).join(format!("teacher-{n}")), &format!("teacher-{n}"), tc, cfg.physics.max_accel, metrics)?;
+        save_policy(
+            &learner.actor_vm,
+            &out.join(name).join(format!("teacher-{n}")),
+            &format!("teacher-{n}"),
+            tc,
+            cfg.physics.max_accel,
+            metrics,
+        )?;
         teachers.push((n, learner));
     }
     let teacher_s = t0.elapsed().as_secs_f64();
-    let (vm, losses) = distill(cfg, tc, &mut teachers, source, &results.join(name).join("distill.csv"), &progress)?;
+    let (vm, losses) = distill(
+        cfg,
+        tc,
+        &mut teachers,
+        source,
+        &results.join(name).join("distill.csv"),
+        &progress,
+    )?;
     progress.finish();
-    let hybrid = FormationPolicy::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), cfg.physics.max_accel)?;
+    let hybrid = FormationPolicy::new(
+        VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+        cfg.physics.max_accel,
+    )?;
     let mut evals = Vec::new();
     for &n in &tc.sizes {
-        let e = evaluate(cfg, &hybrid, n, source, 20, cfg.lockstep.max_ticks, tc.estimate_noise_m, tc.seed.wrapping_add(90_000 + n as u64))?;
-        progress.println(&format!("hybrid {name} N={n}: success {:.2}, mean steps {:.0}, obstacle collisions {:.2}", e.success_rate, e.mean_steps, e.obstacle_collision_rate));
+        let e = evaluate(
+            cfg,
+            &hybrid,
+            n,
+            source,
+            20,
+            cfg.lockstep.max_ticks,
+            tc.estimate_noise_m,
+            tc.seed.wrapping_add(90_000 + n as u64),
+        )?;
+        progress.println(&format!(
+            "hybrid {name} N={n}: success {:.2}, mean steps {:.0}, obstacle collisions {:.2}",
+            e.success_rate, e.mean_steps, e.obstacle_collision_rate
+        ));
         evals.push(e);
     }
     let metrics = serde_json::json!({
@@ -382,7 +540,14 @@ pub fn train_source(cfg: &SwarmConfig, tc: &PolicyTrainConfig, source: ObstacleS
         "total_training_s": t0.elapsed().as_secs_f64(),
         "evaluation_20_episodes": evals,
     });
-    save_policy(&vm, &out.join(name).join("hybrid"), "hybrid", tc, cfg.physics.max_accel, metrics)?;
+    save_policy(
+        &vm,
+        &out.join(name).join("hybrid"),
+        "hybrid",
+        tc,
+        cfg.physics.max_accel,
+        metrics,
+    )?;
     Ok(evals)
 }
 
@@ -395,10 +560,14 @@ mod tests {
         let cfg = SwarmConfig::default_config();
         let tc = PolicyTrainConfig {
             sizes: vec![3],
-            n_envs: 8,
-            horizon: 40,
-            iterations: [12, 1, 1],
-            ppo: PpoConfig { minibatch: 512, epochs: 4, lr: 1e-3, critic_lr: 1e-3, ..Default::default() },
+            n_envs: 16,
+            horizon: 50,
+            iterations: [25, 1, 1],
+            ppo: PpoConfig {
+                minibatch: 1024,
+                epochs: 4,
+                ..Default::default()
+            },
             distill_iterations: 1,
             distill_epochs: 15,
             ..Default::default()
@@ -425,11 +594,20 @@ mod tests {
     fn stage_b_updates_only_the_obstacle_part() {
         let (cfg, tc) = tiny();
         let mut l = Learner::new(5.0, tc.ppo.clone(), 3).unwrap();
-        let spec = EnvSpec { n_agents: 3, n_obstacles: 6, horizon: 10, source: ObstacleSource::Broadcast, estimate_noise_m: 0.05 };
+        let spec = EnvSpec {
+            n_agents: 3,
+            n_obstacles: 6,
+            horizon: 10,
+            source: ObstacleSource::Broadcast,
+            estimate_noise_m: 0.05,
+        };
         let mut env = VecEnv::new(&cfg, spec, 4, 5).unwrap();
         let snapshot = |l: &Learner| -> Vec<(String, Vec<f32>)> {
             let d = l.actor_vm.data().lock().unwrap();
-            let mut v: Vec<(String, Vec<f32>)> = d.iter().map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap())).collect();
+            let mut v: Vec<(String, Vec<f32>)> = d
+                .iter()
+                .map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap()))
+                .collect();
             v.sort_by(|a, b| a.0.cmp(&b.0));
             v
         };
@@ -451,24 +629,72 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("train-test-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let progress = Progress::new(0);
-        let (learner, _) = train_teacher(&cfg, &tc, 3, ObstacleSource::Local, &dir.join("w"), &dir.join("t.csv"), &progress).unwrap();
-        let csv = std::fs::read_to_string(dir.join("t.csv")).unwrap();
-        let returns: Vec<f64> = csv
-            .lines()
-            .skip(1)
-            .filter(|l| l.starts_with("a-formation"))
-            .map(|l| l.split(',').nth(3).unwrap().parse().unwrap())
-            .collect();
-        assert_eq!(returns.len(), 12);
-        let first = returns[..3].iter().sum::<f64>() / 3.0;
-        let last = returns[9..].iter().sum::<f64>() / 3.0;
-        assert!(last > first, "return should improve: first {first:.3}, last {last:.3}: {returns:?}");
+        let work = dir.join("work/decaf/teacher-3");
+        let (learner, _) = train_teacher(
+            &cfg,
+            &tc,
+            3,
+            ObstacleSource::Local,
+            &work,
+            &dir.join("t.csv"),
+            &progress,
+        )
+        .unwrap();
+        // Same seeded episodes, deterministic actions: before (a fresh learner with the same
+        // seed) and after training.
+        let fresh = Learner::new(
+            5.0,
+            tc.ppo.clone(),
+            tc.seed.wrapping_mul(1000).wrapping_add(3),
+        )
+        .unwrap();
+        let eval = |p: &FormationPolicy| {
+            evaluate(&cfg, p, 3, ObstacleSource::Local, 8, 50, 0.0, 77)
+                .unwrap()
+                .mean_return
+        };
+        let (before, after) = (eval(&fresh.actor), eval(&learner.actor));
+        assert!(
+            after > before + 10.0,
+            "return should improve: before {before:.2}, after {after:.2}"
+        );
         let mut teachers = vec![(3usize, learner)];
-        let (_, losses) = distill(&cfg, &tc, &mut teachers, ObstacleSource::Local, &dir.join("d.csv"), &progress).unwrap();
+        let (_, losses) = distill(
+            &cfg,
+            &tc,
+            &mut teachers,
+            ObstacleSource::Local,
+            &dir.join("d.csv"),
+            &progress,
+        )
+        .unwrap();
         assert!(losses.last().unwrap() < &(losses[0] * 0.5), "{losses:?}");
         // Resume: a second call finds every stage done and trains nothing.
-        let lines = std::fs::read_to_string(dir.join("t.csv")).unwrap().lines().count();
-        train_teacher(&cfg, &tc, 3, ObstacleSource::Local, &dir.join("w"), &dir.join("t.csv"), &progress).unwrap();
-        assert_eq!(std::fs::read_to_string(dir.join("t.csv")).unwrap().lines().count(), lines);
+        let lines = std::fs::read_to_string(dir.join("t.csv"))
+            .unwrap()
+            .lines()
+            .count();
+        train_teacher(
+            &cfg,
+            &tc,
+            3,
+            ObstacleSource::Local,
+            &work,
+            &dir.join("t.csv"),
+            &progress,
+        )
+        .unwrap();
+        assert!(
+            dir.join("work/shared/teacher-3/a-formation-actor.safetensors")
+                .exists(),
+            "stage a is shared"
+        );
+        assert_eq!(
+            std::fs::read_to_string(dir.join("t.csv"))
+                .unwrap()
+                .lines()
+                .count(),
+            lines
+        );
     }
 }
