@@ -279,6 +279,33 @@ fn bad_cli_and_config_values_are_clear_errors() {
             "{args:?}: {err}"
         );
     }
+    // A learned controller whose weights are missing is a start-up error naming the file.
+    let nopolicy = config_with(
+        &dir,
+        &[
+            ("kind = \"classical\"", "kind = \"policy\""),
+            (
+                "policy = \"models/policy/semantic/hybrid\"",
+                "policy = \"/nonexistent/hybrid\"",
+            ),
+        ],
+    );
+    let out = std::process::Command::new(bin_dir().join("follower"))
+        .args([
+            "--id",
+            "0",
+            "--instance",
+            &instance("nopol"),
+            "--config",
+            nopolicy.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("/nonexistent/hybrid"),
+        "{err}"
+    );
     let missing = std::process::Command::new(bin_dir().join("world"))
         .args(["run", "--followers", "3", "--config", "/nonexistent.toml"])
         .output()
