@@ -14,7 +14,7 @@ use crate::policy::FormationPolicy;
 use crate::scheme::{decoder, ReceiveScheme};
 use crate::sensor::{fuse, observe, LocalObservation, ObstacleEstimate, SensorError};
 use ipc_types::config::ChannelKind;
-use ipc_types::services::follower_node_name;
+use ipc_types::services::{follower_node_name, StateWatch, WatchError};
 use ipc_types::{
     ActionMode, FollowerAction, Footprint, Instance, IpcError, SchemeId, SwarmConfig, SwarmNode,
 };
@@ -60,11 +60,8 @@ pub enum FollowerError {
     #[error(transparent)]
     Ipc(#[from] IpcError),
     /// No state arrived for too long: the world is gone.
-    #[error("no world state for {waited_ms} ms (last tick {last_tick:?}): the world is gone")]
-    WorldSilent {
-        waited_ms: u64,
-        last_tick: Option<u64>,
-    },
+    #[error(transparent)]
+    WorldSilent(#[from] ipc_types::services::WorldSilent),
     /// The world declared this follower dead (it missed too many deadlines).
     #[error("the world declared follower {id} dead at tick {tick}")]
     DeclaredDead { id: usize, tick: u64 },
@@ -165,7 +162,11 @@ pub fn run(
 ) -> Result<FollowerSummary, FollowerError> {
     let id = args.id;
     let node = SwarmNode::create(&args.instance, &follower_node_name(id))?;
-    let states = node.world_state_inbox()?;
+    let mut states = StateWatch::new(
+        node.world_state_inbox()?,
+        Duration::from_millis(cfg.lockstep.startup_timeout_ms),
+        Duration::from_millis(cfg.lockstep.world_timeout_ms),
+    );
     let frames = node.frame_inbox()?;
     let actions = node.action_outbox()?;
     let mut channel = Channel::new(args.channel, args.snr_db, args.channel_seed);
@@ -174,11 +175,8 @@ pub fn run(
     let controller = Controller::from_config(cfg)?;
     info!(agent = id, instance = args.instance.as_str(), channel = ?args.channel, snr_db = args.snr_db, "follower up");
 
-    let startup = Duration::from_millis(cfg.lockstep.startup_timeout_ms);
-    let silent = Duration::from_millis(cfg.lockstep.world_timeout_ms);
     let mut s = FollowerSummary::default();
     let mut last: Option<(u64, FollowerAction)> = None;
-    let mut last_heard = Instant::now();
     let mut belief: Option<Belief> = None;
     let mut last_frame_id: Option<u64> = None;
     let mut in_fallback = false;
@@ -188,18 +186,13 @@ pub fn run(
             info!(agent = id, "termination requested");
             break;
         }
-        states.wait(Duration::from_millis(50))?;
-        let Some(state) = states.drain()?.into_iter().last() else {
-            let limit = if last.is_some() { silent } else { startup };
-            if last_heard.elapsed() > limit {
-                return Err(FollowerError::WorldSilent {
-                    waited_ms: last_heard.elapsed().as_millis() as u64,
-                    last_tick: last.map(|l| l.0),
-                });
-            }
+        let Some(state) = states.poll().map_err(|e| match e {
+            WatchError::Ipc(e) => FollowerError::Ipc(e),
+            WatchError::Silent(s) => FollowerError::WorldSilent(s),
+        })?
+        else {
             continue;
         };
-        last_heard = Instant::now();
         if let Err(e) = state.validate() {
             warn!(agent = id, error = %e, "rejected world state");
             continue;

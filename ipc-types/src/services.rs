@@ -171,6 +171,81 @@ pub struct Inbox<T: Debug + Copy + ZeroCopySend + 'static> {
 /// an interrupted wait is just an early return. A persistent failure still surfaces.
 const MAX_FAILED_WAITS: u32 = 100;
 
+/// No state arrived for too long: the world is gone.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("no world state for {waited_ms} ms (last tick {last_tick:?}): the world is gone")]
+pub struct WorldSilent {
+    /// How long nothing arrived.
+    pub waited_ms: u64,
+    /// The last tick seen, if any.
+    pub last_tick: Option<u64>,
+}
+
+/// Why [`StateWatch::poll`] failed.
+#[derive(Debug, thiserror::Error)]
+pub enum WatchError {
+    /// Shared-memory communication failed.
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    /// The world is gone.
+    #[error(transparent)]
+    Silent(#[from] WorldSilent),
+}
+
+/// The world-state subscription of a non-world process with the silence rule they all
+/// share: nothing for `startup` before the first state, or for `silent` after it, means
+/// the world is gone. (The world re-publishes at least once per action deadline.)
+pub struct StateWatch {
+    inbox: Inbox<WorldState>,
+    startup: Duration,
+    silent: Duration,
+    last_heard: std::time::Instant,
+    last_tick: Option<u64>,
+}
+
+impl StateWatch {
+    /// Wraps a state inbox.
+    pub fn new(inbox: Inbox<WorldState>, startup: Duration, silent: Duration) -> Self {
+        Self {
+            inbox,
+            startup,
+            silent,
+            last_heard: std::time::Instant::now(),
+            last_tick: None,
+        }
+    }
+
+    /// Waits up to 50 ms; the newest state received (not yet validated), `None` if nothing
+    /// came, or the silence error.
+    pub fn poll(&mut self) -> Result<Option<WorldState>, WatchError> {
+        self.inbox.wait(Duration::from_millis(50))?;
+        match self.inbox.drain()?.into_iter().last() {
+            Some(s) => {
+                self.last_heard = std::time::Instant::now();
+                self.last_tick = Some(s.tick);
+                Ok(Some(s))
+            }
+            None => {
+                let limit = if self.last_tick.is_some() {
+                    self.silent
+                } else {
+                    self.startup
+                };
+                let waited = self.last_heard.elapsed();
+                if waited > limit {
+                    Err(WorldSilent {
+                        waited_ms: waited.as_millis() as u64,
+                        last_tick: self.last_tick,
+                    }
+                    .into())
+                } else {
+                    Ok(None)
+                }
+            }
+        }
+    }
+}
+
 /// The leader's broadcast sender.
 pub struct FrameOutbox {
     service: String,

@@ -414,16 +414,14 @@ async fn run() -> Result<()> {
             println!("| N | episodes | success | mean steps | obstacle collisions |\n|---:|---:|---:|---:|---:|");
             for n in sizes {
                 anyhow::ensure!((1..=8).contains(&n), "--sizes: {n} is outside 1..=8");
-                let e = launch::train::evaluate(
-                    &cfg,
-                    &p,
-                    n,
+                let spec = launch::train::env::EnvSpec {
+                    n_agents: n,
+                    n_obstacles: cfg.scenario.n_obstacles,
+                    horizon: cfg.lockstep.max_ticks,
                     source,
-                    episodes,
-                    cfg.lockstep.max_ticks,
-                    noise,
-                    seed,
-                )?;
+                    estimate_noise_m: noise,
+                };
+                let e = launch::train::evaluate(&cfg, &p, spec, episodes, seed)?;
                 println!(
                     "| {n} | {episodes} | {:.2} | {:.0} | {:.2} |",
                     e.success_rate, e.mean_steps, e.obstacle_collision_rate

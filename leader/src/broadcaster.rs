@@ -4,7 +4,7 @@
 use crate::preprocess::semantic_image;
 use crate::render::{AerialCamera, Disc};
 use crate::scheme::{encoder, BroadcastScheme};
-use ipc_types::services::now_ns;
+use ipc_types::services::{now_ns, StateWatch, WatchError};
 use ipc_types::{
     BroadcastHeader, Footprint, Instance, IpcError, SchemeId, SwarmConfig, SwarmNode, WorldState,
     FORMAT_VERSION,
@@ -21,11 +21,8 @@ pub enum LeaderError {
     #[error(transparent)]
     Ipc(#[from] IpcError),
     /// No state arrived for too long: the world is gone.
-    #[error("no world state for {waited_ms} ms (last tick {last_tick:?}): the world is gone")]
-    WorldSilent {
-        waited_ms: u64,
-        last_tick: Option<u64>,
-    },
+    #[error(transparent)]
+    WorldSilent(#[from] ipc_types::services::WorldSilent),
 }
 
 /// What the leader did.
@@ -78,7 +75,11 @@ pub fn run(
     stop: &AtomicBool,
 ) -> Result<LeaderSummary, LeaderError> {
     let node = SwarmNode::create(instance, "leader")?;
-    let states = node.world_state_inbox()?;
+    let mut states = StateWatch::new(
+        node.world_state_inbox()?,
+        Duration::from_millis(cfg.lockstep.startup_timeout_ms),
+        Duration::from_millis(cfg.lockstep.world_timeout_ms),
+    );
     let frames = node.frame_outbox()?;
     let scheme_id = SchemeId::from_name(&cfg.broadcast.scheme).unwrap_or(SchemeId::Raw);
     let mut scheme: Box<dyn BroadcastScheme> = encoder(scheme_id);
@@ -89,29 +90,21 @@ pub fn run(
         "leader up"
     );
 
-    let startup = Duration::from_millis(cfg.lockstep.startup_timeout_ms);
-    let silent = Duration::from_millis(cfg.lockstep.world_timeout_ms);
     let mut summary = LeaderSummary::default();
     let mut last_tick: Option<u64> = None;
-    let mut last_heard = Instant::now();
     let mut frame_time = Duration::ZERO;
     loop {
         if stop.load(Ordering::Relaxed) {
             info!("termination requested");
             break;
         }
-        states.wait(Duration::from_millis(50))?;
-        let Some(state) = states.drain()?.into_iter().last() else {
-            let limit = if last_tick.is_some() { silent } else { startup };
-            if last_heard.elapsed() > limit {
-                return Err(LeaderError::WorldSilent {
-                    waited_ms: last_heard.elapsed().as_millis() as u64,
-                    last_tick,
-                });
-            }
+        let Some(state) = states.poll().map_err(|e| match e {
+            WatchError::Ipc(e) => LeaderError::Ipc(e),
+            WatchError::Silent(s) => LeaderError::WorldSilent(s),
+        })?
+        else {
             continue;
         };
-        last_heard = Instant::now();
         if let Err(e) = state.validate() {
             summary.rejected_states += 1;
             warn!(error = %e, "rejected world state");

@@ -171,11 +171,11 @@ pub fn gae(
     let mut adv = vec![0f32; rewards.len()];
     let mut last = vec![0f64; m];
     for t in (0..t_len).rev() {
-        for i in 0..m {
+        for (i, l) in last.iter_mut().enumerate() {
             let k = t * m + i;
             let delta = rewards[k] as f64 + gamma * values[k + m] as f64 - values[k] as f64;
-            last[i] = delta + gamma * lambda * last[i];
-            adv[k] = last[i] as f32;
+            *l = delta + gamma * lambda * *l;
+            adv[k] = *l as f32;
         }
     }
     let ret = adv.iter().zip(values).map(|(a, v)| a + v).collect();

@@ -417,25 +417,15 @@ pub struct EvalStats {
     pub mean_return: f64,
 }
 
-/// Runs `episodes` episodes of `n` followers (obstacles on) for `horizon` ticks with the
-/// policy's mean action.
+/// Runs `episodes` episodes of `spec` with the policy's mean action.
 pub fn evaluate(
     cfg: &SwarmConfig,
     policy: &FormationPolicy,
-    n: usize,
-    source: ObstacleSource,
+    spec: EnvSpec,
     episodes: usize,
-    horizon: u64,
-    estimate_noise_m: f64,
     seed: u64,
 ) -> Result<EvalStats> {
-    let spec = EnvSpec {
-        n_agents: n,
-        n_obstacles: cfg.scenario.n_obstacles,
-        horizon,
-        source,
-        estimate_noise_m,
-    };
+    let (n, horizon) = (spec.n_agents, spec.horizon);
     let mut env = VecEnv::new(cfg, spec, episodes, seed)?;
     let m = episodes * n;
     for _ in 0..horizon {
@@ -518,14 +508,18 @@ pub fn train_source(
     )?;
     let mut evals = Vec::new();
     for &n in &tc.sizes {
+        let spec = EnvSpec {
+            n_agents: n,
+            n_obstacles: cfg.scenario.n_obstacles,
+            horizon: cfg.lockstep.max_ticks,
+            source,
+            estimate_noise_m: tc.estimate_noise_m,
+        };
         let e = evaluate(
             cfg,
             &hybrid,
-            n,
-            source,
+            spec,
             20,
-            cfg.lockstep.max_ticks,
-            tc.estimate_noise_m,
             tc.seed.wrapping_add(90_000 + n as u64),
         )?;
         progress.println(&format!(
@@ -649,9 +643,14 @@ mod tests {
         )
         .unwrap();
         let eval = |p: &FormationPolicy| {
-            evaluate(&cfg, p, 3, ObstacleSource::Local, 8, 50, 0.0, 77)
-                .unwrap()
-                .mean_return
+            let spec = EnvSpec {
+                n_agents: 3,
+                n_obstacles: 6,
+                horizon: 50,
+                source: ObstacleSource::Local,
+                estimate_noise_m: 0.0,
+            };
+            evaluate(&cfg, p, spec, 8, 77).unwrap().mean_return
         };
         let (before, after) = (eval(&fresh.actor), eval(&learner.actor));
         assert!(
