@@ -6,6 +6,7 @@
 //! - [`report`]: the run summary.
 //! - [`plot`]: `trajectory.png` and its CSV.
 //! - [`bench`]: the lockstep benchmark.
+//! - [`eval`]: offline evaluations (`swarm eval formation`).
 //! - [`train`]: `swarm train policy` (MAPPO teachers and distillation).
 //! - [`progress`]: progress lines for long jobs.
 //! - [`render`]: pictures of what the leader sees and the followers reconstruct.
@@ -14,6 +15,7 @@
 //! physics or decides an action itself.
 
 pub mod bench;
+pub mod eval;
 pub mod monitor;
 pub mod plot;
 pub mod progress;

@@ -142,6 +142,43 @@ enum TrainCmd {
 
 #[derive(Subcommand)]
 enum EvalCmd {
+    /// DecAF vs SemanticBC-DecAF vs classical through the real pipeline: Figures 13 and 14.
+    Formation {
+        #[command(flatten)]
+        common: Common,
+        /// SemanticBC-DecAF policy stem.
+        #[arg(long, default_value = "models/policy/semantic/hybrid")]
+        semantic_policy: PathBuf,
+        /// DecAF policy stem.
+        #[arg(long, default_value = "models/policy/decaf/hybrid")]
+        decaf_policy: PathBuf,
+        /// Swarm sizes.
+        #[arg(long, value_delimiter = ',', default_value = "3,4,5,6,7,8")]
+        sizes: Vec<usize>,
+        /// Broadcast SNRs (dB).
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "-2,5,10",
+            allow_negative_numbers = true
+        )]
+        snr_db: Vec<f64>,
+        /// Episodes per point (paired seeds).
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+        /// Figure 14: starting sizes.
+        #[arg(long, value_delimiter = ',', default_value = "8,6,4")]
+        removal_sizes: Vec<usize>,
+        /// Figure 14: episodes per curve.
+        #[arg(long, default_value_t = 10)]
+        removal_episodes: usize,
+        /// Figure 14: noise (m) on position estimates for the noisy curves.
+        #[arg(long, default_value_t = 0.1)]
+        removal_noise: f64,
+        /// Output directory.
+        #[arg(long, default_value = "results/formation")]
+        out: PathBuf,
+    },
     /// Success rate and steps to formation of a policy on fresh seeded episodes (in-process,
     /// broadcast estimates modelled as Gaussian noise on the true obstacle positions).
     Policy {
@@ -387,6 +424,59 @@ async fn run() -> Result<()> {
                     );
                 }
             }
+            Ok(())
+        }
+        Cmd::Eval {
+            which:
+                EvalCmd::Formation {
+                    common,
+                    semantic_policy,
+                    decaf_policy,
+                    sizes,
+                    snr_db,
+                    episodes,
+                    removal_sizes,
+                    removal_episodes,
+                    removal_noise,
+                    out,
+                },
+        } => {
+            nn::set_threads(1)?;
+            ipc_types::process::init_logging(Some(&out), "eval-formation")?;
+            let cfg = SwarmConfig::load(&common.config)?;
+            anyhow::ensure!(episodes > 0, "--episodes must be >= 1");
+            for &n in sizes.iter().chain(&removal_sizes) {
+                anyhow::ensure!((2..=8).contains(&n), "swarm size {n} is outside 2..=8");
+            }
+            anyhow::ensure!(
+                snr_db.iter().all(|s| s.is_finite()),
+                "--snr-db values must be finite"
+            );
+            let (semantic, _, _) = follower::policy::load(&semantic_policy)?;
+            let (decaf, _, _) = follower::policy::load(&decaf_policy)?;
+            let d = launch::eval::formation::Deciders {
+                decaf: &decaf,
+                semantic: &semantic,
+                classical: follower::controller::ClassicalController::new(&cfg),
+            };
+            let e = launch::eval::formation::FormationEval {
+                sizes,
+                snrs: snr_db,
+                episodes,
+                seed: 2_000_000_000,
+                removal_sizes,
+                removal_every: 80,
+                removal_episodes,
+                removal_noise_m: removal_noise,
+            };
+            let progress = launch::progress::Progress::new(0);
+            let lines = launch::eval::formation::run(&cfg, &d, &e, &out, &progress)?;
+            progress.finish();
+            println!("| method | SNR | N | success | ticks to formation (mean ± 95% CI) | obstacle collisions |\n|---|---|---:|---:|---:|---:|");
+            for l in lines {
+                println!("{l}");
+            }
+            println!("files: {}", out.display());
             Ok(())
         }
         Cmd::Eval {

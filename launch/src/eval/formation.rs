@@ -1,0 +1,537 @@
+//! `swarm eval formation`: DecAF vs SemanticBC-DecAF (vs the classical controller) on seeded
+//! episodes through the real pipeline, in memory: the world's physics, the leader's camera,
+//! mask extraction and broadcast encoder, each follower's own channel, decoder and obstacle
+//! extraction, the sensor model, and the policy.
+//!
+//! Figure 13: ticks to formation vs swarm size, per method and SNR, mean with 95% CI.
+//! Figure 14: total formation reward over time while a random follower is removed every
+//! `removal_every` ticks, for several starting sizes, with and without Gaussian noise on the
+//! obstacle position estimates.
+
+use crate::plot::register_font;
+use anyhow::{Context, Result};
+use candle_core::{Device, Tensor};
+use follower::channel::Channel;
+use follower::controller::ClassicalController;
+use follower::extract::extract_obstacles;
+use follower::observation::{self, OBS_DIM};
+use follower::policy::FormationPolicy;
+use follower::scheme::{decoder, ReceiveScheme};
+use follower::sensor::{fuse, observe, ObstacleEstimate};
+use ipc_types::config::ChannelKind;
+use ipc_types::{SchemeId, SwarmConfig};
+use leader::broadcaster::camera;
+use leader::preprocess::semantic_image;
+use leader::render::Disc;
+use leader::scheme::encoder;
+use nalgebra::Vector2;
+use plotters::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use std::io::Write;
+use std::path::Path;
+use world::lockstep::wire_state;
+use world::{Scenario, Sim};
+
+/// How followers decide and what they know of the obstacles.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Method {
+    /// Learned policy, local obstacles only.
+    DecAf,
+    /// Learned policy, broadcast obstacles at this SNR (dB).
+    SemanticBc(f64),
+    /// The classical controller with broadcast obstacles at this SNR.
+    Classical(f64),
+}
+
+impl Method {
+    /// Name in CSVs and legends.
+    pub fn name(self) -> String {
+        match self {
+            Method::DecAf => "DecAF".into(),
+            Method::SemanticBc(_) => "SemanticBC-DecAF".into(),
+            Method::Classical(_) => "classical".into(),
+        }
+    }
+
+    /// SNR of the broadcast, if used.
+    pub fn snr(self) -> Option<f64> {
+        match self {
+            Method::DecAf => None,
+            Method::SemanticBc(s) | Method::Classical(s) => Some(s),
+        }
+    }
+}
+
+/// One episode's outcome.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Episode {
+    /// First tick in formation.
+    pub formed_at: Option<u64>,
+    /// Follower-obstacle plus follower-follower contact onsets.
+    pub collisions: u64,
+    /// Follower-obstacle contact onsets.
+    pub obstacle_collisions: u64,
+}
+
+/// The deciders, shared across episodes.
+pub struct Deciders<'a> {
+    /// Policy for DecAF.
+    pub decaf: &'a FormationPolicy,
+    /// Policy for SemanticBC-DecAF.
+    pub semantic: &'a FormationPolicy,
+    /// The classical baseline.
+    pub classical: ClassicalController,
+}
+
+/// Runs one episode. `removal_every` > 0 removes a random live follower every so many ticks
+/// (down to two); `estimate_noise_m` adds Gaussian noise to the decoded obstacle positions.
+/// Returns the outcome and the total reward per tick.
+#[allow(clippy::too_many_arguments)]
+pub fn run_episode(
+    cfg: &SwarmConfig,
+    d: &Deciders,
+    method: Method,
+    n: usize,
+    seed: u64,
+    max_ticks: u64,
+    removal_every: u64,
+    estimate_noise_m: f64,
+) -> Result<(Episode, Vec<f64>)> {
+    let sc = Scenario::generate(cfg, seed, n)?;
+    let mut sim = Sim::new(cfg, sc);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xE7A1);
+    let noise = Normal::new(0.0, estimate_noise_m.max(1e-12))?;
+    // The leader's frame: obstacles are static, so one rendering per episode is what every
+    // tick would show (the follower markers are removed by the mask extraction anyway).
+    let cam = camera(cfg);
+    let footprint = *cam.footprint();
+    let discs: Vec<Disc> = sim
+        .obstacles()
+        .iter()
+        .map(|o| Disc {
+            center: o.center(),
+            radius: o.radius,
+        })
+        .collect();
+    let scheme = SchemeId::from_name(&cfg.broadcast.scheme).unwrap_or(SchemeId::Raw);
+    let payload = encoder(scheme).encode(&semantic_image(&cam.render(&discs, &[])));
+    let mut channels: Vec<Channel> = (0..n)
+        .map(|k| {
+            Channel::new(
+                ChannelKind::Awgn,
+                method.snr().unwrap_or(99.0),
+                seed.wrapping_mul(1009).wrapping_add(k as u64),
+            )
+        })
+        .collect();
+    let mut dec: Box<dyn ReceiveScheme> = decoder(scheme);
+    let mut rewards = Vec::with_capacity(max_ticks as usize);
+    let mut formed_at = None;
+    for tick in 0..max_ticks {
+        if removal_every > 0 && tick > 0 && tick % removal_every == 0 && sim.formation_size() > 2 {
+            let ids = sim.alive_ids();
+            sim.kill(ids[rng.random_range(0..ids.len())]);
+        }
+        let state = wire_state(&sim, 0);
+        let ids = sim.alive_ids();
+        let mut obs_rows: Vec<[f32; OBS_DIM]> = Vec::with_capacity(ids.len());
+        let mut accel = vec![Vector2::zeros(); n];
+        for &id in &ids {
+            let o = observe(cfg, &state, id)?;
+            let obstacles: Vec<ObstacleEstimate> = match method.snr() {
+                None => o.local_obstacles.clone(),
+                Some(_) => {
+                    let img = dec.decode(&payload, &mut channels[id])?;
+                    let mut est = extract_obstacles(
+                        &img,
+                        &footprint,
+                        cfg.extraction.threshold,
+                        cfg.extraction.min_component_pixels,
+                    );
+                    if estimate_noise_m > 0.0 {
+                        for e in &mut est {
+                            e.center +=
+                                Vector2::new(noise.sample(&mut rng), noise.sample(&mut rng));
+                        }
+                    }
+                    fuse(&o.local_obstacles, &est, cfg.extraction.fusion_distance)
+                }
+            };
+            match method {
+                Method::Classical(_) => accel[id] = d.classical.act(&o, &obstacles),
+                _ => obs_rows.push(observation::build(&o, &obstacles, cfg.formation.radius)),
+            }
+        }
+        if !matches!(method, Method::Classical(_)) && !ids.is_empty() {
+            let policy = if method == Method::DecAf {
+                d.decaf
+            } else {
+                d.semantic
+            };
+            let flat: Vec<f32> = obs_rows.iter().flatten().copied().collect();
+            let mean: Vec<f32> = policy
+                .forward(
+                    &Tensor::from_vec(flat, (ids.len(), OBS_DIM), &Device::Cpu)?,
+                    true,
+                )?
+                .flatten_all()?
+                .to_vec1()?;
+            for (k, &id) in ids.iter().enumerate() {
+                accel[id] =
+                    Vector2::new(mean[2 * k] as f64, mean[2 * k + 1] as f64) * policy.accel_scale;
+            }
+        }
+        sim.step(&accel);
+        rewards.push(
+            sim.rewards()
+                .iter()
+                .map(|r| r.formation + r.navigation)
+                .sum(),
+        );
+        if formed_at.is_none() && removal_every == 0 && sim.formed() {
+            formed_at = Some(sim.tick);
+            break;
+        }
+    }
+    let s = sim.stats;
+    Ok((
+        Episode {
+            formed_at,
+            collisions: s.obstacle_collisions + s.agent_collisions,
+            obstacle_collisions: s.obstacle_collisions,
+        },
+        rewards,
+    ))
+}
+
+/// Mean and 95% confidence half-width (normal approximation).
+pub fn mean_ci(xs: &[f64]) -> (f64, f64) {
+    if xs.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let n = xs.len() as f64;
+    let m = xs.iter().sum::<f64>() / n;
+    if xs.len() < 2 {
+        return (m, 0.0);
+    }
+    let var = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0);
+    (m, 1.96 * (var / n).sqrt())
+}
+
+/// The evaluation's settings.
+#[derive(Debug, Clone)]
+pub struct FormationEval {
+    /// Swarm sizes.
+    pub sizes: Vec<usize>,
+    /// SNRs of the broadcast (dB).
+    pub snrs: Vec<f64>,
+    /// Episodes per point (paired seeds across methods).
+    pub episodes: usize,
+    /// First seed (far from training seeds).
+    pub seed: u64,
+    /// Figure 14: starting sizes.
+    pub removal_sizes: Vec<usize>,
+    /// Figure 14: remove a follower every this many ticks.
+    pub removal_every: u64,
+    /// Figure 14: episodes per curve.
+    pub removal_episodes: usize,
+    /// Figure 14: noise (m) on position estimates for the "with noise" curves.
+    pub removal_noise_m: f64,
+}
+
+/// Runs everything and writes `out/episodes.csv`, `out/summary.csv`, `out/fig13-steps.png`,
+/// `out/fig14-reward.csv`, `out/fig14-reward.png` and `out/paired.csv`.
+pub fn run(
+    cfg: &SwarmConfig,
+    d: &Deciders,
+    e: &FormationEval,
+    out: &Path,
+    progress: &crate::progress::Progress,
+) -> Result<Vec<String>> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut methods = vec![Method::DecAf];
+    methods.extend(e.snrs.iter().map(|s| Method::SemanticBc(*s)));
+    methods.push(Method::Classical(
+        e.snrs.iter().copied().fold(f64::NAN, f64::max),
+    ));
+    let mut ep_csv = std::fs::File::create(out.join("episodes.csv"))?;
+    writeln!(ep_csv, "method,n,snr_db,seed,success,steps,collisions")?;
+    // (method index, n) -> per-seed steps (None: not formed)
+    let mut steps: Vec<Vec<Vec<Option<u64>>>> =
+        vec![vec![Vec::new(); e.sizes.len()]; methods.len()];
+    let mut collided: Vec<Vec<usize>> = vec![vec![0; e.sizes.len()]; methods.len()];
+    let cap = cfg.lockstep.max_ticks;
+    for (mi, m) in methods.iter().enumerate() {
+        for (ni, &n) in e.sizes.iter().enumerate() {
+            for k in 0..e.episodes {
+                let seed = e.seed + k as u64;
+                let (ep, _) = run_episode(cfg, d, *m, n, seed, cap, 0, 0.0)?;
+                writeln!(
+                    ep_csv,
+                    "{},{n},{},{seed},{},{},{}",
+                    m.name(),
+                    m.snr().map_or(String::new(), |s| s.to_string()),
+                    ep.formed_at.is_some() as u8,
+                    ep.formed_at.unwrap_or(cap),
+                    ep.collisions
+                )?;
+                steps[mi][ni].push(ep.formed_at);
+                collided[mi][ni] += (ep.obstacle_collisions > 0) as usize;
+            }
+            progress.tick(&format!("{} N={n}: done", m.name()));
+        }
+    }
+    let mut lines = Vec::new();
+    let mut summary = std::fs::File::create(out.join("summary.csv"))?;
+    writeln!(
+        summary,
+        "method,snr_db,n,episodes,success_rate,mean_steps,ci95_steps,obstacle_collision_rate"
+    )?;
+    for (mi, m) in methods.iter().enumerate() {
+        for (ni, &n) in e.sizes.iter().enumerate() {
+            let ok: Vec<f64> = steps[mi][ni].iter().flatten().map(|s| *s as f64).collect();
+            let (mean, ci) = mean_ci(&ok);
+            let sr = ok.len() as f64 / e.episodes as f64;
+            let cr = collided[mi][ni] as f64 / e.episodes as f64;
+            writeln!(
+                summary,
+                "{},{},{n},{},{sr:.3},{mean:.1},{ci:.1},{cr:.3}",
+                m.name(),
+                m.snr().map_or(String::new(), |s| s.to_string()),
+                e.episodes
+            )?;
+            lines.push(format!(
+                "| {} | {} | {n} | {sr:.2} | {mean:.1} ± {ci:.1} | {cr:.2} |",
+                m.name(),
+                m.snr().map_or("-".into(), |s| format!("{s} dB"))
+            ));
+        }
+    }
+    // Paired comparison SemanticBC (each SNR) vs DecAF: steps with the cap for failures.
+    let mut paired = std::fs::File::create(out.join("paired.csv"))?;
+    writeln!(paired, "snr_db,n,episodes,mean_diff_steps,ci95")?;
+    for (mi, m) in methods.iter().enumerate() {
+        if let Method::SemanticBc(snr) = m {
+            for (ni, &n) in e.sizes.iter().enumerate() {
+                let diffs: Vec<f64> = steps[mi][ni]
+                    .iter()
+                    .zip(&steps[0][ni])
+                    .map(|(s, dcf)| s.unwrap_or(cap) as f64 - dcf.unwrap_or(cap) as f64)
+                    .collect();
+                let (md, ci) = mean_ci(&diffs);
+                writeln!(paired, "{snr},{n},{},{md:.2},{ci:.2}", e.episodes)?;
+            }
+        }
+    }
+    plot_steps(&methods, &e.sizes, &steps, &out.join("fig13-steps.png"))?;
+
+    // Figure 14.
+    let mut curves: Vec<(String, Vec<f64>)> = Vec::new();
+    let snr = e.snrs.iter().copied().find(|s| *s >= 5.0).unwrap_or(5.0);
+    for &n0 in &e.removal_sizes {
+        for (m, noise) in [
+            (Method::DecAf, 0.0),
+            (Method::SemanticBc(snr), 0.0),
+            (Method::SemanticBc(snr), e.removal_noise_m),
+        ] {
+            let mut acc = vec![0.0; cap as usize];
+            for k in 0..e.removal_episodes {
+                let (_, r) = run_episode(
+                    cfg,
+                    d,
+                    m,
+                    n0,
+                    e.seed + 10_000 + k as u64,
+                    cap,
+                    e.removal_every,
+                    noise,
+                )?;
+                for (a, v) in acc.iter_mut().zip(r) {
+                    *a += v / e.removal_episodes as f64;
+                }
+            }
+            let label = if noise > 0.0 {
+                format!("{} N0={n0}, noise {noise} m", m.name())
+            } else {
+                format!("{} N0={n0}", m.name())
+            };
+            progress.tick(&format!("figure 14: {label}"));
+            curves.push((label, acc));
+        }
+    }
+    let mut f14 = std::fs::File::create(out.join("fig14-reward.csv"))?;
+    writeln!(f14, "curve,tick,total_formation_reward")?;
+    for (label, c) in &curves {
+        for (t, v) in c.iter().enumerate() {
+            writeln!(f14, "{label},{t},{v:.4}")?;
+        }
+    }
+    plot_rewards(&curves, e.removal_every, &out.join("fig14-reward.png"))?;
+    Ok(lines)
+}
+
+fn plot_steps(
+    methods: &[Method],
+    sizes: &[usize],
+    steps: &[Vec<Vec<Option<u64>>>],
+    path: &Path,
+) -> Result<()> {
+    register_font();
+    let root = BitMapBackend::new(path, (900, 600)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let ymax = steps
+        .iter()
+        .flatten()
+        .flatten()
+        .flatten()
+        .copied()
+        .max()
+        .unwrap_or(100) as f64
+        * 1.1;
+    let (x0, x1) = (
+        *sizes.first().unwrap_or(&3) as f64 - 0.5,
+        *sizes.last().unwrap_or(&8) as f64 + 0.5,
+    );
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            "Ticks to formation vs swarm size (mean, 95% CI)",
+            ("sans-serif", 22),
+        )
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(55)
+        .build_cartesian_2d(x0..x1, 0.0..ymax)?;
+    chart
+        .configure_mesh()
+        .x_desc("followers N")
+        .y_desc("ticks to formation")
+        .draw()?;
+    for (mi, m) in methods.iter().enumerate() {
+        let color = Palette99::pick(mi).to_rgba();
+        let off = (mi as f64 - methods.len() as f64 / 2.0) * 0.06;
+        let pts: Vec<(f64, f64, f64)> = sizes
+            .iter()
+            .enumerate()
+            .map(|(ni, &n)| {
+                let ok: Vec<f64> = steps[mi][ni].iter().flatten().map(|s| *s as f64).collect();
+                let (mu, ci) = mean_ci(&ok);
+                (n as f64 + off, mu, ci)
+            })
+            .filter(|p| p.1.is_finite())
+            .collect();
+        let label = match m.snr() {
+            Some(s) => format!("{} {s} dB", m.name()),
+            None => m.name(),
+        };
+        chart
+            .draw_series(LineSeries::new(
+                pts.iter().map(|p| (p.0, p.1)),
+                color.stroke_width(2),
+            ))?
+            .label(label)
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+        chart
+            .draw_series(pts.iter().map(|p| {
+                ErrorBar::new_vertical(p.0, p.1 - p.2, p.1, p.1 + p.2, color.filled(), 6)
+            }))?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 15))
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
+
+fn plot_rewards(curves: &[(String, Vec<f64>)], every: u64, path: &Path) -> Result<()> {
+    register_font();
+    let root = BitMapBackend::new(path, (1000, 620)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let len = curves.iter().map(|c| c.1.len()).max().unwrap_or(1) as f64;
+    let lo = curves
+        .iter()
+        .flat_map(|c| c.1.iter().copied())
+        .fold(f64::INFINITY, f64::min);
+    let hi = curves
+        .iter()
+        .flat_map(|c| c.1.iter().copied())
+        .fold(f64::NEG_INFINITY, f64::max);
+    let pad = (hi - lo).abs().max(1e-6) * 0.05;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!("Total formation reward, one follower removed every {every} ticks"),
+            ("sans-serif", 22),
+        )
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..len, (lo - pad)..(hi + pad))?;
+    chart
+        .configure_mesh()
+        .x_desc("tick")
+        .y_desc("sum over followers of formation + navigation reward")
+        .draw()?;
+    for (k, (label, c)) in curves.iter().enumerate() {
+        let color = Palette99::pick(k).to_rgba();
+        chart
+            .draw_series(LineSeries::new(
+                c.iter().enumerate().map(|(t, v)| (t as f64, *v)),
+                color.stroke_width(2),
+            ))?
+            .label(label.clone())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::DType;
+    use candle_nn::{VarBuilder, VarMap};
+
+    #[test]
+    fn mean_ci_by_hand() {
+        let (m, ci) = mean_ci(&[1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(m, 2.5);
+        // sample sd = sqrt(5/3); 1.96 * sd / 2
+        assert!((ci - 1.96 * (5.0f64 / 3.0).sqrt() / 2.0).abs() < 1e-12);
+        assert_eq!(mean_ci(&[7.0]), (7.0, 0.0));
+    }
+
+    #[test]
+    fn episodes_run_through_the_pipeline_and_removals_shrink_the_swarm() {
+        let cfg = SwarmConfig::default_config();
+        let vm = VarMap::new();
+        let p = FormationPolicy::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), 5.0)
+            .unwrap();
+        let d = Deciders {
+            decaf: &p,
+            semantic: &p,
+            classical: ClassicalController::new(&cfg),
+        };
+        // The classical controller forms a triangle through the real broadcast at 10 dB.
+        let (ep, _) = run_episode(&cfg, &d, Method::Classical(10.0), 3, 5, 600, 0, 0.0).unwrap();
+        assert!(ep.formed_at.is_some(), "{ep:?}");
+        // Removal every 20 ticks: the reward trace covers every tick.
+        let (_, r) = run_episode(&cfg, &d, Method::SemanticBc(5.0), 4, 6, 60, 20, 0.1).unwrap();
+        assert_eq!(r.len(), 60);
+        assert!(r.iter().all(|v| v.is_finite()));
+    }
+}
