@@ -375,3 +375,56 @@ fn sigint_to_the_launcher_stops_every_process() {
     let rec = world::RunRecord::load(&dir.join("trajectory.bin")).unwrap();
     assert_eq!(rec.summary.end, world::record::EndReason::Stopped);
 }
+
+#[test]
+fn shipped_policy_drives_the_followers() {
+    let _g = serial();
+    let dir = scratch("policy");
+    assert!(
+        workspace_root()
+            .join("models/policy/semantic/hybrid.safetensors")
+            .is_file(),
+        "the shipped hybrid policy is missing: run `swarm train policy`"
+    );
+    let cfg = config_with(&dir, &[("kind = \"classical\"", "kind = \"policy\"")]);
+    // Whether the swarm forms is the evaluation's business (swarm eval policy / formation);
+    // here: the real processes load the shipped weights, decide with them, and the policy
+    // brings the swarm towards its pattern.
+    let (_, out) = run_launcher(&[
+        "--followers",
+        "4",
+        "--no-kill",
+        "--max-ticks",
+        "300",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--instance",
+        &instance("policy"),
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    let rec = world::RunRecord::load(&dir.join("trajectory.bin"))
+        .unwrap_or_else(|e| panic!("{e}: {out}"));
+    assert_eq!(rec.summary.ticks, 300, "{out}");
+    let policy_ticks = rec
+        .frames
+        .iter()
+        .filter(|f| {
+            f.modes
+                .iter()
+                .all(|m| ActionMode(*m).has(ActionMode::POLICY))
+        })
+        .count();
+    assert!(
+        policy_ticks >= 299,
+        "every follower decided with the learned policy: {policy_ticks} ticks"
+    );
+    let (first, last) = (
+        rec.frames[0].formation_error,
+        rec.frames.last().unwrap().formation_error,
+    );
+    assert!(
+        last < 0.25 * first,
+        "the policy closes in on the pattern: {first:.2} m -> {last:.2} m"
+    );
+}
