@@ -411,11 +411,9 @@ async fn run() -> Result<()> {
                 tc.horizon = h;
             }
             for s in &sources {
-                let source = match s.as_str() {
-                    "semantic" => follower::observation::ObstacleSource::Broadcast,
-                    "decaf" => follower::observation::ObstacleSource::Local,
-                    other => anyhow::bail!("--sources: unknown source {other:?} (semantic, decaf)"),
-                };
+                let source = launch::train::source_from_name(s).with_context(|| {
+                    format!("--sources: unknown source {s:?} (semantic, decaf)")
+                })?;
                 let evals = launch::train::train_source(&cfg, &tc, source, &out, &work, &results)?;
                 for e in evals {
                     println!(
@@ -493,11 +491,9 @@ async fn run() -> Result<()> {
         } => {
             nn::set_threads(2)?;
             let cfg = SwarmConfig::load(&common.config)?;
-            let source = match source.as_str() {
-                "semantic" => follower::observation::ObstacleSource::Broadcast,
-                "decaf" => follower::observation::ObstacleSource::Local,
-                other => anyhow::bail!("--source: unknown source {other:?} (semantic, decaf)"),
-            };
+            let source = launch::train::source_from_name(&source).with_context(|| {
+                format!("--source: unknown source {source:?} (semantic, decaf)")
+            })?;
             anyhow::ensure!(episodes > 0, "--episodes must be >= 1");
             let (p, manifest, _) = follower::policy::load(&policy)?;
             println!("policy {} ({})", policy.display(), manifest.kind);

@@ -91,6 +91,13 @@ pub struct IterationRow {
     pub update: UpdateStats,
 }
 
+/// The source of a name given by [`source_name`] (CLI values).
+pub fn source_from_name(name: &str) -> Option<ObstacleSource> {
+    [ObstacleSource::Broadcast, ObstacleSource::Local]
+        .into_iter()
+        .find(|s| source_name(*s) == name)
+}
+
 /// Source name used in paths.
 pub fn source_name(s: ObstacleSource) -> &'static str {
     match s {
