@@ -10,7 +10,8 @@
 //! - [`footprint`]: the leader's camera footprint (pixel <-> world) and the grayscale image
 //!   type that crosses from the leader's renderer to the followers' decoders.
 //! - [`config`]: `config/default.toml` as typed, validated structs.
-//! - [`process`]: one log file per process and the termination flag.
+//! - [`process`]: the arguments every process takes, one log file per process, the
+//!   termination flag and the exit status.
 //!
 //! Invariant: nothing here knows about physics, rendering or control; it only fixes what
 //! two processes must agree on.

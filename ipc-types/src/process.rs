@@ -80,3 +80,41 @@ pub fn exit_status<E: std::fmt::Display>(result: Result<(), E>) -> std::process:
         }
     }
 }
+
+/// The arguments every swarm process takes (flatten into a binary's clap parser).
+#[derive(Debug, Clone, clap::Args)]
+pub struct ProcessArgs {
+    /// Configuration file.
+    #[arg(long, default_value = "config/default.toml")]
+    pub config: PathBuf,
+    /// Swarm instance name (separates swarms on one machine).
+    #[arg(long, default_value = "default")]
+    pub instance: String,
+    /// Directory for this process's log file (default: stderr).
+    #[arg(long)]
+    pub log_dir: Option<PathBuf>,
+}
+
+/// Why a process could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum StartError {
+    /// Logging could not start.
+    #[error(transparent)]
+    Log(#[from] LogInitError),
+    /// The configuration is unusable.
+    #[error(transparent)]
+    Config(#[from] crate::ConfigError),
+    /// The instance name is unusable.
+    #[error(transparent)]
+    Instance(#[from] crate::IpcError),
+}
+
+impl ProcessArgs {
+    /// Starts logging to `<log-dir>/<name>.log`, then loads the config and the instance.
+    pub fn start(&self, name: &str) -> Result<(crate::SwarmConfig, crate::Instance), StartError> {
+        init_logging(self.log_dir.as_deref(), name)?;
+        let cfg = crate::SwarmConfig::load(&self.config)?;
+        let instance = crate::Instance::new(&self.instance)?;
+        Ok((cfg, instance))
+    }
+}

@@ -4,8 +4,6 @@ use anyhow::Result;
 use clap::{Parser, ValueEnum};
 use follower::agent::FollowerArgs;
 use ipc_types::config::ChannelKind;
-use ipc_types::{Instance, SwarmConfig};
-use std::path::PathBuf;
 
 #[derive(Clone, Copy, ValueEnum)]
 enum ChannelArg {
@@ -16,12 +14,8 @@ enum ChannelArg {
 #[derive(Parser)]
 #[command(about = "A SemanticBC-DecAF follower")]
 struct Cli {
-    /// Configuration file.
-    #[arg(long, default_value = "config/default.toml")]
-    config: PathBuf,
-    /// Swarm instance name.
-    #[arg(long, default_value = "default")]
-    instance: String,
+    #[command(flatten)]
+    process: ipc_types::process::ProcessArgs,
     /// Follower id (0-based).
     #[arg(long)]
     id: usize,
@@ -31,9 +25,6 @@ struct Cli {
     /// SNR in dB (default: channel.snr_db).
     #[arg(long, allow_negative_numbers = true)]
     snr_db: Option<f64>,
-    /// Directory for follower-<id>.log (default: stderr).
-    #[arg(long)]
-    log_dir: Option<PathBuf>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -45,9 +36,8 @@ fn run() -> Result<()> {
     // on every matmul (see nn::set_threads).
     nn::set_threads(1)?;
     let cli = Cli::parse();
-    ipc_types::process::init_logging(cli.log_dir.as_deref(), &format!("follower-{}", cli.id))?;
-    let cfg = SwarmConfig::load(&cli.config)?;
-    let mut args = FollowerArgs::from_config(&cfg, Instance::new(&cli.instance)?, cli.id);
+    let (cfg, instance) = cli.process.start(&format!("follower-{}", cli.id))?;
+    let mut args = FollowerArgs::from_config(&cfg, instance, cli.id);
     if let Some(c) = cli.channel {
         args.channel = match c {
             ChannelArg::Awgn => ChannelKind::Awgn,

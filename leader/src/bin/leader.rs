@@ -2,21 +2,12 @@
 
 use anyhow::Result;
 use clap::Parser;
-use ipc_types::{Instance, SwarmConfig};
-use std::path::PathBuf;
 
 #[derive(Parser)]
 #[command(about = "The SemanticBC-DecAF leader: aerial camera and semantic broadcast")]
 struct Cli {
-    /// Configuration file.
-    #[arg(long, default_value = "config/default.toml")]
-    config: PathBuf,
-    /// Swarm instance name.
-    #[arg(long, default_value = "default")]
-    instance: String,
-    /// Directory for leader.log (default: stderr).
-    #[arg(long)]
-    log_dir: Option<PathBuf>,
+    #[command(flatten)]
+    process: ipc_types::process::ProcessArgs,
 }
 
 fn main() -> std::process::ExitCode {
@@ -25,9 +16,7 @@ fn main() -> std::process::ExitCode {
 
 fn run() -> Result<()> {
     let cli = Cli::parse();
-    ipc_types::process::init_logging(cli.log_dir.as_deref(), "leader")?;
-    let cfg = SwarmConfig::load(&cli.config)?;
-    let instance = Instance::new(&cli.instance)?;
+    let (cfg, instance) = cli.process.start("leader")?;
     let stop = ipc_types::process::termination_flag();
     match leader::broadcaster::run(&cfg, &instance, &stop) {
         Ok(s) => {

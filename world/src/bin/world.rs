@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use ipc_types::{Instance, SwarmConfig};
+use ipc_types::SwarmConfig;
 use std::path::PathBuf;
 use tracing::info;
 
@@ -17,12 +17,8 @@ struct Cli {
 enum Cmd {
     /// Run the lockstep world for a swarm.
     Run {
-        /// Configuration file.
-        #[arg(long, default_value = "config/default.toml")]
-        config: PathBuf,
-        /// Swarm instance name (separates swarms on one machine).
-        #[arg(long, default_value = "default")]
-        instance: String,
+        #[command(flatten)]
+        process: ipc_types::process::ProcessArgs,
         /// Followers in the episode.
         #[arg(long)]
         followers: usize,
@@ -35,9 +31,6 @@ enum Cmd {
         /// Where to write the recorded run (bincode).
         #[arg(long)]
         record: Option<PathBuf>,
-        /// Directory for world.log (default: stderr).
-        #[arg(long)]
-        log_dir: Option<PathBuf>,
     },
     /// Replay a JSON-lines action log and write JSON-lines states.
     Replay {
@@ -63,19 +56,16 @@ fn main() -> std::process::ExitCode {
 fn run() -> Result<()> {
     match Cli::parse().cmd {
         Cmd::Run {
-            config,
-            instance,
+            process,
             followers,
             seed,
             max_ticks,
             record,
-            log_dir,
         } => {
-            ipc_types::process::init_logging(log_dir.as_deref(), "world")?;
-            let cfg = SwarmConfig::load(&config)?;
+            let (cfg, instance) = process.start("world")?;
             cfg.check_followers(followers)?;
             let args = world::WorldArgs {
-                instance: Instance::new(&instance)?,
+                instance,
                 followers,
                 seed,
                 max_ticks,
