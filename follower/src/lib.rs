@@ -18,6 +18,7 @@
 pub mod agent;
 pub mod channel;
 pub mod controller;
+pub mod detector;
 pub mod extract;
 pub mod observation;
 pub mod policy;
