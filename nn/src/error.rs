@@ -22,6 +22,33 @@ pub enum NnError {
     /// The global rayon thread pool could not be set to the requested size.
     #[error("cannot set the thread pool to {requested} threads: {msg}")]
     ThreadPool { requested: usize, msg: String },
+    /// Image-metric inputs whose lengths do not fit: different from each other, from
+    /// `side * side` (or a multiple of it for a batch), or empty.
+    #[error("{op}: inputs have {a} and {b} values, expected {expected}")]
+    MetricLength {
+        op: &'static str,
+        a: usize,
+        b: usize,
+        expected: String,
+    },
+    /// An image side smaller than the metric's window (11 for SSIM).
+    #[error("{op}: image side {side} is smaller than the {min}x{min} window")]
+    ImageTooSmall {
+        op: &'static str,
+        side: usize,
+        min: usize,
+    },
+    /// A NaN or infinite pixel in an image-metric input (`input` is "a" or "b").
+    #[error("{op}: non-finite value {value} at index {index} of input {input}")]
+    NonFinite {
+        op: &'static str,
+        input: &'static str,
+        index: usize,
+        value: f32,
+    },
+    /// A data range (the L of SSIM and PSNR) that is not a positive finite number.
+    #[error("{op}: data_range must be positive and finite, got {data_range}")]
+    DataRange { op: &'static str, data_range: f64 },
 }
 
 impl From<NnError> for candle_core::Error {

@@ -17,6 +17,8 @@
 //!   `batch_norm_train`, `channel_affine`, `channel_stats`, `relu`).
 //! - `kernels`: slice-level im2col/col2im, the GEMM-based primitives, per-channel reductions.
 //! - `gemm`: the one safe wrapper around `gemm::gemm`, which holds all of the crate's `unsafe`.
+//! - [`metrics`]: image quality metrics, [`metrics::ssim`] (scikit-image's Gaussian SSIM),
+//!   [`metrics::ssim_batch`] and [`metrics::psnr`].
 //! - [`error`]: the error type, [`NnError`].
 //!
 //! # Threads
@@ -54,6 +56,7 @@ pub mod conv;
 pub mod error;
 mod gemm;
 mod kernels;
+pub mod metrics;
 pub mod ops;
 
 pub use batch_norm::{batch_norm, BatchNorm, BatchNormConfig};
