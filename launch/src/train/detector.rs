@@ -1,0 +1,1080 @@
+//! `swarm train detector`: the YOLOv5-style obstacle detector (issue 4) on images of seeded
+//! scenarios as the followers receive them.
+//!
+//! Data: each scenario seed gives a scene (the leader's semantic image, noise-free, and the
+//! obstacles' boxes from the world's scenario: the circle's bounding square). Train and test
+//! seeds are disjoint ranges recorded in the manifest. A training sample is a scene under a
+//! condition drawn afresh every epoch (so the channel noise never repeats): the noise-free
+//! original with probability `clean_fraction`, otherwise the reconstruction after one
+//! channel use (AWGN or Rayleigh, SNR uniform in `[snr_min, snr_max]`), and with probability
+//! `sensor_fraction` sensor background noise on top ([`SensorNoise`]). The reconstruction
+//! step is a parameter ([`Reconstruct`]): [`raw_reconstruction`] until the semantic codec
+//! exists. No geometric augmentation: the generator draws unlimited fresh scenes from the
+//! deployment distribution, so flips or mosaics would add nothing it cannot.
+//!
+//! Test: every condition of `test_conditions` on the same test scenes, noise fixed by seed,
+//! evaluated after every epoch: precision and recall at the deployment score threshold
+//! (IoU 0.5), COCO mAP@0.5 and mAP@0.5:0.95 ([`follower::detector::metrics`]).
+//!
+//! Optimiser: AdamW (beta1 0.937 = YOLOv5's momentum, weight decay on convolution weights
+//! only, as YOLOv5 groups it), linear warm-up, YOLOv5's linear decay to `lrf lr`, gradient
+//! norm clipped at 10. Every epoch writes a checkpoint (weights, optimiser moments, state);
+//! the same command resumes. The best epoch by YOLOv5's fitness (0.1 mAP@0.5 + 0.9
+//! mAP@0.5:0.95, averaged over the test conditions) is shipped as
+//! `<out>/<name>.safetensors` + `.json`.
+
+use crate::progress::Progress;
+use crate::train::append_csv;
+use anyhow::{bail, Context, Result};
+use candle_core::backprop::GradStore;
+use candle_core::{Device, Tensor, Var};
+use follower::channel::Channel;
+use follower::detector::loss::{compute_loss, Loss, LossConfig, Target};
+use follower::detector::metrics::{coco_map, counts_at, EvalImage};
+use follower::detector::{
+    gt_boxes, BBox, DetectParams, Detection, Detector, DetectorConfig, DetectorManifest,
+};
+use follower::scheme::{RawReceiver, ReceiveScheme};
+use ipc_types::config::ChannelKind;
+use ipc_types::{GrayImage, SwarmConfig};
+use leader::preprocess::semantic_image;
+use leader::render::{AerialCamera, Disc};
+use nalgebra::Vector2;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use world::Scenario;
+
+/// The reconstruction a follower makes of `image` after one channel use of `kind` at
+/// `snr_db` dB, with the channel noise drawn from `seed`.
+pub type Reconstruct<'a> = dyn FnMut(&GrayImage, ChannelKind, f64, u64) -> Result<GrayImage> + 'a;
+
+/// The raw scheme's round trip: 1 bit per pixel (`< 0.5` is obstacle, as the leader's
+/// `RawScheme` packs it), BPSK through the channel, hard decision.
+pub fn raw_reconstruction() -> impl FnMut(&GrayImage, ChannelKind, f64, u64) -> Result<GrayImage> {
+    |img, kind, snr, seed| {
+        let bits: Vec<bool> = img.pixels.iter().map(|v| *v < 0.5).collect();
+        let payload = ipc_types::broadcast::pack_bits(&bits);
+        let mut ch = Channel::new(kind, snr, seed);
+        Ok(RawReceiver.decode(&payload, &mut ch)?)
+    }
+}
+
+/// Sensor background noise on a received image (the paper's Figure 12: "background noise
+/// induced by sensor estimation uncertainties"): Gaussian grain of standard deviation
+/// `sigma` on every pixel, plus `specks` dark clutter specks (1x1 to 2x2 px, value in [0,
+/// 0.4]) at uniform positions; clamped to [0, 1].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SensorNoise {
+    pub sigma: f64,
+    pub specks: usize,
+}
+
+impl SensorNoise {
+    /// Adds the noise drawn from `rng` to `img`.
+    pub fn apply(&self, img: &mut GrayImage, rng: &mut ChaCha8Rng) {
+        let side = img.side;
+        for _ in 0..self.specks {
+            let (c, r) = (rng.random_range(0..side), rng.random_range(0..side));
+            let (w, h) = (rng.random_range(1..=2), rng.random_range(1..=2));
+            let v = rng.random_range(0.0..0.4) as f32;
+            for rr in r..(r + h).min(side) {
+                for cc in c..(c + w).min(side) {
+                    img.set(cc, rr, v);
+                }
+            }
+        }
+        for p in img.pixels.iter_mut() {
+            let n: f64 = StandardNormal.sample(rng);
+            *p = (*p as f64 + self.sigma * n).clamp(0.0, 1.0) as f32;
+        }
+    }
+}
+
+/// How a test image reaches the detector.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Condition {
+    /// `None`: the noise-free semantic image; otherwise one channel use at this SNR (dB).
+    pub channel: Option<(ChannelKind, f64)>,
+    /// Sensor background noise on top.
+    pub sensor: bool,
+}
+
+fn kind_name(k: ChannelKind) -> &'static str {
+    match k {
+        ChannelKind::Awgn => "awgn",
+        ChannelKind::Rayleigh => "rayleigh",
+    }
+}
+
+impl Condition {
+    /// The noise-free original.
+    pub const CLEAN: Condition = Condition {
+        channel: None,
+        sensor: false,
+    };
+
+    /// Over `kind` at `snr_db`, without sensor noise.
+    pub fn channel(kind: ChannelKind, snr_db: f64) -> Self {
+        Self {
+            channel: Some((kind, snr_db)),
+            sensor: false,
+        }
+    }
+
+    /// `clean`, `awgn-5db`, `rayleigh-m2db` (m for minus), `awgn-2.5db`, with `-sensor`
+    /// appended for sensor noise.
+    pub fn name(&self) -> String {
+        let base = match self.channel {
+            None => "clean".to_string(),
+            Some((k, s)) => {
+                let v = if s < 0.0 {
+                    format!("m{}", -s)
+                } else {
+                    format!("{s}")
+                };
+                format!("{}-{v}db", kind_name(k))
+            }
+        };
+        if self.sensor {
+            format!("{base}-sensor")
+        } else {
+            base
+        }
+    }
+
+    /// Inverse of [`Condition::name`].
+    pub fn parse(name: &str) -> Result<Self> {
+        let (base, sensor) = match name.strip_suffix("-sensor") {
+            Some(b) => (b, true),
+            None => (name, false),
+        };
+        if base == "clean" {
+            return Ok(Self {
+                channel: None,
+                sensor,
+            });
+        }
+        let bad = || {
+            anyhow::anyhow!(
+                "condition {name:?}: expected clean, awgn-<snr>db or rayleigh-<snr>db \
+                 (m for minus, e.g. awgn-m2db), optionally with -sensor"
+            )
+        };
+        let (kind, rest) = base.split_once('-').ok_or_else(bad)?;
+        let kind = match kind {
+            "awgn" => ChannelKind::Awgn,
+            "rayleigh" => ChannelKind::Rayleigh,
+            _ => return Err(bad()),
+        };
+        let v = rest.strip_suffix("db").ok_or_else(bad)?;
+        let snr: f64 = match v.strip_prefix('m') {
+            Some(neg) => -neg.parse::<f64>().map_err(|_| bad())?,
+            None => v.parse().map_err(|_| bad())?,
+        };
+        if !snr.is_finite() {
+            return Err(bad());
+        }
+        Ok(Self {
+            channel: Some((kind, snr)),
+            sensor,
+        })
+    }
+}
+
+/// A scenario as the leader sees it.
+#[derive(Debug, Clone)]
+pub struct Scene {
+    /// Scenario seed.
+    pub seed: u64,
+    /// The noise-free semantic image.
+    pub image: GrayImage,
+    /// Obstacle centres and radii (m).
+    pub obstacles: Vec<(Vector2<f64>, f64)>,
+    /// Their boxes in pixels.
+    pub boxes: Vec<BBox>,
+}
+
+/// Followers drawn (as markers) in every scene: the swarm's size in the demo.
+const SCENE_FOLLOWERS: usize = 8;
+
+/// The scene of scenario `seed` with `n_obstacles` obstacles, seen by `cam`.
+pub fn scene(
+    cfg: &SwarmConfig,
+    cam: &AerialCamera,
+    seed: u64,
+    n_obstacles: usize,
+) -> Result<Scene> {
+    let sc = Scenario::generate_with(cfg, seed, SCENE_FOLLOWERS, n_obstacles)?;
+    let obstacles: Vec<(Vector2<f64>, f64)> = sc
+        .obstacles
+        .iter()
+        .map(|o| (o.center(), o.radius))
+        .collect();
+    let discs: Vec<Disc> = obstacles
+        .iter()
+        .map(|&(center, radius)| Disc { center, radius })
+        .collect();
+    let markers: Vec<Disc> = sc
+        .start
+        .iter()
+        .map(|p| Disc {
+            center: Vector2::new(p[0], p[1]),
+            radius: cfg.physics.agent_radius,
+        })
+        .collect();
+    let image = semantic_image(&cam.render(&discs, &markers));
+    let boxes = gt_boxes(obstacles.iter().copied(), cam.footprint());
+    Ok(Scene {
+        seed,
+        image,
+        obstacles,
+        boxes,
+    })
+}
+
+/// Scenes of seeds `first .. first + n`; the obstacle count of each drawn from its seed in
+/// `[min_obstacles, max_obstacles]`.
+pub fn scenes(
+    cfg: &SwarmConfig,
+    first: u64,
+    n: usize,
+    min_obstacles: usize,
+    max_obstacles: usize,
+) -> Result<Vec<Scene>> {
+    let cam = leader::broadcaster::camera(cfg);
+    (0..n as u64)
+        .map(|i| {
+            let seed = first + i;
+            let k = ChaCha8Rng::seed_from_u64(seed ^ 0x0B57_AC1E)
+                .random_range(min_obstacles..=max_obstacles.max(min_obstacles));
+            scene(cfg, &cam, seed, k)
+        })
+        .collect()
+}
+
+/// `scene` under `cond`: the noise drawn from `seed`.
+pub fn observe(
+    scene: &Scene,
+    cond: &Condition,
+    recon: &mut Reconstruct,
+    noise: &SensorNoise,
+    seed: u64,
+) -> Result<GrayImage> {
+    let mut img = match cond.channel {
+        None => scene.image.clone(),
+        Some((kind, snr)) => recon(&scene.image, kind, snr, seed)?,
+    };
+    if cond.sensor {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5E45_0A15);
+        noise.apply(&mut img, &mut rng);
+    }
+    Ok(img)
+}
+
+/// Every setting of `swarm train detector`; recorded in the manifest.
+#[derive(clap::Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DetectorTrainArgs {
+    /// Model name: writes `<out>/<name>.safetensors` and `.json`.
+    #[arg(long, default_value = "detector")]
+    pub name: String,
+    /// Epochs.
+    #[arg(long, default_value_t = 30)]
+    pub epochs: usize,
+    /// Training scenes.
+    #[arg(long, default_value_t = 4000)]
+    pub train_images: usize,
+    /// Test scenes (each evaluated under every test condition).
+    #[arg(long, default_value_t = 300)]
+    pub test_images: usize,
+    /// Batch size.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// Stop each epoch after this many steps (smoke runs; default: the whole train set).
+    #[arg(long)]
+    pub steps_per_epoch: Option<usize>,
+    /// Peak learning rate (YOLOv5's Adam lr0).
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// Final learning rate as a fraction of `lr` (YOLOv5's lrf).
+    #[arg(long, default_value_t = 0.01)]
+    pub lrf: f64,
+    /// Decoupled weight decay of convolution weights.
+    #[arg(long, default_value_t = 5e-4)]
+    pub weight_decay: f64,
+    /// Linear warm-up steps.
+    #[arg(long, default_value_t = 100)]
+    pub warmup_steps: usize,
+    /// Seed of everything (scene seeds, initialisation, conditions, order).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Fewest and most obstacles per scene.
+    #[arg(long, default_value_t = 0)]
+    pub min_obstacles: usize,
+    #[arg(long, default_value_t = 8)]
+    pub max_obstacles: usize,
+    /// Share of noise-free originals among training samples.
+    #[arg(long, default_value_t = 0.25)]
+    pub clean_fraction: f64,
+    /// Share of Rayleigh among the transmitted training samples (the rest AWGN).
+    #[arg(long, default_value_t = 0.5)]
+    pub rayleigh_fraction: f64,
+    /// Training SNR range (dB), uniform.
+    #[arg(long, default_value_t = -2.0, allow_negative_numbers = true)]
+    pub snr_min: f64,
+    #[arg(long, default_value_t = 15.0, allow_negative_numbers = true)]
+    pub snr_max: f64,
+    /// Share of training samples with sensor background noise.
+    #[arg(long, default_value_t = 0.2)]
+    pub sensor_fraction: f64,
+    /// Sensor noise: Gaussian grain (standard deviation) and clutter specks per image.
+    #[arg(long, default_value_t = 0.1)]
+    pub sensor_sigma: f64,
+    #[arg(long, default_value_t = 6)]
+    pub sensor_specks: usize,
+    /// Test conditions (see `Condition::parse`).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "clean,awgn-0db,awgn-5db,awgn-10db,rayleigh-5db,clean-sensor,awgn-5db-sensor"
+    )]
+    pub test_conditions: Vec<String>,
+    /// Channel widths at strides 2, 4, 8, 16.
+    #[arg(long, value_delimiter = ',', default_value = "16,32,64,128")]
+    pub widths: Vec<usize>,
+    /// Broadcast scheme whose reconstructions are trained on (`raw`; the semantic codec is
+    /// passed in through `train` by its caller).
+    #[arg(long, default_value = "raw")]
+    pub scheme: String,
+    /// Threads for candle and the kernels.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Start afresh even if a checkpoint exists.
+    #[arg(long)]
+    pub fresh: bool,
+    /// Where the shipped weights go.
+    #[arg(long, default_value = "models/detector")]
+    pub out: PathBuf,
+    /// Checkpoints (resume by running the same command again).
+    #[arg(long, default_value = "runs/train-detector")]
+    pub work: PathBuf,
+    /// Per-epoch CSV (`<results>/<name>.csv`).
+    #[arg(long, default_value = "results/detector/training")]
+    pub results: PathBuf,
+}
+
+impl DetectorTrainArgs {
+    /// The defaults (as the CLI has them).
+    pub fn defaults() -> Self {
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Wrap {
+            #[command(flatten)]
+            a: DetectorTrainArgs,
+        }
+        Wrap::parse_from(["detector"]).a
+    }
+
+    /// First train and test scene seeds.
+    pub fn seed_ranges(&self) -> (u64, u64) {
+        let base = self
+            .seed
+            .wrapping_mul(10_000_000)
+            .wrapping_add(1_000_000_000);
+        (base, base + 5_000_000)
+    }
+
+    /// The network of these arguments.
+    pub fn detector_config(&self) -> Result<DetectorConfig> {
+        let w: [usize; 4] = self
+            .widths
+            .clone()
+            .try_into()
+            .map_err(|w| anyhow::anyhow!("--widths takes 4 values, got {w:?}"))?;
+        let c = DetectorConfig {
+            widths: w,
+            ..Default::default()
+        };
+        c.validate().map_err(|e| anyhow::anyhow!("--widths: {e}"))?;
+        Ok(c)
+    }
+
+    fn sensor_noise(&self) -> SensorNoise {
+        SensorNoise {
+            sigma: self.sensor_sigma,
+            specks: self.sensor_specks,
+        }
+    }
+
+    fn check(&self) -> Result<()> {
+        anyhow::ensure!(self.epochs > 0, "--epochs must be >= 1");
+        anyhow::ensure!(self.batch > 0, "--batch must be >= 1");
+        anyhow::ensure!(self.train_images > 0, "--train-images must be >= 1");
+        anyhow::ensure!(self.test_images > 0, "--test-images must be >= 1");
+        anyhow::ensure!(
+            self.min_obstacles <= self.max_obstacles,
+            "--min-obstacles must be <= --max-obstacles"
+        );
+        for (k, v) in [
+            ("--clean-fraction", self.clean_fraction),
+            ("--rayleigh-fraction", self.rayleigh_fraction),
+            ("--sensor-fraction", self.sensor_fraction),
+        ] {
+            anyhow::ensure!((0.0..=1.0).contains(&v), "{k} must be in [0, 1], got {v}");
+        }
+        anyhow::ensure!(
+            self.snr_min.is_finite() && self.snr_max.is_finite() && self.snr_min <= self.snr_max,
+            "--snr-min must be <= --snr-max (finite)"
+        );
+        anyhow::ensure!(
+            self.lr.is_finite() && self.lr > 0.0,
+            "--lr must be a finite number > 0"
+        );
+        anyhow::ensure!(
+            self.sensor_sigma.is_finite() && self.sensor_sigma >= 0.0,
+            "--sensor-sigma must be >= 0"
+        );
+        for c in &self.test_conditions {
+            Condition::parse(c).with_context(|| "--test-conditions".to_string())?;
+        }
+        self.detector_config()?;
+        Ok(())
+    }
+
+    /// The training condition of sample `i` in `epoch`, and its noise seed.
+    fn train_condition(&self, epoch: usize, i: usize) -> (Condition, u64) {
+        let seed = self
+            .seed
+            .wrapping_mul(0x9E37_79B9)
+            .wrapping_add((epoch as u64) << 32)
+            .wrapping_add(i as u64);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let channel = if rng.random_bool(self.clean_fraction) {
+            None
+        } else {
+            let kind = if rng.random_bool(self.rayleigh_fraction) {
+                ChannelKind::Rayleigh
+            } else {
+                ChannelKind::Awgn
+            };
+            Some((kind, rng.random_range(self.snr_min..=self.snr_max)))
+        };
+        let sensor = rng.random_bool(self.sensor_fraction);
+        (Condition { channel, sensor }, rng.random())
+    }
+}
+
+/// AdamW with decoupled weight decay on a subset of the parameters and moments that can be
+/// saved (candle-nn's keeps them private).
+pub struct AdamW {
+    params: Vec<(String, Var, bool)>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    t: usize,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    weight_decay: f64,
+}
+
+impl AdamW {
+    /// Over every learnable parameter of `det` (BatchNorm running statistics excluded);
+    /// weight decay on convolution weights only.
+    pub fn new(det: &Detector, weight_decay: f64) -> Result<Self> {
+        let data = det.varmap.data().lock().expect("var map lock");
+        let mut params: Vec<(String, Var, bool)> = data
+            .iter()
+            .filter(|(k, _)| !k.contains("running_"))
+            .map(|(k, v)| (k.clone(), v.clone(), k.ends_with("conv.weight")))
+            .collect();
+        params.sort_by(|a, b| a.0.cmp(&b.0));
+        let m = params
+            .iter()
+            .map(|p| p.1.zeros_like())
+            .collect::<candle_core::Result<_>>()?;
+        let v = params
+            .iter()
+            .map(|p| p.1.zeros_like())
+            .collect::<candle_core::Result<_>>()?;
+        Ok(Self {
+            params,
+            m,
+            v,
+            t: 0,
+            beta1: 0.937,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay,
+        })
+    }
+
+    /// Steps taken.
+    pub fn steps(&self) -> usize {
+        self.t
+    }
+
+    /// One update with learning rate `lr`; gradients scaled so their global norm is at
+    /// most `max_norm`. Returns the norm before clipping.
+    pub fn step(&mut self, grads: &GradStore, lr: f64, max_norm: f64) -> Result<f64> {
+        let mut sq = 0f64;
+        for (_, var, _) in &self.params {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+            }
+        }
+        let norm = sq.sqrt();
+        if !norm.is_finite() {
+            bail!("non-finite gradient norm {norm}");
+        }
+        let scale = if norm > max_norm {
+            max_norm / norm
+        } else {
+            1.0
+        };
+        self.t += 1;
+        let (b1, b2) = (self.beta1, self.beta2);
+        let c1 = 1.0 - b1.powi(self.t as i32);
+        let c2 = 1.0 - b2.powi(self.t as i32);
+        for (k, (_, var, decay)) in self.params.iter().enumerate() {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let g = (g * scale)?;
+            let m = ((&self.m[k] * b1)? + (&g * (1.0 - b1))?)?;
+            let v = ((&self.v[k] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            let update = ((&m / c1)? / ((&v / c2)?.sqrt()? + self.eps)?)?;
+            let mut w = var.as_tensor().clone();
+            if *decay {
+                w = (w * (1.0 - lr * self.weight_decay))?;
+            }
+            var.set(&(w - (update * lr)?)?)?;
+            self.m[k] = m;
+            self.v[k] = v;
+        }
+        Ok(norm)
+    }
+
+    /// Writes the moments to `path` (safetensors) .
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let mut map: HashMap<String, Tensor> = HashMap::new();
+        for (k, (name, _, _)) in self.params.iter().enumerate() {
+            map.insert(format!("m.{name}"), self.m[k].clone());
+            map.insert(format!("v.{name}"), self.v[k].clone());
+        }
+        candle_core::safetensors::save(&map, path)
+            .with_context(|| format!("writing {}", path.display()))
+    }
+
+    /// Reads moments written by [`AdamW::save`]; `steps` is the step count to resume at.
+    pub fn load(&mut self, path: &Path, steps: usize) -> Result<()> {
+        let map = candle_core::safetensors::load(path, &Device::Cpu)
+            .with_context(|| format!("reading {}", path.display()))?;
+        for (k, (name, var, _)) in self.params.iter().enumerate() {
+            let get = |p: &str| -> Result<Tensor> {
+                let t = map
+                    .get(&format!("{p}.{name}"))
+                    .with_context(|| format!("{}: no {p}.{name}", path.display()))?;
+                anyhow::ensure!(
+                    t.dims() == var.dims(),
+                    "{}: {p}.{name} has shape {:?}, expected {:?}",
+                    path.display(),
+                    t.dims(),
+                    var.dims()
+                );
+                Ok(t.clone())
+            };
+            self.m[k] = get("m")?;
+            self.v[k] = get("v")?;
+        }
+        self.t = steps;
+        Ok(())
+    }
+}
+
+/// Network input and loss targets of a batch.
+pub fn batch_targets(boxes: &[&[BBox]]) -> Vec<Target> {
+    boxes
+        .iter()
+        .enumerate()
+        .flat_map(|(image, bs)| {
+            bs.iter().map(move |b| Target {
+                image,
+                class: 0,
+                bbox: *b,
+            })
+        })
+        .collect()
+}
+
+/// One optimisation step on `images` with their boxes.
+pub fn train_step(
+    det: &Detector,
+    opt: &mut AdamW,
+    lc: &LossConfig,
+    images: &[&GrayImage],
+    boxes: &[&[BBox]],
+    lr: f64,
+) -> Result<Loss> {
+    let x = det.input(images)?;
+    let outputs = det.net.forward_t(&x, true)?;
+    let loss = compute_loss(&outputs, &batch_targets(boxes), &det.config, lc)?;
+    let grads = loss.total.backward()?;
+    opt.step(&grads, lr, 10.0)?;
+    Ok(loss)
+}
+
+/// Test images of one condition, noise fixed by the scene seed.
+pub fn test_images(
+    scenes: &[Scene],
+    cond: &Condition,
+    recon: &mut Reconstruct,
+    noise: &SensorNoise,
+) -> Result<Vec<GrayImage>> {
+    scenes
+        .iter()
+        .map(|s| observe(s, cond, recon, noise, s.seed ^ 0x7E57_0000))
+        .collect()
+}
+
+/// Detections (mAP settings: every candidate above 0.001) of `images`, batched.
+pub fn detect_all(det: &Detector, images: &[GrayImage]) -> Result<Vec<Vec<Detection>>> {
+    let mut out = Vec::with_capacity(images.len());
+    for chunk in images.chunks(64) {
+        let refs: Vec<&GrayImage> = chunk.iter().collect();
+        out.extend(det.detect_batch_with(&refs, &DetectParams::for_map())?);
+    }
+    Ok(out)
+}
+
+/// Test metrics of one condition.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ConditionMetrics {
+    pub condition: String,
+    pub images: usize,
+    /// At the deployment score threshold, IoU 0.5.
+    pub precision: f64,
+    pub recall: f64,
+    pub map50: f64,
+    pub map50_95: f64,
+}
+
+impl ConditionMetrics {
+    /// YOLOv5's fitness.
+    pub fn fitness(&self) -> f64 {
+        0.1 * self.map50 + 0.9 * self.map50_95
+    }
+}
+
+/// Metrics of detections `dets` against `scenes` under the name `condition`.
+pub fn metrics_of(
+    condition: &str,
+    scenes: &[Scene],
+    dets: &[Vec<Detection>],
+    conf: f64,
+) -> ConditionMetrics {
+    let images: Vec<EvalImage> = scenes
+        .iter()
+        .zip(dets)
+        .map(|(s, d)| EvalImage {
+            gt: s.boxes.clone(),
+            dets: d.clone(),
+        })
+        .collect();
+    let stats = coco_map(&images);
+    let c = counts_at(&images, conf, 0.5);
+    ConditionMetrics {
+        condition: condition.to_string(),
+        images: scenes.len(),
+        precision: c.precision(),
+        recall: c.recall(),
+        map50: stats.map50,
+        map50_95: stats.map50_95,
+    }
+}
+
+/// Checkpoint state beside the weights.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainState {
+    epochs_done: usize,
+    steps: usize,
+    best_fitness: f64,
+    best_epoch: Option<usize>,
+    best_metrics: Vec<ConditionMetrics>,
+    args: DetectorTrainArgs,
+}
+
+/// Header of the per-epoch CSV (one row per epoch and test condition).
+pub const EPOCH_HEADER: &str = "epoch,steps,lr,box_loss,obj_loss,cls_loss,train_s,condition,images,precision,recall,map50,map50_95";
+
+/// What a training run produced.
+#[derive(Debug, Clone)]
+pub struct TrainOutcome {
+    /// The shipped stem (`<out>/<name>`).
+    pub stem: PathBuf,
+    /// Best epoch's metrics per test condition.
+    pub best: Vec<ConditionMetrics>,
+    /// Mean training loss (box + obj + cls) of each epoch run in this call.
+    pub epoch_losses: Vec<f64>,
+}
+
+/// Trains with the reconstruction `recon` (the raw scheme's or the semantic codec's).
+pub fn train(
+    args: &DetectorTrainArgs,
+    cfg: &SwarmConfig,
+    recon: &mut Reconstruct,
+    progress: &Progress,
+) -> Result<TrainOutcome> {
+    args.check()?;
+    let config = args.detector_config()?;
+    let noise = args.sensor_noise();
+    let (train_first, test_first) = args.seed_ranges();
+    let t_data = Instant::now();
+    let train_scenes = scenes(
+        cfg,
+        train_first,
+        args.train_images,
+        args.min_obstacles,
+        args.max_obstacles,
+    )?;
+    let test_scenes = scenes(
+        cfg,
+        test_first,
+        args.test_images,
+        args.min_obstacles,
+        args.max_obstacles,
+    )?;
+    let conditions: Vec<Condition> = args
+        .test_conditions
+        .iter()
+        .map(|c| Condition::parse(c))
+        .collect::<Result<_>>()?;
+    let tests: Vec<(String, Vec<GrayImage>)> = conditions
+        .iter()
+        .map(|c| Ok((c.name(), test_images(&test_scenes, c, recon, &noise)?)))
+        .collect::<Result<_>>()?;
+    progress.println(&format!(
+        "detector {}: {} train / {} test scenes, {} test conditions, data in {:.1} s",
+        args.name,
+        train_scenes.len(),
+        test_scenes.len(),
+        tests.len(),
+        t_data.elapsed().as_secs_f64()
+    ));
+
+    let work = args.work.join(&args.name);
+    std::fs::create_dir_all(&work).with_context(|| format!("creating {}", work.display()))?;
+    let last = work.join("last");
+    let best_stem = work.join("best");
+    let opt_path = work.join("last-optimizer.safetensors");
+    let state_path = work.join("state.json");
+    let csv = args.results.join(format!("{}.csv", args.name));
+
+    let mut det = Detector::new(config.clone(), args.seed)?;
+    let mut opt = AdamW::new(&det, args.weight_decay)?;
+    let mut state = TrainState {
+        epochs_done: 0,
+        steps: 0,
+        best_fitness: f64::NEG_INFINITY,
+        best_epoch: None,
+        best_metrics: Vec::new(),
+        args: args.clone(),
+    };
+    if !args.fresh && state_path.exists() {
+        let st: TrainState = serde_json::from_str(
+            &std::fs::read_to_string(&state_path)
+                .with_context(|| format!("reading {}", state_path.display()))?,
+        )
+        .with_context(|| format!("parsing {}", state_path.display()))?;
+        if st.args.detector_config()? != config {
+            bail!(
+                "{}: the checkpoint is of another network (--widths); use --fresh",
+                state_path.display()
+            );
+        }
+        det = Detector::load(&last)
+            .with_context(|| format!("resuming {}", last.display()))?
+            .0;
+        opt = AdamW::new(&det, args.weight_decay)?;
+        opt.load(&opt_path, st.steps)?;
+        progress.println(&format!(
+            "detector {}: resumed after epoch {} ({} steps)",
+            args.name, st.epochs_done, st.steps
+        ));
+        state = TrainState {
+            args: args.clone(),
+            ..st
+        };
+    } else if csv.exists() {
+        std::fs::remove_file(&csv).with_context(|| format!("removing {}", csv.display()))?;
+    }
+    let lc = LossConfig::yolov5(&config);
+    let full_steps = args.train_images.div_ceil(args.batch);
+    let steps_per_epoch = args.steps_per_epoch.unwrap_or(full_steps).min(full_steps);
+    let mut epoch_losses = Vec::new();
+    for epoch in state.epochs_done..args.epochs {
+        let t0 = Instant::now();
+        let mut order: Vec<usize> = (0..train_scenes.len()).collect();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(
+            args.seed ^ (epoch as u64).wrapping_mul(0xA24B_AED4_963E_E407),
+        ));
+        // YOLOv5's linear schedule: lr (1 - e / E) (1 - lrf) + lr lrf.
+        let lf = (1.0 - epoch as f64 / args.epochs as f64) * (1.0 - args.lrf) + args.lrf;
+        let (mut sums, mut n) = ([0f64; 3], 0usize);
+        let mut lr = args.lr * lf;
+        for chunk in order.chunks(args.batch).take(steps_per_epoch) {
+            let mut images = Vec::with_capacity(chunk.len());
+            for &i in chunk {
+                let (cond, seed) = args.train_condition(epoch, i);
+                images.push(observe(&train_scenes[i], &cond, recon, &noise, seed)?);
+            }
+            let refs: Vec<&GrayImage> = images.iter().collect();
+            let boxes: Vec<&[BBox]> = chunk
+                .iter()
+                .map(|&i| train_scenes[i].boxes.as_slice())
+                .collect();
+            let warm = ((state.steps + 1) as f64 / args.warmup_steps.max(1) as f64).min(1.0);
+            lr = args.lr * lf * warm;
+            let l = train_step(&det, &mut opt, &lc, &refs, &boxes, lr)?;
+            state.steps += 1;
+            sums[0] += l.box_loss;
+            sums[1] += l.obj_loss;
+            sums[2] += l.cls_loss;
+            n += 1;
+            progress.tick(&format!(
+                "detector epoch {epoch} step {}: box {:.4} obj {:.4} lr {lr:.2e}",
+                state.steps, l.box_loss, l.obj_loss
+            ));
+        }
+        let train_s = t0.elapsed().as_secs_f64();
+        let mean = sums.map(|s| s / n.max(1) as f64);
+        epoch_losses.push(mean.iter().sum());
+        let mut rows = Vec::new();
+        for (name, images) in &tests {
+            let dets = detect_all(&det, images)?;
+            rows.push(metrics_of(name, &test_scenes, &dets, det.params.conf));
+        }
+        for r in &rows {
+            append_csv(
+                &csv,
+                EPOCH_HEADER,
+                &format!(
+                    "{epoch},{},{lr:.6e},{:.6},{:.6},{:.6},{train_s:.1},{},{},{:.5},{:.5},{:.5},{:.5}",
+                    state.steps,
+                    mean[0],
+                    mean[1],
+                    mean[2],
+                    r.condition,
+                    r.images,
+                    r.precision,
+                    r.recall,
+                    r.map50,
+                    r.map50_95
+                ),
+            )?;
+        }
+        let fitness = rows.iter().map(|r| r.fitness()).sum::<f64>() / rows.len().max(1) as f64;
+        let summary: Vec<String> = rows
+            .iter()
+            .map(|r| format!("{} {:.3}/{:.3}", r.condition, r.map50, r.map50_95))
+            .collect();
+        progress.println(&format!(
+            "detector epoch {epoch}: loss {:.4}, {train_s:.0} s; mAP@0.5/0.5:0.95 {}",
+            mean.iter().sum::<f64>(),
+            summary.join(", ")
+        ));
+        state.epochs_done = epoch + 1;
+        if fitness > state.best_fitness {
+            state.best_fitness = fitness;
+            state.best_epoch = Some(epoch);
+            state.best_metrics = rows.clone();
+            det.save(&best_stem, &manifest(args, &state, train_first, test_first))?;
+        }
+        det.save(&last, &manifest(args, &state, train_first, test_first))?;
+        opt.save(&opt_path)?;
+        std::fs::write(&state_path, serde_json::to_string_pretty(&state)?)
+            .with_context(|| format!("writing {}", state_path.display()))?;
+    }
+    let (best, _) =
+        Detector::load(&best_stem).with_context(|| format!("{}", best_stem.display()))?;
+    let stem = args.out.join(&args.name);
+    best.save(&stem, &manifest(args, &state, train_first, test_first))?;
+    Ok(TrainOutcome {
+        stem,
+        best: state.best_metrics,
+        epoch_losses,
+    })
+}
+
+fn manifest(
+    args: &DetectorTrainArgs,
+    state: &TrainState,
+    train_first: u64,
+    test_first: u64,
+) -> DetectorManifest {
+    let mut m = DetectorManifest::new(args.detector_config().unwrap_or_default());
+    m.training = serde_json::json!({
+        "args": args,
+        "train_scene_seeds": [train_first, train_first + args.train_images as u64],
+        "test_scene_seeds": [test_first, test_first + args.test_images as u64],
+        "loss": LossConfig::yolov5(&m.config),
+        "reconstruction": args.scheme,
+    });
+    m.metrics = serde_json::json!({
+        "best_epoch": state.best_epoch,
+        "epochs_done": state.epochs_done,
+        "steps": state.steps,
+        "fitness": state.best_fitness,
+        "test": state.best_metrics,
+    });
+    m
+}
+
+/// `swarm train detector`: trains on the `--scheme` reconstructions (only `raw` until the
+/// semantic codec is wired here) and prints the shipped stem and its test metrics.
+pub fn run(args: &DetectorTrainArgs, cfg: &SwarmConfig) -> Result<()> {
+    nn::set_threads(args.threads)?;
+    if args.scheme != "raw" {
+        bail!(
+            "--scheme {:?}: only raw reconstructions are available to the detector trainer yet",
+            args.scheme
+        );
+    }
+    let full_steps = args.train_images.div_ceil(args.batch.max(1));
+    let steps = args.steps_per_epoch.unwrap_or(full_steps).min(full_steps);
+    let progress = Progress::new((args.epochs * steps) as u64);
+    let out = nn::install(|| train(args, cfg, &mut raw_reconstruction(), &progress));
+    progress.finish();
+    let out = out?;
+    println!("detector: {}", out.stem.display());
+    for r in &out.best {
+        println!(
+            "  {}: precision {:.3}, recall {:.3}, mAP@0.5 {:.3}, mAP@0.5:0.95 {:.3}",
+            r.condition, r.precision, r.recall, r.map50, r.map50_95
+        );
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn condition_names_round_trip() {
+        for name in [
+            "clean",
+            "awgn-0db",
+            "awgn-5db",
+            "awgn-m2db",
+            "rayleigh-2.5db",
+            "awgn-5db-sensor",
+            "clean-sensor",
+        ] {
+            assert_eq!(Condition::parse(name).unwrap().name(), name);
+        }
+        assert_eq!(
+            Condition::parse("awgn-m2db").unwrap(),
+            Condition::channel(ChannelKind::Awgn, -2.0)
+        );
+        for bad in ["", "awgn", "awgn-5", "foo-5db", "awgn-xdb", "clean-noise"] {
+            assert!(Condition::parse(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn scenes_have_boxes_on_their_dark_blobs_and_noise_is_seeded() {
+        let cfg = SwarmConfig::default_config();
+        let sc = scenes(&cfg, 100, 3, 2, 6).unwrap();
+        for s in &sc {
+            assert!((2..=6).contains(&s.boxes.len()));
+            for b in &s.boxes {
+                let c = b.center();
+                assert_eq!(s.image.get(c.x as usize, c.y as usize), 0.0);
+                assert!((b.width() - 4.0).abs() < 1e-9);
+            }
+        }
+        let mut recon = raw_reconstruction();
+        let noise = SensorNoise {
+            sigma: 0.1,
+            specks: 6,
+        };
+        let c = Condition {
+            channel: Some((ChannelKind::Awgn, 0.0)),
+            sensor: true,
+        };
+        let a = observe(&sc[0], &c, &mut recon, &noise, 9).unwrap();
+        let b = observe(&sc[0], &c, &mut recon, &noise, 9).unwrap();
+        let d = observe(&sc[0], &c, &mut recon, &noise, 10).unwrap();
+        assert_eq!(a, b);
+        assert_ne!(a, d);
+        assert!(a.pixels.iter().all(|v| (0.0..=1.0).contains(v)));
+        let clean = observe(&sc[0], &Condition::CLEAN, &mut recon, &noise, 9).unwrap();
+        assert_eq!(clean, sc[0].image);
+    }
+
+    #[test]
+    fn a_few_dozen_steps_lower_the_loss() {
+        let cfg = SwarmConfig::default_config();
+        let sc = scenes(&cfg, 7, 8, 4, 6).unwrap();
+        let det = Detector::new(DetectorConfig::default(), 5).unwrap();
+        let mut opt = AdamW::new(&det, 5e-4).unwrap();
+        let lc = LossConfig::yolov5(&det.config);
+        let images: Vec<&GrayImage> = sc.iter().map(|s| &s.image).collect();
+        let boxes: Vec<&[BBox]> = sc.iter().map(|s| s.boxes.as_slice()).collect();
+        let mut losses = Vec::new();
+        for _ in 0..40 {
+            let l = train_step(&det, &mut opt, &lc, &images, &boxes, 3e-3).unwrap();
+            losses.push(l.box_loss + l.obj_loss + l.cls_loss);
+        }
+        let first = losses[..3].iter().sum::<f64>() / 3.0;
+        let last = losses[losses.len() - 3..].iter().sum::<f64>() / 3.0;
+        println!("tiny training: loss {first:.4} -> {last:.4}");
+        assert!(
+            last < 0.6 * first,
+            "loss {first:.4} -> {last:.4}: {losses:?}"
+        );
+        assert_eq!(opt.steps(), 40);
+    }
+
+    #[test]
+    fn a_tiny_run_writes_checkpoint_csv_model_and_resumes() {
+        let cfg = SwarmConfig::default_config();
+        let dir = std::env::temp_dir().join(format!("train-detector-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let args = DetectorTrainArgs {
+            epochs: 1,
+            train_images: 4,
+            test_images: 2,
+            batch: 2,
+            test_conditions: vec!["clean".into(), "awgn-m2db-sensor".into()],
+            out: dir.join("models"),
+            work: dir.join("work"),
+            results: dir.join("results"),
+            ..DetectorTrainArgs::defaults()
+        };
+        let progress = Progress::new(0);
+        let mut recon = raw_reconstruction();
+        let out = train(&args, &cfg, &mut recon, &progress).unwrap();
+        assert_eq!(out.epoch_losses.len(), 1);
+        assert_eq!(out.best.len(), 2);
+        let (det, m) = Detector::load(&out.stem).unwrap();
+        assert_eq!(det.config, DetectorConfig::default());
+        assert_eq!(m.training["args"]["train_images"], 4);
+        let csv = std::fs::read_to_string(dir.join("results/detector.csv")).unwrap();
+        assert_eq!(csv.lines().count(), 3, "{csv}");
+        assert!(csv.lines().nth(2).unwrap().contains("awgn-m2db-sensor"));
+        // Resume with one more epoch: one more epoch of rows, steps continue.
+        let args2 = DetectorTrainArgs { epochs: 2, ..args };
+        let out2 = train(&args2, &cfg, &mut recon, &progress).unwrap();
+        assert_eq!(out2.epoch_losses.len(), 1);
+        let csv = std::fs::read_to_string(dir.join("results/detector.csv")).unwrap();
+        assert_eq!(csv.lines().count(), 5, "{csv}");
+        assert!(csv.lines().nth(3).unwrap().starts_with("1,4,"), "{csv}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
