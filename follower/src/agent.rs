@@ -71,6 +71,12 @@ pub enum FollowerError {
     /// The episode has no follower with this id.
     #[error("follower id {id} is outside the episode's {n_followers} followers")]
     UnknownId { id: usize, n_followers: u32 },
+    /// The broadcast scheme's model files are missing or unusable.
+    #[error("broadcast scheme {scheme}: {source}")]
+    Scheme {
+        scheme: &'static str,
+        source: nn::store::StoreError,
+    },
 }
 
 /// What the follower did.
@@ -170,7 +176,18 @@ pub fn run(
     let frames = node.frame_inbox()?;
     let actions = node.action_outbox()?;
     let mut channel = Channel::new(args.channel, args.snr_db, args.channel_seed);
+    // The configured scheme's receiver is loaded now, so a bad weight file is a start-up
+    // error; a frame of another scheme gets its receiver when it first arrives.
+    let codec_dir = Path::new(&cfg.broadcast.codec);
+    let configured = SchemeId::from_name(&cfg.broadcast.scheme).unwrap_or(SchemeId::Raw);
     let mut decoders: HashMap<SchemeId, Box<dyn ReceiveScheme>> = HashMap::new();
+    decoders.insert(
+        configured,
+        decoder(configured, codec_dir, id).map_err(|source| FollowerError::Scheme {
+            scheme: configured.name(),
+            source,
+        })?,
+    );
     let footprint = Footprint::new(Vector2::zeros(), cfg.arena.half_size);
     let controller = Controller::from_config(cfg)?;
     info!(agent = id, instance = args.instance.as_str(), channel = ?args.channel, snr_db = args.snr_db, "follower up");
@@ -239,9 +256,13 @@ pub fn run(
                     .validate(payload.len())
                     .map_err(|e| e.to_string())
                     .and_then(|scheme| {
+                        if let std::collections::hash_map::Entry::Vacant(v) = decoders.entry(scheme)
+                        {
+                            v.insert(decoder(scheme, codec_dir, id).map_err(|e| e.to_string())?);
+                        }
                         decoders
-                            .entry(scheme)
-                            .or_insert_with(|| decoder(scheme))
+                            .get_mut(&scheme)
+                            .expect("inserted above")
                             .decode(&payload, &mut channel)
                             .map_err(|e| e.to_string())
                     });

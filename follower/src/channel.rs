@@ -52,6 +52,15 @@ impl Channel {
     /// Sends one frame of symbols; returns the equalised received symbols and the fading
     /// coefficient of the frame (1 for AWGN).
     pub fn transmit(&mut self, x: &[Complex<f64>]) -> (Vec<Complex<f64>>, Complex<f64>) {
+        let (noise, h) = self.equalised_noise(x.len());
+        (x.iter().zip(&noise).map(|(xi, n)| xi + n).collect(), h)
+    }
+
+    /// The noise of one frame of `n` symbols as the receiver sees it after equalisation:
+    /// y / h = x + n / h, so the whole channel is additive given the frame. Returns the
+    /// noise and the frame's fading coefficient. Training adds this to its tensors, which
+    /// keeps the channel differentiable with respect to the transmitted symbols.
+    pub fn equalised_noise(&mut self, n: usize) -> (Vec<Complex<f64>>, Complex<f64>) {
         let h = match self.kind {
             ChannelKind::Awgn => Complex::new(1.0, 0.0),
             ChannelKind::Rayleigh => {
@@ -60,14 +69,21 @@ impl Channel {
             }
         };
         let sigma = self.noise_sigma();
-        let y = x
-            .iter()
-            .map(|xi| {
-                let n = Complex::new(self.gaussian() * sigma, self.gaussian() * sigma);
-                (h * xi + n) / h
-            })
+        let noise = (0..n)
+            .map(|_| Complex::new(self.gaussian() * sigma, self.gaussian() * sigma) / h)
             .collect();
-        (y, h)
+        (noise, h)
+    }
+
+    /// [`Self::equalised_noise`] for a frame of `n_real` real values (pairs are the real
+    /// and imaginary parts of one symbol), interleaved as the values are.
+    pub fn equalised_noise_real(&mut self, n_real: usize) -> Vec<f32> {
+        let (noise, _) = self.equalised_noise(n_real.div_ceil(2));
+        noise
+            .iter()
+            .flat_map(|c| [c.re as f32, c.im as f32])
+            .take(n_real)
+            .collect()
     }
 }
 

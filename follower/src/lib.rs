@@ -5,6 +5,7 @@
 //! Layout:
 //! - [`sensor`]: the sensor model, the only code that reads ground truth; obstacle fusion.
 //! - [`channel`]: AWGN / Rayleigh block fading, one seeded channel per follower.
+//! - [`codec`]: the semantic decoder, its local loss, and the `semantic` receiver.
 //! - [`scheme`]: the receive side of each broadcast scheme.
 //! - [`extract`]: connected components -> obstacle positions (the classical baseline).
 //! - [`controller`]: the classical formation + obstacle-avoidance controller.
@@ -17,6 +18,7 @@
 
 pub mod agent;
 pub mod channel;
+pub mod codec;
 pub mod controller;
 pub mod detector;
 pub mod extract;

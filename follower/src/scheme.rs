@@ -1,9 +1,12 @@
 //! Receive side of the broadcast schemes: frame bytes -> channel -> reconstructed image.
 
 use crate::channel::Channel;
+use crate::codec::{receivers, SemanticReceiver};
 use ipc_types::broadcast::unpack_bits;
 use ipc_types::{GrayImage, SchemeId, IMAGE_SIDE};
 use nalgebra::Complex;
+use nn::store::StoreError;
+use std::path::Path;
 
 /// A frame that cannot be decoded.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -15,6 +18,12 @@ pub enum DecodeError {
         got: usize,
         need: usize,
     },
+    /// The payload does not fit the receiver (preamble, bit depth, length).
+    #[error("malformed frame: {0}")]
+    Malformed(String),
+    /// The decoder's network failed (or produced non-finite values).
+    #[error("decoder failed: {0}")]
+    Model(String),
 }
 
 /// A decoder on a follower.
@@ -57,11 +66,20 @@ impl ReceiveScheme for RawReceiver {
     }
 }
 
-/// The decoder of a scheme.
-pub fn decoder(id: SchemeId) -> Box<dyn ReceiveScheme> {
-    match id {
+/// The receiver of a scheme for follower `follower_id`: for `semantic`, decoder
+/// `follower_id mod K` of the codec directory `codec_dir` (K decoders were trained).
+pub fn decoder(
+    id: SchemeId,
+    codec_dir: &Path,
+    follower_id: usize,
+) -> Result<Box<dyn ReceiveScheme>, StoreError> {
+    Ok(match id {
         SchemeId::Raw => Box::new(RawReceiver),
-    }
+        SchemeId::Semantic => {
+            let k = receivers(codec_dir)?.max(1);
+            Box::new(SemanticReceiver::load(codec_dir, follower_id % k)?)
+        }
+    })
 }
 
 #[cfg(test)]

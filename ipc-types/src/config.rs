@@ -146,8 +146,11 @@ pub struct SensorConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct BroadcastConfig {
-    /// Scheme name (`raw`).
+    /// Scheme name: `semantic` (the PPO-trained codec) or `raw` (1 bit per pixel).
     pub scheme: String,
+    /// Directory of the semantic codec: `encoder.safetensors/.json` for the leader,
+    /// `decoder-<k>.safetensors/.json` for the followers (follower i uses decoder i mod K).
+    pub codec: String,
     /// The leader broadcasts every this many ticks.
     pub every_ticks: u64,
     /// A follower falls back to local sensing when its newest frame is older than
@@ -409,7 +412,13 @@ impl SwarmConfig {
         if crate::SchemeId::from_name(&b.scheme).is_none() {
             return Err(invalid(
                 "broadcast.scheme",
-                format!("unknown scheme {:?} (known: raw)", b.scheme),
+                format!("unknown scheme {:?} (known: semantic, raw)", b.scheme),
+            ));
+        }
+        if b.scheme == "semantic" && b.codec.is_empty() {
+            return Err(invalid(
+                "broadcast.codec",
+                "the semantic scheme needs the codec's model directory",
             ));
         }
         if b.every_ticks == 0 {

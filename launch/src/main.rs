@@ -103,6 +103,16 @@ enum Cmd {
 
 #[derive(Subcommand)]
 enum TrainCmd {
+    /// The semantic codec: PPO-trained encoder + K decoders, and the w/t MSE baseline.
+    Codec {
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        args: launch::train::codec::CodecTrainArgs,
+        /// Threads for candle and the kernels.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
     /// MAPPO teachers per swarm size (stages a, b, c) and the distilled hybrid policy.
     Policy {
         #[command(flatten)]
@@ -142,6 +152,16 @@ enum TrainCmd {
 
 #[derive(Subcommand)]
 enum EvalCmd {
+    /// SSIM/PSNR vs SNR of the codecs over AWGN and Rayleigh: Figures 6-9, grid, export.
+    Codec {
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        args: launch::eval::codec::CodecEvalArgs,
+        /// Threads for candle and the kernels.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
     /// DecAF vs SemanticBC-DecAF vs classical through the real pipeline: Figures 13 and 14.
     Formation {
         #[command(flatten)]
@@ -207,6 +227,14 @@ enum EvalCmd {
 
 #[derive(Subcommand)]
 enum BenchCmd {
+    /// Semantic encoder and decoder per frame at batch 1 on one thread (shipped weights).
+    Codec {
+        #[command(flatten)]
+        common: Common,
+        /// Frames to time per row.
+        #[arg(long, default_value_t = 500)]
+        frames: usize,
+    },
     /// Lockstep ticks per second and state->action round trip per swarm size.
     Lockstep {
         #[command(flatten)]
@@ -367,6 +395,19 @@ async fn run() -> Result<()> {
         }
         Cmd::Train {
             which:
+                TrainCmd::Codec {
+                    common,
+                    args,
+                    threads,
+                },
+        } => {
+            nn::set_threads(threads)?;
+            ipc_types::process::init_logging(Some(&args.work), "train-codec")?;
+            let cfg = SwarmConfig::load(&common.config)?;
+            nn::install(|| launch::train::codec::run(&cfg, &args))
+        }
+        Cmd::Train {
+            which:
                 TrainCmd::Policy {
                     common,
                     sizes,
@@ -421,6 +462,22 @@ async fn run() -> Result<()> {
                         e.n, e.success_rate, e.mean_steps, e.obstacle_collision_rate
                     );
                 }
+            }
+            Ok(())
+        }
+        Cmd::Eval {
+            which:
+                EvalCmd::Codec {
+                    common,
+                    args,
+                    threads,
+                },
+        } => {
+            nn::set_threads(threads)?;
+            ipc_types::process::init_logging(Some(&args.out), "eval-codec")?;
+            let cfg = SwarmConfig::load(&common.config)?;
+            for f in nn::install(|| launch::eval::codec::run(&cfg, &args))? {
+                println!("{}", f.display());
             }
             Ok(())
         }
@@ -513,6 +570,15 @@ async fn run() -> Result<()> {
                     e.success_rate, e.mean_steps, e.obstacle_collision_rate
                 );
             }
+            Ok(())
+        }
+        Cmd::Bench {
+            which: BenchCmd::Codec { common, frames },
+        } => {
+            nn::set_threads(1)?;
+            let cfg = SwarmConfig::load(&common.config)?;
+            let codec_dir = PathBuf::from(&cfg.broadcast.codec);
+            println!("{}", launch::bench::codec(&cfg, &codec_dir, frames)?);
             Ok(())
         }
         Cmd::Bench {

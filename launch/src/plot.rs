@@ -36,6 +36,117 @@ pub enum PlotError {
     },
 }
 
+/// One curve of a [`line_chart`]: label and points (x, y, 95% half-width; 0 for none).
+pub struct Curve {
+    /// Legend label.
+    pub label: String,
+    /// Points (x, y, error half-width).
+    pub points: Vec<(f64, f64, f64)>,
+}
+
+/// Axes and title of a [`line_chart`].
+pub struct ChartSpec<'a> {
+    /// Title.
+    pub title: &'a str,
+    /// X axis label.
+    pub x_desc: &'a str,
+    /// Y axis label.
+    pub y_desc: &'a str,
+    /// Y range; `None` fits the data.
+    pub y_range: Option<(f64, f64)>,
+}
+
+/// A line chart with optional error bars on `area` (curves coloured by index).
+pub fn line_chart<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    spec: &ChartSpec,
+    curves: &[Curve],
+) -> Result<(), String> {
+    register_font();
+    let pts = || curves.iter().flat_map(|c| c.points.iter());
+    let finite = |v: &f64| v.is_finite();
+    let x0 = pts()
+        .map(|p| p.0)
+        .filter(finite)
+        .fold(f64::INFINITY, f64::min);
+    let x1 = pts()
+        .map(|p| p.0)
+        .filter(finite)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let (y0, y1) = spec.y_range.unwrap_or_else(|| {
+        let lo = pts()
+            .map(|p| p.1 - p.2)
+            .filter(finite)
+            .fold(f64::INFINITY, f64::min);
+        let hi = pts()
+            .map(|p| p.1 + p.2)
+            .filter(finite)
+            .fold(f64::NEG_INFINITY, f64::max);
+        let pad = (hi - lo).abs().max(1e-6) * 0.05;
+        (lo - pad, hi + pad)
+    });
+    if !(x0.is_finite() && x1.is_finite() && y0.is_finite() && y1.is_finite()) {
+        return Err(format!("{}: no finite points to draw", spec.title));
+    }
+    let xpad = (x1 - x0).abs().max(1e-6) * 0.03;
+    let e = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
+    let mut chart = ChartBuilder::on(area)
+        .caption(spec.title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(55)
+        .build_cartesian_2d((x0 - xpad)..(x1 + xpad), y0..y1)
+        .map_err(e)?;
+    chart
+        .configure_mesh()
+        .x_desc(spec.x_desc)
+        .y_desc(spec.y_desc)
+        .draw()
+        .map_err(e)?;
+    for (k, c) in curves.iter().enumerate() {
+        let color = Palette99::pick(k).to_rgba();
+        let shown: Vec<(f64, f64, f64)> = c
+            .points
+            .iter()
+            .copied()
+            .filter(|p| p.1.is_finite())
+            .collect();
+        chart
+            .draw_series(LineSeries::new(
+                shown.iter().map(|p| (p.0, p.1)),
+                color.stroke_width(2),
+            ))
+            .map_err(e)?
+            .label(c.label.clone())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+        chart
+            .draw_series(
+                shown
+                    .iter()
+                    .map(|p| Circle::new((p.0, p.1), 3, color.filled())),
+            )
+            .map_err(e)?;
+        chart
+            .draw_series(
+                shown.iter().filter(|p| p.2 > 0.0).map(|p| {
+                    ErrorBar::new_vertical(p.0, p.1 - p.2, p.1, p.1 + p.2, color.filled(), 6)
+                }),
+            )
+            .map_err(e)?;
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()
+        .map_err(e)?;
+    Ok(())
+}
+
 fn disc(c: [f64; 2], r: f64, n: usize) -> Vec<(f64, f64)> {
     (0..n)
         .map(|k| {

@@ -91,7 +91,7 @@ pub fn render(
     let mut files = vec![out.join("aerial.png"), out.join("semantic.png")];
     save_rgb(&files[0], &aerial)?;
     save_gray(&files[1], &sem, &[])?;
-    let payload = RawScheme.encode(&sem);
+    let payload = RawScheme.encode(&sem)?;
     let fp = *cam.footprint();
     for (k, &snr) in snrs.iter().enumerate() {
         let mut ch = Channel::new(ChannelKind::Awgn, snr, cfg.channel.seed + k as u64);

@@ -10,6 +10,7 @@ use ipc_types::{
     FORMAT_VERSION,
 };
 use nalgebra::Vector2;
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 use tracing::{info, info_span, warn};
@@ -23,6 +24,12 @@ pub enum LeaderError {
     /// No state arrived for too long: the world is gone.
     #[error(transparent)]
     WorldSilent(#[from] ipc_types::services::WorldSilent),
+    /// The scheme's model files are missing or unusable.
+    #[error("broadcast scheme {scheme}: {source}")]
+    Scheme {
+        scheme: &'static str,
+        source: nn::store::StoreError,
+    },
 }
 
 /// What the leader did.
@@ -38,6 +45,8 @@ pub struct LeaderSummary {
     pub frame_bytes: usize,
     /// States rejected as malformed.
     pub rejected_states: u64,
+    /// Frames the encoder failed on (skipped).
+    pub failed_frames: u64,
 }
 
 /// The camera over the configured arena.
@@ -74,6 +83,13 @@ pub fn run(
     instance: &Instance,
     stop: &AtomicBool,
 ) -> Result<LeaderSummary, LeaderError> {
+    let scheme_id = SchemeId::from_name(&cfg.broadcast.scheme).unwrap_or(SchemeId::Raw);
+    // Load the model before joining the swarm: a bad weight file fails fast and alone.
+    let mut scheme: Box<dyn BroadcastScheme> = encoder(scheme_id, Path::new(&cfg.broadcast.codec))
+        .map_err(|source| LeaderError::Scheme {
+            scheme: scheme_id.name(),
+            source,
+        })?;
     let node = SwarmNode::create(instance, "leader")?;
     let mut states = StateWatch::new(
         node.world_state_inbox()?,
@@ -81,8 +97,6 @@ pub fn run(
         Duration::from_millis(cfg.lockstep.world_timeout_ms),
     );
     let frames = node.frame_outbox()?;
-    let scheme_id = SchemeId::from_name(&cfg.broadcast.scheme).unwrap_or(SchemeId::Raw);
-    let mut scheme: Box<dyn BroadcastScheme> = encoder(scheme_id);
     let cam = camera(cfg);
     info!(
         instance = instance.as_str(),
@@ -123,7 +137,14 @@ pub fn run(
         let t0 = Instant::now();
         let (obstacles, followers) = scene(cfg, &state);
         let sem = semantic_image(&cam.render(&obstacles, &followers));
-        let bytes = scheme.encode(&sem);
+        let bytes = match scheme.encode(&sem) {
+            Ok(b) => b,
+            Err(e) => {
+                summary.failed_frames += 1;
+                warn!(error = %e, "encoder failed; frame skipped");
+                continue;
+            }
+        };
         frame_time += t0.elapsed();
         let header = BroadcastHeader {
             format_version: FORMAT_VERSION,

@@ -58,6 +58,7 @@ mod gemm;
 mod kernels;
 pub mod metrics;
 pub mod ops;
+pub mod store;
 
 pub use batch_norm::{batch_norm, BatchNorm, BatchNormConfig};
 pub use conv::{

@@ -116,7 +116,8 @@ pub fn run_episode(
         })
         .collect();
     let scheme = SchemeId::from_name(&cfg.broadcast.scheme).unwrap_or(SchemeId::Raw);
-    let payload = encoder(scheme).encode(&semantic_image(&cam.render(&discs, &[])));
+    let codec_dir = std::path::Path::new(&cfg.broadcast.codec);
+    let payload = encoder(scheme, codec_dir)?.encode(&semantic_image(&cam.render(&discs, &[])))?;
     let mut channels: Vec<Channel> = (0..n)
         .map(|k| {
             Channel::new(
@@ -126,7 +127,10 @@ pub fn run_episode(
             )
         })
         .collect();
-    let mut dec: Box<dyn ReceiveScheme> = decoder(scheme);
+    // Each follower decodes with its own receiver (decoder id mod K of the codec).
+    let mut decoders: Vec<Box<dyn ReceiveScheme>> = (0..n)
+        .map(|id| decoder(scheme, codec_dir, id))
+        .collect::<Result<_, _>>()?;
     let mut rewards = Vec::with_capacity(max_ticks as usize);
     let mut formed_at = None;
     for tick in 0..max_ticks {
@@ -143,7 +147,7 @@ pub fn run_episode(
             let obstacles: Vec<ObstacleEstimate> = match method.snr() {
                 None => o.local_obstacles.clone(),
                 Some(_) => {
-                    let img = dec.decode(&payload, &mut channels[id])?;
+                    let img = decoders[id].decode(&payload, &mut channels[id])?;
                     let mut est = extract_obstacles(
                         &img,
                         &footprint,

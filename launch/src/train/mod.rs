@@ -5,6 +5,7 @@
 //! Layout: [`env`] (vectorised in-process episodes), [`mappo`] (the learner), this file
 //! (stages, teachers, distillation, files, CSVs).
 
+pub mod codec;
 pub mod detector;
 pub mod env;
 pub mod mappo;

@@ -17,6 +17,8 @@ fn main() -> std::process::ExitCode {
 fn run() -> Result<()> {
     let cli = Cli::parse();
     let (cfg, instance) = cli.process.start("leader")?;
+    // The encoder runs on one thread: the leader shares two cores with the followers.
+    nn::set_threads(1)?;
     let stop = ipc_types::process::termination_flag();
     match leader::broadcaster::run(&cfg, &instance, &stop) {
         Ok(s) => {
@@ -26,6 +28,7 @@ fn run() -> Result<()> {
                 frame_bytes = s.frame_bytes,
                 mean_frame_us = format!("{:.0}", s.mean_frame_us),
                 rejected_states = s.rejected_states,
+                failed_frames = s.failed_frames,
                 "leader summary"
             );
             Ok(())

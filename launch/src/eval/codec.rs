@@ -1,0 +1,660 @@
+//! `swarm eval codec`: the paper's transmission figures on the held-out test set.
+//!
+//! - Figures 6 and 8: SSIM and PSNR vs SNR over AWGN and Rayleigh fading for the PPO-trained
+//!   codec (`semantic`), the w/t MSE baseline (`mse`) and the `raw` scheme. Image `i` is
+//!   decoded by receiver `i mod K`, through noise seeded by (image, SNR, channel), so every
+//!   scheme sees the same images and the two codecs the same noise.
+//! - Figure 7: SSIM of each decoder at -2 dB AWGN (every image through every decoder).
+//! - Figure 9: encoder reward per epoch (AWGN, Rayleigh) and decoder loss per epoch for the
+//!   receiver-count study, from the training CSVs.
+//! - `grid.png`: originals and reconstructions at a few SNRs.
+//! - `export/index.csv` + 8-bit PNGs: every (scheme, channel, SNR, image) of the sweep, so the
+//!   metrics can be recomputed with another tool.
+//!
+//! PSNR: an image's MSE is floored at (0.5/255)^2, half an 8-bit step (PSNR <= 54.15 dB),
+//! so a perfect reconstruction (the raw scheme at high SNR) has a finite value.
+
+use crate::plot::{line_chart, register_font, ChartSpec, Curve};
+use crate::train::codec::{reconstruct, Codec, ImageSet};
+use anyhow::{bail, Context, Result};
+use candle_core::Tensor;
+use follower::channel::Channel;
+use follower::scheme::{RawReceiver, ReceiveScheme};
+use ipc_types::config::ChannelKind;
+use ipc_types::{GrayImage, SwarmConfig, IMAGE_SIDE};
+use leader::scheme::{BroadcastScheme, RawScheme};
+use plotters::prelude::*;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// The PSNR floor's MSE: half an 8-bit quantisation step, squared.
+pub const MSE_FLOOR: f64 = (0.5 / 255.0) * (0.5 / 255.0);
+
+/// The command line of `swarm eval codec`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CodecEvalArgs {
+    /// Directory with `semantic/` and `mse/` codecs.
+    #[arg(long, default_value = "models/codec")]
+    pub models: PathBuf,
+    /// Test images per SNR point (the first ones of the held-out split).
+    #[arg(long, default_value_t = 100)]
+    pub images: usize,
+    /// Lowest, highest SNR and the step (dB).
+    #[arg(long, value_delimiter = ',', default_value = "-8,16,2")]
+    pub snr_sweep: Vec<f64>,
+    /// Training CSVs (Figure 9).
+    #[arg(long, default_value = "results/codec/training")]
+    pub training: PathBuf,
+    /// Output directory.
+    #[arg(long, default_value = "results/codec")]
+    pub out: PathBuf,
+    /// Skip writing the PNG export of every reconstruction.
+    #[arg(long)]
+    pub no_export: bool,
+}
+
+/// PSNR with the MSE floored at [`MSE_FLOOR`].
+pub fn psnr_floored(a: &[f32], b: &[f32]) -> f64 {
+    let mse = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+        .sum::<f64>()
+        / a.len().max(1) as f64;
+    10.0 * (1.0 / mse.max(MSE_FLOOR)).log10()
+}
+
+/// One reconstruction's scores.
+#[derive(Debug, Clone)]
+struct Row {
+    scheme: &'static str,
+    channel: ChannelKind,
+    snr_db: f64,
+    ssim: f64,
+    psnr: f64,
+}
+
+fn channel_name(k: ChannelKind) -> &'static str {
+    match k {
+        ChannelKind::Awgn => "awgn",
+        ChannelKind::Rayleigh => "rayleigh",
+    }
+}
+
+fn noise_seed(kind: ChannelKind, snr_db: f64) -> u64 {
+    0x5eed_0000
+        ^ ((snr_db * 10.0).round() as i64 as u64).wrapping_mul(7919)
+        ^ ((kind == ChannelKind::Rayleigh) as u64) << 40
+}
+
+fn to_gray(t: &Tensor) -> Result<GrayImage> {
+    Ok(GrayImage {
+        side: IMAGE_SIDE,
+        pixels: t.flatten_all()?.to_vec1()?,
+    })
+}
+
+/// Reconstructions of the test images by `codec`, image `i` by decoder `i mod K`.
+fn codec_images(
+    codec: &Codec,
+    bits: u8,
+    x: &Tensor,
+    kind: ChannelKind,
+    snr: f64,
+) -> Result<Vec<GrayImage>> {
+    let all = reconstruct(codec, bits, x, kind, snr, noise_seed(kind, snr))?;
+    let k = all.len();
+    (0..x.dim(0)?)
+        .map(|i| to_gray(&all[i % k].get(i)?))
+        .collect()
+}
+
+fn raw_images(originals: &[GrayImage], kind: ChannelKind, snr: f64) -> Result<Vec<GrayImage>> {
+    originals
+        .iter()
+        .enumerate()
+        .map(|(i, img)| {
+            let payload = RawScheme.encode(img)?;
+            let mut ch = Channel::new(kind, snr, noise_seed(kind, snr) ^ i as u64);
+            Ok(RawReceiver.decode(&payload, &mut ch)?)
+        })
+        .collect()
+}
+
+fn save_png(path: &Path, img: &GrayImage) -> Result<()> {
+    let bytes: Vec<u8> = img
+        .pixels
+        .iter()
+        .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+        .collect();
+    let buf = image::GrayImage::from_raw(img.side as u32, img.side as u32, bytes)
+        .context("image buffer size")?;
+    buf.save(path)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// The 8-bit version of an image (what the export holds), so the CSV's metrics are exactly
+/// those of the exported files.
+fn quantise8(img: &GrayImage) -> GrayImage {
+    GrayImage {
+        side: img.side,
+        pixels: img
+            .pixels
+            .iter()
+            .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() / 255.0)
+            .collect(),
+    }
+}
+
+fn score(a: &GrayImage, b: &GrayImage) -> Result<(f64, f64)> {
+    Ok((
+        nn::metrics::ssim(&a.pixels, &b.pixels, a.side, 1.0)?,
+        psnr_floored(&a.pixels, &b.pixels),
+    ))
+}
+
+fn mean_ci(xs: &[f64]) -> (f64, f64) {
+    crate::eval::formation::mean_ci(xs)
+}
+
+/// Runs the evaluation; returns the files written.
+pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
+    if args.snr_sweep.len() != 3
+        || args.snr_sweep[2] <= 0.0
+        || args.snr_sweep[0] > args.snr_sweep[1]
+    {
+        bail!("--snr-sweep takes low,high,step with low <= high and step > 0");
+    }
+    if args.images == 0 {
+        bail!("--images must be >= 1");
+    }
+    let mut snrs = Vec::new();
+    let mut s = args.snr_sweep[0];
+    while s <= args.snr_sweep[1] + 1e-9 {
+        snrs.push(s);
+        s += args.snr_sweep[2];
+    }
+    let (semantic, sm) = Codec::load(&args.models.join("semantic"))
+        .with_context(|| format!("loading the PPO codec from {}", args.models.display()))?;
+    let (mse, mm) = Codec::load(&args.models.join("mse"))
+        .with_context(|| format!("loading the MSE codec from {}", args.models.display()))?;
+    let test_first = sm.training["test_seeds"][0]
+        .as_u64()
+        .context("the semantic manifest has no test_seeds")?;
+    let test_end = sm.training["test_seeds"][1].as_u64().unwrap_or(u64::MAX);
+    if test_first + args.images as u64 > test_end {
+        bail!(
+            "--images {} exceeds the {} held-out test images",
+            args.images,
+            test_end - test_first
+        );
+    }
+    let test = ImageSet::render(cfg, test_first, args.images)?;
+    let originals: Vec<GrayImage> = (0..test.len()).map(|i| test.image(i)).collect();
+    let idx: Vec<usize> = (0..test.len()).collect();
+    let x = test.batch(&idx)?;
+    std::fs::create_dir_all(&args.out)?;
+    let export = args.out.join("export");
+    if !args.no_export {
+        std::fs::create_dir_all(export.join("original"))?;
+        for (i, img) in originals.iter().enumerate() {
+            save_png(
+                &export.join(format!("original/{:06}.png", test_first + i as u64)),
+                img,
+            )?;
+        }
+    }
+
+    // The sweep.
+    let mut rows: Vec<Row> = Vec::new();
+    let mut index =
+        String::from("scheme,channel,snr_db,decoder,original,reconstructed,ssim,psnr\n");
+    let codecs: [(&'static str, &Codec, u8); 2] =
+        [("semantic", &semantic, sm.bits), ("mse", &mse, mm.bits)];
+    for kind in [ChannelKind::Awgn, ChannelKind::Rayleigh] {
+        for &snr in &snrs {
+            let mut sets: Vec<(&'static str, usize, Vec<GrayImage>)> = Vec::new();
+            for (name, codec, bits) in codecs {
+                sets.push((
+                    name,
+                    codec.decoders.len(),
+                    codec_images(codec, bits, &x, kind, snr)?,
+                ));
+            }
+            sets.push(("raw", 1, raw_images(&originals, kind, snr)?));
+            for (name, k, imgs) in sets {
+                let dir = format!("{name}/{}/{snr:+05.1}", channel_name(kind));
+                if !args.no_export && name != "raw" {
+                    std::fs::create_dir_all(export.join(&dir))?;
+                }
+                for (i, img) in imgs.iter().enumerate() {
+                    let img8 = quantise8(img);
+                    let (ssim, psnr) = score(&originals[i], &img8)?;
+                    let decoder = i % k;
+                    rows.push(Row {
+                        scheme: name,
+                        channel: kind,
+                        snr_db: snr,
+                        ssim,
+                        psnr,
+                    });
+                    if !args.no_export && name != "raw" {
+                        let seed = test_first + i as u64;
+                        let rel = format!("{dir}/{seed:06}-d{decoder}.png");
+                        save_png(&export.join(&rel), &img8)?;
+                        writeln!(
+                            index,
+                            "{name},{},{snr},{decoder},original/{seed:06}.png,{rel},{ssim:.6},{psnr:.4}",
+                            channel_name(kind)
+                        )?;
+                    }
+                }
+            }
+        }
+    }
+    let mut files = Vec::new();
+    if !args.no_export {
+        let p = export.join("index.csv");
+        std::fs::write(&p, &index)?;
+        files.push(p);
+    }
+
+    // Summary CSV and Figures 6 and 8.
+    let schemes = ["semantic", "mse", "raw"];
+    let mut summary =
+        String::from("scheme,channel,snr_db,images,ssim_mean,ssim_ci95,psnr_mean,psnr_ci95\n");
+    let mut curves: Vec<Vec<(Curve, Curve)>> = Vec::new();
+    for kind in [ChannelKind::Awgn, ChannelKind::Rayleigh] {
+        let mut per_kind = Vec::new();
+        for scheme in schemes {
+            let mut ssim_pts = Vec::new();
+            let mut psnr_pts = Vec::new();
+            for &snr in &snrs {
+                let sel: Vec<&Row> = rows
+                    .iter()
+                    .filter(|r| r.scheme == scheme && r.channel == kind && r.snr_db == snr)
+                    .collect();
+                let (sm_, sc) = mean_ci(&sel.iter().map(|r| r.ssim).collect::<Vec<_>>());
+                let (pm, pc) = mean_ci(&sel.iter().map(|r| r.psnr).collect::<Vec<_>>());
+                writeln!(
+                    summary,
+                    "{scheme},{},{snr},{},{sm_:.6},{sc:.6},{pm:.4},{pc:.4}",
+                    channel_name(kind),
+                    sel.len()
+                )?;
+                ssim_pts.push((snr, sm_, sc));
+                psnr_pts.push((snr, pm, pc));
+            }
+            let label = match scheme {
+                "semantic" => format!("SemanticBC (PPO), CBR {:.4}", cbr(&sm)),
+                "mse" => format!("w/t MSE, CBR {:.4}", cbr(&mm)),
+                _ => "raw (1 bit/pixel BPSK), CBR 1".to_string(),
+            };
+            per_kind.push((
+                Curve {
+                    label: label.clone(),
+                    points: ssim_pts,
+                },
+                Curve {
+                    label,
+                    points: psnr_pts,
+                },
+            ));
+        }
+        curves.push(per_kind);
+    }
+    let p = args.out.join("sweep.csv");
+    std::fs::write(&p, &summary)?;
+    files.push(p);
+    for (ki, (kind, fig)) in [(ChannelKind::Awgn, 6), (ChannelKind::Rayleigh, 8)]
+        .into_iter()
+        .enumerate()
+    {
+        let path = args
+            .out
+            .join(format!("fig{fig}-{}.png", channel_name(kind)));
+        let root = BitMapBackend::new(&path, (1400, 560)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let (l, r) = root.split_horizontally(700);
+        let (ss, ps): (Vec<Curve>, Vec<Curve>) = curves[ki]
+            .iter()
+            .map(|(a, b)| (clone_curve(a), clone_curve(b)))
+            .unzip();
+        let title_s = format!("SSIM vs SNR, {}", channel_name(kind).to_uppercase());
+        let title_p = format!("PSNR vs SNR, {}", channel_name(kind).to_uppercase());
+        line_chart(
+            &l,
+            &ChartSpec {
+                title: &title_s,
+                x_desc: "SNR (dB)",
+                y_desc: "SSIM",
+                y_range: Some((0.0, 1.0)),
+            },
+            &ss,
+        )
+        .map_err(|e| anyhow::anyhow!(e))?;
+        line_chart(
+            &r,
+            &ChartSpec {
+                title: &title_p,
+                x_desc: "SNR (dB)",
+                y_desc: "PSNR (dB)",
+                y_range: None,
+            },
+            &ps,
+        )
+        .map_err(|e| anyhow::anyhow!(e))?;
+        root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
+        files.push(path.clone());
+    }
+
+    files.extend(figure7(&semantic, sm.bits, &mse, mm.bits, &x, &args.out)?);
+    files.extend(figure9(&args.training, &args.out)?);
+    files.push(grid(
+        &semantic, sm.bits, &mse, mm.bits, &originals, &x, &args.out,
+    )?);
+    Ok(files)
+}
+
+fn cbr(m: &leader::codec::EncoderManifest) -> f64 {
+    (m.symbols / 2) as f64 / (IMAGE_SIDE * IMAGE_SIDE) as f64
+}
+
+fn clone_curve(c: &Curve) -> Curve {
+    Curve {
+        label: c.label.clone(),
+        points: c.points.clone(),
+    }
+}
+
+/// Figure 7: every decoder's SSIM at -2 dB AWGN over all test images.
+fn figure7(
+    semantic: &Codec,
+    sbits: u8,
+    mse: &Codec,
+    mbits: u8,
+    x: &Tensor,
+    out: &Path,
+) -> Result<Vec<PathBuf>> {
+    let snr = -2.0;
+    let kind = ChannelKind::Awgn;
+    let mut csv = String::from("scheme,decoder,images,ssim_mean,ssim_ci95\n");
+    let mut bars: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+    for (name, codec, bits) in [("semantic", semantic, sbits), ("mse", mse, mbits)] {
+        let recs = reconstruct(codec, bits, x, kind, snr, noise_seed(kind, snr))?;
+        let mut pts = Vec::new();
+        for (k, rec) in recs.iter().enumerate() {
+            let mut ss = Vec::new();
+            for i in 0..x.dim(0)? {
+                let a = to_gray(&x.get(i)?)?;
+                let b = quantise8(&to_gray(&rec.get(i)?)?);
+                ss.push(nn::metrics::ssim(&a.pixels, &b.pixels, IMAGE_SIDE, 1.0)?);
+            }
+            let (m, c) = mean_ci(&ss);
+            writeln!(csv, "{name},{k},{},{m:.6},{c:.6}", ss.len())?;
+            pts.push((m, c));
+        }
+        bars.push((name.to_string(), pts));
+    }
+    let csv_path = out.join("fig7-decoders.csv");
+    std::fs::write(&csv_path, csv)?;
+    let path = out.join("fig7-decoders.png");
+    register_font();
+    let root = BitMapBackend::new(&path, (900, 560)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let k = bars.iter().map(|b| b.1.len()).max().unwrap_or(1);
+    let lo = bars
+        .iter()
+        .flat_map(|b| b.1.iter().map(|p| p.0 - p.1))
+        .fold(1.0f64, f64::min);
+    let y0 = (lo - 0.05).clamp(0.0, 0.95);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            "SSIM per decoder, AWGN -2 dB (mean, 95% CI)",
+            ("sans-serif", 20),
+        )
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(55)
+        .build_cartesian_2d(-0.5f64..(k as f64 - 0.5), y0..1.0f64)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    chart
+        .configure_mesh()
+        .x_desc("decoder (receiver)")
+        .y_desc("SSIM")
+        .x_labels(k)
+        .draw()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    for (s, (name, pts)) in bars.iter().enumerate() {
+        let color = Palette99::pick(s).to_rgba();
+        let off = -0.2 + 0.4 * s as f64;
+        chart
+            .draw_series(pts.iter().enumerate().map(|(d, (m, _))| {
+                let x = d as f64 + off;
+                Rectangle::new([(x - 0.18, y0), (x + 0.18, *m)], color.filled())
+            }))
+            .map_err(|e| anyhow::anyhow!("{e}"))?
+            .label(name.clone())
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 15, y + 5)], color.filled()));
+        chart
+            .draw_series(pts.iter().enumerate().map(|(d, (m, c))| {
+                let x = d as f64 + off;
+                ErrorBar::new_vertical(x, m - c, *m, m + c, BLACK.filled(), 6)
+            }))
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok(vec![csv_path, path.clone()])
+}
+
+/// Reads columns `cols` of a training CSV.
+fn read_columns(path: &Path, cols: &[&str]) -> Result<Vec<Vec<f64>>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let pos: Vec<usize> = cols
+        .iter()
+        .map(|c| {
+            header
+                .iter()
+                .position(|h| h == c)
+                .with_context(|| format!("{} has no column {c}", path.display()))
+        })
+        .collect::<Result<_>>()?;
+    let mut out = vec![Vec::new(); cols.len()];
+    for line in lines.filter(|l| !l.is_empty()) {
+        let f: Vec<&str> = line.split(',').collect();
+        for (o, p) in out.iter_mut().zip(&pos) {
+            let v: f64 = f
+                .get(*p)
+                .and_then(|s| s.parse().ok())
+                .with_context(|| format!("{}: bad row {line:?}", path.display()))?;
+            o.push(v);
+        }
+    }
+    Ok(out)
+}
+
+/// Figure 9: (a) encoder reward per epoch, AWGN and Rayleigh images; (b) decoder loss per
+/// epoch for each receiver count that was trained.
+fn figure9(training: &Path, out: &Path) -> Result<Vec<PathBuf>> {
+    let main = training.join("semantic.csv");
+    let cols = read_columns(
+        &main,
+        &["epoch", "reward_awgn", "reward_rayleigh", "decoder_loss"],
+    )?;
+    let series = |ys: &[f64]| -> Vec<(f64, f64, f64)> {
+        cols[0].iter().zip(ys).map(|(e, y)| (*e, *y, 0.0)).collect()
+    };
+    let a = vec![
+        Curve {
+            label: "AWGN".into(),
+            points: series(&cols[1]),
+        },
+        Curve {
+            label: "Rayleigh".into(),
+            points: series(&cols[2]),
+        },
+    ];
+    let mut b = Vec::new();
+    let mut csv = String::from("run,epoch,reward_awgn,reward_rayleigh,decoder_loss\n");
+    for (i, e) in cols[0].iter().enumerate() {
+        writeln!(
+            csv,
+            "semantic,{e},{},{},{}",
+            cols[1][i], cols[2][i], cols[3][i]
+        )?;
+    }
+    let mut studies: Vec<(usize, PathBuf)> = std::fs::read_dir(training)?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().to_string();
+            let k = name
+                .strip_prefix("receivers-")?
+                .strip_suffix(".csv")?
+                .parse()
+                .ok()?;
+            Some((k, e.path()))
+        })
+        .collect();
+    studies.sort();
+    for (k, path) in &studies {
+        let c = read_columns(
+            path,
+            &["epoch", "reward_awgn", "reward_rayleigh", "decoder_loss"],
+        )?;
+        for i in 0..c[0].len() {
+            writeln!(
+                csv,
+                "receivers-{k},{},{},{},{}",
+                c[0][i], c[1][i], c[2][i], c[3][i]
+            )?;
+        }
+        b.push(Curve {
+            label: format!("K = {k} receivers"),
+            points: c[0].iter().zip(&c[3]).map(|(e, y)| (*e, *y, 0.0)).collect(),
+        });
+    }
+    if b.is_empty() {
+        b.push(Curve {
+            label: "shipped codec".into(),
+            points: series(&cols[3]),
+        });
+    }
+    let csv_path = out.join("fig9-convergence.csv");
+    std::fs::write(&csv_path, csv)?;
+    let path = out.join("fig9-convergence.png");
+    let root = BitMapBackend::new(&path, (1400, 560)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let (l, r) = root.split_horizontally(700);
+    line_chart(
+        &l,
+        &ChartSpec {
+            title: "(a) encoder mean reward (SSIM) per epoch",
+            x_desc: "epoch",
+            y_desc: "mean reward",
+            y_range: None,
+        },
+        &a,
+    )
+    .map_err(|e| anyhow::anyhow!(e))?;
+    line_chart(
+        &r,
+        &ChartSpec {
+            title: "(b) decoder loss per epoch",
+            x_desc: "epoch",
+            y_desc: "weighted MSE + BCE",
+            y_range: None,
+        },
+        &b,
+    )
+    .map_err(|e| anyhow::anyhow!(e))?;
+    root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok(vec![csv_path, path.clone()])
+}
+
+/// Originals and reconstructions: rows are test images, columns the original and each
+/// scheme at each SNR (AWGN).
+fn grid(
+    semantic: &Codec,
+    sbits: u8,
+    mse: &Codec,
+    mbits: u8,
+    originals: &[GrayImage],
+    x: &Tensor,
+    out: &Path,
+) -> Result<PathBuf> {
+    let snrs = [-4.0, 0.0, 4.0, 10.0];
+    let rows = originals.len().min(4);
+    let kind = ChannelKind::Awgn;
+    let mut columns: Vec<(String, Vec<GrayImage>)> =
+        vec![("original".into(), originals[..rows].to_vec())];
+    for (name, codec, bits) in [("PPO", semantic, sbits), ("MSE", mse, mbits)] {
+        for &s in &snrs {
+            let imgs = codec_images(codec, bits, x, kind, s)?;
+            columns.push((format!("{name} {s:+} dB"), imgs[..rows].to_vec()));
+        }
+    }
+    for &s in &snrs {
+        let imgs = raw_images(&originals[..rows], kind, s)?;
+        columns.push((format!("raw {s:+} dB"), imgs));
+    }
+    let scale = 2u32;
+    let cell = IMAGE_SIDE as u32 * scale + 8;
+    let top = 30u32;
+    let path = out.join("grid.png");
+    register_font();
+    let w = cell * columns.len() as u32;
+    let h = top + cell * rows as u32;
+    let root = BitMapBackend::new(&path, (w, h)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
+    for (c, (label, imgs)) in columns.iter().enumerate() {
+        let x0 = c as i32 * cell as i32 + 4;
+        root.draw(&Text::new(
+            label.clone(),
+            (x0, 8),
+            ("sans-serif", 12).into_font(),
+        ))
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+        for (r, img) in imgs.iter().enumerate() {
+            let y0 = top as i32 + r as i32 * cell as i32;
+            for row in 0..IMAGE_SIDE {
+                for col in 0..IMAGE_SIDE {
+                    let v = (img.get(col, row).clamp(0.0, 1.0) * 255.0).round() as u8;
+                    let px = x0 + col as i32 * scale as i32;
+                    let py = y0 + row as i32 * scale as i32;
+                    root.draw(&Rectangle::new(
+                        [(px, py), (px + scale as i32, py + scale as i32)],
+                        RGBColor(v, v, v).filled(),
+                    ))
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
+                }
+            }
+        }
+    }
+    root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok(path.clone())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn psnr_floor_by_hand() {
+        let a = vec![0.5f32; 16];
+        assert!((psnr_floored(&a, &a) - 10.0 * (255.0f64 * 2.0).powi(2).log10()).abs() < 1e-9);
+        let mut b = a.clone();
+        b[0] = 0.0;
+        // MSE = 0.25 / 16.
+        assert!((psnr_floored(&a, &b) - 10.0 * (64.0f64).log10()).abs() < 1e-9);
+    }
+}
