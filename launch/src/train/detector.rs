@@ -1077,4 +1077,45 @@ mod tests {
         assert!(csv.lines().nth(3).unwrap().starts_with("1,4,"), "{csv}");
         let _ = std::fs::remove_dir_all(&dir);
     }
+
+    /// A short real training (about a minute on 2 cores): `cargo test -p launch --lib
+    /// smoke_training -- --ignored --nocapture` prints the step time and test metrics.
+    #[test]
+    #[ignore]
+    fn smoke_training() {
+        nn::set_threads(2).unwrap();
+        let cfg = SwarmConfig::default_config();
+        let dir = std::env::temp_dir().join(format!("smoke-detector-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let steps: usize = std::env::var("SMOKE_STEPS")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(60);
+        let args = DetectorTrainArgs {
+            epochs: 2,
+            train_images: 3200,
+            test_images: 100,
+            steps_per_epoch: Some(steps),
+            warmup_steps: 20,
+            test_conditions: vec!["clean".into(), "awgn-5db".into(), "awgn-5db-sensor".into()],
+            out: dir.join("models"),
+            work: dir.join("work"),
+            results: dir.join("results"),
+            ..DetectorTrainArgs::defaults()
+        };
+        let progress = Progress::new(0);
+        let t0 = Instant::now();
+        let out = nn::install(|| train(&args, &cfg, &mut raw_reconstruction(), &progress)).unwrap();
+        println!(
+            "{} steps of batch {} in {:.1} s; losses {:?}",
+            2 * steps,
+            args.batch,
+            t0.elapsed().as_secs_f64(),
+            out.epoch_losses
+        );
+        for r in &out.best {
+            println!("{r:?}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
