@@ -8,9 +8,9 @@
 //! original with probability `clean_fraction`, otherwise the reconstruction after one
 //! channel use (AWGN or Rayleigh, SNR uniform in `[snr_min, snr_max]`), and with probability
 //! `sensor_fraction` sensor background noise on top ([`SensorNoise`]). The reconstruction
-//! step is a parameter ([`Reconstruct`]): [`raw_reconstruction`] until the semantic codec
-//! exists. No geometric augmentation: the generator draws unlimited fresh scenes from the
-//! deployment distribution, so flips or mosaics would add nothing it cannot.
+//! step is a parameter ([`Reconstruct`]; [`scheme_reconstruction`] gives the raw scheme's
+//! or the semantic codec's). No geometric augmentation: the generator draws unlimited fresh
+//! scenes from the deployment distribution, so flips or mosaics would add nothing it cannot.
 //!
 //! Test: every condition of `test_conditions` on the same test scenes, noise fixed by seed,
 //! evaluated after every epoch: precision and recall at the deployment score threshold
@@ -347,8 +347,8 @@ pub struct DetectorTrainArgs {
     /// Channel widths at strides 2, 4, 8, 16.
     #[arg(long, value_delimiter = ',', default_value = "16,32,64,128")]
     pub widths: Vec<usize>,
-    /// Broadcast scheme whose reconstructions are trained on (`raw`; the semantic codec is
-    /// passed in through `train` by its caller).
+    /// Broadcast scheme whose reconstructions are trained on: `raw` or `semantic` (the codec
+    /// in `broadcast.codec` of the config).
     #[arg(long, default_value = "raw")]
     pub scheme: String,
     /// Threads for candle and the kernels.
@@ -934,20 +934,46 @@ fn manifest(
     m
 }
 
-/// `swarm train detector`: trains on the `--scheme` reconstructions (only `raw` until the
-/// semantic codec is wired here) and prints the shipped stem and its test metrics.
+/// The reconstruction of broadcast scheme `scheme` (`raw`, or `semantic`: the leader's
+/// encoder and the followers' decoders of `cfg.broadcast.codec`, decoder `seed mod K` for a
+/// sample, so all K receivers are represented).
+pub fn scheme_reconstruction(
+    cfg: &SwarmConfig,
+    scheme: &str,
+) -> Result<Box<dyn FnMut(&GrayImage, ChannelKind, f64, u64) -> Result<GrayImage>>> {
+    use ipc_types::SchemeId;
+    match scheme {
+        "raw" => Ok(Box::new(raw_reconstruction())),
+        "semantic" => {
+            let dir = PathBuf::from(&cfg.broadcast.codec);
+            let mut enc = leader::scheme::encoder(SchemeId::Semantic, &dir)
+                .with_context(|| format!("semantic encoder in {}", dir.display()))?;
+            let k = follower::codec::receivers(&dir)?.max(1);
+            let mut decoders = (0..k)
+                .map(|i| follower::scheme::decoder(SchemeId::Semantic, &dir, i))
+                .collect::<Result<Vec<_>, _>>()
+                .with_context(|| format!("semantic decoders in {}", dir.display()))?;
+            Ok(Box::new(move |img: &GrayImage, kind, snr, seed| {
+                let payload = enc.encode(img)?;
+                let mut ch = Channel::new(kind, snr, seed);
+                Ok(decoders[(seed % k as u64) as usize].decode(&payload, &mut ch)?)
+            }))
+        }
+        other => bail!("--scheme {other:?}: raw or semantic"),
+    }
+}
+
+/// `swarm train detector`: trains on the `--scheme` reconstructions and prints the shipped
+/// stem and its test metrics. Sets the thread count (`nn::set_threads`) itself.
 pub fn run(args: &DetectorTrainArgs, cfg: &SwarmConfig) -> Result<()> {
     nn::set_threads(args.threads)?;
-    if args.scheme != "raw" {
-        bail!(
-            "--scheme {:?}: only raw reconstructions are available to the detector trainer yet",
-            args.scheme
-        );
-    }
     let full_steps = args.train_images.div_ceil(args.batch.max(1));
     let steps = args.steps_per_epoch.unwrap_or(full_steps).min(full_steps);
     let progress = Progress::new((args.epochs * steps) as u64);
-    let out = nn::install(|| train(args, cfg, &mut raw_reconstruction(), &progress));
+    let out = nn::install(|| {
+        let mut recon = scheme_reconstruction(cfg, &args.scheme)?;
+        train(args, cfg, recon.as_mut(), &progress)
+    });
     progress.finish();
     let out = out?;
     println!("detector: {}", out.stem.display());
