@@ -291,18 +291,16 @@ impl ConfusionMatrix {
     /// Columns normalised to sum 1 (YOLOv5's plot): [pred][true] fractions of each true
     /// class; a column without counts is 0.
     pub fn normalised(&self) -> [[f64; 2]; 2] {
-        let mut out = [[0.0; 2]; 2];
-        for t in 0..2 {
-            let s = (self.matrix[0][t] + self.matrix[1][t]) as f64;
-            for p in 0..2 {
-                out[p][t] = if s > 0.0 {
-                    self.matrix[p][t] as f64 / s
-                } else {
-                    0.0
-                };
+        let m = &self.matrix;
+        let col = |t: usize| (m[0][t] + m[1][t]) as f64;
+        let f = |p: usize, t: usize| {
+            if col(t) > 0.0 {
+                m[p][t] as f64 / col(t)
+            } else {
+                0.0
             }
-        }
-        out
+        };
+        [[f(0, 0), f(0, 1)], [f(1, 0), f(1, 1)]]
     }
 }
 

@@ -516,9 +516,9 @@ impl Detector {
                 detail,
             })?;
         let p = manifest.params;
-        if !(p.conf.is_finite() && (0.0..1.0).contains(&p.conf))
-            || !(p.iou.is_finite() && (0.0..=1.0).contains(&p.iou))
-        {
+        let conf_ok = p.conf.is_finite() && (0.0..1.0).contains(&p.conf);
+        let iou_ok = p.iou.is_finite() && (0.0..=1.0).contains(&p.iou);
+        if !(conf_ok && iou_ok) {
             return Err(DetectorError::Incompatible {
                 path: mpath,
                 detail: format!("params {p:?} (conf in [0, 1), iou in [0, 1])"),

@@ -290,6 +290,9 @@ fn read_csv(path: &Path) -> Result<Vec<HashMap<String, String>>> {
         .collect())
 }
 
+/// Points of a [`Curve`]: (x, y, error half-width).
+type Points = Vec<(f64, f64, f64)>;
+
 /// Curves `metric` vs epoch of the CSV rows, one per condition accepted by `keep`.
 fn epoch_curves(
     rows: &[HashMap<String, String>],
@@ -297,7 +300,7 @@ fn epoch_curves(
     label: &str,
     keep: &dyn Fn(&Condition) -> bool,
 ) -> Vec<Curve> {
-    let mut by: Vec<(String, Vec<(f64, f64, f64)>)> = Vec::new();
+    let mut by: Vec<(String, Points)> = Vec::new();
     for r in rows {
         let (Some(c), Some(e), Some(v)) = (r.get("condition"), r.get("epoch"), r.get(metric))
         else {
@@ -448,21 +451,20 @@ pub fn draw_confusion(cm: &ConfusionMatrix, title: &str, path: &Path) -> Result<
         (10, y0 + cell - 10),
         ("sans-serif", 18).into_font(),
     ))?;
-    for t in 0..2 {
+    for (t, label) in labels.iter().enumerate() {
         root.draw(&Text::new(
-            labels[t],
+            *label,
             (x0 + t as i32 * cell + 50, y0 - 22),
             ("sans-serif", 16).into_font(),
         ))?;
         root.draw(&Text::new(
-            labels[t],
+            *label,
             (x0 - 95, y0 + t as i32 * cell + cell / 2 + 25),
             ("sans-serif", 16).into_font(),
         ))?;
     }
-    for p in 0..2 {
-        for t in 0..2 {
-            let v = n[p][t];
+    for (p, row) in n.iter().enumerate() {
+        for (t, &v) in row.iter().enumerate() {
             // Blues: white to dark blue.
             let c = RGBColor(
                 (247.0 - v * 239.0) as u8,

@@ -937,10 +937,7 @@ fn manifest(
 /// The reconstruction of broadcast scheme `scheme` (`raw`, or `semantic`: the leader's
 /// encoder and the followers' decoders of `cfg.broadcast.codec`, decoder `seed mod K` for a
 /// sample, so all K receivers are represented).
-pub fn scheme_reconstruction(
-    cfg: &SwarmConfig,
-    scheme: &str,
-) -> Result<Box<dyn FnMut(&GrayImage, ChannelKind, f64, u64) -> Result<GrayImage>>> {
+pub fn scheme_reconstruction(cfg: &SwarmConfig, scheme: &str) -> Result<Box<Reconstruct<'static>>> {
     use ipc_types::SchemeId;
     match scheme {
         "raw" => Ok(Box::new(raw_reconstruction())),
