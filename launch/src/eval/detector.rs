@@ -3,9 +3,10 @@
 //! classical connected-components extractor, and the COCO JSON export.
 //!
 //! Writes under `--out` (PNG with a CSV beside each figure):
-//! - `fig10-confusion.png/.csv`: confusion matrix (obstacle vs background, YOLOv5's rule:
-//!   score above `--conf`, IoU above 0.5) pooled over the transmitted conditions without
-//!   sensor noise; the CSV also has each condition's counts.
+//! - `fig10-confusion.png/.csv`: confusion matrix (obstacle vs background, YOLOv5's rule
+//!   on the deployed detections: score above the threshold (`--conf`, default the
+//!   manifest's), the detector's NMS, pairs above IoU 0.5) pooled over the transmitted
+//!   conditions without sensor noise; the CSV also has each condition's counts.
 //! - `fig11-training.png/.csv`: mAP@0.5, mAP@0.5:0.95, precision and recall per epoch
 //!   (from the training CSV), noise-free vs AWGN.
 //! - `fig12-sensor-noise.png/.csv`: mAP@0.5:0.95 per epoch with and without sensor noise.
@@ -205,7 +206,6 @@ struct MethodResult {
     dets: Vec<Vec<Detection>>,
 }
 
-#[allow(clippy::too_many_arguments)]
 fn evaluate_condition(
     cfg: &SwarmConfig,
     det: &Detector,
@@ -213,27 +213,23 @@ fn evaluate_condition(
     cond: &Condition,
     recon: &mut Reconstruct,
     noise: &SensorNoise,
-    conf: f64,
     radius: f64,
 ) -> Result<[MethodResult; 2]> {
     let fp = *leader::broadcaster::camera(cfg).footprint();
     let name = cond.name();
     let images = test_images(scenes, cond, recon, noise)?;
-    let dets = detect_all(det, &images)?;
-    let metrics = metrics_of(&name, scenes, &dets, conf);
-    // Deployment: batch 1, the detector's own NMS, score above `conf`.
-    let mut params = det.params;
-    params.conf = conf;
+    let (dets, deployed) = detect_all(det, &images)?;
+    let metrics = metrics_of(&name, scenes, &dets, &deployed);
+    // Timing as deployed: batch 1, one image at a time.
     let t0 = Instant::now();
-    let deployed: Vec<Vec<Detection>> = images
-        .iter()
-        .map(|img| Ok(det.detect_batch_with(&[img], &params)?.remove(0)))
-        .collect::<Result<_>>()?;
+    for img in &images {
+        std::hint::black_box(det.detect(img)?);
+    }
     let det_ms = t0.elapsed().as_secs_f64() * 1e3 / images.len().max(1) as f64;
     let est: Vec<Vec<Vector2<f64>>> = deployed.iter().map(|d| positions(d, &fp)).collect();
     let mut cm = ConfusionMatrix::default();
-    for (s, d) in scenes.iter().zip(&dets) {
-        cm.add(&s.boxes, d, conf, 0.5);
+    for (s, d) in scenes.iter().zip(&deployed) {
+        cm.add(&s.boxes, d, f64::NEG_INFINITY, 0.5);
     }
     let t0 = Instant::now();
     let cdets: Vec<Vec<Detection>> = images.iter().map(|i| classical(cfg, &fp, i)).collect();
@@ -257,7 +253,7 @@ fn evaluate_condition(
         MethodResult {
             row: ComparisonRow {
                 method: "classical".into(),
-                metrics: metrics_of(&name, scenes, &cdets, 0.5),
+                metrics: metrics_of(&name, scenes, &cdets, &cdets),
                 position: position_stats("classical", &name, scenes, &cest, radius),
                 ms_per_frame: cl_ms,
             },
@@ -563,9 +559,10 @@ pub fn evaluate(
 ) -> Result<(EvalSummary, Vec<String>)> {
     let out = &args.out;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let (det, manifest) = Detector::load(&args.detector)?;
+    let (mut det, manifest) = Detector::load(&args.detector)?;
     let conf = args.conf.unwrap_or(det.params.conf);
     anyhow::ensure!((0.0..1.0).contains(&conf), "--conf must be in [0, 1)");
+    det.params.conf = conf;
     let targs: DetectorTrainArgs = serde_json::from_value(manifest.training["args"].clone())
         .unwrap_or_else(|_| DetectorTrainArgs::defaults());
     let (_, test_first) = targs.seed_ranges();
@@ -608,16 +605,7 @@ pub fn evaluate(
     )?;
     for cond in &conditions {
         let name = cond.name();
-        let [d, c] = evaluate_condition(
-            cfg,
-            &det,
-            &test,
-            cond,
-            recon,
-            &noise,
-            conf,
-            args.match_radius,
-        )?;
+        let [d, c] = evaluate_condition(cfg, &det, &test, cond, recon, &noise, args.match_radius)?;
         let ids: Vec<(u64, Vec<Detection>)> = d
             .dets
             .iter()
@@ -664,16 +652,8 @@ pub fn evaluate(
     for kind in [ChannelKind::Awgn, ChannelKind::Rayleigh] {
         for &snr in &args.snr_db {
             let cond = Condition::channel(kind, snr);
-            let [d, c] = evaluate_condition(
-                cfg,
-                &det,
-                &test,
-                &cond,
-                recon,
-                &noise,
-                conf,
-                args.match_radius,
-            )?;
+            let [d, c] =
+                evaluate_condition(cfg, &det, &test, &cond, recon, &noise, args.match_radius)?;
             pos_rows.push((d.row.position, kind, snr));
             pos_rows.push((c.row.position, kind, snr));
         }
@@ -770,6 +750,7 @@ pub fn evaluate(
 /// `swarm eval detector`: runs [`evaluate`] with the `--scheme` reconstructions (default:
 /// the training's) and prints the comparison table. Sets the thread count itself.
 pub fn run(args: &DetectorEvalArgs, cfg: &SwarmConfig) -> Result<()> {
+    crate::train::detector::quiet_candle_pool();
     nn::set_threads(args.threads)?;
     let (_, manifest) = Detector::load(&args.detector)?;
     let scheme = args.scheme.clone().unwrap_or_else(|| {

@@ -30,9 +30,10 @@ use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
 use follower::channel::Channel;
 use follower::detector::loss::{compute_loss, Loss, LossConfig, Target};
-use follower::detector::metrics::{coco_map, counts_at, EvalImage};
+use follower::detector::metrics::{coco_map, counts_at, Counts, EvalImage};
 use follower::detector::{
-    gt_boxes, BBox, DetectParams, Detection, Detector, DetectorConfig, DetectorManifest,
+    decode, gt_boxes, nms, BBox, DetectParams, Detection, Detector, DetectorConfig,
+    DetectorManifest,
 };
 use follower::scheme::{RawReceiver, ReceiveScheme};
 use ipc_types::config::ChannelKind;
@@ -641,14 +642,24 @@ pub fn test_images(
         .collect()
 }
 
-/// Detections (mAP settings: every candidate above 0.001) of `images`, batched.
-pub fn detect_all(det: &Detector, images: &[GrayImage]) -> Result<Vec<Vec<Detection>>> {
-    let mut out = Vec::with_capacity(images.len());
+/// Detections per image.
+pub type PerImage = Vec<Vec<Detection>>;
+
+/// Detections of `images` (batched, one forward pass each): for mAP (every candidate above
+/// 0.001, YOLOv5 val's NMS at IoU 0.6) and as deployed (the detector's `params`).
+pub fn detect_all(det: &Detector, images: &[GrayImage]) -> Result<(PerImage, PerImage)> {
+    let (map_p, p) = (DetectParams::for_map(), det.params);
+    let (mut map, mut deployed) = (Vec::new(), Vec::new());
     for chunk in images.chunks(64) {
         let refs: Vec<&GrayImage> = chunk.iter().collect();
-        out.extend(det.detect_batch_with(&refs, &DetectParams::for_map())?);
+        let outputs = det.net.forward_t(&det.input(&refs)?, false)?;
+        for cands in decode(&outputs, &det.config, map_p.conf.min(p.conf))? {
+            let kept: Vec<Detection> = cands.iter().filter(|d| d.score > p.conf).copied().collect();
+            deployed.push(nms(kept, p.iou, p.max_det));
+            map.push(nms(cands, map_p.iou, map_p.max_det));
+        }
     }
-    Ok(out)
+    Ok((map, deployed))
 }
 
 /// Test metrics of one condition.
@@ -656,7 +667,8 @@ pub fn detect_all(det: &Detector, images: &[GrayImage]) -> Result<Vec<Vec<Detect
 pub struct ConditionMetrics {
     pub condition: String,
     pub images: usize,
-    /// At the deployment score threshold, IoU 0.5.
+    /// Of the deployed detections (score threshold and NMS of the detector's params), IoU
+    /// 0.5.
     pub precision: f64,
     pub recall: f64,
     pub map50: f64,
@@ -670,23 +682,26 @@ impl ConditionMetrics {
     }
 }
 
-/// Metrics of detections `dets` against `scenes` under the name `condition`.
+/// Metrics against `scenes` under the name `condition`: mAP of `map_dets`, precision and
+/// recall (IoU 0.5) of the `deployed` detections.
 pub fn metrics_of(
     condition: &str,
     scenes: &[Scene],
-    dets: &[Vec<Detection>],
-    conf: f64,
+    map_dets: &[Vec<Detection>],
+    deployed: &[Vec<Detection>],
 ) -> ConditionMetrics {
-    let images: Vec<EvalImage> = scenes
-        .iter()
-        .zip(dets)
-        .map(|(s, d)| EvalImage {
-            gt: s.boxes.clone(),
-            dets: d.clone(),
-        })
-        .collect();
-    let stats = coco_map(&images);
-    let c = counts_at(&images, conf, 0.5);
+    let images = |dets: &[Vec<Detection>]| -> Vec<EvalImage> {
+        scenes
+            .iter()
+            .zip(dets)
+            .map(|(s, d)| EvalImage {
+                gt: s.boxes.clone(),
+                dets: d.clone(),
+            })
+            .collect()
+    };
+    let stats = coco_map(&images(map_dets));
+    let c = counts_at(&images(deployed), f64::NEG_INFINITY, 0.5);
     ConditionMetrics {
         condition: condition.to_string(),
         images: scenes.len(),
@@ -855,8 +870,8 @@ pub fn train(
         epoch_losses.push(mean.iter().sum());
         let mut rows = Vec::new();
         for (name, images) in &tests {
-            let dets = detect_all(&det, images)?;
-            rows.push(metrics_of(name, &test_scenes, &dets, det.params.conf));
+            let (map, deployed) = detect_all(&det, images)?;
+            rows.push(metrics_of(name, &test_scenes, &map, &deployed));
         }
         for r in &rows {
             append_csv(
@@ -899,15 +914,82 @@ pub fn train(
         std::fs::write(&state_path, serde_json::to_string_pretty(&state)?)
             .with_context(|| format!("writing {}", state_path.display()))?;
     }
-    let (best, _) =
+    let (mut best, _) =
         Detector::load(&best_stem).with_context(|| format!("{}", best_stem.display()))?;
+    // The deployment threshold: the score of maximal F1 (YOLOv5 reports P and R there) on
+    // validation scenes of their own seed range, under the test conditions pooled.
+    let val_first = test_first + 2_500_000;
+    let val_scenes = scenes(
+        cfg,
+        val_first,
+        args.test_images,
+        args.min_obstacles,
+        args.max_obstacles,
+    )?;
+    let mut val = Vec::new();
+    for c in &conditions {
+        let images = test_images(&val_scenes, c, recon, &noise)?;
+        let mut params = best.params;
+        params.conf = 0.001;
+        for (s, img) in val_scenes.iter().zip(&images) {
+            val.push(EvalImage {
+                gt: s.boxes.clone(),
+                dets: best.detect_batch_with(&[img], &params)?.remove(0),
+            });
+        }
+    }
+    let (conf, counts) = best_f1_conf(&val);
+    best.params.conf = conf;
+    progress.println(&format!(
+        "detector {}: deployment score threshold {conf:.2} (validation F1 {:.3}, precision {:.3}, recall {:.3})",
+        args.name,
+        f1(&counts),
+        counts.precision(),
+        counts.recall()
+    ));
     let stem = args.out.join(&args.name);
-    best.save(&stem, &manifest(args, &state, train_first, test_first))?;
+    let mut m = manifest(args, &state, train_first, test_first);
+    m.metrics["deployment"] = serde_json::json!({
+        "conf": conf,
+        "iou": best.params.iou,
+        "f1": f1(&counts),
+        "precision": counts.precision(),
+        "recall": counts.recall(),
+        "validation_scene_seeds": [val_first, val_first + args.test_images as u64],
+        "conditions": args.test_conditions,
+    });
+    best.save(&stem, &m)?;
     Ok(TrainOutcome {
         stem,
         best: state.best_metrics,
         epoch_losses,
     })
+}
+
+fn f1(c: &Counts) -> f64 {
+    let (p, r) = (c.precision(), c.recall());
+    if p + r > 0.0 {
+        2.0 * p * r / (p + r)
+    } else {
+        0.0
+    }
+}
+
+/// The score threshold in 0.05, 0.10, ..., 0.95 of maximal F1 at IoU 0.5 (the lower on
+/// ties), and its counts. Greedy NMS keeps a box or not by the boxes scored above it only,
+/// so thresholding NMS output at `c` equals NMS of the candidates above `c`.
+pub fn best_f1_conf(images: &[EvalImage]) -> (f64, Counts) {
+    let mut best = (0.25, counts_at(images, 0.25, 0.5));
+    let mut best_f1 = f64::NEG_INFINITY;
+    for k in 1..20 {
+        let c = k as f64 / 20.0;
+        let n = counts_at(images, c, 0.5);
+        if f1(&n) > best_f1 + 1e-12 {
+            best_f1 = f1(&n);
+            best = (c, n);
+        }
+    }
+    best
 }
 
 fn manifest(
@@ -960,9 +1042,24 @@ pub fn scheme_reconstruction(cfg: &SwarmConfig, scheme: &str) -> Result<Box<Reco
     }
 }
 
+/// Sets `CANDLE_NUM_THREADS=1` unless it is set. candle 0.11 runs large element-wise ops
+/// on a barrier pool of its own (`CANDLE_NUM_THREADS - 1` spinning workers, by default one
+/// fewer than `RAYON_NUM_THREADS`) beside rayon's pool; on 2 cores the spinning takes the
+/// core the `nn` convolutions need. Measured on a batch-32 detector step (2 loaded cores):
+/// forward + backward 0.8-1.1 s with candle's pool, 0.24-0.37 s without. Call before the
+/// first tensor op (the pool is built on first use) and while no other thread reads the
+/// environment, like `nn::set_threads`.
+pub fn quiet_candle_pool() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
 /// `swarm train detector`: trains on the `--scheme` reconstructions and prints the shipped
-/// stem and its test metrics. Sets the thread count (`nn::set_threads`) itself.
+/// stem and its test metrics. Sets the thread count (`nn::set_threads`,
+/// [`quiet_candle_pool`]) itself.
 pub fn run(args: &DetectorTrainArgs, cfg: &SwarmConfig) -> Result<()> {
+    quiet_candle_pool();
     nn::set_threads(args.threads)?;
     let full_steps = args.train_images.div_ceil(args.batch.max(1));
     let steps = args.steps_per_epoch.unwrap_or(full_steps).min(full_steps);
@@ -1007,6 +1104,26 @@ mod tests {
         for bad in ["", "awgn", "awgn-5", "foo-5db", "awgn-xdb", "clean-noise"] {
             assert!(Condition::parse(bad).is_err(), "{bad}");
         }
+    }
+
+    #[test]
+    fn the_deployment_threshold_maximises_f1() {
+        let b = |x: f64| BBox::from_xywh(x, 0.0, 4.0, 4.0);
+        let d = |x: f64, s: f64| Detection {
+            bbox: b(x),
+            score: s,
+            class: 0,
+        };
+        // Two objects found at 0.9 and 0.6, false positives at 0.3 and 0.55: a detection
+        // counts when its score is >= the threshold, so 0.6 keeps both hits and drops both
+        // false ones (F1 1); 0.35 to 0.55 keep one false one (F1 0.8).
+        let images = vec![EvalImage {
+            gt: vec![b(0.0), b(20.0)],
+            dets: vec![d(0.0, 0.9), d(20.0, 0.6), d(40.0, 0.3), d(50.0, 0.55)],
+        }];
+        let (c, n) = best_f1_conf(&images);
+        assert!((c - 0.6).abs() < 1e-9, "{c}");
+        assert_eq!((n.tp, n.fp, n.fn_), (2, 0, 0));
     }
 
     #[test]
@@ -1101,11 +1218,14 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
-    /// A short real training (about a minute on 2 cores): `cargo test -p launch --lib
-    /// smoke_training -- --ignored --nocapture` prints the step time and test metrics.
+    /// A short real training and its evaluation (about 1.5 minutes on 2 cores): `cargo test
+    /// -p launch --lib smoke_training -- --ignored --nocapture` prints the step time, the
+    /// test metrics and the comparison table (`SMOKE_STEPS` per epoch, default 100;
+    /// `SMOKE_KEEP=1` keeps the files).
     #[test]
     #[ignore]
     fn smoke_training() {
+        quiet_candle_pool();
         nn::set_threads(2).unwrap();
         let cfg = SwarmConfig::default_config();
         let dir = std::env::temp_dir().join(format!("smoke-detector-{}", std::process::id()));
@@ -1113,7 +1233,7 @@ mod tests {
         let steps: usize = std::env::var("SMOKE_STEPS")
             .ok()
             .and_then(|s| s.parse().ok())
-            .unwrap_or(60);
+            .unwrap_or(100);
         let args = DetectorTrainArgs {
             epochs: 2,
             train_images: 3200,
@@ -1139,6 +1259,34 @@ mod tests {
         for r in &out.best {
             println!("{r:?}");
         }
-        let _ = std::fs::remove_dir_all(&dir);
+        // The evaluation of the result: comparison table and position errors.
+        let eval = crate::eval::detector::DetectorEvalArgs {
+            detector: out.stem.clone(),
+            training_csv: dir.join("results/detector.csv"),
+            test_images: 100,
+            conditions: vec!["clean".into(), "awgn-0db".into(), "awgn-5db".into()],
+            snr_db: vec![-2.0, 0.0, 5.0, 10.0],
+            match_radius: 0.5,
+            conf: None,
+            scheme: None,
+            threads: 2,
+            out: dir.join("eval"),
+        };
+        let (summary, table) =
+            nn::install(|| crate::eval::detector::evaluate(&eval, &cfg, &mut raw_reconstruction()))
+                .unwrap();
+        for l in table {
+            println!("{l}");
+        }
+        for p in &summary.positions {
+            println!(
+                "{} {}: matched {}/{}, false {}, mean {:.3} m, p95 {:.3} m",
+                p.method, p.condition, p.matched, p.obstacles, p.false_estimates, p.mean_m, p.p95_m
+            );
+        }
+        println!("files in {}", dir.display());
+        if std::env::var_os("SMOKE_KEEP").is_none() {
+            let _ = std::fs::remove_dir_all(&dir);
+        }
     }
 }
