@@ -152,8 +152,8 @@ pub fn codec(cfg: &ipc_types::SwarmConfig, codec_dir: &Path, frames: usize) -> R
             })?,
         ),
     ];
-    let mut t = format!(
-        "| per frame, batch 1, 1 thread | mean us | p50 us | p99 us |\n|---|---|---|---|\n"
+    let mut t = String::from(
+        "| per frame, batch 1, 1 thread | mean us | p50 us | p99 us |\n|---|---|---|---|\n",
     );
     for (name, [m, p50, p99]) in rows {
         t += &format!("| {name} | {m:.0} | {p50:.0} | {p99:.0} |\n");

@@ -98,7 +98,8 @@ mod sealed {
 }
 
 /// Fixes the thread count of candle and of this crate to `n`: sets `RAYON_NUM_THREADS` (read
-/// by candle on every matmul) and builds rayon's global pool with `n` threads.
+/// by candle on every matmul), `CANDLE_NUM_THREADS` to 1 unless set (see below), and builds
+/// rayon's global pool with `n` threads.
 ///
 /// Call it first thing in `main`, before any thread is spawned: changing the environment
 /// while other threads may read it is a data race in libc. Fails if the global pool already
@@ -106,6 +107,14 @@ mod sealed {
 pub fn set_threads(n: usize) -> Result<(), NnError> {
     let n = n.max(1);
     std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    // candle 0.11 runs large element-wise ops on its own "barrier pool" of pinned threads
+    // that spin between jobs (`CANDLE_NUM_THREADS`, default: RAYON_NUM_THREADS). On 2 cores
+    // they fight rayon's workers for the cores: a batch-32 detector step took 0.8-1.1 s with
+    // it and 0.24-0.37 s without. The convolutions, the expensive part, are ours and use
+    // rayon; candle's element-wise ops run on the calling thread.
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
     match rayon::ThreadPoolBuilder::new()
         .num_threads(n)
         .build_global()

@@ -349,7 +349,7 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
     }
 
     files.extend(figure7(&semantic, sm.bits, &mse, mm.bits, &x, &args.out)?);
-    files.extend(figure9(&args.training, &args.out)?);
+    files.extend(figure9(&args.training, semantic.decoders.len(), &args.out)?);
     files.push(grid(
         &semantic, sm.bits, &mse, mm.bits, &originals, &x, &args.out,
     )?);
@@ -485,7 +485,7 @@ fn read_columns(path: &Path, cols: &[&str]) -> Result<Vec<Vec<f64>>> {
 
 /// Figure 9: (a) encoder reward per epoch, AWGN and Rayleigh images; (b) decoder loss per
 /// epoch for each receiver count that was trained.
-fn figure9(training: &Path, out: &Path) -> Result<Vec<PathBuf>> {
+fn figure9(training: &Path, shipped_receivers: usize, out: &Path) -> Result<Vec<PathBuf>> {
     let main = training.join("semantic.csv");
     let cols = read_columns(
         &main,
@@ -513,6 +513,12 @@ fn figure9(training: &Path, out: &Path) -> Result<Vec<PathBuf>> {
             cols[1][i], cols[2][i], cols[3][i]
         )?;
     }
+    // (b): the shipped run and the receiver-count study runs.
+    let shipped_k = shipped_receivers;
+    b.push(Curve {
+        label: format!("K = {shipped_k} (shipped)"),
+        points: series(&cols[3]),
+    });
     let mut studies: Vec<(usize, PathBuf)> = std::fs::read_dir(training)?
         .filter_map(|e| e.ok())
         .filter_map(|e| {
@@ -524,6 +530,7 @@ fn figure9(training: &Path, out: &Path) -> Result<Vec<PathBuf>> {
                 .ok()?;
             Some((k, e.path()))
         })
+        .filter(|(k, _)| *k != shipped_k)
         .collect();
     studies.sort();
     for (k, path) in &studies {
@@ -531,22 +538,12 @@ fn figure9(training: &Path, out: &Path) -> Result<Vec<PathBuf>> {
             path,
             &["epoch", "reward_awgn", "reward_rayleigh", "decoder_loss"],
         )?;
-        for i in 0..c[0].len() {
-            writeln!(
-                csv,
-                "receivers-{k},{},{},{},{}",
-                c[0][i], c[1][i], c[2][i], c[3][i]
-            )?;
+        for (i, e) in c[0].iter().enumerate() {
+            writeln!(csv, "receivers-{k},{e},{},{},{}", c[1][i], c[2][i], c[3][i])?;
         }
         b.push(Curve {
-            label: format!("K = {k} receivers"),
+            label: format!("K = {k}"),
             points: c[0].iter().zip(&c[3]).map(|(e, y)| (*e, *y, 0.0)).collect(),
-        });
-    }
-    if b.is_empty() {
-        b.push(Curve {
-            label: "shipped codec".into(),
-            points: series(&cols[3]),
         });
     }
     let csv_path = out.join("fig9-convergence.csv");

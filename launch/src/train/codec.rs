@@ -119,9 +119,9 @@ impl Default for CodecTrainConfig {
             method: Method::Ppo,
             symbols: 512,
             bits: 8,
-            receivers: 5,
+            receivers: 3,
             batch: 32,
-            epochs: 30,
+            epochs: 20,
             batches_per_epoch: 200,
             train_images: 20_000,
             test_images: 1_000,
@@ -136,12 +136,12 @@ impl Default for CodecTrainConfig {
                 w_background: 1.0,
                 bce_weight: 0.5,
             },
-            aux_weight: 100.0,
+            aux_weight: 1e5,
             value_weight: 0.5,
             clip: 0.2,
             initial_log_std: -2.3,
             log_std_range: [-4.6, -0.7],
-            snr_range_db: [-8.0, 16.0],
+            snr_range_db: [-4.0, 12.0],
             rayleigh_fraction: 0.5,
             max_grad_norm: 10.0,
             eval_snrs_db: vec![-2.0, 4.0, 10.0],
@@ -358,19 +358,15 @@ fn reinit(vm: &VarMap, rng: &mut ChaCha8Rng) -> candle_core::Result<()> {
         if !(is_weight || is_bias) {
             continue;
         }
-        // Fan-in: for (out, in, k, k) conv and (out, in) linear weights it is in * k * k;
-        // transposed convolutions store (in, out, k, k) and read out * k * k per output.
-        let fan_in = if name.contains("deconv") {
-            dims[1..].iter().product::<usize>()
-        } else if is_weight {
+        // Fan-in as PyTorch computes it, from dims 1.. of the weight: in * k * k for (out,
+        // in, k, k) convolutions and (out, in) linears; transposed convolutions store (in,
+        // out, k, k), so theirs is out * k * k. A bias uses its layer's weight.
+        let fan_in = if is_weight {
             dims[1..].iter().product::<usize>()
         } else {
-            // Biases use their layer's fan-in; the weight is the sibling tensor.
-            let w = data
-                .get(&name.replace(".bias", ".weight"))
+            data.get(&name.replace(".bias", ".weight"))
                 .map(|w| w.dims()[1..].iter().product::<usize>())
-                .unwrap_or(dims[0]);
-            w
+                .unwrap_or(dims[0])
         };
         let bound = 1.0 / (fan_in.max(1) as f64).sqrt();
         let n: usize = dims.iter().product();
@@ -1015,6 +1011,15 @@ pub struct CodecTrainArgs {
     /// Bits per quantised value.
     #[arg(long)]
     pub bits: Option<u8>,
+    /// Training SNR range low,high (dB).
+    #[arg(long, value_delimiter = ',')]
+    pub snr_range_db: Option<Vec<f64>>,
+    /// Learning rate of encoder and decoders.
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Weight of the decoder-side term in the encoder's loss.
+    #[arg(long)]
+    pub aux_weight: Option<f64>,
     /// Seed of initialisation, batches, channels and sampling.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -1049,6 +1054,13 @@ impl CodecTrainArgs {
             symbols: self.symbols.unwrap_or(d.symbols),
             bits: self.bits.unwrap_or(d.bits),
             seed: self.seed,
+            snr_range_db: match self.snr_range_db.as_deref() {
+                Some([lo, hi]) => [*lo, *hi],
+                _ => d.snr_range_db,
+            },
+            lr_encoder: self.lr.unwrap_or(d.lr_encoder),
+            lr_decoder: self.lr.unwrap_or(d.lr_decoder),
+            aux_weight: self.aux_weight.unwrap_or(d.aux_weight),
             ..d
         }
     }
@@ -1176,6 +1188,60 @@ mod tests {
             let first = first.unwrap();
             assert!(last < 0.7 * first, "{method:?}: {first} -> {last}");
         }
+    }
+
+    #[test]
+    fn reconstructions_improve_with_snr_after_training() {
+        let cfg = SwarmConfig::default_config();
+        let train = ImageSet::render(&cfg, 3, 8).unwrap();
+        let tc = CodecTrainConfig {
+            snr_range_db: [0.0, 20.0],
+            rayleigh_fraction: 0.0,
+            ..tiny(Method::Mse)
+        };
+        let mut t = Trainer::new(tc.clone(), Codec::new(&tc, 3).unwrap()).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let x = train.batch(&(0..8).collect::<Vec<_>>()).unwrap();
+        for _ in 0..60 {
+            t.mse_batch(&x, &mut rng).unwrap();
+        }
+        let err = |snr: f64| -> f64 {
+            let rec = reconstruct(&t.codec, tc.bits, &x, ChannelKind::Awgn, snr, 5).unwrap();
+            let d = (&rec[0] - &x).unwrap().sqr().unwrap().mean_all().unwrap();
+            d.to_scalar::<f32>().unwrap() as f64
+        };
+        let (noisy, clean) = (err(-15.0), err(30.0));
+        eprintln!("mse at -15 dB {noisy}, at 30 dB {clean}");
+        {
+            let enc = &t.codec.encoder;
+            for train_mode in [true, false] {
+                let sent = transmit(
+                    &enc.mean(&enc.features(&x, train_mode).unwrap()).unwrap(),
+                    tc.bits,
+                )
+                .unwrap();
+                let m: Vec<Vec<f32>> = sent.to_vec2().unwrap();
+                eprintln!(
+                    "train={train_mode} sent[0][..6] {:?} sent[1][..6] {:?}",
+                    &m[0][..6],
+                    &m[1][..6]
+                );
+                let p = candle_nn::ops::sigmoid(
+                    &t.codec.decoders[0].forward(&sent, train_mode).unwrap(),
+                )
+                .unwrap();
+                let d = (&p - &x)
+                    .unwrap()
+                    .sqr()
+                    .unwrap()
+                    .mean_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
+                eprintln!("train={train_mode} clean mse {d}");
+            }
+        }
+        assert!(clean < 0.8 * noisy, "{clean} vs {noisy}");
     }
 
     #[test]
