@@ -8,7 +8,7 @@
 
 use crate::channel::Channel;
 use crate::controller::ClassicalController;
-use crate::extract::extract_obstacles;
+use crate::extract::ObstacleFinder;
 use crate::observation::ObstacleSource;
 use crate::policy::FormationPolicy;
 use crate::scheme::{decoder, ReceiveScheme};
@@ -71,6 +71,9 @@ pub enum FollowerError {
     /// The episode has no follower with this id.
     #[error("follower id {id} is outside the episode's {n_followers} followers")]
     UnknownId { id: usize, n_followers: u32 },
+    /// The obstacle detector cannot be loaded.
+    #[error(transparent)]
+    Detector(#[from] crate::detector::DetectorError),
     /// The broadcast scheme's model files are missing or unusable.
     #[error("broadcast scheme {scheme}: {source}")]
     Scheme {
@@ -190,6 +193,8 @@ pub fn run(
     );
     let footprint = Footprint::new(Vector2::zeros(), cfg.arena.half_size);
     let controller = Controller::from_config(cfg)?;
+    let finder = ObstacleFinder::from_config(cfg)?;
+    info!(finder = finder.name(), "obstacle finder ready");
     info!(agent = id, instance = args.instance.as_str(), channel = ?args.channel, snr_db = args.snr_db, "follower up");
 
     let mut s = FollowerSummary::default();
@@ -252,7 +257,7 @@ pub fn run(
             if fresh {
                 last_frame_id = Some(header.frame_id);
                 let t0 = Instant::now();
-                let decoded = header
+                let found = header
                     .validate(payload.len())
                     .map_err(|e| e.to_string())
                     .and_then(|scheme| {
@@ -265,15 +270,14 @@ pub fn run(
                             .expect("inserted above")
                             .decode(&payload, &mut channel)
                             .map_err(|e| e.to_string())
+                    })
+                    .and_then(|image| {
+                        finder
+                            .find(&image, &footprint)
+                            .map_err(|e| format!("obstacle finder: {e}"))
                     });
-                match decoded {
-                    Ok(image) => {
-                        let obstacles = extract_obstacles(
-                            &image,
-                            &footprint,
-                            cfg.extraction.threshold,
-                            cfg.extraction.min_component_pixels,
-                        );
+                match found {
+                    Ok(obstacles) => {
                         debug!(
                             frame = header.frame_id,
                             obstacles = obstacles.len(),

@@ -56,6 +56,70 @@ pub fn extract_obstacles(
     out
 }
 
+/// How a follower finds obstacles in a reconstructed image: the learned detector, or the
+/// classical connected components.
+pub enum ObstacleFinder {
+    /// Threshold + 8-connected components ([`extract_obstacles`]).
+    Components {
+        /// Pixels darker than this are obstacle pixels.
+        threshold: f32,
+        /// Smaller components are noise.
+        min_pixels: usize,
+    },
+    /// The YOLOv5-style detector; box centres and half widths become obstacle estimates.
+    Detector(Box<crate::detector::Detector>),
+}
+
+impl ObstacleFinder {
+    /// The finder the configuration names, loading the detector's weights if needed.
+    pub fn from_config(
+        cfg: &ipc_types::SwarmConfig,
+    ) -> Result<Self, crate::detector::DetectorError> {
+        let e = &cfg.extraction;
+        if e.method == "detector" {
+            let (d, _) = crate::detector::Detector::load(std::path::Path::new(&e.detector))?;
+            Ok(Self::Detector(Box::new(d)))
+        } else {
+            Ok(Self::Components {
+                threshold: e.threshold,
+                min_pixels: e.min_component_pixels,
+            })
+        }
+    }
+
+    /// Its name in configs and logs.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Components { .. } => "components",
+            Self::Detector(_) => "detector",
+        }
+    }
+
+    /// The obstacles in `image`, in world coordinates through `footprint`.
+    pub fn find(
+        &self,
+        image: &GrayImage,
+        footprint: &Footprint,
+    ) -> Result<Vec<ObstacleEstimate>, crate::detector::DetectorError> {
+        match self {
+            Self::Components {
+                threshold,
+                min_pixels,
+            } => Ok(extract_obstacles(image, footprint, *threshold, *min_pixels)),
+            Self::Detector(d) => {
+                let mpp = footprint.metres_per_pixel();
+                Ok(d.detect(image)?
+                    .iter()
+                    .map(|det| ObstacleEstimate {
+                        center: footprint.pixel_to_world(det.bbox.center()),
+                        radius: 0.25 * (det.bbox.width() + det.bbox.height()) * mpp,
+                    })
+                    .collect())
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -189,6 +189,11 @@ pub struct ChannelConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ExtractionConfig {
+    /// How a follower finds obstacles in its reconstruction: `detector` (the YOLOv5-style
+    /// network in `detector`) or `components` (threshold + connected components).
+    pub method: String,
+    /// Weights of the detector: `<stem>.safetensors` + `<stem>.json`.
+    pub detector: String,
     /// Pixels darker than this are obstacle pixels.
     pub threshold: f32,
     /// Connected components smaller than this many pixels are noise.
@@ -437,6 +442,21 @@ impl SwarmConfig {
             return Err(invalid("channel.snr_db", "must be finite"));
         }
         let e = &self.extraction;
+        if e.method != "detector" && e.method != "components" {
+            return Err(invalid(
+                "extraction.method",
+                format!(
+                    "unknown method {:?} (known: detector, components)",
+                    e.method
+                ),
+            ));
+        }
+        if e.method == "detector" && e.detector.is_empty() {
+            return Err(invalid(
+                "extraction.detector",
+                "the detector method needs a weight file stem",
+            ));
+        }
         if !(e.threshold > 0.0 && e.threshold < 1.0) {
             return Err(invalid(
                 "extraction.threshold",

@@ -61,6 +61,16 @@ enum Cmd {
         /// Run id used for the default run directory.
         #[arg(long)]
         run_id: Option<String>,
+        /// Broadcast scheme, overriding `broadcast.scheme`: semantic or raw.
+        #[arg(long)]
+        scheme: Option<String>,
+        /// How followers find obstacles, overriding `extraction.method`: detector or
+        /// components.
+        #[arg(long)]
+        extraction: Option<String>,
+        /// Follower controller, overriding `controller.kind`: classical or policy.
+        #[arg(long)]
+        controller: Option<String>,
     },
     /// Pictures of the leader's aerial and semantic image and the raw scheme's reconstructions.
     Render {
@@ -103,6 +113,13 @@ enum Cmd {
 
 #[derive(Subcommand)]
 enum TrainCmd {
+    /// The YOLOv5-style obstacle detector on reconstructed images.
+    Detector {
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        args: launch::train::detector::DetectorTrainArgs,
+    },
     /// The semantic codec: PPO-trained encoder + K decoders, and the w/t MSE baseline.
     Codec {
         #[command(flatten)]
@@ -152,6 +169,13 @@ enum TrainCmd {
 
 #[derive(Subcommand)]
 enum EvalCmd {
+    /// Detector mAP, precision/recall, confusion matrix, position error: Figures 10-12.
+    Detector {
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        args: launch::eval::detector::DetectorEvalArgs,
+    },
     /// SSIM/PSNR vs SNR of the codecs over AWGN and Rayleigh: Figures 6-9, grid, export.
     Codec {
         #[command(flatten)]
@@ -317,11 +341,36 @@ async fn run() -> Result<()> {
             instance,
             run_dir,
             run_id,
+            scheme,
+            extraction,
+            controller,
         } => {
             let run_dir = run_dir.unwrap_or_else(|| {
                 PathBuf::from("runs").join(run_id.unwrap_or_else(default_run_id))
             });
             let mut spec = base_spec(&common, followers, run_dir.clone())?;
+            if scheme.is_some() || extraction.is_some() || controller.is_some() {
+                // Every process reads one file: write the overridden configuration into the
+                // run directory and hand that to them.
+                let mut cfg = spec.config.clone();
+                if let Some(s) = scheme {
+                    cfg.broadcast.scheme = s;
+                }
+                if let Some(e) = extraction {
+                    cfg.extraction.method = e;
+                }
+                if let Some(c) = controller {
+                    cfg.controller.kind = c;
+                }
+                cfg.validate()?;
+                std::fs::create_dir_all(&run_dir)
+                    .with_context(|| format!("creating {}", run_dir.display()))?;
+                let path = run_dir.join("config.toml");
+                std::fs::write(&path, toml::to_string(&cfg)?)
+                    .with_context(|| format!("writing {}", path.display()))?;
+                spec.config = cfg;
+                spec.config_path = path;
+            }
             ipc_types::process::init_logging(Some(&run_dir.join("logs")), "swarm")?;
             spec.instance = Instance::new(&instance)?;
             spec.seed = seed.unwrap_or(spec.seed);
@@ -392,6 +441,20 @@ async fn run() -> Result<()> {
                 println!("{}", f.display());
             }
             Ok(())
+        }
+        Cmd::Train {
+            which: TrainCmd::Detector { common, args },
+        } => {
+            ipc_types::process::init_logging(Some(&args.work), "train-detector")?;
+            let cfg = SwarmConfig::load(&common.config)?;
+            launch::train::detector::run(&args, &cfg)
+        }
+        Cmd::Eval {
+            which: EvalCmd::Detector { common, args },
+        } => {
+            ipc_types::process::init_logging(Some(&args.out), "eval-detector")?;
+            let cfg = SwarmConfig::load(&common.config)?;
+            launch::eval::detector::run(&args, &cfg)
         }
         Cmd::Train {
             which:

@@ -13,7 +13,7 @@ use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use follower::channel::Channel;
 use follower::controller::ClassicalController;
-use follower::extract::extract_obstacles;
+use follower::extract::ObstacleFinder;
 use follower::observation::{self, OBS_DIM};
 use follower::policy::FormationPolicy;
 use follower::scheme::{decoder, ReceiveScheme};
@@ -131,6 +131,7 @@ pub fn run_episode(
     let mut decoders: Vec<Box<dyn ReceiveScheme>> = (0..n)
         .map(|id| decoder(scheme, codec_dir, id))
         .collect::<Result<_, _>>()?;
+    let finder = ObstacleFinder::from_config(cfg)?;
     let mut rewards = Vec::with_capacity(max_ticks as usize);
     let mut formed_at = None;
     for tick in 0..max_ticks {
@@ -148,12 +149,7 @@ pub fn run_episode(
                 None => o.local_obstacles.clone(),
                 Some(_) => {
                     let img = decoders[id].decode(&payload, &mut channels[id])?;
-                    let mut est = extract_obstacles(
-                        &img,
-                        &footprint,
-                        cfg.extraction.threshold,
-                        cfg.extraction.min_component_pixels,
-                    );
+                    let mut est = finder.find(&img, &footprint)?;
                     if estimate_noise_m > 0.0 {
                         for e in &mut est {
                             e.center +=

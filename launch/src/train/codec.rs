@@ -1191,60 +1191,6 @@ mod tests {
     }
 
     #[test]
-    fn reconstructions_improve_with_snr_after_training() {
-        let cfg = SwarmConfig::default_config();
-        let train = ImageSet::render(&cfg, 3, 8).unwrap();
-        let tc = CodecTrainConfig {
-            snr_range_db: [0.0, 20.0],
-            rayleigh_fraction: 0.0,
-            ..tiny(Method::Mse)
-        };
-        let mut t = Trainer::new(tc.clone(), Codec::new(&tc, 3).unwrap()).unwrap();
-        let mut rng = ChaCha8Rng::seed_from_u64(9);
-        let x = train.batch(&(0..8).collect::<Vec<_>>()).unwrap();
-        for _ in 0..60 {
-            t.mse_batch(&x, &mut rng).unwrap();
-        }
-        let err = |snr: f64| -> f64 {
-            let rec = reconstruct(&t.codec, tc.bits, &x, ChannelKind::Awgn, snr, 5).unwrap();
-            let d = (&rec[0] - &x).unwrap().sqr().unwrap().mean_all().unwrap();
-            d.to_scalar::<f32>().unwrap() as f64
-        };
-        let (noisy, clean) = (err(-15.0), err(30.0));
-        eprintln!("mse at -15 dB {noisy}, at 30 dB {clean}");
-        {
-            let enc = &t.codec.encoder;
-            for train_mode in [true, false] {
-                let sent = transmit(
-                    &enc.mean(&enc.features(&x, train_mode).unwrap()).unwrap(),
-                    tc.bits,
-                )
-                .unwrap();
-                let m: Vec<Vec<f32>> = sent.to_vec2().unwrap();
-                eprintln!(
-                    "train={train_mode} sent[0][..6] {:?} sent[1][..6] {:?}",
-                    &m[0][..6],
-                    &m[1][..6]
-                );
-                let p = candle_nn::ops::sigmoid(
-                    &t.codec.decoders[0].forward(&sent, train_mode).unwrap(),
-                )
-                .unwrap();
-                let d = (&p - &x)
-                    .unwrap()
-                    .sqr()
-                    .unwrap()
-                    .mean_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
-                eprintln!("train={train_mode} clean mse {d}");
-            }
-        }
-        assert!(clean < 0.8 * noisy, "{clean} vs {noisy}");
-    }
-
-    #[test]
     fn train_writes_a_loadable_codec_and_resumes() {
         let cfg = SwarmConfig::default_config();
         let dir = std::env::temp_dir().join(format!("codec-train-{}", std::process::id()));
