@@ -5,8 +5,8 @@
 //! - `ppo` (SemanticBC): alternating, per batch: every decoder takes a local step on its
 //!   loss (Eq. 9) with the encoder fixed, then the encoder takes one PPO step: reward per
 //!   image = mean SSIM over the decoders, advantage = reward - V (single step, gamma 0),
-//!   clipped surrogate + value MSE + `aux_weight` x the decoder-side loss through the
-//!   channel (straight-through quantiser), estimated on one decoder drawn per batch.
+//!   clipped surrogate + value MSE + `aux_weight` x the decoders' mean loss through the
+//!   channel (straight-through quantiser).
 //! - `mse` (the "w/t MSE" baseline): encoder and decoders end to end on plain MSE through
 //!   the same differentiable channel, no RL.
 //!
@@ -136,7 +136,7 @@ impl Default for CodecTrainConfig {
                 w_background: 1.0,
                 bce_weight: 0.5,
             },
-            aux_weight: 1e5,
+            aux_weight: 1e6,
             value_weight: 0.5,
             clip: 0.2,
             initial_log_std: -2.3,
@@ -750,11 +750,17 @@ impl Trainer {
         let ratio = (logp - old_logp)?.exp()?;
         let policy_loss = crate::train::mappo::clipped_surrogate_loss(&ratio, &adv_t, tc.clip)?;
         let value_loss = (&value - &r_t)?.sqr()?.mean_all()?;
-        let j = rng.random_range(0..self.codec.decoders.len());
-        let y = (&sent + &noises[j])?;
-        let aux = tc
-            .loss
-            .loss(&self.codec.decoders[j].forward(&y, true)?, x)?;
+        // The decoder-side term: the mean of every decoder's local loss on what it received,
+        // differentiated through the channel into the encoder (the decoders are not stepped).
+        let mut aux: Option<Tensor> = None;
+        for (dec, noise) in self.codec.decoders.iter().zip(&noises) {
+            let l = tc.loss.loss(&dec.forward(&(&sent + noise)?, true)?, x)?;
+            aux = Some(match aux {
+                None => l,
+                Some(a) => (a + l)?,
+            });
+        }
+        let aux = (aux.expect("at least one decoder") / self.codec.decoders.len() as f64)?;
         let total = ((&policy_loss + (&value_loss * tc.value_weight)?)? + (&aux * tc.aux_weight)?)?;
         let mut g = total.backward()?;
         grad_norm_clip(&mut g, &self.enc_vars, tc.max_grad_norm)?;
