@@ -306,6 +306,56 @@ fn bad_cli_and_config_values_are_clear_errors() {
         !out.status.success() && err.contains("/nonexistent/hybrid"),
         "{err}"
     );
+    // The semantic codec's files: missing for leader and follower, corrupt for a follower.
+    let nocodec = config_with(
+        &dir,
+        &[(
+            "codec = \"models/codec/semantic\"",
+            "codec = \"/nonexistent/codec\"",
+        )],
+    );
+    for (bin, id) in [("leader", None), ("follower", Some("0"))] {
+        let mut cmd = std::process::Command::new(bin_dir().join(bin));
+        if let Some(id) = id {
+            cmd.args(["--id", id]);
+        }
+        let out = cmd
+            .args(["--instance", &instance("nocodec"), "--config"])
+            .arg(&nocodec)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains("/nonexistent/codec/"),
+            "{bin}: {err}"
+        );
+    }
+    let broken = dir.join("broken-codec");
+    std::fs::create_dir_all(&broken).unwrap();
+    for f in std::fs::read_dir(workspace_root().join("models/codec/semantic")).unwrap() {
+        let f = f.unwrap().path();
+        std::fs::copy(&f, broken.join(f.file_name().unwrap())).unwrap();
+    }
+    let weights = broken.join("decoder-0.safetensors");
+    let bytes = std::fs::read(&weights).unwrap();
+    std::fs::write(&weights, &bytes[..bytes.len() / 2]).unwrap();
+    let corrupt = config_with(
+        &dir,
+        &[(
+            "codec = \"models/codec/semantic\"",
+            &format!("codec = {:?}", broken.to_str().unwrap()),
+        )],
+    );
+    let out = std::process::Command::new(bin_dir().join("follower"))
+        .args(["--id", "0", "--instance", &instance("badcodec"), "--config"])
+        .arg(&corrupt)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("decoder-0.safetensors"),
+        "{err}"
+    );
     let missing = std::process::Command::new(bin_dir().join("world"))
         .args(["run", "--followers", "3", "--config", "/nonexistent.toml"])
         .output()

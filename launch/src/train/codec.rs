@@ -1034,8 +1034,11 @@ pub struct CodecTrainArgs {
     #[arg(long, value_delimiter = ',')]
     pub study_receivers: Vec<usize>,
     /// Epochs of each receiver-study run.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 5)]
     pub study_epochs: usize,
+    /// Only the receiver-study runs (the methods' models are left as they are).
+    #[arg(long)]
+    pub study_only: bool,
     /// Where the shipped models go.
     #[arg(long, default_value = "models/codec")]
     pub out: PathBuf,
@@ -1075,8 +1078,8 @@ impl CodecTrainArgs {
 /// Runs `swarm train codec`: each method, then the receiver study; copies every run's CSV
 /// to `results`.
 pub fn run(cfg: &SwarmConfig, args: &CodecTrainArgs) -> Result<()> {
-    let mut jobs: Vec<(String, CodecTrainConfig, Option<PathBuf>)> = args
-        .methods
+    let methods: &[Method] = if args.study_only { &[] } else { &args.methods };
+    let mut jobs: Vec<(String, CodecTrainConfig, Option<PathBuf>)> = methods
         .iter()
         .map(|m| {
             (
