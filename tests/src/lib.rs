@@ -89,13 +89,21 @@ pub struct Swarm {
     monitor: Option<SwarmNode>,
 }
 
+/// A command for one of the workspace's binaries, run from the workspace root (where the
+/// configuration's relative model paths point).
+pub fn command(bin: &str) -> Command {
+    let mut c = Command::new(bin_dir().join(bin));
+    c.current_dir(workspace_root());
+    c
+}
+
 fn spawn(bin: &str, args: &[String], log: &Path) -> Child {
     let err = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(log)
         .expect("log file");
-    Command::new(bin_dir().join(bin))
+    command(bin)
         .args(args)
         .stdin(Stdio::null())
         .stdout(Stdio::null())

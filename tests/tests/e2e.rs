@@ -251,10 +251,7 @@ fn bad_cli_and_config_values_are_clear_errors() {
             vec!["--id", "0", "--config", bad.to_str().unwrap()],
         ),
     ] {
-        let out = std::process::Command::new(bin_dir().join(bin))
-            .args(&args)
-            .output()
-            .unwrap();
+        let out = command(bin).args(&args).output().unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success());
         assert!(err.contains("physics.dt"), "{bin}: {err}");
@@ -268,7 +265,7 @@ fn bad_cli_and_config_values_are_clear_errors() {
             "instance",
         ),
     ] {
-        let out = std::process::Command::new(bin_dir().join("world"))
+        let out = command("world")
             .args(&args)
             .args(["--config", cfg.to_str().unwrap()])
             .output()
@@ -290,7 +287,7 @@ fn bad_cli_and_config_values_are_clear_errors() {
             ),
         ],
     );
-    let out = std::process::Command::new(bin_dir().join("follower"))
+    let out = command("follower")
         .args([
             "--id",
             "0",
@@ -315,7 +312,7 @@ fn bad_cli_and_config_values_are_clear_errors() {
         )],
     );
     for (bin, id) in [("leader", None), ("follower", Some("0"))] {
-        let mut cmd = std::process::Command::new(bin_dir().join(bin));
+        let mut cmd = command(bin);
         if let Some(id) = id {
             cmd.args(["--id", id]);
         }
@@ -346,7 +343,7 @@ fn bad_cli_and_config_values_are_clear_errors() {
             &format!("codec = {:?}", broken.to_str().unwrap()),
         )],
     );
-    let out = std::process::Command::new(bin_dir().join("follower"))
+    let out = command("follower")
         .args(["--id", "0", "--instance", &instance("badcodec"), "--config"])
         .arg(&corrupt)
         .output()
@@ -356,7 +353,7 @@ fn bad_cli_and_config_values_are_clear_errors() {
         !out.status.success() && err.contains("decoder-0.safetensors"),
         "{err}"
     );
-    let missing = std::process::Command::new(bin_dir().join("world"))
+    let missing = command("world")
         .args(["run", "--followers", "3", "--config", "/nonexistent.toml"])
         .output()
         .unwrap();
@@ -369,7 +366,7 @@ fn sigint_to_the_launcher_stops_every_process() {
     let dir = scratch("sigint");
     let cfg = config_with(&dir, PACED);
     let name = instance("sigint");
-    let mut launcher = std::process::Command::new(bin_dir().join("swarm"))
+    let mut launcher = command("swarm")
         .args([
             "run",
             "--bin-dir",

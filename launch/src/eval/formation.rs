@@ -517,7 +517,11 @@ mod tests {
 
     #[test]
     fn episodes_run_through_the_pipeline_and_removals_shrink_the_swarm() {
-        let cfg = SwarmConfig::default_config();
+        // Unit tests run in the crate's directory: point at the shipped models by path.
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let mut cfg = SwarmConfig::default_config();
+        cfg.broadcast.codec = root.join(&cfg.broadcast.codec).display().to_string();
+        cfg.extraction.detector = root.join(&cfg.extraction.detector).display().to_string();
         let vm = VarMap::new();
         let p = FormationPolicy::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), 5.0)
             .unwrap();
