@@ -574,29 +574,6 @@ fn test_ssim(codec: &Codec, tc: &CodecTrainConfig, test: &ImageSet) -> Result<Ve
     Ok(out)
 }
 
-fn grad_norm_clip(
-    grads: &mut candle_core::backprop::GradStore,
-    vars: &[Var],
-    max_norm: f64,
-) -> candle_core::Result<f64> {
-    let mut sq = 0f64;
-    for v in vars {
-        if let Some(g) = grads.get(v.as_tensor()) {
-            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-        }
-    }
-    let norm = sq.sqrt();
-    if norm > max_norm {
-        let s = max_norm / (norm + 1e-6);
-        for v in vars {
-            if let Some(g) = grads.remove(v.as_tensor()) {
-                grads.insert(v.as_tensor(), (g * s)?);
-            }
-        }
-    }
-    Ok(norm)
-}
-
 /// Per-batch statistics.
 #[derive(Debug, Default, Clone, Copy)]
 struct BatchStats {
@@ -723,7 +700,7 @@ impl Trainer {
                 }
                 let loss = tc.loss.loss(&logits, x)?;
                 let mut g = loss.backward()?;
-                grad_norm_clip(&mut g, &self.dec_vars[k], tc.max_grad_norm)?;
+                crate::train::mappo::clip_grads(&mut g, &self.dec_vars[k], tc.max_grad_norm)?;
                 self.dec_opts[k].step(&g)?;
                 stats.decoder_loss += loss.to_scalar::<f32>()? as f64
                     / (tc.decoder_steps * self.codec.decoders.len()) as f64;
@@ -763,7 +740,7 @@ impl Trainer {
         let aux = (aux.expect("at least one decoder") / self.codec.decoders.len() as f64)?;
         let total = ((&policy_loss + (&value_loss * tc.value_weight)?)? + (&aux * tc.aux_weight)?)?;
         let mut g = total.backward()?;
-        grad_norm_clip(&mut g, &self.enc_vars, tc.max_grad_norm)?;
+        crate::train::mappo::clip_grads(&mut g, &self.enc_vars, tc.max_grad_norm)?;
         self.enc_opt.step(&g)?;
         stats.policy_loss = policy_loss.to_scalar::<f32>()? as f64;
         stats.value_loss = value_loss.to_scalar::<f32>()? as f64;
@@ -803,7 +780,7 @@ impl Trainer {
             .chain(self.dec_vars.iter().flatten())
             .cloned()
             .collect();
-        grad_norm_clip(&mut g, &all, tc.max_grad_norm)?;
+        crate::train::mappo::clip_grads(&mut g, &all, tc.max_grad_norm)?;
         self.enc_opt.step(&g)?;
         Self::record_rewards(&mut stats, &kinds, &reward);
         Ok(stats)

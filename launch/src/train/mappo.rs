@@ -317,7 +317,8 @@ fn t2(data: &[f32], rows: usize, cols: usize) -> candle_core::Result<Tensor> {
     Tensor::from_slice(data, (rows, cols), &Device::Cpu)
 }
 
-fn clip_grads(
+/// Scales the gradients of `vars` down so that their joint norm is at most `max_norm`.
+pub fn clip_grads(
     grads: &mut candle_core::backprop::GradStore,
     vars: &[Var],
     max_norm: f64,
