@@ -1003,6 +1003,12 @@ pub struct CodecTrainArgs {
     /// Weight of the decoder-side term in the encoder's loss.
     #[arg(long)]
     pub aux_weight: Option<f64>,
+    /// Weighted-MSE weight of obstacle pixels in the decoders' loss.
+    #[arg(long)]
+    pub w_obstacle: Option<f64>,
+    /// Weight of the mask BCE in the decoders' loss.
+    #[arg(long)]
+    pub bce_weight: Option<f64>,
     /// Seed of initialisation, batches, channels and sampling.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -1047,6 +1053,11 @@ impl CodecTrainArgs {
             lr_encoder: self.lr.unwrap_or(d.lr_encoder),
             lr_decoder: self.lr.unwrap_or(d.lr_decoder),
             aux_weight: self.aux_weight.unwrap_or(d.aux_weight),
+            loss: DecoderLoss {
+                w_obstacle: self.w_obstacle.unwrap_or(d.loss.w_obstacle),
+                bce_weight: self.bce_weight.unwrap_or(d.loss.bce_weight),
+                ..d.loss
+            },
             ..d
         }
     }
