@@ -16,6 +16,28 @@ use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 use world::Scenario;
 
+/// What the leader's camera sees of a scenario at tick 0: the obstacles (roofs) and the
+/// followers at their start positions (markers).
+pub fn scenario_discs(cfg: &SwarmConfig, sc: &Scenario) -> (Vec<Disc>, Vec<Disc>) {
+    let obstacles = sc
+        .obstacles
+        .iter()
+        .map(|o| Disc {
+            center: o.center(),
+            radius: o.radius,
+        })
+        .collect();
+    let followers = sc
+        .start
+        .iter()
+        .map(|p| Disc {
+            center: Vector2::new(p[0], p[1]),
+            radius: cfg.physics.agent_radius,
+        })
+        .collect();
+    (obstacles, followers)
+}
+
 /// Pixels per image pixel in the written PNGs.
 const SCALE: u32 = 6;
 
@@ -70,22 +92,7 @@ pub fn render(
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let sc = Scenario::generate(cfg, seed, followers)?;
     let cam = leader::broadcaster::camera(cfg);
-    let obstacles: Vec<Disc> = sc
-        .obstacles
-        .iter()
-        .map(|o| Disc {
-            center: o.center(),
-            radius: o.radius,
-        })
-        .collect();
-    let agents: Vec<Disc> = sc
-        .start
-        .iter()
-        .map(|p| Disc {
-            center: Vector2::new(p[0], p[1]),
-            radius: cfg.physics.agent_radius,
-        })
-        .collect();
+    let (obstacles, agents) = scenario_discs(cfg, &sc);
     let aerial = cam.render(&obstacles, &agents);
     let sem = semantic_image(&aerial);
     let mut files = vec![out.join("aerial.png"), out.join("semantic.png")];

@@ -750,7 +750,6 @@ pub fn evaluate(
 /// `swarm eval detector`: runs [`evaluate`] with the `--scheme` reconstructions (default:
 /// the training's) and prints the comparison table. Sets the thread count itself.
 pub fn run(args: &DetectorEvalArgs, cfg: &SwarmConfig) -> Result<()> {
-    crate::train::detector::quiet_candle_pool();
     nn::set_threads(args.threads)?;
     let (_, manifest) = Detector::load(&args.detector)?;
     let scheme = args.scheme.clone().unwrap_or_else(|| {

@@ -25,8 +25,6 @@ use ipc_types::config::ChannelKind;
 use ipc_types::{GrayImage, SwarmConfig, IMAGE_SIDE};
 use leader::codec::{power_normalise, quantise_ste, Encoder, EncoderManifest, ENCODER_CHANNELS};
 use leader::preprocess::semantic_image;
-use leader::render::Disc;
-use nalgebra::Vector2;
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -198,22 +196,7 @@ pub fn dataset_image(cfg: &SwarmConfig, seed: u64) -> Result<GrayImage> {
     let n = 3 + (seed % 6) as usize;
     let sc = Scenario::generate(cfg, seed, n)?;
     let cam = leader::broadcaster::camera(cfg);
-    let obstacles: Vec<Disc> = sc
-        .obstacles
-        .iter()
-        .map(|o| Disc {
-            center: Vector2::new(o.pos[0], o.pos[1]),
-            radius: o.radius,
-        })
-        .collect();
-    let followers: Vec<Disc> = sc
-        .start
-        .iter()
-        .map(|p| Disc {
-            center: Vector2::new(p[0], p[1]),
-            radius: cfg.physics.agent_radius,
-        })
-        .collect();
+    let (obstacles, followers) = crate::render::scenario_discs(cfg, &sc);
     Ok(semantic_image(&cam.render(&obstacles, &followers)))
 }
 

@@ -39,7 +39,7 @@ use follower::scheme::{RawReceiver, ReceiveScheme};
 use ipc_types::config::ChannelKind;
 use ipc_types::{GrayImage, SwarmConfig};
 use leader::preprocess::semantic_image;
-use leader::render::{AerialCamera, Disc};
+use leader::render::AerialCamera;
 use nalgebra::Vector2;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -217,18 +217,7 @@ pub fn scene(
         .iter()
         .map(|o| (o.center(), o.radius))
         .collect();
-    let discs: Vec<Disc> = obstacles
-        .iter()
-        .map(|&(center, radius)| Disc { center, radius })
-        .collect();
-    let markers: Vec<Disc> = sc
-        .start
-        .iter()
-        .map(|p| Disc {
-            center: Vector2::new(p[0], p[1]),
-            radius: cfg.physics.agent_radius,
-        })
-        .collect();
+    let (discs, markers) = crate::render::scenario_discs(cfg, &sc);
     let image = semantic_image(&cam.render(&discs, &markers));
     let boxes = gt_boxes(obstacles.iter().copied(), cam.footprint());
     Ok(Scene {
@@ -1042,24 +1031,9 @@ pub fn scheme_reconstruction(cfg: &SwarmConfig, scheme: &str) -> Result<Box<Reco
     }
 }
 
-/// Sets `CANDLE_NUM_THREADS=1` unless it is set. candle 0.11 runs large element-wise ops
-/// on a barrier pool of its own (`CANDLE_NUM_THREADS - 1` spinning workers, by default one
-/// fewer than `RAYON_NUM_THREADS`) beside rayon's pool; on 2 cores the spinning takes the
-/// core the `nn` convolutions need. Measured on a batch-32 detector step (2 loaded cores):
-/// forward + backward 0.8-1.1 s with candle's pool, 0.24-0.37 s without. Call before the
-/// first tensor op (the pool is built on first use) and while no other thread reads the
-/// environment, like `nn::set_threads`.
-pub fn quiet_candle_pool() {
-    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
-        std::env::set_var("CANDLE_NUM_THREADS", "1");
-    }
-}
-
 /// `swarm train detector`: trains on the `--scheme` reconstructions and prints the shipped
-/// stem and its test metrics. Sets the thread count (`nn::set_threads`,
-/// [`quiet_candle_pool`]) itself.
+/// stem and its test metrics. Sets the thread count (`nn::set_threads`) itself.
 pub fn run(args: &DetectorTrainArgs, cfg: &SwarmConfig) -> Result<()> {
-    quiet_candle_pool();
     nn::set_threads(args.threads)?;
     let full_steps = args.train_images.div_ceil(args.batch.max(1));
     let steps = args.steps_per_epoch.unwrap_or(full_steps).min(full_steps);
@@ -1225,7 +1199,6 @@ mod tests {
     #[test]
     #[ignore]
     fn smoke_training() {
-        quiet_candle_pool();
         nn::set_threads(2).unwrap();
         let cfg = SwarmConfig::default_config();
         let dir = std::env::temp_dir().join(format!("smoke-detector-{}", std::process::id()));
