@@ -152,6 +152,21 @@ enum TrainCmd {
         /// Seed of scenarios, initialisation and sampling.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Entropy bonus coefficient.
+        #[arg(long)]
+        entropy: Option<f64>,
+        /// PPO minibatch size (samples).
+        #[arg(long)]
+        minibatch: Option<usize>,
+        /// PPO epochs per iteration.
+        #[arg(long)]
+        ppo_epochs: Option<usize>,
+        /// Initial log standard deviation of the actor's Gaussian.
+        #[arg(long)]
+        initial_log_std: Option<f64>,
+        /// Train every size's stage (a) from scratch instead of from the next smaller size.
+        #[arg(long)]
+        no_warm_start: bool,
         /// Threads for candle and the kernels.
         #[arg(long, default_value_t = 2)]
         threads: usize,
@@ -479,6 +494,11 @@ async fn run() -> Result<()> {
                     n_envs,
                     horizon,
                     seed,
+                    entropy,
+                    minibatch,
+                    ppo_epochs,
+                    initial_log_std,
+                    no_warm_start,
                     threads,
                     out,
                     work,
@@ -514,6 +534,29 @@ async fn run() -> Result<()> {
                 anyhow::ensure!(h > 0, "--horizon must be >= 1");
                 tc.horizon = h;
             }
+            if let Some(e) = entropy {
+                anyhow::ensure!(
+                    e.is_finite() && e >= 0.0,
+                    "--entropy must be a finite number >= 0, got {e}"
+                );
+                tc.ppo.entropy = e;
+            }
+            if let Some(m) = minibatch {
+                anyhow::ensure!(m >= 2, "--minibatch must be >= 2, got {m}");
+                tc.ppo.minibatch = m;
+            }
+            if let Some(e) = ppo_epochs {
+                anyhow::ensure!(e >= 1, "--ppo-epochs must be >= 1, got {e}");
+                tc.ppo.epochs = e;
+            }
+            if let Some(l) = initial_log_std {
+                anyhow::ensure!(
+                    l.is_finite() && (-5.0..=1.0).contains(&l),
+                    "--initial-log-std must be in [-5, 1], got {l}"
+                );
+                tc.initial_log_std = l;
+            }
+            tc.warm_start = !no_warm_start;
             for s in &sources {
                 let source = launch::train::source_from_name(s).with_context(|| {
                     format!("--sources: unknown source {s:?} (semantic, decaf)")

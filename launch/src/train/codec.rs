@@ -4,9 +4,12 @@
 //! Two methods share the architecture, data and channels:
 //! - `ppo` (SemanticBC): alternating, per batch: every decoder takes a local step on its
 //!   loss (Eq. 9) with the encoder fixed, then the encoder takes one PPO step: reward per
-//!   image = mean SSIM over the decoders, advantage = reward - V (single step, gamma 0),
-//!   clipped surrogate + value MSE + `aux_weight` x the decoders' mean loss through the
-//!   channel (straight-through quantiser).
+//!   image = mean SSIM over the decoders of the *sampled* action, advantage = reward - V
+//!   (single step, gamma 0), clipped surrogate + value MSE + `aux_weight` x the decoders'
+//!   mean loss through the channel (straight-through quantiser). The decoders' local step
+//!   and the auxiliary term see the policy's *mean*, the action deployed: exploration noise
+//!   is the PPO term's business only, so the decoders are not trained on a noisier code than
+//!   the one they will receive (measured: training them on samples cost 0.01-0.03 SSIM).
 //! - `mse` (the "w/t MSE" baseline): encoder and decoders end to end on plain MSE through
 //!   the same differentiable channel, no RL.
 //!
@@ -99,6 +102,12 @@ pub struct CodecTrainConfig {
     pub initial_log_std: f64,
     /// Bounds of the log standard deviation.
     pub log_std_range: [f64; 2],
+    /// Antithetic exploration: every image is sent twice, as mean + sigma eps and mean -
+    /// sigma eps, over the same channel noise. The critic's value cancels between the two
+    /// in the mean's gradient, which leaves (r+ - r-) eps / sigma: far less variance than
+    /// reward - V alone, where V cannot tell images apart to the third decimal.
+    #[serde(default)]
+    pub antithetic: bool,
     /// Training SNRs are uniform in this range (dB).
     pub snr_range_db: [f64; 2],
     /// Probability that an image goes over Rayleigh fading instead of AWGN.
@@ -130,16 +139,17 @@ impl Default for CodecTrainConfig {
             decoder_steps: 1,
             loss: DecoderLoss {
                 threshold: 0.5,
-                w_obstacle: 5.0,
+                w_obstacle: 1.25,
                 w_background: 1.0,
-                bce_weight: 0.5,
+                bce_weight: 0.05,
             },
             aux_weight: 1e6,
             value_weight: 0.5,
             clip: 0.2,
             initial_log_std: -2.3,
-            log_std_range: [-4.6, -0.7],
-            snr_range_db: [-4.0, 12.0],
+            log_std_range: [-4.6, -2.3],
+            antithetic: true,
+            snr_range_db: [-8.0, 16.0],
             rayleigh_fraction: 0.5,
             max_grad_norm: 10.0,
             eval_snrs_db: vec![-2.0, 4.0, 10.0],
@@ -656,31 +666,53 @@ impl Trainer {
             .map(|v| *v as f32)
             .collect();
         let eps = Tensor::from_vec(eps, (b, l), &Device::Cpu)?;
-        // Reparameterised sample: the PPO term treats it as a fixed action, the auxiliary
-        // term differentiates through it.
-        let a_rep = (&mean + eps.broadcast_mul(&log_std.exp()?.unsqueeze(0)?)?)?;
-        let action = a_rep.detach();
-        let old_logp = gaussian_log_prob(&action, &mean.detach(), &log_std.detach())?;
-        let sent = transmit(&a_rep, tc.bits)?;
+        // The exploration sample: a fixed action for the PPO term.
+        let step = eps.broadcast_mul(&log_std.exp()?.unsqueeze(0)?)?;
+        // Rows of the PPO term: B samples, or B antithetic pairs (2B rows, + then -).
+        let pairs = if tc.antithetic { 2 } else { 1 };
+        let mean_rows = if tc.antithetic {
+            Tensor::cat(&[&mean, &mean], 0)?
+        } else {
+            mean.clone()
+        };
+        let action = if tc.antithetic {
+            Tensor::cat(&[(&mean + &step)?, (&mean - &step)?], 0)?.detach()
+        } else {
+            (&mean + &step)?.detach()
+        };
+        let x_rows = if tc.antithetic {
+            Tensor::cat(&[x, x], 0)?
+        } else {
+            x.clone()
+        };
+        let old_logp = gaussian_log_prob(&action, &mean_rows.detach(), &log_std.detach())?;
+        let explored = transmit(&action, tc.bits)?;
+        // What is deployed: the mean, through the straight-through quantiser.
+        let sent = transmit(&mean, tc.bits)?;
         let sent_fixed = sent.detach();
         let noises: Vec<Tensor> = snrs
             .iter()
             .map(|s| draw_noise(&kinds, s, l, rng))
             .collect::<candle_core::Result<_>>()?;
 
-        // Decoders: local steps with the encoder fixed; reward from the first step's output.
+        // Reward of the sampled action, then the decoders' local steps on the mean with the
+        // encoder fixed.
         let mut stats = BatchStats::default();
-        let mut reward = vec![0f64; b];
+        let mut reward = vec![0f64; b * pairs];
         for (k, dec) in self.codec.decoders.iter().enumerate() {
+            let noise = if tc.antithetic {
+                Tensor::cat(&[&noises[k], &noises[k]], 0)?
+            } else {
+                noises[k].clone()
+            };
+            let logits = dec.forward(&(&explored + noise)?, true)?;
+            let s = batch_ssim(&candle_nn::ops::sigmoid(&logits)?, &x_rows)?;
+            for (r, v) in reward.iter_mut().zip(&s) {
+                *r += v / self.codec.decoders.len() as f64;
+            }
             let y = (&sent_fixed + &noises[k])?;
-            for step in 0..tc.decoder_steps {
+            for _ in 0..tc.decoder_steps {
                 let logits = dec.forward(&y, true)?;
-                if step == 0 {
-                    let s = batch_ssim(&candle_nn::ops::sigmoid(&logits.detach())?, x)?;
-                    for (r, v) in reward.iter_mut().zip(&s) {
-                        *r += v / self.codec.decoders.len() as f64;
-                    }
-                }
                 let loss = tc.loss.loss(&logits, x)?;
                 let mut g = loss.backward()?;
                 crate::train::mappo::clip_grads(&mut g, &self.dec_vars[k], tc.max_grad_norm)?;
@@ -689,27 +721,37 @@ impl Trainer {
                     / (tc.decoder_steps * self.codec.decoders.len()) as f64;
             }
         }
-        Self::record_rewards(&mut stats, &kinds, &reward);
+        // Per image: the mean reward of its sample(s).
+        let per_image: Vec<f64> = (0..b)
+            .map(|i| (0..pairs).map(|p| reward[p * b + i]).sum::<f64>() / pairs as f64)
+            .collect();
+        Self::record_rewards(&mut stats, &kinds, &per_image);
 
         // Encoder: one PPO step with the value and the auxiliary term.
         let value = enc.value(&feats.detach())?;
+        let value_rows = if tc.antithetic {
+            Tensor::cat(&[&value, &value], 0)?
+        } else {
+            value.clone()
+        };
+        let rows = b * pairs;
         let r_t = Tensor::from_vec(
             reward.iter().map(|r| *r as f32).collect::<Vec<_>>(),
-            b,
+            rows,
             &Device::Cpu,
         )?;
-        let adv: Vec<f32> = (&r_t - value.detach())?.to_vec1()?;
-        let am = adv.iter().sum::<f32>() / b as f32;
-        let asd = (adv.iter().map(|a| (a - am).powi(2)).sum::<f32>() / b as f32).sqrt() + 1e-6;
+        let adv: Vec<f32> = (&r_t - value_rows.detach())?.to_vec1()?;
+        let am = adv.iter().sum::<f32>() / rows as f32;
+        let asd = (adv.iter().map(|a| (a - am).powi(2)).sum::<f32>() / rows as f32).sqrt() + 1e-6;
         let adv_t = Tensor::from_vec(
             adv.iter().map(|a| (a - am) / asd).collect::<Vec<_>>(),
-            b,
+            rows,
             &Device::Cpu,
         )?;
-        let logp = gaussian_log_prob(&action, &mean, &log_std)?;
+        let logp = gaussian_log_prob(&action, &mean_rows, &log_std)?;
         let ratio = (logp - old_logp)?.exp()?;
         let policy_loss = crate::train::mappo::clipped_surrogate_loss(&ratio, &adv_t, tc.clip)?;
-        let value_loss = (&value - &r_t)?.sqr()?.mean_all()?;
+        let value_loss = (&value_rows - &r_t)?.sqr()?.mean_all()?;
         // The decoder-side term: the mean of every decoder's local loss on what it received,
         // differentiated through the channel into the encoder (the decoders are not stepped).
         let mut aux: Option<Tensor> = None;
@@ -992,6 +1034,10 @@ pub struct CodecTrainArgs {
     /// Weight of the mask BCE in the decoders' loss.
     #[arg(long)]
     pub bce_weight: Option<f64>,
+    /// One independent sample per image for the PPO term instead of antithetic pairs (see
+    /// `CodecTrainConfig::antithetic`).
+    #[arg(long)]
+    pub no_antithetic: bool,
     /// Seed of initialisation, batches, channels and sampling.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -1036,6 +1082,7 @@ impl CodecTrainArgs {
             lr_encoder: self.lr.unwrap_or(d.lr_encoder),
             lr_decoder: self.lr.unwrap_or(d.lr_decoder),
             aux_weight: self.aux_weight.unwrap_or(d.aux_weight),
+            antithetic: !self.no_antithetic,
             loss: DecoderLoss {
                 w_obstacle: self.w_obstacle.unwrap_or(d.loss.w_obstacle),
                 bce_weight: self.bce_weight.unwrap_or(d.loss.bce_weight),
@@ -1150,8 +1197,15 @@ mod tests {
     fn a_tiny_training_lowers_the_loss() {
         let cfg = SwarmConfig::default_config();
         let train = ImageSet::render(&cfg, 3, 8).unwrap();
-        for method in [Method::Ppo, Method::Mse] {
-            let tc = tiny(method);
+        for (method, antithetic) in [
+            (Method::Ppo, false),
+            (Method::Ppo, true),
+            (Method::Mse, false),
+        ] {
+            let tc = CodecTrainConfig {
+                antithetic,
+                ..tiny(method)
+            };
             let mut t = Trainer::new(tc.clone(), Codec::new(&tc, 3).unwrap()).unwrap();
             let mut rng = ChaCha8Rng::seed_from_u64(9);
             let x = train.batch(&(0..8).collect::<Vec<_>>()).unwrap();
@@ -1162,11 +1216,17 @@ mod tests {
                     Method::Ppo => t.ppo_batch(&x, &mut rng).unwrap(),
                     Method::Mse => t.mse_batch(&x, &mut rng).unwrap(),
                 };
+                // One reward per image, whatever the number of samples per image.
+                assert_eq!(s.reward_n[0] + s.reward_n[1], 8);
+                assert!(s.policy_loss.is_finite() && s.value_loss.is_finite());
                 first.get_or_insert(s.decoder_loss);
                 last = s.decoder_loss;
             }
             let first = first.unwrap();
-            assert!(last < 0.7 * first, "{method:?}: {first} -> {last}");
+            assert!(
+                last < 0.7 * first,
+                "{method:?} (antithetic {antithetic}): {first} -> {last}"
+            );
         }
     }
 

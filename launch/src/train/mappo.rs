@@ -342,6 +342,15 @@ pub fn clip_grads(
 }
 
 impl Learner {
+    /// Sets both entries of the actor's log standard deviation.
+    pub fn set_log_std(&self, v: f64) -> candle_core::Result<()> {
+        let data = self.actor_vm.data().lock().expect("var map lock");
+        match data.get("log_std") {
+            Some(var) => var.set(&Tensor::from_vec(vec![v as f32; 2], 2, &Device::Cpu)?),
+            None => candle_core::bail!("the actor has no log_std"),
+        }
+    }
+
     /// A fresh learner with seeded orthogonal initialisation.
     pub fn new(accel_scale: f64, ppo: PpoConfig, seed: u64) -> candle_core::Result<Self> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);

@@ -50,6 +50,11 @@ pub struct PolicyTrainConfig {
     pub distill_lr: f64,
     /// Seed of everything (scenarios, initialisation, sampling).
     pub seed: u64,
+    /// Initial log standard deviation of the actor's Gaussian (pre-`accel_scale` units).
+    pub initial_log_std: f64,
+    /// Curriculum: stage (a) of the teacher for N starts from the trained stage (a) of the
+    /// teacher for N - 1 (when that size is trained in the same run) instead of from scratch.
+    pub warm_start: bool,
 }
 
 impl Default for PolicyTrainConfig {
@@ -65,6 +70,8 @@ impl Default for PolicyTrainConfig {
             distill_epochs: 30,
             distill_lr: 1e-3,
             seed: 1,
+            initial_log_std: follower::policy::INITIAL_LOG_STD,
+            warm_start: true,
         }
     }
 }
@@ -211,6 +218,7 @@ pub fn train_teacher(
 ) -> Result<(Learner, Option<IterationRow>)> {
     let seed = tc.seed.wrapping_mul(1000).wrapping_add(n as u64);
     let mut learner = Learner::new(cfg.physics.max_accel, tc.ppo.clone(), seed)?;
+    learner.set_log_std(tc.initial_log_std)?;
     let mut agent_steps = 0u64;
     let mut last_row = None;
     std::fs::create_dir_all(work)?;
@@ -234,6 +242,27 @@ pub fn train_teacher(
                 stage.name()
             ));
             continue;
+        }
+        if stage == Stage::Formation && tc.warm_start {
+            if let Some(prev) = tc.sizes.iter().copied().filter(|&m| m < n).max() {
+                let prev_work = work.with_file_name(format!("teacher-{prev}"));
+                let (pa, pc, ps) = stage_paths(&prev_work, Stage::Formation);
+                if pa.exists() && pc.exists() && ps.exists() {
+                    learner
+                        .actor_vm
+                        .load(&pa)
+                        .with_context(|| format!("warm start from {}", pa.display()))?;
+                    learner
+                        .critic_vm
+                        .load(&pc)
+                        .with_context(|| format!("warm start from {}", pc.display()))?;
+                    let st: StageState = serde_json::from_str(&std::fs::read_to_string(&ps)?)?;
+                    learner.vnorm = st.vnorm;
+                    progress.println(&format!(
+                        "teacher {n}: stage a starts from teacher {prev}'s stage a"
+                    ));
+                }
+            }
         }
         let spec = EnvSpec {
             n_agents: n,
@@ -624,6 +653,57 @@ mod tests {
                 assert_eq!(a, &b, "{name} is frozen in stage b");
             }
         }
+    }
+
+    #[test]
+    fn stage_a_of_a_larger_swarm_starts_from_the_smaller_one() {
+        let (cfg, mut tc) = tiny();
+        tc.sizes = vec![3, 4];
+        tc.n_envs = 2;
+        tc.horizon = 10;
+        tc.iterations = [1, 0, 0];
+        let dir = std::env::temp_dir().join(format!("warm-test-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let progress = Progress::new(0);
+        let teacher = |n: usize, tc: &PolicyTrainConfig| {
+            train_teacher(
+                &cfg,
+                tc,
+                n,
+                ObstacleSource::Broadcast,
+                &dir.join(format!("work/semantic/teacher-{n}")),
+                &dir.join(format!("t{n}.csv")),
+                &progress,
+            )
+            .unwrap()
+            .0
+        };
+        let weights = |l: &Learner| -> Vec<(String, Vec<f32>)> {
+            let d = l.actor_vm.data().lock().unwrap();
+            let mut v: Vec<(String, Vec<f32>)> = d
+                .iter()
+                .map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap()))
+                .collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v
+        };
+        let small = teacher(3, &tc);
+        // No iterations of its own: the teacher for 4 is exactly where the one for 3 ended.
+        let no_training = PolicyTrainConfig {
+            iterations: [0, 0, 0],
+            ..tc.clone()
+        };
+        assert_eq!(weights(&teacher(4, &no_training)), weights(&small));
+        // Without the curriculum it starts from its own initialisation.
+        for d in ["work/shared/teacher-4", "work/semantic/teacher-4"] {
+            let _ = std::fs::remove_dir_all(dir.join(d));
+        }
+        let cold = PolicyTrainConfig {
+            warm_start: false,
+            ..no_training
+        };
+        assert_ne!(weights(&teacher(4, &cold)), weights(&small));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
