@@ -710,6 +710,10 @@ struct TrainState {
     best_epoch: Option<usize>,
     best_metrics: Vec<ConditionMetrics>,
     args: DetectorTrainArgs,
+    /// What the training images were reconstructed by ([`reconstruction_id`]); a checkpoint
+    /// of another codec must not be resumed as if it were this one's.
+    #[serde(default)]
+    reconstruction: Option<String>,
 }
 
 /// Header of the per-epoch CSV (one row per epoch and test condition).
@@ -731,6 +735,7 @@ pub fn train(
     args: &DetectorTrainArgs,
     cfg: &SwarmConfig,
     recon: &mut Reconstruct,
+    recon_id: &str,
     progress: &Progress,
 ) -> Result<TrainOutcome> {
     args.check()?;
@@ -787,6 +792,7 @@ pub fn train(
         best_epoch: None,
         best_metrics: Vec::new(),
         args: args.clone(),
+        reconstruction: Some(recon_id.to_string()),
     };
     if !args.fresh && state_path.exists() {
         let st: TrainState = serde_json::from_str(
@@ -800,6 +806,14 @@ pub fn train(
                 state_path.display()
             );
         }
+        if st.reconstruction.as_deref() != Some(recon_id) {
+            bail!(
+                "{}: the checkpoint was trained on reconstructions by {}, this run uses {recon_id} \
+                 (the codec changed?); use --fresh",
+                state_path.display(),
+                st.reconstruction.as_deref().unwrap_or("an unrecorded scheme")
+            );
+        }
         det = Detector::load(&last)
             .with_context(|| format!("resuming {}", last.display()))?
             .0;
@@ -811,6 +825,7 @@ pub fn train(
         ));
         state = TrainState {
             args: args.clone(),
+            reconstruction: Some(recon_id.to_string()),
             ..st
         };
     } else if csv.exists() {
@@ -993,7 +1008,7 @@ fn manifest(
         "train_scene_seeds": [train_first, train_first + args.train_images as u64],
         "test_scene_seeds": [test_first, test_first + args.test_images as u64],
         "loss": LossConfig::yolov5(&m.config),
-        "reconstruction": args.scheme,
+        "reconstruction": state.reconstruction.as_deref().unwrap_or(&args.scheme),
     });
     m.metrics = serde_json::json!({
         "best_epoch": state.best_epoch,
@@ -1031,6 +1046,29 @@ pub fn scheme_reconstruction(cfg: &SwarmConfig, scheme: &str) -> Result<Box<Reco
     }
 }
 
+/// Names what `scheme` reconstructs with: `raw`, or `semantic:<hash>` over the codec's
+/// weight files, so a changed codec is noticed on resume. FNV-1a by hand: a change check,
+/// not security, and not worth a dependency.
+pub fn reconstruction_id(cfg: &SwarmConfig, scheme: &str) -> Result<String> {
+    if scheme != "semantic" {
+        return Ok(scheme.to_string());
+    }
+    let dir = PathBuf::from(&cfg.broadcast.codec);
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+        .collect();
+    files.sort();
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for f in &files {
+        for b in std::fs::read(f).with_context(|| format!("reading {}", f.display()))? {
+            h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    Ok(format!("semantic:{h:016x}"))
+}
+
 /// `swarm train detector`: trains on the `--scheme` reconstructions and prints the shipped
 /// stem and its test metrics. Sets the thread count (`nn::set_threads`) itself.
 pub fn run(args: &DetectorTrainArgs, cfg: &SwarmConfig) -> Result<()> {
@@ -1040,7 +1078,8 @@ pub fn run(args: &DetectorTrainArgs, cfg: &SwarmConfig) -> Result<()> {
     let progress = Progress::new((args.epochs * steps) as u64);
     let out = nn::install(|| {
         let mut recon = scheme_reconstruction(cfg, &args.scheme)?;
-        train(args, cfg, recon.as_mut(), &progress)
+        let id = reconstruction_id(cfg, &args.scheme)?;
+        train(args, cfg, recon.as_mut(), &id, &progress)
     });
     progress.finish();
     let out = out?;
@@ -1173,7 +1212,7 @@ mod tests {
         };
         let progress = Progress::new(0);
         let mut recon = raw_reconstruction();
-        let out = train(&args, &cfg, &mut recon, &progress).unwrap();
+        let out = train(&args, &cfg, &mut recon, "raw", &progress).unwrap();
         assert_eq!(out.epoch_losses.len(), 1);
         assert_eq!(out.best.len(), 2);
         let (det, m) = Detector::load(&out.stem).unwrap();
@@ -1184,7 +1223,12 @@ mod tests {
         assert!(csv.lines().nth(2).unwrap().contains("awgn-m2db-sensor"));
         // Resume with one more epoch: one more epoch of rows, steps continue.
         let args2 = DetectorTrainArgs { epochs: 2, ..args };
-        let out2 = train(&args2, &cfg, &mut recon, &progress).unwrap();
+        let out2 = train(&args2, &cfg, &mut recon, "raw", &progress).unwrap();
+        // A checkpoint of other reconstructions is refused, naming the problem.
+        let err = train(&args2, &cfg, &mut recon, "semantic:0123", &progress)
+            .err()
+            .expect("another codec's checkpoint must not resume");
+        assert!(format!("{err:#}").contains("use --fresh"), "{err:#}");
         assert_eq!(out2.epoch_losses.len(), 1);
         let csv = std::fs::read_to_string(dir.join("results/detector.csv")).unwrap();
         assert_eq!(csv.lines().count(), 5, "{csv}");
@@ -1221,7 +1265,8 @@ mod tests {
         };
         let progress = Progress::new(0);
         let t0 = Instant::now();
-        let out = nn::install(|| train(&args, &cfg, &mut raw_reconstruction(), &progress)).unwrap();
+        let out =
+            nn::install(|| train(&args, &cfg, &mut raw_reconstruction(), "raw", &progress)).unwrap();
         println!(
             "{} steps of batch {} in {:.1} s; losses {:?}",
             2 * steps,
