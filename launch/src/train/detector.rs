@@ -1265,8 +1265,8 @@ mod tests {
         };
         let progress = Progress::new(0);
         let t0 = Instant::now();
-        let out =
-            nn::install(|| train(&args, &cfg, &mut raw_reconstruction(), "raw", &progress)).unwrap();
+        let out = nn::install(|| train(&args, &cfg, &mut raw_reconstruction(), "raw", &progress))
+            .unwrap();
         println!(
             "{} steps of batch {} in {:.1} s; losses {:?}",
             2 * steps,
