@@ -1226,8 +1226,7 @@ mod tests {
         let out2 = train(&args2, &cfg, &mut recon, "raw", &progress).unwrap();
         // A checkpoint of other reconstructions is refused, naming the problem.
         let err = train(&args2, &cfg, &mut recon, "semantic:0123", &progress)
-            .err()
-            .expect("another codec's checkpoint must not resume");
+            .expect_err("another codec's checkpoint must not resume");
         assert!(format!("{err:#}").contains("use --fresh"), "{err:#}");
         assert_eq!(out2.epoch_losses.len(), 1);
         let csv = std::fs::read_to_string(dir.join("results/detector.csv")).unwrap();
