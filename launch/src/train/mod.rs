@@ -205,6 +205,29 @@ struct StageState {
     last: Option<f64>,
 }
 
+/// Loads the checkpoint of `stage` under `work` into `learner` (actor, critic, value
+/// normalisation) if it is complete; returns its state.
+fn load_stage(learner: &mut Learner, work: &Path, stage: Stage) -> Result<Option<StageState>> {
+    let (actor_p, critic_p, state_p) = stage_paths(work, stage);
+    if !(actor_p.exists() && critic_p.exists() && state_p.exists()) {
+        return Ok(None);
+    }
+    learner
+        .actor_vm
+        .load(&actor_p)
+        .with_context(|| format!("loading {}", actor_p.display()))?;
+    learner
+        .critic_vm
+        .load(&critic_p)
+        .with_context(|| format!("loading {}", critic_p.display()))?;
+    let text = std::fs::read_to_string(&state_p)
+        .with_context(|| format!("reading {}", state_p.display()))?;
+    let st: StageState =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", state_p.display()))?;
+    learner.vnorm = st.vnorm;
+    Ok(Some(st))
+}
+
 /// Trains (or resumes) the teacher for `n` followers and `source`; returns its learner and
 /// the final iteration row.
 pub fn train_teacher(
@@ -224,17 +247,7 @@ pub fn train_teacher(
     std::fs::create_dir_all(work)?;
     for (k, stage) in Stage::ALL.into_iter().enumerate() {
         let (actor_p, critic_p, state_p) = stage_paths(work, stage);
-        if actor_p.exists() && critic_p.exists() && state_p.exists() {
-            learner
-                .actor_vm
-                .load(&actor_p)
-                .with_context(|| format!("resuming {}", actor_p.display()))?;
-            learner
-                .critic_vm
-                .load(&critic_p)
-                .with_context(|| format!("resuming {}", critic_p.display()))?;
-            let st: StageState = serde_json::from_str(&std::fs::read_to_string(&state_p)?)?;
-            learner.vnorm = st.vnorm;
+        if let Some(st) = load_stage(&mut learner, work, stage)? {
             agent_steps = st.agent_steps;
             progress.println(&format!(
                 "teacher {n} ({}): {} done, resumed",
@@ -246,18 +259,7 @@ pub fn train_teacher(
         if stage == Stage::Formation && tc.warm_start {
             if let Some(prev) = tc.sizes.iter().copied().filter(|&m| m < n).max() {
                 let prev_work = work.with_file_name(format!("teacher-{prev}"));
-                let (pa, pc, ps) = stage_paths(&prev_work, Stage::Formation);
-                if pa.exists() && pc.exists() && ps.exists() {
-                    learner
-                        .actor_vm
-                        .load(&pa)
-                        .with_context(|| format!("warm start from {}", pa.display()))?;
-                    learner
-                        .critic_vm
-                        .load(&pc)
-                        .with_context(|| format!("warm start from {}", pc.display()))?;
-                    let st: StageState = serde_json::from_str(&std::fs::read_to_string(&ps)?)?;
-                    learner.vnorm = st.vnorm;
+                if load_stage(&mut learner, &prev_work, Stage::Formation)?.is_some() {
                     progress.println(&format!(
                         "teacher {n}: stage a starts from teacher {prev}'s stage a"
                     ));
