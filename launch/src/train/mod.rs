@@ -590,6 +590,17 @@ mod tests {
     use super::*;
     use candle_core::Var;
 
+    /// The actor's parameters by name.
+    fn actor_weights(l: &Learner) -> Vec<(String, Vec<f32>)> {
+        let d = l.actor_vm.data().lock().unwrap();
+        let mut v: Vec<(String, Vec<f32>)> = d
+            .iter()
+            .map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap()))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
     fn tiny() -> (SwarmConfig, PolicyTrainConfig) {
         let cfg = SwarmConfig::default_config();
         let tc = PolicyTrainConfig {
@@ -636,19 +647,10 @@ mod tests {
             estimate_noise_m: 0.05,
         };
         let mut env = VecEnv::new(&cfg, spec, 4, 5).unwrap();
-        let snapshot = |l: &Learner| -> Vec<(String, Vec<f32>)> {
-            let d = l.actor_vm.data().lock().unwrap();
-            let mut v: Vec<(String, Vec<f32>)> = d
-                .iter()
-                .map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap()))
-                .collect();
-            v.sort_by(|a, b| a.0.cmp(&b.0));
-            v
-        };
-        let before = snapshot(&l);
+        let before = actor_weights(&l);
         let r = l.collect(&mut env, Stage::Obstacle).unwrap();
         l.update(&r, Stage::Obstacle).unwrap();
-        for ((name, a), (_, b)) in before.iter().zip(snapshot(&l)) {
+        for ((name, a), (_, b)) in before.iter().zip(actor_weights(&l)) {
             if name.starts_with("obstacle.") {
                 assert_ne!(a, &b, "{name} was trained");
             } else {
@@ -680,22 +682,16 @@ mod tests {
             .unwrap()
             .0
         };
-        let weights = |l: &Learner| -> Vec<(String, Vec<f32>)> {
-            let d = l.actor_vm.data().lock().unwrap();
-            let mut v: Vec<(String, Vec<f32>)> = d
-                .iter()
-                .map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap()))
-                .collect();
-            v.sort_by(|a, b| a.0.cmp(&b.0));
-            v
-        };
         let small = teacher(3, &tc);
         // No iterations of its own: the teacher for 4 is exactly where the one for 3 ended.
         let no_training = PolicyTrainConfig {
             iterations: [0, 0, 0],
             ..tc.clone()
         };
-        assert_eq!(weights(&teacher(4, &no_training)), weights(&small));
+        assert_eq!(
+            actor_weights(&teacher(4, &no_training)),
+            actor_weights(&small)
+        );
         // Without the curriculum it starts from its own initialisation.
         for d in ["work/shared/teacher-4", "work/semantic/teacher-4"] {
             let _ = std::fs::remove_dir_all(dir.join(d));
@@ -704,7 +700,7 @@ mod tests {
             warm_start: false,
             ..no_training
         };
-        assert_ne!(weights(&teacher(4, &cold)), weights(&small));
+        assert_ne!(actor_weights(&teacher(4, &cold)), actor_weights(&small));
         let _ = std::fs::remove_dir_all(&dir);
     }
 
