@@ -233,6 +233,16 @@ fn relaunch_after_everything_was_sigkilled_works() {
     );
 }
 
+/// Runs `cmd` and asserts that it fails with `needle` in its standard error.
+fn fails_naming(cmd: &mut std::process::Command, needle: &str) {
+    let out = cmd.output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains(needle),
+        "{cmd:?} should fail naming {needle:?}: {err}"
+    );
+}
+
 #[test]
 fn bad_cli_and_config_values_are_clear_errors() {
     let _g = serial();
@@ -251,10 +261,7 @@ fn bad_cli_and_config_values_are_clear_errors() {
             vec!["--id", "0", "--config", bad.to_str().unwrap()],
         ),
     ] {
-        let out = command(bin).args(&args).output().unwrap();
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success());
-        assert!(err.contains("physics.dt"), "{bin}: {err}");
+        fails_naming(command(bin).args(&args), "physics.dt");
     }
     let cfg = workspace_root().join("config/default.toml");
     for (args, needle) in [
@@ -265,15 +272,11 @@ fn bad_cli_and_config_values_are_clear_errors() {
             "instance",
         ),
     ] {
-        let out = command("world")
-            .args(&args)
-            .args(["--config", cfg.to_str().unwrap()])
-            .output()
-            .unwrap();
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(
-            !out.status.success() && err.contains(needle),
-            "{args:?}: {err}"
+        fails_naming(
+            command("world")
+                .args(&args)
+                .args(["--config", cfg.to_str().unwrap()]),
+            needle,
         );
     }
     // A learned controller whose weights are missing is a start-up error naming the file.
@@ -287,21 +290,16 @@ fn bad_cli_and_config_values_are_clear_errors() {
             ),
         ],
     );
-    let out = command("follower")
-        .args([
+    fails_naming(
+        command("follower").args([
             "--id",
             "0",
             "--instance",
             &instance("nopol"),
             "--config",
             nopolicy.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && err.contains("/nonexistent/hybrid"),
-        "{err}"
+        ]),
+        "/nonexistent/hybrid",
     );
     // The semantic codec's files: missing for leader and follower, corrupt for a follower.
     let nocodec = config_with(
@@ -316,15 +314,10 @@ fn bad_cli_and_config_values_are_clear_errors() {
         if let Some(id) = id {
             cmd.args(["--id", id]);
         }
-        let out = cmd
-            .args(["--instance", &instance("nocodec"), "--config"])
-            .arg(&nocodec)
-            .output()
-            .unwrap();
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(
-            !out.status.success() && err.contains("/nonexistent/codec/"),
-            "{bin}: {err}"
+        fails_naming(
+            cmd.args(["--instance", &instance("nocodec"), "--config"])
+                .arg(&nocodec),
+            "/nonexistent/codec/",
         );
     }
     let broken = dir.join("broken-codec");
@@ -343,21 +336,16 @@ fn bad_cli_and_config_values_are_clear_errors() {
             &format!("codec = {:?}", broken.to_str().unwrap()),
         )],
     );
-    let out = command("follower")
-        .args(["--id", "0", "--instance", &instance("badcodec"), "--config"])
-        .arg(&corrupt)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && err.contains("decoder-0.safetensors"),
-        "{err}"
+    fails_naming(
+        command("follower")
+            .args(["--id", "0", "--instance", &instance("badcodec"), "--config"])
+            .arg(&corrupt),
+        "decoder-0.safetensors",
     );
-    let missing = command("world")
-        .args(["run", "--followers", "3", "--config", "/nonexistent.toml"])
-        .output()
-        .unwrap();
-    assert!(String::from_utf8_lossy(&missing.stderr).contains("/nonexistent.toml"));
+    fails_naming(
+        command("world").args(["run", "--followers", "3", "--config", "/nonexistent.toml"]),
+        "/nonexistent.toml",
+    );
 }
 
 #[test]
