@@ -670,21 +670,15 @@ impl Trainer {
         let step = eps.broadcast_mul(&log_std.exp()?.unsqueeze(0)?)?;
         // Rows of the PPO term: B samples, or B antithetic pairs (2B rows, + then -).
         let pairs = if tc.antithetic { 2 } else { 1 };
-        let mean_rows = if tc.antithetic {
-            Tensor::cat(&[&mean, &mean], 0)?
-        } else {
-            mean.clone()
-        };
+        // A per-image tensor repeated for every sample row.
+        let rows = |t: &Tensor| Tensor::cat(&vec![t; pairs], 0);
+        let mean_rows = rows(&mean)?;
         let action = if tc.antithetic {
             Tensor::cat(&[(&mean + &step)?, (&mean - &step)?], 0)?.detach()
         } else {
             (&mean + &step)?.detach()
         };
-        let x_rows = if tc.antithetic {
-            Tensor::cat(&[x, x], 0)?
-        } else {
-            x.clone()
-        };
+        let x_rows = rows(x)?;
         let old_logp = gaussian_log_prob(&action, &mean_rows.detach(), &log_std.detach())?;
         let explored = transmit(&action, tc.bits)?;
         // What is deployed: the mean, through the straight-through quantiser.
@@ -700,11 +694,7 @@ impl Trainer {
         let mut stats = BatchStats::default();
         let mut reward = vec![0f64; b * pairs];
         for (k, dec) in self.codec.decoders.iter().enumerate() {
-            let noise = if tc.antithetic {
-                Tensor::cat(&[&noises[k], &noises[k]], 0)?
-            } else {
-                noises[k].clone()
-            };
+            let noise = rows(&noises[k])?;
             let logits = dec.forward(&(&explored + noise)?, true)?;
             let s = batch_ssim(&candle_nn::ops::sigmoid(&logits)?, &x_rows)?;
             for (r, v) in reward.iter_mut().zip(&s) {
@@ -729,23 +719,19 @@ impl Trainer {
 
         // Encoder: one PPO step with the value and the auxiliary term.
         let value = enc.value(&feats.detach())?;
-        let value_rows = if tc.antithetic {
-            Tensor::cat(&[&value, &value], 0)?
-        } else {
-            value.clone()
-        };
-        let rows = b * pairs;
+        let value_rows = rows(&value)?;
+        let n_rows = b * pairs;
         let r_t = Tensor::from_vec(
             reward.iter().map(|r| *r as f32).collect::<Vec<_>>(),
-            rows,
+            n_rows,
             &Device::Cpu,
         )?;
         let adv: Vec<f32> = (&r_t - value_rows.detach())?.to_vec1()?;
-        let am = adv.iter().sum::<f32>() / rows as f32;
-        let asd = (adv.iter().map(|a| (a - am).powi(2)).sum::<f32>() / rows as f32).sqrt() + 1e-6;
+        let am = adv.iter().sum::<f32>() / n_rows as f32;
+        let asd = (adv.iter().map(|a| (a - am).powi(2)).sum::<f32>() / n_rows as f32).sqrt() + 1e-6;
         let adv_t = Tensor::from_vec(
             adv.iter().map(|a| (a - am) / asd).collect::<Vec<_>>(),
-            rows,
+            n_rows,
             &Device::Cpu,
         )?;
         let logp = gaussian_log_prob(&action, &mean_rows, &log_std)?;
