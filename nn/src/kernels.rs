@@ -466,3 +466,29 @@ pub(crate) fn relu_bwd<T: Elem>(dy: &[T], y: &[T]) -> Vec<T> {
         });
     out
 }
+
+/// `tanh(x)` elementwise (see `Sealed::tanh_elem` for why not libm's).
+pub(crate) fn tanh<T: Elem>(x: &[T]) -> Vec<T> {
+    let mut out = vec![T::zero(); x.len()];
+    out.par_chunks_mut(CHUNK)
+        .zip(x.par_chunks(CHUNK))
+        .for_each(|(o, x)| {
+            for (o, x) in o.iter_mut().zip(x) {
+                *o = x.tanh_elem();
+            }
+        });
+    out
+}
+
+/// `dy (1 - y^2)`, the gradient through `y = tanh(x)`.
+pub(crate) fn tanh_bwd<T: Elem>(dy: &[T], y: &[T]) -> Vec<T> {
+    let mut out = vec![T::zero(); dy.len()];
+    out.par_chunks_mut(CHUNK)
+        .zip(dy.par_chunks(CHUNK).zip(y.par_chunks(CHUNK)))
+        .for_each(|(o, (d, y))| {
+            for ((o, d), y) in o.iter_mut().zip(d).zip(y) {
+                *o = *d * (T::one() - *y * *y);
+            }
+        });
+    out
+}

@@ -84,15 +84,33 @@ mod sealed {
     pub trait Sealed: Sized + 'static {
         /// This thread's reusable im2col buffer for the type.
         fn scratch() -> &'static LocalKey<RefCell<Vec<Self>>>;
+        /// The hyperbolic tangent, as [`crate::ops::tanh`] computes it.
+        fn tanh_elem(self) -> Self;
     }
     impl Sealed for f32 {
         fn scratch() -> &'static LocalKey<RefCell<Vec<f32>>> {
             &SCRATCH_F32
         }
+        /// `(1 - e) / (1 + e)` with `e = exp(-2 |x|)`: libm's `tanhf` goes through `expm1f`
+        /// and is ~4x slower than `expf` (14 vs 3.3 ns per element measured here), which made
+        /// it 42% of the MAPPO training's profile. Within 1e-7 of the exact value; below
+        /// |x| = 1e-2 the odd Taylor pair `x - x^3 / 3` (error < 2e-11) keeps small inputs exact
+        /// in relative terms.
+        fn tanh_elem(self) -> f32 {
+            let a = self.abs();
+            if a < 1e-2 {
+                return self - self * self * self / 3.0;
+            }
+            let e = (-2.0 * a.min(10.0)).exp();
+            ((1.0 - e) / (1.0 + e)).copysign(self)
+        }
     }
     impl Sealed for f64 {
         fn scratch() -> &'static LocalKey<RefCell<Vec<f64>>> {
             &SCRATCH_F64
+        }
+        fn tanh_elem(self) -> f64 {
+            self.tanh()
         }
     }
 }

@@ -11,6 +11,7 @@
 //! | [`batch_norm_train`] | stats + per-channel affine | two-pass closed form | channel sums | channel sums |
 //! | [`channel_affine`] | `x a_c + b_c` | `dy a_c` | `sum dy x` | `sum dy` |
 //! | [`relu`] | `max(x, 0)` | `dy [y > 0]` | | |
+//! | [`tanh`] | `tanh(x)` via `expf` | `dy (1 - y^2)` | | |
 //!
 //! [`filter_grad`]: crate::kernels
 
@@ -865,7 +866,76 @@ impl CustomOp2 for ReluBwdOp {
 }
 
 // ---------------------------------------------------------------------------------------------
+// tanh
+
+/// `tanh(x)`, one parallel pass each way (the MLP policies' activation).
+struct TanhOp;
+
+impl TanhOp {
+    const NAME: &'static str = "nn-tanh";
+    fn fwd<T: Elem>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let out = kernels::tanh(slice::<T>(Self::NAME, s, l)?);
+        Ok((T::to_cpu_storage_owned(out), l.shape().clone()))
+    }
+}
+
+impl CustomOp1 for TanhOp {
+    fn name(&self) -> &'static str {
+        Self::NAME
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        dispatch!(Self::NAME, s, self.fwd(s, l))
+    }
+    fn bwd(&self, _x: &Tensor, y: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(dy.contiguous()?.apply_op2_no_bwd(y, &TanhBwdOp)?))
+    }
+}
+
+/// `(dy, y) -> dy (1 - y^2)`, forward only.
+struct TanhBwdOp;
+
+impl TanhBwdOp {
+    const NAME: &'static str = "nn-tanh-bwd";
+    fn fwd<T: Elem>(
+        &self,
+        dy: (&CpuStorage, &Layout),
+        y: (&CpuStorage, &Layout),
+    ) -> Result<(CpuStorage, Shape)> {
+        if dy.1.dims() != y.1.dims() {
+            return Err(shape_err(Self::NAME, "gradient and output shapes differ"));
+        }
+        let out = kernels::tanh_bwd(
+            slice::<T>(Self::NAME, dy.0, dy.1)?,
+            slice(Self::NAME, y.0, y.1)?,
+        );
+        Ok((T::to_cpu_storage_owned(out), dy.1.shape().clone()))
+    }
+}
+
+impl CustomOp2 for TanhBwdOp {
+    fn name(&self) -> &'static str {
+        Self::NAME
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        dispatch!(Self::NAME, s1, self.fwd((s1, l1), (s2, l2)))
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
 // public functions
+
+/// `tanh(x)` elementwise, any shape: `Tensor::tanh`'s values within 1e-7 (f32; f64 is libm's)
+/// at a quarter of its cost, with a one-pass parallel backward.
+pub fn tanh(x: &Tensor) -> Result<Tensor> {
+    check_cpu(TanhOp::NAME, &[x])?;
+    x.contiguous()?.apply_op1(TanhOp)
+}
 
 /// `max(x, 0)` elementwise, any shape, with a one-pass parallel backward (same values and
 /// gradient as `Tensor::relu`, whose gradient at exactly 0 is 1 where this one's is 0).

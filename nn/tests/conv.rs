@@ -4,7 +4,7 @@
 
 mod common;
 
-use candle_core::{DType, Result, Tensor, Var};
+use candle_core::{DType, Device, Result, Tensor, Var};
 use common::{assert_close, rand_t, rng};
 use rand::Rng;
 
@@ -418,6 +418,29 @@ fn relu_matches_candle() -> Result<()> {
         assert_close("relu fwd", &y1, &x.relu()?, 0.0);
         let g1 = (y1 * &r)?.sum_all()?.backward()?;
         assert_close("relu bwd", g1.get(xv.as_tensor()).unwrap(), &dx0, 0.0);
+    }
+    Ok(())
+}
+
+#[test]
+fn tanh_matches_candle() -> Result<()> {
+    for dtype in [DType::F32, DType::F64] {
+        // Inputs spread over [-12, 12] so the small, middle and saturated ranges all occur.
+        let x = (rand_t(&mut rng(15), (4, 6, 33), dtype)? * 12.0)?;
+        let xv = Var::from_tensor(&x)?;
+        let r = rand_t(&mut rng(16), x.shape(), dtype)?;
+        let g0 = (xv.as_tensor().tanh()? * &r)?.sum_all()?.backward()?;
+        let dx0 = g0.get(xv.as_tensor()).unwrap().clone();
+        let y1 = nn::ops::tanh(xv.as_tensor())?;
+        assert_close("tanh fwd", &y1, &x.tanh()?, 1e-6);
+        let g1 = (y1 * &r)?.sum_all()?.backward()?;
+        assert_close("tanh bwd", g1.get(xv.as_tensor()).unwrap(), &dx0, 1e-5);
+    }
+    // Tiny inputs keep their relative precision (the Taylor branch).
+    let tiny = Tensor::new(&[1e-6f32, -3e-4, 5e-3], &Device::Cpu)?;
+    let y: Vec<f32> = nn::ops::tanh(&tiny)?.to_vec1()?;
+    for (a, b) in y.iter().zip([1e-6f32, -3e-4, 5e-3]) {
+        assert!(((a - b.tanh()) / b).abs() < 1e-6, "{a} vs {}", b.tanh());
     }
     Ok(())
 }
