@@ -12,7 +12,7 @@
 //! | 6..8 | the same times [`SLOT_FINE_GAIN`], clipped to [-1, 1]: resolves the last few cm | formation |
 //! | 8..43 | 7 neighbours x (rel pos, rel vel, mask) | formation |
 //! | 43 | formation size / 8 | formation |
-//! | 44..68 | 6 obstacles x (rel pos, radius, mask) | obstacle |
+//! | 44..68 | 6 obstacles x (rel pos clipped to [`OBSTACLE_CLIP`], edge gap clipped to [`GAP_CLIP`], mask) | obstacle |
 //!
 //! The formation-and-navigation part of the actor reads `FORMATION_RANGE`, the obstacle part
 //! reads `OBSTACLE_RANGE` (own velocity plus the obstacles).
@@ -38,6 +38,13 @@ pub const TARGET_SCALE: f32 = 4.0;
 pub const SLOT_CLIP: f64 = 2.0;
 /// Gain of the fine slot feature: saturates 0.1 m from the slot (the success tolerance).
 pub const SLOT_FINE_GAIN: f64 = 10.0;
+/// Obstacle centres farther than this keep only their direction: a far obstacle only
+/// matters for where it is, and unclipped offsets (up to 11 m) saturate the first tanh.
+pub const OBSTACLE_CLIP: f64 = 2.0;
+/// The distance from the follower to the obstacle's edge, clipped to this: the one number
+/// avoidance hinges on, handed to the network instead of left for it to compute from the
+/// offset's norm and the radius (which it learnt too slowly: contacts in 8-22% of episodes).
+pub const GAP_CLIP: f64 = 1.0;
 
 const NEIGHBOURS_AT: usize = 8;
 const SIZE_AT: usize = NEIGHBOURS_AT + MAX_NEIGHBOURS * NEIGHBOUR_FEATURES;
@@ -93,12 +100,16 @@ pub fn build(
     let mut sorted: Vec<&ObstacleEstimate> = obstacles.iter().collect();
     sorted.sort_by(|a, b| gap(a).total_cmp(&gap(b)));
     for (k, o) in sorted.into_iter().take(MAX_OBSTACLES).enumerate() {
-        let rel: Vector2<f64> = o.center - obs.pos;
+        let mut rel: Vector2<f64> = o.center - obs.pos;
+        let edge_gap = gap(o).min(GAP_CLIP);
+        if rel.norm() > OBSTACLE_CLIP {
+            rel *= OBSTACLE_CLIP / rel.norm();
+        }
         let at = OBSTACLES_AT + k * OBSTACLE_FEATURES;
         v[at..at + OBSTACLE_FEATURES].copy_from_slice(&[
             rel.x as f32,
             rel.y as f32,
-            o.radius as f32,
+            edge_gap as f32,
             1.0,
         ]);
     }
@@ -161,7 +172,8 @@ mod tests {
         assert_eq!(v[43], 3.0 / 8.0);
         // Obstacles nearest first: `near` (edge 0.25 m away) before `far`.
         assert_eq!(&v[44..48], &[0.5, 0.0, 0.25, 1.0]);
-        assert_eq!(&v[48..52], &[-3.0, 0.0, 0.25, 1.0]);
+        // `far` is 3 m away: offset clipped to 2 m, gap (2.75 m) to 1 m.
+        assert_eq!(&v[48..52], &[-2.0, 0.0, 1.0, 1.0]);
         assert!(v[52..].iter().all(|x| *x == 0.0));
         // Near the slot the fine feature resolves centimetres.
         let mut at = obs(0);

@@ -3,15 +3,26 @@
 //!
 //! Shapes (B = batch, H = [`HIDDEN`]):
 //! - formation part: `x[:, FORMATION_RANGE]` (B, 44) -> Linear -> tanh -> Linear -> tanh -> (B, H)
-//! - obstacle part: `[x[:, 0..2], x[:, OBSTACLE_RANGE]]` (B, 26) -> same shape -> (B, H); in
-//!   training stage (a) its output is held at zero
-//! - output part: concat (B, 2H) -> Linear -> tanh -> Linear -> mean (B, 2)
+//! - obstacle part: `[x[:, 0..2], x[:, OBSTACLE_RANGE]]` (B, 26) -> same shape -> (B, H)
+//!   -> Linear (`obstacle.out`) -> correction (B, 2), times the nearest obstacle's proximity
+//!   `clamp(1 - gap / GAP_CLIP, 0, 1)`; in training stage (a) it is held at zero
+//! - output part: formation features (B, H) -> Linear -> tanh -> Linear -> (B, 2), plus the
+//!   obstacle correction = mean (B, 2)
+//!
+//! Why the obstacle part adds to the output instead of feeding the output part's tanh: after
+//! stage (a) the formation part drives that tanh into saturation (full thrust toward the slot),
+//! so an obstacle input entering it had no gradient and no effect; measured with N = 4, 100
+//! episodes, stages 20/15/25: contacts in 13-16% of episodes with the concatenation whether
+//! the obstacle part was switched on or off. Why the proximity gate: without it the
+//! correction acts on every sample, so the far larger formation signal of the samples far
+//! from any obstacle trains the obstacle part as a second formation controller, and the few
+//! samples near an obstacle barely move it.
 //! - `log_std` (2): state-independent log standard deviation of the Gaussian.
 //!
 //! The action is the Gaussian's sample (training) or mean (deployed) times `accel_scale`
 //! (m/s^2). Weights are a safetensors file with a JSON manifest beside it.
 
-use crate::observation::{FORMATION_RANGE, OBSTACLE_RANGE, OBS_DIM};
+use crate::observation::{FORMATION_RANGE, GAP_CLIP, OBSTACLE_RANGE, OBS_DIM};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{linear, Init, Linear, VarBuilder, VarMap};
 use nalgebra::Vector2;
@@ -71,6 +82,12 @@ struct Part {
     l2: Linear,
 }
 
+/// The obstacle part: features, then the acceleration correction it adds to the output.
+struct ObstaclePart {
+    features: Part,
+    out: Linear,
+}
+
 impl Part {
     fn new(vb: VarBuilder, inputs: usize) -> candle_core::Result<Self> {
         Ok(Self {
@@ -80,14 +97,14 @@ impl Part {
     }
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        self.l2.forward(&self.l1.forward(x)?.tanh()?)?.tanh()
+        nn::ops::tanh(&self.l2.forward(&nn::ops::tanh(&self.l1.forward(x)?)?)?)
     }
 }
 
 /// The actor.
 pub struct FormationPolicy {
     formation: Part,
-    obstacle: Part,
+    obstacle: ObstaclePart,
     head: Linear,
     mean: Linear,
     /// Log standard deviation (2).
@@ -114,8 +131,11 @@ impl FormationPolicy {
                 vb.pp("formation"),
                 FORMATION_RANGE.end - FORMATION_RANGE.start,
             )?,
-            obstacle: Part::new(vb.pp("obstacle"), OBSTACLE_INPUTS)?,
-            head: linear(2 * HIDDEN, HIDDEN, vb.pp("head"))?,
+            obstacle: ObstaclePart {
+                features: Part::new(vb.pp("obstacle"), OBSTACLE_INPUTS)?,
+                out: linear(HIDDEN, 2, vb.pp("obstacle").pp("out"))?,
+            },
+            head: linear(HIDDEN, HIDDEN, vb.pp("head"))?,
             mean: linear(HIDDEN, 2, vb.pp("mean"))?,
             log_std: vb.get_with_hints(2, "log_std", Init::Const(INITIAL_LOG_STD))?,
             accel_scale,
@@ -131,24 +151,33 @@ impl FormationPolicy {
             FORMATION_RANGE.end - FORMATION_RANGE.start,
         )?;
         let h_f = self.formation.forward(&f_in)?;
-        let h_o = if obstacles_on {
-            let o_in = Tensor::cat(
-                &[
-                    &x.narrow(1, 0, 2)?,
-                    &x.narrow(
-                        1,
-                        OBSTACLE_RANGE.start,
-                        OBSTACLE_RANGE.end - OBSTACLE_RANGE.start,
-                    )?,
-                ],
-                1,
-            )?;
-            self.obstacle.forward(&o_in)?
-        } else {
-            h_f.zeros_like()?
-        };
-        let h = self.head.forward(&Tensor::cat(&[&h_f, &h_o], 1)?)?.tanh()?;
-        self.mean.forward(&h)
+        let steer = self
+            .mean
+            .forward(&nn::ops::tanh(&self.head.forward(&h_f)?)?)?;
+        if !obstacles_on {
+            return Ok(steer);
+        }
+        let o_in = Tensor::cat(
+            &[
+                &x.narrow(1, 0, 2)?,
+                &x.narrow(
+                    1,
+                    OBSTACLE_RANGE.start,
+                    OBSTACLE_RANGE.end - OBSTACLE_RANGE.start,
+                )?,
+            ],
+            1,
+        )?;
+        let correction = self
+            .obstacle
+            .out
+            .forward(&self.obstacle.features.forward(&o_in)?)?;
+        // Proximity of the nearest obstacle (the first slot of the block): 1 at its edge,
+        // 0 from `GAP_CLIP` on or when there is none.
+        let gap = x.narrow(1, OBSTACLE_RANGE.start + 2, 1)?;
+        let mask = x.narrow(1, OBSTACLE_RANGE.start + 3, 1)?;
+        let gate = ((1.0 - (gap / GAP_CLIP)?)?.clamp(0.0, 1.0)? * mask)?;
+        steer + correction.broadcast_mul(&gate)?
     }
 
     /// The deployed action (the mean) for one observation, in m/s^2.
@@ -281,6 +310,28 @@ mod tests {
         let (q, m, _) = load(&stem).unwrap();
         assert_eq!(m, manifest());
         assert_eq!(q.act(&obs).unwrap(), p.act(&obs).unwrap());
+    }
+
+    #[test]
+    fn obstacle_correction_acts_only_near_an_obstacle() {
+        let vm = VarMap::new();
+        let p = FormationPolicy::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), 5.0)
+            .unwrap();
+        let mean = |obs: &[f32; OBS_DIM], on: bool| {
+            let x = Tensor::from_slice(obs.as_slice(), (1, OBS_DIM), &Device::Cpu).unwrap();
+            p.forward(&x, on).unwrap().to_vec2::<f32>().unwrap()[0].clone()
+        };
+        let mut obs = [0.2f32; OBS_DIM];
+        let o = OBSTACLE_RANGE.start;
+        // Nearest obstacle 1 m or more from its edge: the same action as with the part off.
+        obs[o..o + 4].copy_from_slice(&[1.0, 0.8, GAP_CLIP as f32, 1.0]);
+        assert_eq!(mean(&obs, true), mean(&obs, false));
+        // No obstacle at all (mask 0): likewise.
+        obs[o..o + 4].copy_from_slice(&[0.0, 0.0, 0.0, 0.0]);
+        assert_eq!(mean(&obs, true), mean(&obs, false));
+        // 0.2 m from the edge: the correction is on.
+        obs[o..o + 4].copy_from_slice(&[0.3, 0.3, 0.2, 1.0]);
+        assert_ne!(mean(&obs, true), mean(&obs, false));
     }
 
     #[test]

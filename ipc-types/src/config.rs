@@ -108,6 +108,9 @@ pub struct RewardConfig {
     pub avoidance: f64,
     /// Distance from an obstacle's edge below which the proximity penalty grows.
     pub avoidance_margin: f64,
+    /// Weight of the closing-speed penalty: speed toward an obstacle (per `max_speed`) times
+    /// its proximity, so the step that turns away is rewarded at once.
+    pub approach: f64,
     /// Penalty per contact (agent-agent or agent-obstacle) per step.
     pub collision: f64,
     /// Bonus per agent per step while the swarm is in formation (Hausdorff error at most
@@ -384,6 +387,7 @@ impl SwarmConfig {
             ("reward.navigation", r.navigation),
             ("reward.avoidance", r.avoidance),
             ("reward.avoidance_margin", r.avoidance_margin),
+            ("reward.approach", r.approach),
             ("reward.collision", r.collision),
             ("reward.formed_bonus", r.formed_bonus),
         ] {

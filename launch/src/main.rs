@@ -164,6 +164,12 @@ enum TrainCmd {
         /// Initial log standard deviation of the actor's Gaussian.
         #[arg(long)]
         initial_log_std: Option<f64>,
+        /// Actor learning rate of stage (b) (the obstacle part alone).
+        #[arg(long)]
+        obstacle_lr: Option<f64>,
+        /// Log standard deviation of the actor's Gaussian when stage (b) starts.
+        #[arg(long, allow_negative_numbers = true)]
+        obstacle_log_std: Option<f64>,
         /// Train every size's stage (a) from scratch instead of from the next smaller size.
         #[arg(long)]
         no_warm_start: bool,
@@ -237,6 +243,9 @@ enum EvalCmd {
         /// Output directory.
         #[arg(long, default_value = "results/formation")]
         out: PathBuf,
+        /// Episodes run in parallel (one thread each).
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
     },
     /// Success rate and steps to formation of a policy on fresh seeded episodes (in-process,
     /// broadcast estimates modelled as Gaussian noise on the true obstacle positions).
@@ -273,6 +282,18 @@ enum BenchCmd {
         /// Frames to time per row.
         #[arg(long, default_value_t = 500)]
         frames: usize,
+    },
+    /// MAPPO training throughput per swarm size and stage, the projected wall time of the
+    /// whole training (all teachers and distillation, both sources), policy inference.
+    Policy {
+        #[command(flatten)]
+        common: Common,
+        /// Iterations timed per size and stage.
+        #[arg(long, default_value_t = 2)]
+        iterations: usize,
+        /// Threads for candle and the kernels.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
     },
     /// Lockstep ticks per second and state->action round trip per swarm size.
     Lockstep {
@@ -498,6 +519,8 @@ async fn run() -> Result<()> {
                     minibatch,
                     ppo_epochs,
                     initial_log_std,
+                    obstacle_log_std,
+                    obstacle_lr,
                     no_warm_start,
                     threads,
                     out,
@@ -556,6 +579,20 @@ async fn run() -> Result<()> {
                 );
                 tc.initial_log_std = l;
             }
+            if let Some(l) = obstacle_lr {
+                anyhow::ensure!(
+                    l.is_finite() && l > 0.0 && l < 1.0,
+                    "--obstacle-lr must be in (0, 1), got {l}"
+                );
+                tc.ppo.obstacle_lr = l;
+            }
+            if let Some(l) = obstacle_log_std {
+                anyhow::ensure!(
+                    l.is_finite() && (-5.0..=1.0).contains(&l),
+                    "--obstacle-log-std must be in [-5, 1], got {l}"
+                );
+                tc.obstacle_log_std = Some(l);
+            }
             tc.warm_start = !no_warm_start;
             for s in &sources {
                 let source = launch::train::source_from_name(s).with_context(|| {
@@ -600,9 +637,12 @@ async fn run() -> Result<()> {
                     removal_episodes,
                     removal_noise,
                     out,
+                    threads,
                 },
         } => {
-            nn::set_threads(1)?;
+            // One rayon worker per episode; the decoders inside each stay single-threaded
+            // (nested rayon calls run on the calling worker).
+            nn::set_threads(threads)?;
             ipc_types::process::init_logging(Some(&out), "eval-formation")?;
             let cfg = SwarmConfig::load(&common.config)?;
             anyhow::ensure!(episodes > 0, "--episodes must be >= 1");
@@ -676,6 +716,20 @@ async fn run() -> Result<()> {
                     e.success_rate, e.mean_steps, e.obstacle_collision_rate
                 );
             }
+            Ok(())
+        }
+        Cmd::Bench {
+            which:
+                BenchCmd::Policy {
+                    common,
+                    iterations,
+                    threads,
+                },
+        } => {
+            nn::set_threads(threads)?;
+            let cfg = SwarmConfig::load(&common.config)?;
+            let tc = launch::train::PolicyTrainConfig::default();
+            println!("{}", launch::bench::policy(&cfg, &tc, iterations)?);
             Ok(())
         }
         Cmd::Bench {

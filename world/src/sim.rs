@@ -164,6 +164,11 @@ impl Sim {
         rewards(
             &self.cfg,
             &self.live_positions(),
+            &self
+                .alive_ids()
+                .iter()
+                .map(|&i| self.bodies[i].vel)
+                .collect::<Vec<_>>(),
             &self.scenario.obstacles,
             self.scenario.target(),
         )

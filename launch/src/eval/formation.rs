@@ -29,6 +29,7 @@ use plotters::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
+use rayon::prelude::*;
 use std::io::Write;
 use std::path::Path;
 use world::lockstep::wire_state;
@@ -86,7 +87,8 @@ pub struct Deciders<'a> {
 }
 
 /// Runs one episode. `removal_every` > 0 removes a random live follower every so many ticks
-/// (down to two); `estimate_noise_m` adds Gaussian noise to the decoded obstacle positions.
+/// (down to two); `estimate_noise_m` adds Gaussian noise to the obstacle positions the
+/// method works from (the decoded ones, or DecAF's local ones).
 /// Returns the outcome and the total reward per tick.
 #[allow(clippy::too_many_arguments)]
 pub fn run_episode(
@@ -145,17 +147,23 @@ pub fn run_episode(
         let mut accel = vec![Vector2::zeros(); n];
         for &id in &ids {
             let o = observe(cfg, &state, id)?;
+            let mut perturb = |est: &mut Vec<ObstacleEstimate>| {
+                if estimate_noise_m > 0.0 {
+                    for e in est {
+                        e.center += Vector2::new(noise.sample(&mut rng), noise.sample(&mut rng));
+                    }
+                }
+            };
             let obstacles: Vec<ObstacleEstimate> = match method.snr() {
-                None => o.local_obstacles.clone(),
+                None => {
+                    let mut local = o.local_obstacles.clone();
+                    perturb(&mut local);
+                    local
+                }
                 Some(_) => {
                     let img = decoders[id].decode(&payload, &mut channels[id])?;
                     let mut est = finder.find(&img, &footprint)?;
-                    if estimate_noise_m > 0.0 {
-                        for e in &mut est {
-                            e.center +=
-                                Vector2::new(noise.sample(&mut rng), noise.sample(&mut rng));
-                        }
-                    }
+                    perturb(&mut est);
                     fuse(&o.local_obstacles, &est, cfg.extraction.fusion_distance)
                 }
             };
@@ -265,9 +273,13 @@ pub fn run(
     let cap = cfg.lockstep.max_ticks;
     for (mi, m) in methods.iter().enumerate() {
         for (ni, &n) in e.sizes.iter().enumerate() {
-            for k in 0..e.episodes {
+            // Episodes are independent: run them in parallel, write them in seed order.
+            let outcomes: Vec<Episode> = (0..e.episodes)
+                .into_par_iter()
+                .map(|k| Ok(run_episode(cfg, d, *m, n, e.seed + k as u64, cap, 0, 0.0)?.0))
+                .collect::<Result<_>>()?;
+            for (k, ep) in outcomes.into_iter().enumerate() {
                 let seed = e.seed + k as u64;
-                let (ep, _) = run_episode(cfg, d, *m, n, seed, cap, 0, 0.0)?;
                 writeln!(
                     ep_csv,
                     "{},{n},{},{seed},{},{},{}",
@@ -328,44 +340,42 @@ pub fn run(
     plot_steps(&methods, &e.sizes, &steps, &out.join("fig13-steps.png"))?;
 
     // Figure 14.
-    let mut curves: Vec<(String, Vec<f64>)> = Vec::new();
+    let mut curves: Vec<(usize, String, Vec<f64>)> = Vec::new();
     let snr = e.snrs.iter().copied().find(|s| *s >= 5.0).unwrap_or(5.0);
     for &n0 in &e.removal_sizes {
         for (m, noise) in [
             (Method::DecAf, 0.0),
+            (Method::DecAf, e.removal_noise_m),
             (Method::SemanticBc(snr), 0.0),
             (Method::SemanticBc(snr), e.removal_noise_m),
         ] {
             let mut acc = vec![0.0; cap as usize];
-            for k in 0..e.removal_episodes {
-                let (_, r) = run_episode(
-                    cfg,
-                    d,
-                    m,
-                    n0,
-                    e.seed + 10_000 + k as u64,
-                    cap,
-                    e.removal_every,
-                    noise,
-                )?;
+            let runs: Vec<Vec<f64>> = (0..e.removal_episodes)
+                .into_par_iter()
+                .map(|k| {
+                    let seed = e.seed + 10_000 + k as u64;
+                    Ok(run_episode(cfg, d, m, n0, seed, cap, e.removal_every, noise)?.1)
+                })
+                .collect::<Result<_>>()?;
+            for r in runs {
                 for (a, v) in acc.iter_mut().zip(r) {
                     *a += v / e.removal_episodes as f64;
                 }
             }
             let label = if noise > 0.0 {
-                format!("{} N0={n0}, noise {noise} m", m.name())
+                format!("{}, noise {noise} m", m.name())
             } else {
-                format!("{} N0={n0}", m.name())
+                m.name()
             };
-            progress.tick(&format!("figure 14: {label}"));
-            curves.push((label, acc));
+            progress.tick(&format!("figure 14: N0 = {n0}, {label}"));
+            curves.push((n0, label, acc));
         }
     }
     let mut f14 = std::fs::File::create(out.join("fig14-reward.csv"))?;
-    writeln!(f14, "curve,tick,total_formation_reward")?;
-    for (label, c) in &curves {
+    writeln!(f14, "n0,curve,tick,total_formation_reward")?;
+    for (n0, label, c) in &curves {
         for (t, v) in c.iter().enumerate() {
-            writeln!(f14, "{label},{t},{v:.4}")?;
+            writeln!(f14, "{n0},{label},{t},{v:.4}")?;
         }
     }
     plot_rewards(&curves, e.removal_every, &out.join("fig14-reward.png"))?;
@@ -449,53 +459,62 @@ fn plot_steps(
     Ok(())
 }
 
-fn plot_rewards(curves: &[(String, Vec<f64>)], every: u64, path: &Path) -> Result<()> {
+/// One panel per starting size, one line per method (noisy estimates dashed-looking: thin).
+fn plot_rewards(curves: &[(usize, String, Vec<f64>)], every: u64, path: &Path) -> Result<()> {
     register_font();
-    let root = BitMapBackend::new(path, (1000, 620)).into_drawing_area();
+    let mut sizes: Vec<usize> = curves.iter().map(|c| c.0).collect();
+    sizes.dedup();
+    let root = BitMapBackend::new(path, (420 * sizes.len().max(1) as u32, 560)).into_drawing_area();
     root.fill(&WHITE)?;
-    let len = curves.iter().map(|c| c.1.len()).max().unwrap_or(1) as f64;
-    let lo = curves
+    let (title, body) = root.split_vertically(40);
+    title.draw(&Text::new(
+        format!("Total formation reward, one follower removed every {every} ticks"),
+        (20, 10),
+        ("sans-serif", 22),
+    ))?;
+    for (panel, &n0) in body
+        .split_evenly((1, sizes.len().max(1)))
         .iter()
-        .flat_map(|c| c.1.iter().copied())
-        .fold(f64::INFINITY, f64::min);
-    let hi = curves
-        .iter()
-        .flat_map(|c| c.1.iter().copied())
-        .fold(f64::NEG_INFINITY, f64::max);
-    let pad = (hi - lo).abs().max(1e-6) * 0.05;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!("Total formation reward, one follower removed every {every} ticks"),
-            ("sans-serif", 22),
-        )
-        .margin(15)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0.0..len, (lo - pad)..(hi + pad))?;
-    chart
-        .configure_mesh()
-        .x_desc("tick")
-        .y_desc("sum over followers of formation + navigation reward")
-        .draw()?;
-    for (k, (label, c)) in curves.iter().enumerate() {
-        let color = Palette99::pick(k).to_rgba();
+        .zip(&sizes)
+    {
+        let mine: Vec<&(usize, String, Vec<f64>)> = curves.iter().filter(|c| c.0 == n0).collect();
+        let len = mine.iter().map(|c| c.2.len()).max().unwrap_or(1) as f64;
+        let values = || mine.iter().flat_map(|c| c.2.iter().copied());
+        let lo = values().fold(f64::INFINITY, f64::min);
+        let hi = values().fold(f64::NEG_INFINITY, f64::max);
+        let pad = (hi - lo).abs().max(1e-6) * 0.05;
+        let mut chart = ChartBuilder::on(panel)
+            .caption(format!("N0 = {n0}"), ("sans-serif", 18))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(55)
+            .build_cartesian_2d(0.0..len, (lo - pad)..(hi + pad))?;
         chart
-            .draw_series(LineSeries::new(
-                c.iter().enumerate().map(|(t, v)| (t as f64, *v)),
-                color.stroke_width(2),
-            ))?
-            .label(label.clone())
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
-            });
+            .configure_mesh()
+            .x_desc("tick")
+            .y_desc("formation + navigation reward")
+            .draw()?;
+        for (k, (_, label, c)) in mine.iter().enumerate() {
+            let color = Palette99::pick(k).to_rgba();
+            let width = if label.contains("noise") { 1 } else { 2 };
+            chart
+                .draw_series(LineSeries::new(
+                    c.iter().enumerate().map(|(t, v)| (t as f64, *v)),
+                    color.stroke_width(width),
+                ))?
+                .label(label.clone())
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(width))
+                });
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 12))
+            .draw()?;
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::LowerRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 13))
-        .draw()?;
     root.present()?;
     Ok(())
 }

@@ -68,6 +68,9 @@ impl Stage {
 pub struct PpoConfig {
     /// Actor learning rate.
     pub lr: f64,
+    /// Actor learning rate of stage (b): only the obstacle part learns there, from the few
+    /// samples near an obstacle, so it needs larger steps than the whole actor.
+    pub obstacle_lr: f64,
     /// Critic learning rate.
     pub critic_lr: f64,
     /// Discount.
@@ -90,6 +93,7 @@ impl Default for PpoConfig {
     fn default() -> Self {
         Self {
             lr: 7e-4,
+            obstacle_lr: 3e-3,
             critic_lr: 7e-4,
             gamma: 0.99,
             lambda: 0.95,
@@ -212,7 +216,7 @@ impl Critic {
 
     /// Normalised values.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let h = self.l2.forward(&self.l1.forward(x)?.tanh()?)?.tanh()?;
+        let h = nn::ops::tanh(&self.l2.forward(&nn::ops::tanh(&self.l1.forward(x)?)?)?)?;
         self.out.forward(&h)?.squeeze(1)
     }
 }
@@ -234,7 +238,8 @@ pub fn orthogonal_init(vm: &VarMap, rng: &mut ChaCha8Rng) -> candle_core::Result
             let n = rows.max(cols);
             let g = DMatrix::<f64>::from_fn(n, n, |_, _| rng.sample(StandardNormal));
             let q = g.qr().q();
-            let gain = if name.starts_with("mean.") {
+            // Output layers start near zero (the MAPPO reference's 0.01 gain).
+            let gain = if name.starts_with("mean.") || name.starts_with("obstacle.out.") {
                 0.01
             } else {
                 5.0 / 3.0
@@ -311,6 +316,10 @@ pub struct Learner {
     pub vnorm: ValueNorm,
     rng: ChaCha8Rng,
     ppo: PpoConfig,
+    /// The optimisers live across iterations (Adam's moment estimates are what smooths the
+    /// minibatch noise; a fresh AdamW per iteration takes full-size sign steps every time).
+    /// Rebuilt when the stage, and so the trainable set, changes.
+    optimisers: Option<(Stage, AdamW, AdamW)>,
 }
 
 fn t2(data: &[f32], rows: usize, cols: usize) -> candle_core::Result<Tensor> {
@@ -375,6 +384,7 @@ impl Learner {
             vnorm: ValueNorm::default(),
             rng,
             ppo,
+            optimisers: None,
         })
     }
 
@@ -464,25 +474,28 @@ impl Learner {
         let p = self.ppo.clone();
         let n = r.len();
         let vars = self.trainable(stage);
-        let mut opt_a = AdamW::new(
-            vars.clone(),
-            ParamsAdamW {
-                lr: p.lr,
-                weight_decay: 0.0,
-                eps: 1e-5,
-                ..Default::default()
-            },
-        )?;
         let cvars = self.critic_vm.all_vars();
-        let mut opt_c = AdamW::new(
-            cvars.clone(),
-            ParamsAdamW {
-                lr: p.critic_lr,
+        if self.optimisers.as_ref().map(|o| o.0) != Some(stage) {
+            let adam = |lr: f64| ParamsAdamW {
+                lr,
                 weight_decay: 0.0,
                 eps: 1e-5,
                 ..Default::default()
-            },
-        )?;
+            };
+            self.optimisers = Some((
+                stage,
+                AdamW::new(
+                    vars.clone(),
+                    adam(if stage == Stage::Obstacle {
+                        p.obstacle_lr
+                    } else {
+                        p.lr
+                    }),
+                )?,
+                AdamW::new(cvars.clone(), adam(p.critic_lr))?,
+            ));
+        }
+        let (_, opt_a, opt_c) = self.optimisers.as_mut().expect("set above");
         // Normalised advantages; returns normalised with the updated statistics.
         let am = r.adv.iter().map(|a| *a as f64).sum::<f64>() / n as f64;
         let asd =

@@ -55,6 +55,10 @@ pub struct PolicyTrainConfig {
     /// Curriculum: stage (a) of the teacher for N starts from the trained stage (a) of the
     /// teacher for N - 1 (when that size is trained in the same run) instead of from scratch.
     pub warm_start: bool,
+    /// Log standard deviation set when stage (b) starts (`None`: keep stage a's). Stage (b)
+    /// cannot train it (the output part is frozen), and stage a's exploration is too wide
+    /// to learn swerving around a 0.25 m obstacle.
+    pub obstacle_log_std: Option<f64>,
 }
 
 impl Default for PolicyTrainConfig {
@@ -63,7 +67,7 @@ impl Default for PolicyTrainConfig {
             sizes: (3..=8).collect(),
             n_envs: 32,
             horizon: 150,
-            iterations: [60, 40, 40],
+            iterations: [30, 30, 40],
             ppo: PpoConfig::default(),
             estimate_noise_m: 0.05,
             distill_iterations: 4,
@@ -72,6 +76,7 @@ impl Default for PolicyTrainConfig {
             seed: 1,
             initial_log_std: follower::policy::INITIAL_LOG_STD,
             warm_start: true,
+            obstacle_log_std: None,
         }
     }
 }
@@ -277,6 +282,9 @@ pub fn train_teacher(
             source,
             estimate_noise_m: tc.estimate_noise_m,
         };
+        if let (Stage::Obstacle, Some(v)) = (stage, tc.obstacle_log_std) {
+            learner.set_log_std(v)?;
+        }
         let env_seed = seed.wrapping_mul(7919).wrapping_add(k as u64 * 1_000_003);
         let mut env = VecEnv::new(cfg, spec, tc.n_envs, env_seed)?;
         for it in 0..tc.iterations[k] {
