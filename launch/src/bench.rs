@@ -174,7 +174,7 @@ pub fn policy(
     tc: &crate::train::PolicyTrainConfig,
     iterations: usize,
 ) -> Result<String> {
-    use crate::train::env::{EnvSpec, VecEnv};
+    use crate::train::env::VecEnv;
     use crate::train::mappo::{Learner, Stage};
     use follower::observation::{ObstacleSource, OBS_DIM};
     use std::time::Instant;
@@ -187,17 +187,7 @@ pub fn policy(
     for &n in &tc.sizes {
         let mut learner = Learner::new(cfg.physics.max_accel, tc.ppo.clone(), n as u64)?;
         for (k, stage) in Stage::ALL.into_iter().enumerate() {
-            let spec = EnvSpec {
-                n_agents: n,
-                n_obstacles: if stage.obstacles_on() {
-                    cfg.scenario.n_obstacles
-                } else {
-                    0
-                },
-                horizon: tc.horizon,
-                source,
-                estimate_noise_m: tc.estimate_noise_m,
-            };
+            let spec = crate::train::stage_spec(cfg, tc, n, source, stage);
             let mut env = VecEnv::new(cfg, spec, tc.n_envs, 77 + n as u64)?;
             let t = Instant::now();
             let mut steps = 0usize;

@@ -441,54 +441,48 @@ pub(crate) fn channel_affine<T: Elem>(
 /// Elements per parallel task of the elementwise kernels (big enough to amortise a task).
 const CHUNK: usize = 1 << 14;
 
-/// `max(x, 0)`.
-pub(crate) fn relu<T: Elem>(x: &[T]) -> Vec<T> {
+/// `f` of every element, in parallel chunks.
+fn map<T: Elem>(x: &[T], f: impl Fn(T) -> T + Sync) -> Vec<T> {
     let mut out = vec![T::zero(); x.len()];
     out.par_chunks_mut(CHUNK)
         .zip(x.par_chunks(CHUNK))
         .for_each(|(o, x)| {
             for (o, x) in o.iter_mut().zip(x) {
-                *o = if *x > T::zero() { *x } else { T::zero() };
+                *o = f(*x);
             }
         });
     out
+}
+
+/// `f` of every pair of elements, in parallel chunks.
+fn map2<T: Elem>(a: &[T], b: &[T], f: impl Fn(T, T) -> T + Sync) -> Vec<T> {
+    let mut out = vec![T::zero(); a.len()];
+    out.par_chunks_mut(CHUNK)
+        .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)))
+        .for_each(|(o, (a, b))| {
+            for ((o, a), b) in o.iter_mut().zip(a).zip(b) {
+                *o = f(*a, *b);
+            }
+        });
+    out
+}
+
+/// `max(x, 0)`.
+pub(crate) fn relu<T: Elem>(x: &[T]) -> Vec<T> {
+    map(x, |x| if x > T::zero() { x } else { T::zero() })
 }
 
 /// `dy` where the ReLU output `y` is positive, else 0.
 pub(crate) fn relu_bwd<T: Elem>(dy: &[T], y: &[T]) -> Vec<T> {
-    let mut out = vec![T::zero(); dy.len()];
-    out.par_chunks_mut(CHUNK)
-        .zip(dy.par_chunks(CHUNK).zip(y.par_chunks(CHUNK)))
-        .for_each(|(o, (d, y))| {
-            for ((o, d), y) in o.iter_mut().zip(d).zip(y) {
-                *o = if *y > T::zero() { *d } else { T::zero() };
-            }
-        });
-    out
+    map2(dy, y, |d, y| if y > T::zero() { d } else { T::zero() })
 }
 
 /// `tanh(x)` elementwise (see `Sealed::tanh_elem` for why not libm's).
 pub(crate) fn tanh<T: Elem>(x: &[T]) -> Vec<T> {
-    let mut out = vec![T::zero(); x.len()];
-    out.par_chunks_mut(CHUNK)
-        .zip(x.par_chunks(CHUNK))
-        .for_each(|(o, x)| {
-            for (o, x) in o.iter_mut().zip(x) {
-                *o = x.tanh_elem();
-            }
-        });
-    out
+    map(x, T::tanh_elem)
 }
 
 /// `dy (1 - y^2)`, the gradient through `y = tanh(x)`.
 pub(crate) fn tanh_bwd<T: Elem>(dy: &[T], y: &[T]) -> Vec<T> {
-    let mut out = vec![T::zero(); dy.len()];
-    out.par_chunks_mut(CHUNK)
-        .zip(dy.par_chunks(CHUNK).zip(y.par_chunks(CHUNK)))
-        .for_each(|(o, (d, y))| {
-            for ((o, d), y) in o.iter_mut().zip(d).zip(y) {
-                *o = *d * (T::one() - *y * *y);
-            }
-        });
-    out
+    map2(dy, y, |d, y| d * (T::one() - y * y))
 }

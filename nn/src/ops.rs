@@ -802,57 +802,78 @@ impl CustomOp3 for ChannelAffineOp {
 }
 
 // ---------------------------------------------------------------------------------------------
-// ReLU
+// activations (ReLU, tanh): one parallel pass each way, the backward from the output
 
-/// `max(x, 0)`, one parallel pass each way. candle's own relu backward builds a zeros tensor,
-/// a comparison, a dtype cast and a product (four full-resolution passes and allocations),
-/// which at (32, 8, 64, 64) costs more than the convolution next to it.
-struct ReluOp;
+/// The activations, whose gradient is a function of the output alone.
+#[derive(Clone, Copy)]
+enum Activation {
+    /// `max(x, 0)`, backward `dy [y > 0]`. candle's own relu backward builds a zeros tensor,
+    /// a comparison, a dtype cast and a product (four full-resolution passes and
+    /// allocations), which at (32, 8, 64, 64) costs more than the convolution next to it.
+    Relu,
+    /// `tanh(x)`, backward `dy (1 - y^2)`; the forward via `expf` (see `Sealed::tanh_elem`).
+    Tanh,
+}
 
-impl ReluOp {
-    const NAME: &'static str = "nn-relu";
+struct ActivationOp(Activation);
+
+impl ActivationOp {
     fn fwd<T: Elem>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let out = kernels::relu(slice::<T>(Self::NAME, s, l)?);
+        let x = slice::<T>(self.name(), s, l)?;
+        let out = match self.0 {
+            Activation::Relu => kernels::relu(x),
+            Activation::Tanh => kernels::tanh(x),
+        };
         Ok((T::to_cpu_storage_owned(out), l.shape().clone()))
     }
 }
 
-impl CustomOp1 for ReluOp {
+impl CustomOp1 for ActivationOp {
     fn name(&self) -> &'static str {
-        Self::NAME
+        match self.0 {
+            Activation::Relu => "nn-relu",
+            Activation::Tanh => "nn-tanh",
+        }
     }
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        dispatch!(Self::NAME, s, self.fwd(s, l))
+        dispatch!(self.name(), s, self.fwd(s, l))
     }
     fn bwd(&self, _x: &Tensor, y: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(dy.contiguous()?.apply_op2_no_bwd(y, &ReluBwdOp)?))
+        Ok(Some(
+            dy.contiguous()?
+                .apply_op2_no_bwd(y, &ActivationBwdOp(self.0))?,
+        ))
     }
 }
 
-/// `(dy, y) -> dy [y > 0]`, forward only.
-struct ReluBwdOp;
+/// `(dy, y) -> dx`, forward only.
+struct ActivationBwdOp(Activation);
 
-impl ReluBwdOp {
-    const NAME: &'static str = "nn-relu-bwd";
+impl ActivationBwdOp {
     fn fwd<T: Elem>(
         &self,
         dy: (&CpuStorage, &Layout),
         y: (&CpuStorage, &Layout),
     ) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
         if dy.1.dims() != y.1.dims() {
-            return Err(shape_err(Self::NAME, "gradient and output shapes differ"));
+            return Err(shape_err(op, "gradient and output shapes differ"));
         }
-        let out = kernels::relu_bwd(
-            slice::<T>(Self::NAME, dy.0, dy.1)?,
-            slice(Self::NAME, y.0, y.1)?,
-        );
+        let (d, y) = (slice::<T>(op, dy.0, dy.1)?, slice(op, y.0, y.1)?);
+        let out = match self.0 {
+            Activation::Relu => kernels::relu_bwd(d, y),
+            Activation::Tanh => kernels::tanh_bwd(d, y),
+        };
         Ok((T::to_cpu_storage_owned(out), dy.1.shape().clone()))
     }
 }
 
-impl CustomOp2 for ReluBwdOp {
+impl CustomOp2 for ActivationBwdOp {
     fn name(&self) -> &'static str {
-        Self::NAME
+        match self.0 {
+            Activation::Relu => "nn-relu-bwd",
+            Activation::Tanh => "nn-tanh-bwd",
+        }
     }
     fn cpu_fwd(
         &self,
@@ -861,69 +882,7 @@ impl CustomOp2 for ReluBwdOp {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        dispatch!(Self::NAME, s1, self.fwd((s1, l1), (s2, l2)))
-    }
-}
-
-// ---------------------------------------------------------------------------------------------
-// tanh
-
-/// `tanh(x)`, one parallel pass each way (the MLP policies' activation).
-struct TanhOp;
-
-impl TanhOp {
-    const NAME: &'static str = "nn-tanh";
-    fn fwd<T: Elem>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let out = kernels::tanh(slice::<T>(Self::NAME, s, l)?);
-        Ok((T::to_cpu_storage_owned(out), l.shape().clone()))
-    }
-}
-
-impl CustomOp1 for TanhOp {
-    fn name(&self) -> &'static str {
-        Self::NAME
-    }
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        dispatch!(Self::NAME, s, self.fwd(s, l))
-    }
-    fn bwd(&self, _x: &Tensor, y: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(dy.contiguous()?.apply_op2_no_bwd(y, &TanhBwdOp)?))
-    }
-}
-
-/// `(dy, y) -> dy (1 - y^2)`, forward only.
-struct TanhBwdOp;
-
-impl TanhBwdOp {
-    const NAME: &'static str = "nn-tanh-bwd";
-    fn fwd<T: Elem>(
-        &self,
-        dy: (&CpuStorage, &Layout),
-        y: (&CpuStorage, &Layout),
-    ) -> Result<(CpuStorage, Shape)> {
-        if dy.1.dims() != y.1.dims() {
-            return Err(shape_err(Self::NAME, "gradient and output shapes differ"));
-        }
-        let out = kernels::tanh_bwd(
-            slice::<T>(Self::NAME, dy.0, dy.1)?,
-            slice(Self::NAME, y.0, y.1)?,
-        );
-        Ok((T::to_cpu_storage_owned(out), dy.1.shape().clone()))
-    }
-}
-
-impl CustomOp2 for TanhBwdOp {
-    fn name(&self) -> &'static str {
-        Self::NAME
-    }
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        dispatch!(Self::NAME, s1, self.fwd((s1, l1), (s2, l2)))
+        dispatch!(self.name(), s1, self.fwd((s1, l1), (s2, l2)))
     }
 }
 
@@ -933,15 +892,15 @@ impl CustomOp2 for TanhBwdOp {
 /// `tanh(x)` elementwise, any shape: `Tensor::tanh`'s values within 1e-7 (f32; f64 is libm's)
 /// at a quarter of its cost, with a one-pass parallel backward.
 pub fn tanh(x: &Tensor) -> Result<Tensor> {
-    check_cpu(TanhOp::NAME, &[x])?;
-    x.contiguous()?.apply_op1(TanhOp)
+    check_cpu("nn-tanh", &[x])?;
+    x.contiguous()?.apply_op1(ActivationOp(Activation::Tanh))
 }
 
 /// `max(x, 0)` elementwise, any shape, with a one-pass parallel backward (same values and
 /// gradient as `Tensor::relu`, whose gradient at exactly 0 is 1 where this one's is 0).
 pub fn relu(x: &Tensor) -> Result<Tensor> {
-    check_cpu(ReluOp::NAME, &[x])?;
-    x.contiguous()?.apply_op1(ReluOp)
+    check_cpu("nn-relu", &[x])?;
+    x.contiguous()?.apply_op1(ActivationOp(Activation::Relu))
 }
 
 /// 2-D convolution, the same maths and shapes as `Tensor::conv2d` (groups 1):

@@ -233,6 +233,27 @@ fn load_stage(learner: &mut Learner, work: &Path, stage: Stage) -> Result<Option
     Ok(Some(st))
 }
 
+/// The training episodes of `stage` for `n` followers: no obstacles in stage (a).
+pub fn stage_spec(
+    cfg: &SwarmConfig,
+    tc: &PolicyTrainConfig,
+    n: usize,
+    source: ObstacleSource,
+    stage: Stage,
+) -> EnvSpec {
+    EnvSpec {
+        n_agents: n,
+        n_obstacles: if stage.obstacles_on() {
+            cfg.scenario.n_obstacles
+        } else {
+            0
+        },
+        horizon: tc.horizon,
+        source,
+        estimate_noise_m: tc.estimate_noise_m,
+    }
+}
+
 /// Trains (or resumes) the teacher for `n` followers and `source`; returns its learner and
 /// the final iteration row.
 pub fn train_teacher(
@@ -271,17 +292,7 @@ pub fn train_teacher(
                 }
             }
         }
-        let spec = EnvSpec {
-            n_agents: n,
-            n_obstacles: if stage.obstacles_on() {
-                cfg.scenario.n_obstacles
-            } else {
-                0
-            },
-            horizon: tc.horizon,
-            source,
-            estimate_noise_m: tc.estimate_noise_m,
-        };
+        let spec = stage_spec(cfg, tc, n, source, stage);
         if let (Stage::Obstacle, Some(v)) = (stage, tc.obstacle_log_std) {
             learner.set_log_std(v)?;
         }
