@@ -167,9 +167,6 @@ enum TrainCmd {
         /// Actor learning rate of stage (b) (the obstacle part alone).
         #[arg(long)]
         obstacle_lr: Option<f64>,
-        /// Log standard deviation of the actor's Gaussian when stage (b) starts.
-        #[arg(long, allow_negative_numbers = true)]
-        obstacle_log_std: Option<f64>,
         /// Train every size's stage (a) from scratch instead of from the next smaller size.
         #[arg(long)]
         no_warm_start: bool,
@@ -519,7 +516,6 @@ async fn run() -> Result<()> {
                     minibatch,
                     ppo_epochs,
                     initial_log_std,
-                    obstacle_log_std,
                     obstacle_lr,
                     no_warm_start,
                     threads,
@@ -585,13 +581,6 @@ async fn run() -> Result<()> {
                     "--obstacle-lr must be in (0, 1), got {l}"
                 );
                 tc.ppo.obstacle_lr = l;
-            }
-            if let Some(l) = obstacle_log_std {
-                anyhow::ensure!(
-                    l.is_finite() && (-5.0..=1.0).contains(&l),
-                    "--obstacle-log-std must be in [-5, 1], got {l}"
-                );
-                tc.obstacle_log_std = Some(l);
             }
             tc.warm_start = !no_warm_start;
             for s in &sources {

@@ -55,10 +55,6 @@ pub struct PolicyTrainConfig {
     /// Curriculum: stage (a) of the teacher for N starts from the trained stage (a) of the
     /// teacher for N - 1 (when that size is trained in the same run) instead of from scratch.
     pub warm_start: bool,
-    /// Log standard deviation set when stage (b) starts (`None`: keep stage a's). Stage (b)
-    /// cannot train it (the output part is frozen), and stage a's exploration is too wide
-    /// to learn swerving around a 0.25 m obstacle.
-    pub obstacle_log_std: Option<f64>,
 }
 
 impl Default for PolicyTrainConfig {
@@ -76,7 +72,6 @@ impl Default for PolicyTrainConfig {
             seed: 1,
             initial_log_std: follower::policy::INITIAL_LOG_STD,
             warm_start: true,
-            obstacle_log_std: None,
         }
     }
 }
@@ -293,9 +288,6 @@ pub fn train_teacher(
             }
         }
         let spec = stage_spec(cfg, tc, n, source, stage);
-        if let (Stage::Obstacle, Some(v)) = (stage, tc.obstacle_log_std) {
-            learner.set_log_std(v)?;
-        }
         let env_seed = seed.wrapping_mul(7919).wrapping_add(k as u64 * 1_000_003);
         let mut env = VecEnv::new(cfg, spec, tc.n_envs, env_seed)?;
         for it in 0..tc.iterations[k] {
