@@ -6,7 +6,7 @@
 //! Figure 13: ticks to formation vs swarm size, per method and SNR, mean with 95% CI.
 //! Figure 14: total formation reward over time while a random follower is removed every
 //! `removal_every` ticks, for several starting sizes, with and without Gaussian noise on the
-//! obstacle position estimates.
+//! obstacle position estimates, and the classical controller for reference.
 
 use crate::plot::register_font;
 use anyhow::{Context, Result};
@@ -348,6 +348,7 @@ pub fn run(
             (Method::DecAf, e.removal_noise_m),
             (Method::SemanticBc(snr), 0.0),
             (Method::SemanticBc(snr), e.removal_noise_m),
+            (Method::Classical(snr), 0.0),
         ] {
             let mut acc = vec![0.0; cap as usize];
             let runs: Vec<Vec<f64>> = (0..e.removal_episodes)
