@@ -63,7 +63,7 @@ impl Default for PolicyTrainConfig {
             sizes: (3..=8).collect(),
             n_envs: 32,
             horizon: 150,
-            iterations: [30, 30, 40],
+            iterations: [30, 30, 120],
             ppo: PpoConfig::default(),
             estimate_noise_m: 0.05,
             distill_iterations: 4,
