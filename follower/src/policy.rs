@@ -3,11 +3,13 @@
 //!
 //! Shapes (B = batch, H = [`HIDDEN`]):
 //! - formation part: `x[:, FORMATION_RANGE]` (B, 44) -> Linear -> tanh -> Linear -> tanh -> (B, H)
-//! - obstacle part: `[x[:, 0..2], x[:, OBSTACLE_RANGE]]` (B, 26) -> same shape -> (B, H)
-//!   -> Linear (`obstacle.out`) -> correction (B, 2), times the nearest obstacle's proximity
+//! - obstacle part: `[x[:, 0..2], x[:, OBSTACLE_RANGE]]` (B, 26), vectors turned into the
+//!   follower's heading frame mirrored so the nearest obstacle is on the left
+//!   ([`ObstacleFrame`]) -> same shape -> (B, H) -> Linear (`obstacle.out`) -> correction
+//!   (B, 2), turned back to the world frame, times the nearest obstacle's proximity
 //!   `clamp(1 - gap / GAP_CLIP, 0, 1)`; in training stage (a) it is held at zero
-//! - output part: formation features (B, H) -> Linear -> tanh -> Linear -> (B, 2), plus the
-//!   obstacle correction = mean (B, 2)
+//! - output part: formation features (B, H) -> Linear -> tanh -> Linear -> (B, 2), norm
+//!   clipped to 1 (the physics' action range), plus the obstacle correction = mean (B, 2)
 //!
 //! Why the obstacle part adds to the output instead of feeding the output part's tanh: after
 //! stage (a) the formation part drives that tanh into saturation (full thrust toward the slot),
@@ -22,7 +24,9 @@
 //! The action is the Gaussian's sample (training) or mean (deployed) times `accel_scale`
 //! (m/s^2). Weights are a safetensors file with a JSON manifest beside it.
 
-use crate::observation::{FORMATION_RANGE, GAP_CLIP, OBSTACLE_RANGE, OBS_DIM};
+use crate::observation::{
+    FORMATION_RANGE, GAP_CLIP, MAX_OBSTACLES, OBSTACLE_FEATURES, OBSTACLE_RANGE, OBS_DIM,
+};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{linear, Init, Linear, VarBuilder, VarMap};
 use nalgebra::Vector2;
@@ -101,6 +105,85 @@ impl Part {
     }
 }
 
+/// Rows of `v` (B, 2) scaled down to norm 1 where longer: the physics clips the action's
+/// norm at `accel_scale` anyway, so a longer mean only hides the obstacle correction added to
+/// it. Measured before this clip (teacher 6, 200 episodes): at every contact the formation
+/// part's mean had norm 1.8-2.4 pointing at the obstacle, so a sideways correction of 0.7
+/// turned the executed action by less than 20 degrees.
+fn clip_unit_norm(v: &Tensor) -> candle_core::Result<Tensor> {
+    let norm = (v.sqr()?.sum_keepdim(1)? + 1e-12)?.sqrt()?;
+    v.broadcast_div(&norm.maximum(1.0)?)
+}
+
+/// Weight (per metre of slot offset) of the slot direction in the obstacle part's heading:
+/// it only matters at rest, where the velocity has no direction; at full speed it tilts the
+/// frame by at most 6 degrees.
+const HEADING_SLOT_WEIGHT: f64 = 0.05;
+
+/// The frame the obstacle part sees and acts in, per row: x along the follower's heading
+/// (its velocity, or its slot direction at rest), y mirrored so the nearest obstacle lies on
+/// the left (y >= 0; dead ahead counts as left).
+///
+/// Why: in the world frame, a dead-on approach is symmetric: swerving left and right are
+/// equally good, so the policy gradient on the Gaussian's *mean* cancels there and the
+/// deployed (deterministic) policy ran straight in: every contact measured in the fourth
+/// session was within a few degrees of dead-on, while the stochastic policy avoided by its
+/// noise. In this frame a dead-on approach is the limit of "obstacle slightly to the left",
+/// so the learnt swerve has one sign (to the right) and no cancellation; it is also
+/// rotation-equivariant, so one situation learnt at one heading serves every heading.
+struct ObstacleFrame {
+    /// Heading unit vector (B, 1) each.
+    cos: Tensor,
+    sin: Tensor,
+    /// +1 or -1 (B, 1): the mirror of y.
+    mirror: Tensor,
+}
+
+impl ObstacleFrame {
+    fn new(x: &Tensor) -> candle_core::Result<Self> {
+        let col = |i: usize| x.narrow(1, i, 1);
+        let hx = (col(0)? + (col(4)? * HEADING_SLOT_WEIGHT)?)?;
+        let hy = (col(1)? + (col(5)? * HEADING_SLOT_WEIGHT)?)?;
+        let norm = ((hx.sqr()? + hy.sqr()?)? + 1e-8)?.sqrt()?;
+        let (cos, sin) = (hx.div(&norm)?, hy.div(&norm)?);
+        let (ox, oy) = (col(OBSTACLE_RANGE.start)?, col(OBSTACLE_RANGE.start + 1)?);
+        let lateral = ((oy * &cos)? - (ox * &sin)?)?;
+        let mirror = ((lateral.ge(0.0)?.to_dtype(x.dtype())? * 2.0)? - 1.0)?;
+        Ok(Self { cos, sin, mirror })
+    }
+
+    /// World-frame vectors (x, y) (B, k) each -> this frame.
+    fn world_to_frame(&self, x: &Tensor, y: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        let along = (x.broadcast_mul(&self.cos)? + y.broadcast_mul(&self.sin)?)?;
+        let across = (y.broadcast_mul(&self.cos)? - x.broadcast_mul(&self.sin)?)?;
+        Ok((along, across.broadcast_mul(&self.mirror)?))
+    }
+
+    /// The obstacle part's input (B, OBSTACLE_INPUTS): own velocity, then per obstacle its
+    /// offset in this frame, its gap and its mask.
+    fn input(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let b = x.dim(0)?;
+        let (vx, vy) = self.world_to_frame(&x.narrow(1, 0, 1)?, &x.narrow(1, 1, 1)?)?;
+        let block = x
+            .narrow(1, OBSTACLE_RANGE.start, MAX_OBSTACLES * OBSTACLE_FEATURES)?
+            .reshape((b, MAX_OBSTACLES, OBSTACLE_FEATURES))?;
+        let feature = |i: usize| block.narrow(2, i, 1)?.squeeze(2);
+        let (ox, oy) = self.world_to_frame(&feature(0)?, &feature(1)?)?;
+        let obstacles = Tensor::stack(&[ox, oy, feature(2)?, feature(3)?], 2)?
+            .reshape((b, MAX_OBSTACLES * OBSTACLE_FEATURES))?;
+        Tensor::cat(&[vx, vy, obstacles], 1)
+    }
+
+    /// A vector (B, 2) in this frame -> the world frame.
+    fn to_world(&self, v: &Tensor) -> candle_core::Result<Tensor> {
+        let along = v.narrow(1, 0, 1)?;
+        let across = v.narrow(1, 1, 1)?.broadcast_mul(&self.mirror)?;
+        let x = (along.broadcast_mul(&self.cos)? - across.broadcast_mul(&self.sin)?)?;
+        let y = (along.broadcast_mul(&self.sin)? + across.broadcast_mul(&self.cos)?)?;
+        Tensor::cat(&[x, y], 1)
+    }
+}
+
 /// The actor.
 pub struct FormationPolicy {
     formation: Part,
@@ -151,33 +234,28 @@ impl FormationPolicy {
             FORMATION_RANGE.end - FORMATION_RANGE.start,
         )?;
         let h_f = self.formation.forward(&f_in)?;
-        let steer = self
-            .mean
-            .forward(&nn::ops::tanh(&self.head.forward(&h_f)?)?)?;
+        let steer = clip_unit_norm(
+            &self
+                .mean
+                .forward(&nn::ops::tanh(&self.head.forward(&h_f)?)?)?,
+        )?;
         if !obstacles_on {
             return Ok(steer);
         }
-        let o_in = Tensor::cat(
-            &[
-                &x.narrow(1, 0, 2)?,
-                &x.narrow(
-                    1,
-                    OBSTACLE_RANGE.start,
-                    OBSTACLE_RANGE.end - OBSTACLE_RANGE.start,
-                )?,
-            ],
-            1,
-        )?;
-        let correction = self
-            .obstacle
-            .out
-            .forward(&self.obstacle.features.forward(&o_in)?)?;
+        let correction = self.obstacle_correction(x)?;
         // Proximity of the nearest obstacle (the first slot of the block): 1 at its edge,
         // 0 from `GAP_CLIP` on or when there is none.
         let gap = x.narrow(1, OBSTACLE_RANGE.start + 2, 1)?;
         let mask = x.narrow(1, OBSTACLE_RANGE.start + 3, 1)?;
         let gate = ((1.0 - (gap / GAP_CLIP)?)?.clamp(0.0, 1.0)? * mask)?;
         steer + correction.broadcast_mul(&gate)?
+    }
+
+    /// The obstacle part's correction (B, 2, world frame, before the gate).
+    fn obstacle_correction(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let frame = ObstacleFrame::new(x)?;
+        let h_o = self.obstacle.features.forward(&frame.input(x)?)?;
+        frame.to_world(&self.obstacle.out.forward(&h_o)?)
     }
 
     /// The deployed action (the mean) for one observation, in m/s^2.
@@ -285,6 +363,11 @@ mod tests {
         let x = Tensor::randn(0f32, 1.0, (7, OBS_DIM), &Device::Cpu).unwrap();
         let with = p.forward(&x, true).unwrap();
         assert_eq!(with.dims(), &[7, 2]);
+        // The formation part's steering never leaves the physics' action range.
+        let big = (Tensor::randn(0f32, 1.0, (64, OBS_DIM), &Device::Cpu).unwrap() * 30.0).unwrap();
+        for row in p.forward(&big, false).unwrap().to_vec2::<f32>().unwrap() {
+            assert!(row[0].hypot(row[1]) <= 1.0 + 1e-5, "{row:?}");
+        }
         // Only the obstacle block changes: the output moves only when the part is on.
         let mut obs = [0.1f32; OBS_DIM];
         let a0 = p.act(&obs).unwrap();
@@ -332,6 +415,81 @@ mod tests {
         // 0.2 m from the edge: the correction is on.
         obs[o..o + 4].copy_from_slice(&[0.3, 0.3, 0.2, 1.0]);
         assert_ne!(mean(&obs, true), mean(&obs, false));
+        // The correction is what the part adds, scaled by the proximity.
+        let x = Tensor::from_slice(obs.as_slice(), (1, OBS_DIM), &Device::Cpu).unwrap();
+        let c = p.obstacle_correction(&x).unwrap().to_vec2::<f32>().unwrap()[0].clone();
+        let gate = 1.0 - 0.2 / GAP_CLIP as f32;
+        let (on, off) = (mean(&obs, true), mean(&obs, false));
+        for k in 0..2 {
+            assert!(
+                (on[k] - off[k] - gate * c[k]).abs() < 1e-5,
+                "{on:?} {off:?} {c:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn obstacle_correction_turns_with_the_scene_and_picks_one_side_dead_on() {
+        let vm = VarMap::new();
+        let p = FormationPolicy::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), 5.0)
+            .unwrap();
+        let o = OBSTACLE_RANGE.start;
+        let correction = |obs: &[f32; OBS_DIM]| {
+            let x = Tensor::from_slice(obs.as_slice(), (1, OBS_DIM), &Device::Cpu).unwrap();
+            let c = p.obstacle_correction(&x).unwrap().to_vec2::<f32>().unwrap()[0].clone();
+            Vector2::new(c[0] as f64, c[1] as f64)
+        };
+        // Heading +x at 0.8 m/s toward the slot, obstacles ahead at lateral offset `lat` and
+        // behind to the right; every vector turned by `angle`.
+        let scene = |lat: f32, angle: f32| {
+            let (c, s) = (angle.cos(), angle.sin());
+            let turn = |v: &mut [f32]| {
+                let (x, y) = (v[0], v[1]);
+                v[0] = c * x - s * y;
+                v[1] = s * x + c * y;
+            };
+            let mut obs = [0f32; OBS_DIM];
+            obs[0..2].copy_from_slice(&[0.8, 0.0]);
+            obs[2..4].copy_from_slice(&[0.5, 0.1]);
+            obs[4..6].copy_from_slice(&[2.0, 0.0]);
+            obs[o..o + 4].copy_from_slice(&[0.6, lat, 0.35, 1.0]);
+            obs[o + 4..o + 8].copy_from_slice(&[-0.5, -1.0, 0.87, 1.0]);
+            for at in [0, 2, 4, o, o + 4] {
+                turn(&mut obs[at..at + 2]);
+            }
+            obs
+        };
+        let base = correction(&scene(0.2, 0.0));
+        assert!(
+            base.norm() > 1e-3,
+            "the untrained part still corrects: {base}"
+        );
+        for angle in [0.7f32, 2.0, -2.9] {
+            let r = nalgebra::Rotation2::new(angle as f64);
+            let turned = correction(&scene(0.2, angle));
+            assert!(
+                (turned - r * base).norm() < 1e-4,
+                "{turned} vs {}",
+                r * base
+            );
+        }
+        // Mirrored scenes (obstacle to the right, the other obstacle on the left) get the
+        // mirrored correction.
+        let mut mirrored = scene(-0.2, 0.0);
+        mirrored[o + 5] = 1.0;
+        let m = correction(&mirrored);
+        assert!(
+            (m - Vector2::new(base.x, -base.y)).norm() < 1e-4,
+            "{m} vs {base}"
+        );
+        // Dead ahead is the limit from the left, not the average of both sides (which would
+        // cancel to no swerve at all).
+        let dead_on = correction(&scene(0.0, 0.0));
+        let from_left = correction(&scene(1e-4, 0.0));
+        assert!(
+            (dead_on - from_left).norm() < 1e-3,
+            "{dead_on} vs {from_left}"
+        );
     }
 
     #[test]

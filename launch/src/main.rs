@@ -689,7 +689,7 @@ async fn run() -> Result<()> {
             anyhow::ensure!(episodes > 0, "--episodes must be >= 1");
             let (p, manifest, _) = follower::policy::load(&policy)?;
             println!("policy {} ({})", policy.display(), manifest.kind);
-            println!("| N | episodes | success | mean steps | obstacle collisions |\n|---:|---:|---:|---:|---:|");
+            println!("| N | episodes | success | mean steps | episodes with obstacle contacts |\n|---:|---:|---:|---:|---:|");
             for n in sizes {
                 anyhow::ensure!((1..=8).contains(&n), "--sizes: {n} is outside 1..=8");
                 let spec = launch::train::env::EnvSpec {
@@ -701,7 +701,7 @@ async fn run() -> Result<()> {
                 };
                 let e = launch::train::evaluate(&cfg, &p, spec, episodes, seed)?;
                 println!(
-                    "| {n} | {episodes} | {:.2} | {:.0} | {:.2} |",
+                    "| {n} | {episodes} | {:.2} | {:.1} | {:.3} |",
                     e.success_rate, e.mean_steps, e.obstacle_collision_rate
                 );
             }

@@ -57,7 +57,10 @@ fn three_followers_reach_the_formation() {
 fn sigkilled_follower_leads_to_the_formation_for_two() {
     let _g = serial();
     let dir = scratch("kill1");
+    // The classical controller (the default is the learned policy): still selectable.
     let (status, out) = run_launcher(&[
+        "--controller",
+        "classical",
         "--followers",
         "3",
         "--kill-at-tick",
@@ -282,13 +285,10 @@ fn bad_cli_and_config_values_are_clear_errors() {
     // A learned controller whose weights are missing is a start-up error naming the file.
     let nopolicy = config_with(
         &dir,
-        &[
-            ("kind = \"classical\"", "kind = \"policy\""),
-            (
-                "policy = \"models/policy/semantic/hybrid\"",
-                "policy = \"/nonexistent/hybrid\"",
-            ),
-        ],
+        &[(
+            "policy = \"models/policy/semantic/hybrid\"",
+            "policy = \"/nonexistent/hybrid\"",
+        )],
     );
     fails_naming(
         command("follower").args([
@@ -421,7 +421,8 @@ fn shipped_policy_drives_the_followers() {
             .is_file(),
         "the shipped hybrid policy is missing: run `swarm train policy`"
     );
-    let cfg = config_with(&dir, &[("kind = \"classical\"", "kind = \"policy\"")]);
+    // The default controller.
+    let cfg = config_with(&dir, &[]);
     // Whether the swarm forms is the evaluation's business (swarm eval policy / formation);
     // here: the real processes load the shipped weights, decide with them, and the policy
     // brings the swarm towards its pattern.
