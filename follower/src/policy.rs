@@ -37,6 +37,10 @@ use std::path::{Path, PathBuf};
 pub const HIDDEN: usize = 64;
 /// Inputs of the obstacle part: own velocity plus the obstacle block.
 pub const OBSTACLE_INPUTS: usize = 2 + (OBSTACLE_RANGE.end - OBSTACLE_RANGE.start);
+/// The actor's forward pass as this build computes it, recorded in every manifest: weights
+/// of another version have the same tensor names and shapes but mean something else (the
+/// fourth session's world-frame, unclipped actor flies straight into obstacles here).
+pub const ACTOR_VERSION: &str = "heading-frame-obstacle-part, unit-norm-steering";
 /// Initial log standard deviation of the action.
 pub const INITIAL_LOG_STD: f64 = -0.5;
 
@@ -75,6 +79,10 @@ pub struct PolicyManifest {
     pub hidden: usize,
     /// Acceleration per unit of network output, m/s^2.
     pub accel_scale: f64,
+    /// [`ACTOR_VERSION`] of the build that trained it (empty in files from before it
+    /// existed, which this build refuses).
+    #[serde(default)]
+    pub actor: String,
     /// The training configuration (free-form, recorded for reproduction).
     pub training: serde_json::Value,
     /// Final metrics (free-form).
@@ -314,6 +322,13 @@ pub fn load(stem: &Path) -> Result<(FormationPolicy, PolicyManifest, VarMap), Po
             path: m.display().to_string(),
             detail: e.to_string(),
         })?;
+    if manifest.actor != ACTOR_VERSION {
+        return Err(PolicyError::Incompatible {
+            path: m.display().to_string(),
+            what: format!("actor {:?}", manifest.actor),
+            expected: format!("actor {ACTOR_VERSION:?} (retrain with `swarm train policy`)"),
+        });
+    }
     if manifest.obs_dim != OBS_DIM || manifest.hidden != HIDDEN {
         return Err(PolicyError::Incompatible {
             path: m.display().to_string(),
@@ -350,6 +365,7 @@ mod tests {
             obs_dim: OBS_DIM,
             hidden: HIDDEN,
             accel_scale: 5.0,
+            actor: ACTOR_VERSION.into(),
             training: serde_json::json!({}),
             metrics: serde_json::json!({}),
         }
@@ -503,6 +519,12 @@ mod tests {
         bad.obs_dim = 10;
         std::fs::write(&m, serde_json::to_string(&bad).unwrap()).unwrap();
         assert!(matches!(load(&stem), Err(PolicyError::Incompatible { .. })));
+        // A manifest from an older actor (no `actor` field) is refused, naming the version.
+        let mut old = serde_json::to_value(manifest()).unwrap();
+        old.as_object_mut().unwrap().remove("actor");
+        std::fs::write(&m, old.to_string()).unwrap();
+        let err = load(&stem).err().unwrap();
+        assert!(err.to_string().contains(ACTOR_VERSION), "{err}");
         std::fs::write(&m, serde_json::to_string(&manifest()).unwrap()).unwrap();
         std::fs::write(&w, b"not a safetensors file").unwrap();
         let err = load(&stem).err().unwrap();

@@ -444,6 +444,7 @@ pub fn save_policy(
         obs_dim: OBS_DIM,
         hidden: follower::policy::HIDDEN,
         accel_scale,
+        actor: follower::policy::ACTOR_VERSION.into(),
         training: serde_json::to_value(tc)?,
         metrics,
     };
