@@ -150,6 +150,7 @@ struct ObstacleFrame {
 impl ObstacleFrame {
     fn new(x: &Tensor) -> candle_core::Result<Self> {
         let col = |i: usize| x.narrow(1, i, 1);
+        // Own velocity (columns 0, 1) and slot offset (4, 5): see `observation`'s layout.
         let hx = (col(0)? + (col(4)? * HEADING_SLOT_WEIGHT)?)?;
         let hy = (col(1)? + (col(5)? * HEADING_SLOT_WEIGHT)?)?;
         let norm = ((hx.sqr()? + hy.sqr()?)? + 1e-8)?.sqrt()?;
