@@ -12,7 +12,9 @@ use crate::extract::ObstacleFinder;
 use crate::observation::ObstacleSource;
 use crate::policy::FormationPolicy;
 use crate::scheme::{decoder, ReceiveScheme};
-use crate::sensor::{fuse, observe, LocalObservation, ObstacleEstimate, SensorError};
+use crate::sensor::{
+    fuse, observe, BroadcastTracks, LocalObservation, ObstacleEstimate, ObstacleMemory, SensorError,
+};
 use ipc_types::config::ChannelKind;
 use ipc_types::services::{follower_node_name, StateWatch, WatchError};
 use ipc_types::{
@@ -136,9 +138,14 @@ impl Controller {
         &self,
         obs: &LocalObservation,
         obstacles: &[ObstacleEstimate],
+        memory: &ObstacleMemory,
+        fusion_distance: f64,
     ) -> Result<(Vector2<f64>, u32), FollowerError> {
         match self {
-            Self::Classical(c) => Ok((c.act(obs, obstacles), ActionMode::CLASSICAL)),
+            Self::Classical(c) => {
+                let route = memory.with(obstacles, fusion_distance);
+                Ok((c.act(obs, obstacles, &route), ActionMode::CLASSICAL))
+            }
             Self::Policy {
                 policy,
                 source,
@@ -148,7 +155,8 @@ impl Controller {
                     ObstacleSource::Local => &obs.local_obstacles[..],
                     ObstacleSource::Broadcast => obstacles,
                 };
-                let v = crate::observation::build(obs, seen, *formation_radius);
+                let route = memory.with(seen, fusion_distance);
+                let v = crate::observation::build(obs, seen, &route, *formation_radius);
                 Ok((policy.act(&v)?, ActionMode::POLICY))
             }
         }
@@ -202,6 +210,8 @@ pub fn run(
     let mut belief: Option<Belief> = None;
     let mut last_frame_id: Option<u64> = None;
     let mut in_fallback = false;
+    let mut memory = ObstacleMemory::default();
+    let mut tracks = BroadcastTracks::default();
     let (mut decode_time, mut act_time) = (Duration::ZERO, Duration::ZERO);
     loop {
         if stop.load(Ordering::Relaxed) {
@@ -283,10 +293,11 @@ pub fn run(
                             obstacles = obstacles.len(),
                             "frame decoded"
                         );
+                        tracks.update(&obstacles, cfg.extraction.fusion_distance);
                         belief = Some(Belief {
                             tick: header.tick,
                             received: Instant::now(),
-                            obstacles,
+                            obstacles: tracks.confirmed(),
                         });
                         s.frames += 1;
                         decode_time += t0.elapsed();
@@ -319,8 +330,10 @@ pub fn run(
             ),
             _ => obs.local_obstacles.clone(),
         };
+        memory.remember(&obs.local_obstacles, cfg.extraction.fusion_distance);
         let t0 = Instant::now();
-        let (a, mut mode) = controller.act(&obs, &obstacles)?;
+        let (a, mut mode) =
+            controller.act(&obs, &obstacles, &memory, cfg.extraction.fusion_distance)?;
         act_time += t0.elapsed();
         if stale {
             mode |= ActionMode::FALLBACK;

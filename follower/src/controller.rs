@@ -3,7 +3,9 @@
 //! Slot assignment: the live followers take the pattern's slots in ascending id order
 //! (rank r -> vertex r), which every follower can compute alone from the membership.
 //! Guidance in velocity space:
-//! 1. towards the slot at `kp * distance`, capped at `cruise_speed`;
+//! 1. towards the slot at `kp * distance`, capped at `cruise_speed`, along the shortest way
+//!    round the obstacles it knows ([`crate::route::navigation_offset`], the same route input
+//!    the learned policy gets);
 //! 2. near an obstacle (edge gap < `obstacle_influence`) the part of the desired velocity
 //!    that points into it is turned along its tangent (so the follower slides around instead
 //!    of stopping), and very close it is pushed out with `obstacle_gain`;
@@ -13,6 +15,7 @@
 //! The desired velocity becomes an acceleration that corrects `velocity_gain` of the velocity
 //! error per tick under the MPE dynamics (`v' = (1 - damping) v + a dt`).
 
+use crate::route::navigation_offset;
 use crate::sensor::{LocalObservation, ObstacleEstimate};
 use ipc_types::config::{ControllerConfig, SwarmConfig};
 use nalgebra::Vector2;
@@ -58,14 +61,16 @@ impl ClassicalController {
         )
     }
 
-    /// The desired velocity before it is turned into an acceleration.
+    /// The desired velocity before it is turned into an acceleration: `obstacles` are
+    /// avoided, `route_obstacles` planned around.
     pub fn desired_velocity(
         &self,
         obs: &LocalObservation,
         obstacles: &[ObstacleEstimate],
+        route_obstacles: &[ObstacleEstimate],
     ) -> Vector2<f64> {
         let c = &self.c;
-        let to_slot = self.slot(obs) - obs.pos;
+        let to_slot = navigation_offset(obs.pos, self.slot(obs), route_obstacles);
         let dist = to_slot.norm();
         let mut v = if dist > 1e-9 {
             to_slot * (c.kp.min(c.cruise_speed / dist))
@@ -113,8 +118,13 @@ impl ClassicalController {
     }
 
     /// The commanded acceleration.
-    pub fn act(&self, obs: &LocalObservation, obstacles: &[ObstacleEstimate]) -> Vector2<f64> {
-        let v_des = self.desired_velocity(obs, obstacles);
+    pub fn act(
+        &self,
+        obs: &LocalObservation,
+        obstacles: &[ObstacleEstimate],
+        route_obstacles: &[ObstacleEstimate],
+    ) -> Vector2<f64> {
+        let v_des = self.desired_velocity(obs, obstacles, route_obstacles);
         let mut a = self.c.velocity_gain * (v_des - (1.0 - self.damping) * obs.vel) / self.dt;
         let n = a.norm();
         if n > self.max_accel {
@@ -148,11 +158,11 @@ mod tests {
         let cfg = SwarmConfig::default_config();
         let c = ClassicalController::new(&cfg);
         let o = obs(Vector2::zeros(), Vector2::new(3.0, 0.0));
-        let a = c.act(&o, &[]);
+        let a = c.act(&o, &[], &[]);
         assert!(a.x > 0.0 && a.y.abs() < 1e-12);
-        assert!(c.desired_velocity(&o, &[]).norm() <= cfg.controller.cruise_speed + 1e-12);
+        assert!(c.desired_velocity(&o, &[], &[]).norm() <= cfg.controller.cruise_speed + 1e-12);
         let at = obs(Vector2::new(3.0, 0.0), Vector2::new(3.0, 0.0));
-        assert!(c.act(&at, &[]).norm() < 1e-12);
+        assert!(c.act(&at, &[], &[]).norm() < 1e-12);
     }
 
     #[test]
@@ -164,7 +174,7 @@ mod tests {
             center: Vector2::new(0.35, 0.01),
             radius: 0.25,
         };
-        let v = c.desired_velocity(&o, &[blocker]);
+        let v = c.desired_velocity(&o, &[blocker], &[]);
         let n = (o.pos - blocker.center).normalize();
         assert!(
             v.dot(&-n) < 0.05,
@@ -195,7 +205,7 @@ mod tests {
         for _ in 0..200 {
             let mut o = obs(body[0].pos, target);
             o.vel = body[0].vel;
-            let a = c.act(&o, &[blocker]);
+            let a = c.act(&o, &[blocker], &[]);
             let f = world::physics::action_force(&cfg.physics, a);
             world::physics::step(&cfg.physics, &mut body, &[obstacle], &[f]);
             min_gap = min_gap.min((body[0].pos - blocker.center).norm() - 0.3);
@@ -209,6 +219,51 @@ mod tests {
     }
 
     #[test]
+    fn with_the_route_it_goes_round_a_wall_without_it_it_stalls() {
+        // A row of six obstacles 0.05 m apart across the way, shifted up: the way is below.
+        let cfg = SwarmConfig::default_config();
+        let c = ClassicalController::new(&cfg);
+        let target = Vector2::new(3.0, 0.0);
+        let row: Vec<ObstacleEstimate> = (0..6)
+            .map(|i| ObstacleEstimate {
+                center: Vector2::new(1.5, 0.3 + (i as f64 - 2.5) * 0.55),
+                radius: 0.25,
+            })
+            .collect();
+        let physical: Vec<world::physics::Obstacle> = row
+            .iter()
+            .map(|o| world::physics::Obstacle {
+                pos: [o.center.x, o.center.y],
+                radius: o.radius,
+            })
+            .collect();
+        let fly = |routed: bool| {
+            let mut body = [world::physics::Body {
+                pos: Vector2::zeros(),
+                vel: Vector2::zeros(),
+            }];
+            for tick in 0..300 {
+                let mut o = obs(body[0].pos, target);
+                o.vel = body[0].vel;
+                let route = if routed { &row[..] } else { &[][..] };
+                let a = c.act(&o, &row, route);
+                let f = world::physics::action_force(&cfg.physics, a);
+                world::physics::step(&cfg.physics, &mut body, &physical, &[f]);
+                if (body[0].pos - target).norm() < 0.05 {
+                    return Some(tick);
+                }
+            }
+            None
+        };
+        let routed = fly(true).expect("the routed controller reaches its slot");
+        assert!(
+            fly(false).is_none_or(|t| t > routed + 10),
+            "{:?} vs {routed}",
+            fly(false)
+        );
+    }
+
+    #[test]
     fn neighbours_closer_than_separation_push_apart() {
         let cfg = SwarmConfig::default_config();
         let c = ClassicalController::new(&cfg);
@@ -218,7 +273,7 @@ mod tests {
             rel_pos: Vector2::new(0.1, 0.0),
             rel_vel: Vector2::zeros(),
         }];
-        let v = c.desired_velocity(&o, &[]);
+        let v = c.desired_velocity(&o, &[], &[]);
         assert!(v.x < 0.0);
     }
 }

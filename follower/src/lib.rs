@@ -11,6 +11,7 @@
 //! - [`controller`]: the classical formation + obstacle-avoidance controller.
 //! - [`observation`]: the formation policy's input vector.
 //! - [`policy`]: the learned formation policy (MAPPO actor) and its weight files.
+//! - [`route`]: the shortest way to the slot around the known obstacles (navigation input).
 //! - [`agent`]: the follower's loop over iceoryx2.
 //!
 //! Invariant: a follower never reads another follower's state except through the sensor
@@ -24,5 +25,6 @@ pub mod detector;
 pub mod extract;
 pub mod observation;
 pub mod policy;
+pub mod route;
 pub mod scheme;
 pub mod sensor;

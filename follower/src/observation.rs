@@ -8,15 +8,21 @@
 //! |---|---|---|
 //! | 0..2 | own velocity | both |
 //! | 2..4 | target - own position, / [`TARGET_SCALE`] | formation |
-//! | 4..6 | slot - own position, norm clipped to [`SLOT_CLIP`] | formation |
+//! | 4..6 | navigation offset to the slot, norm clipped to [`SLOT_CLIP`] | formation |
 //! | 6..8 | the same times [`SLOT_FINE_GAIN`], clipped to [-1, 1]: resolves the last few cm | formation |
 //! | 8..43 | 7 neighbours x (rel pos, rel vel, mask) | formation |
 //! | 43 | formation size / 8 | formation |
 //! | 44..68 | 6 obstacles x (rel pos clipped to [`OBSTACLE_CLIP`], edge gap clipped to [`GAP_CLIP`], mask) | obstacle |
 //!
+//! The navigation offset ([`crate::route::navigation_offset`]) is `slot - own position` when
+//! no obstacle the follower knows lies on the straight line, and otherwise points along the
+//! shortest way round them with the way's length as its norm: the route-level use of the
+//! obstacle map (DecAF knows only what is within sensing range).
+//!
 //! The formation-and-navigation part of the actor reads `FORMATION_RANGE`, the obstacle part
 //! reads `OBSTACLE_RANGE` (own velocity plus the obstacles).
 
+use crate::route::navigation_offset;
 use crate::sensor::{LocalObservation, ObstacleEstimate};
 use nalgebra::Vector2;
 use std::ops::Range;
@@ -65,10 +71,13 @@ pub enum ObstacleSource {
     Broadcast,
 }
 
-/// Builds the vector. `obstacles` are world-frame estimates (local only, or fused).
+/// Builds the vector. `obstacles` are world-frame estimates (local only, or fused) for the
+/// obstacle block; `route_obstacles` are what the navigation offset is planned around (the
+/// same plus what the follower remembers, [`crate::sensor::ObstacleMemory::with`]).
 pub fn build(
     obs: &LocalObservation,
     obstacles: &[ObstacleEstimate],
+    route_obstacles: &[ObstacleEstimate],
     formation_radius: f64,
 ) -> [f32; OBS_DIM] {
     let mut v = [0f32; OBS_DIM];
@@ -77,7 +86,8 @@ pub fn build(
     v[2] = obs.target_rel.x as f32 / TARGET_SCALE;
     v[3] = obs.target_rel.y as f32 / TARGET_SCALE;
     let target = obs.pos + obs.target_rel;
-    let mut to_slot = slot(obs.formation_size, obs.rank, target, formation_radius) - obs.pos;
+    let goal = slot(obs.formation_size, obs.rank, target, formation_radius);
+    let mut to_slot = navigation_offset(obs.pos, goal, route_obstacles);
     v[6] = (to_slot.x * SLOT_FINE_GAIN).clamp(-1.0, 1.0) as f32;
     v[7] = (to_slot.y * SLOT_FINE_GAIN).clamp(-1.0, 1.0) as f32;
     if to_slot.norm() > SLOT_CLIP {
@@ -154,7 +164,7 @@ mod tests {
             center: Vector2::new(1.5, 1.0),
             radius: 0.25,
         };
-        let v = build(&obs(2), &[far, near], 0.5);
+        let v = build(&obs(2), &[far, near], &[], 0.5);
         assert_eq!(&v[0..4], &[0.5, -0.5, 0.5, 0.5]);
         // Slot of rank 0 in the triangle around (3, 3): (3, 3.5); offset (2, 2.5) clipped to 2 m.
         let s = Vector2::new(v[4] as f64, v[5] as f64);
@@ -179,12 +189,35 @@ mod tests {
         let mut at = obs(0);
         at.pos = Vector2::new(3.0, 3.5 - 0.03);
         at.target_rel = Vector2::new(3.0, 3.0) - at.pos;
-        let w = build(&at, &[], 0.5);
+        let w = build(&at, &[], &[], 0.5);
         assert!(
             (w[7] - 0.3).abs() < 1e-5 && w[6].abs() < 1e-6,
             "{:?}",
             &w[4..8]
         );
+    }
+
+    #[test]
+    fn slot_features_follow_the_route_around_route_obstacles_only() {
+        let o = obs(2);
+        let plain = build(&o, &[], &[], 0.5);
+        // An obstacle on the straight line to the slot (3, 3.5), 1.5 m out.
+        let dir = Vector2::new(2.0, 2.5).normalize();
+        let block = ObstacleEstimate {
+            center: o.pos + dir * 1.5,
+            radius: 0.25,
+        };
+        let routed = build(&o, &[], &[block], 0.5);
+        let a = Vector2::new(plain[4] as f64, plain[5] as f64);
+        let b = Vector2::new(routed[4] as f64, routed[5] as f64);
+        let turn = a.angle(&b);
+        assert!(
+            turn > 0.2 && turn < 0.6,
+            "the first leg turns off the line: {turn}"
+        );
+        // Only the slot features change; the obstacle block reads `obstacles` alone.
+        assert_eq!(&plain[8..], &routed[8..]);
+        assert_eq!(&plain[..4], &routed[..4]);
     }
 
     #[test]
@@ -195,7 +228,7 @@ mod tests {
                 radius: 0.2,
             })
             .collect();
-        let v = build(&obs(10), &many, 0.5);
+        let v = build(&obs(10), &many, &[], 0.5);
         assert!(v[8..43].chunks(5).all(|c| c[4] == 1.0), "7 neighbours kept");
         assert_eq!(v[8], 0.1, "nearest neighbour first");
         assert!(v[44..68].chunks(4).all(|c| c[3] == 1.0));

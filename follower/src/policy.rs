@@ -40,7 +40,8 @@ pub const OBSTACLE_INPUTS: usize = 2 + (OBSTACLE_RANGE.end - OBSTACLE_RANGE.star
 /// The actor's forward pass as this build computes it, recorded in every manifest: weights
 /// of another version have the same tensor names and shapes but mean something else (the
 /// fourth session's world-frame, unclipped actor flies straight into obstacles here).
-pub const ACTOR_VERSION: &str = "heading-frame-obstacle-part, unit-norm-steering";
+pub const ACTOR_VERSION: &str =
+    "heading-frame-obstacle-part, unit-norm-steering, routed-slot-features";
 /// Initial log standard deviation of the action.
 pub const INITIAL_LOG_STD: f64 = -0.5;
 

@@ -133,9 +133,236 @@ pub fn fuse(
     out
 }
 
+/// The obstacles a follower has sensed locally since the episode began. Obstacles are
+/// static and local sensing is exact, so what was seen stays true; the route planner needs
+/// it (a follower that forgets a wall once it is out of range turns back toward it: measured
+/// with the local-only view, no wall episode reached the formation).
+#[derive(Debug, Clone, Default)]
+pub struct ObstacleMemory {
+    known: Vec<ObstacleEstimate>,
+}
+
+impl ObstacleMemory {
+    /// At most this many remembered obstacles (the oldest go first): bounds the planner's work.
+    pub const CAPACITY: usize = 32;
+
+    /// Adds this tick's local obstacles; one within `fusion_distance` of a remembered one
+    /// replaces it.
+    pub fn remember(&mut self, local: &[ObstacleEstimate], fusion_distance: f64) {
+        for l in local {
+            match self
+                .known
+                .iter_mut()
+                .find(|k| (k.center - l.center).norm() <= fusion_distance)
+            {
+                Some(k) => *k = *l,
+                None => {
+                    if self.known.len() == Self::CAPACITY {
+                        self.known.remove(0);
+                    }
+                    self.known.push(*l);
+                }
+            }
+        }
+    }
+
+    /// What the route is planned around: `current` (this tick's view) plus the remembered
+    /// obstacles it does not contain.
+    pub fn with(
+        &self,
+        current: &[ObstacleEstimate],
+        fusion_distance: f64,
+    ) -> Vec<ObstacleEstimate> {
+        fuse(current, &self.known, fusion_distance)
+    }
+
+    /// The remembered obstacles.
+    pub fn known(&self) -> &[ObstacleEstimate] {
+        &self.known
+    }
+}
+
+/// The broadcast's obstacles accumulated over frames. Each frame comes through fresh channel
+/// noise, so a single frame's detections flicker (a wall piece found in one frame, merged
+/// with its neighbour in the next); steering by the newest frame alone made the route jump
+/// between a wall's ends, and the SemanticBC followers hit walls in 26-44% of the wall
+/// episodes (`swarm eval formation`, before this filter) while the same policy on
+/// steady estimates did not. Obstacles are static, so a detection is believed once it has
+/// been seen in recent frames (then kept: a wall piece that most frames merge with its
+/// neighbour is still there), and its position is the running mean of its sightings.
+/// Measured (wall layout, N = 6, 5 dB, 20 episodes, the retrained-before-misses policy):
+/// episodes with a contact 35% with the newest frame alone, 25% with a three-frame
+/// confirmation, 10% with two frames and kept tracks.
+#[derive(Debug, Clone, Default)]
+pub struct BroadcastTracks {
+    tracks: Vec<Track>,
+}
+
+#[derive(Debug, Clone)]
+struct Track {
+    estimate: ObstacleEstimate,
+    /// Once believed, kept: obstacles do not move, and a piece of a wall that most frames
+    /// merge with its neighbour is still there.
+    confirmed: bool,
+    /// Sightings, each frame's weight decayed by [`BroadcastTracks::DECAY`].
+    weight: f64,
+    /// Sightings averaged into the position (capped: a slow drift still follows).
+    sightings: f64,
+}
+
+impl BroadcastTracks {
+    /// Per-frame decay of a track's weight: an obstacle seen in every frame settles at 5.
+    pub const DECAY: f64 = 0.8;
+    /// Weight from which a track is believed: two frames in a row (0.8 + 1), or e.g. three
+    /// of five; believed tracks are kept.
+    pub const CONFIRM: f64 = 1.5;
+    /// Tracks below this weight are dropped.
+    const FORGET: f64 = 0.05;
+    /// At most this many tracks (the weakest go first).
+    pub const CAPACITY: usize = 64;
+    /// The running mean weighs a new sighting at least 1 / this.
+    const MEAN_WINDOW: f64 = 10.0;
+
+    /// Takes one frame's detections; each joins the nearest unmatched track within
+    /// `fusion_distance` or starts one.
+    pub fn update(&mut self, detections: &[ObstacleEstimate], fusion_distance: f64) {
+        for t in &mut self.tracks {
+            t.weight *= Self::DECAY;
+        }
+        let mut matched = vec![false; self.tracks.len()];
+        for d in detections {
+            let nearest = self
+                .tracks
+                .iter()
+                .enumerate()
+                .filter(|(i, t)| {
+                    !matched[*i] && (t.estimate.center - d.center).norm() <= fusion_distance
+                })
+                .min_by(|a, b| {
+                    let da = (a.1.estimate.center - d.center).norm();
+                    let db = (b.1.estimate.center - d.center).norm();
+                    da.total_cmp(&db)
+                })
+                .map(|(i, _)| i);
+            match nearest {
+                Some(i) => {
+                    let t = &mut self.tracks[i];
+                    t.sightings = (t.sightings + 1.0).min(Self::MEAN_WINDOW);
+                    let k = 1.0 / t.sightings;
+                    t.estimate.center += (d.center - t.estimate.center) * k;
+                    t.estimate.radius += (d.radius - t.estimate.radius) * k;
+                    t.weight += 1.0;
+                    t.confirmed |= t.weight >= Self::CONFIRM;
+                    matched[i] = true;
+                }
+                None => {
+                    self.tracks.push(Track {
+                        estimate: *d,
+                        confirmed: false,
+                        weight: 1.0,
+                        sightings: 1.0,
+                    });
+                    matched.push(true);
+                }
+            }
+        }
+        self.tracks
+            .retain(|t| t.confirmed || t.weight >= Self::FORGET);
+        if self.tracks.len() > Self::CAPACITY {
+            self.tracks.sort_by(|a, b| {
+                (b.confirmed, b.weight)
+                    .partial_cmp(&(a.confirmed, a.weight))
+                    .unwrap_or(std::cmp::Ordering::Equal)
+            });
+            self.tracks.truncate(Self::CAPACITY);
+        }
+    }
+
+    /// The believed obstacles.
+    pub fn confirmed(&self) -> Vec<ObstacleEstimate> {
+        self.tracks
+            .iter()
+            .filter(|t| t.confirmed)
+            .map(|t| t.estimate)
+            .collect()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tracks_confirm_steady_detections_and_ignore_flicker() {
+        let at = |x: f64| ObstacleEstimate {
+            center: Vector2::new(x, 0.0),
+            radius: 0.25,
+        };
+        let mut t = BroadcastTracks::default();
+        // A steady obstacle at 0 seen with +-0.05 m jitter, a one-frame ghost at 5.
+        t.update(&[at(0.05), at(5.0)], 0.3);
+        assert!(t.confirmed().is_empty(), "one frame is not enough");
+        t.update(&[at(-0.05)], 0.3);
+        let c = t.confirmed();
+        assert_eq!(c.len(), 1, "confirmed on the second frame, the ghost never");
+        assert!(
+            c[0].center.x.abs() < 0.05,
+            "running mean: {:?}",
+            c[0].center
+        );
+        // A detection seen in alternate frames only gets there too.
+        for k in 0..6 {
+            let seen = if k % 2 == 0 { vec![at(2.0)] } else { vec![] };
+            t.update(&seen, 0.3);
+        }
+        assert_eq!(t.confirmed().len(), 2);
+        // Believed obstacles are kept when the frames stop showing them; ghosts go.
+        for _ in 0..30 {
+            t.update(&[], 0.3);
+        }
+        assert_eq!(t.confirmed().len(), 2);
+        assert_eq!(t.tracks.len(), 2, "the unconfirmed ghost was forgotten");
+        // Two detections near one track: the second starts its own.
+        let mut u = BroadcastTracks::default();
+        for _ in 0..3 {
+            u.update(&[at(0.0), at(0.2)], 0.3);
+        }
+        assert_eq!(u.confirmed().len(), 2);
+    }
+
+    #[test]
+    fn memory_keeps_what_was_sensed_once() {
+        let a = ObstacleEstimate {
+            center: Vector2::new(1.0, 0.0),
+            radius: 0.25,
+        };
+        let b = ObstacleEstimate {
+            center: Vector2::new(3.0, 0.0),
+            radius: 0.25,
+        };
+        let mut m = ObstacleMemory::default();
+        m.remember(&[a], 0.3);
+        m.remember(&[a, b], 0.3);
+        m.remember(&[], 0.3);
+        assert_eq!(m.known().len(), 2);
+        // A re-sighting within the fusion distance updates instead of adding.
+        let a2 = ObstacleEstimate {
+            center: Vector2::new(1.1, 0.0),
+            ..a
+        };
+        m.remember(&[a2], 0.3);
+        assert_eq!(m.known(), &[a2, b]);
+        // The route's view: the current one first, then the remembered rest.
+        assert_eq!(m.with(&[b], 0.3), vec![b, a2]);
+        for i in 0..2 * ObstacleMemory::CAPACITY {
+            let c = ObstacleEstimate {
+                center: Vector2::new(10.0 + i as f64, 0.0),
+                radius: 0.25,
+            };
+            m.remember(&[c], 0.3);
+        }
+        assert_eq!(m.known().len(), ObstacleMemory::CAPACITY);
+    }
 
     fn state() -> WorldState {
         let mut s = WorldState {

@@ -50,6 +50,58 @@ pub struct ScenarioConfig {
     pub obstacle_clearance: f64,
     /// The target is drawn from these points.
     pub targets: Vec<[f64; 2]>,
+    /// Where the obstacles go.
+    pub layout: Layout,
+    /// The `wall` layout's geometry.
+    pub wall: WallConfig,
+}
+
+/// How the scenario generator places the obstacles.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Layout {
+    /// Uniformly, clear of the start box and the pattern: off the followers' paths.
+    #[default]
+    Scattered,
+    /// In a row across the line from the start box to the target, too tight to pass
+    /// between, shifted sideways so one way round is shorter: a follower that sees only
+    /// its surroundings cannot tell which.
+    Wall,
+}
+
+impl Layout {
+    /// The layout called `name` (as in the config file).
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "scattered" => Some(Self::Scattered),
+            "wall" => Some(Self::Wall),
+            _ => None,
+        }
+    }
+
+    /// The name used in the config file and in CSVs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Scattered => "scattered",
+            Self::Wall => "wall",
+        }
+    }
+}
+
+/// Geometry of the `wall` layout.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct WallConfig {
+    /// Followers start in `[-start_half_size, start_half_size]^2` (smaller than the
+    /// scattered layout's box, to leave room for the wall before the pattern).
+    pub start_half_size: f64,
+    /// Distance from the arena centre to the wall's centre line, along the line to the
+    /// target.
+    pub distance: f64,
+    /// Free gap between neighbouring obstacles (less than a follower's diameter).
+    pub gap: f64,
+    /// The wall's centre is shifted sideways by a uniform amount in `[-max_shift, max_shift]`.
+    pub max_shift: f64,
 }
 
 /// Integration order of the point-mass physics.
@@ -349,6 +401,17 @@ impl SwarmConfig {
             ));
         }
         non_negative("scenario.obstacle_clearance", s.obstacle_clearance)?;
+        let w = &s.wall;
+        positive("scenario.wall.start_half_size", w.start_half_size)?;
+        if w.start_half_size >= a.half_size {
+            return Err(invalid(
+                "scenario.wall.start_half_size",
+                "the start box must lie inside the arena",
+            ));
+        }
+        positive("scenario.wall.distance", w.distance)?;
+        non_negative("scenario.wall.gap", w.gap)?;
+        non_negative("scenario.wall.max_shift", w.max_shift)?;
         if s.targets.is_empty() {
             return Err(invalid(
                 "scenario.targets",

@@ -2,6 +2,7 @@
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use ipc_types::config::Layout;
 use ipc_types::{Instance, SwarmConfig};
 use launch::report::RunReport;
 use launch::supervisor::{self, KillPlan, SwarmSpec};
@@ -167,6 +168,9 @@ enum TrainCmd {
         /// Actor learning rate of stage (b) (the obstacle part alone).
         #[arg(long)]
         obstacle_lr: Option<f64>,
+        /// Share of obstacle episodes (stages b, c, distillation) with the wall layout.
+        #[arg(long)]
+        wall_fraction: Option<f64>,
         /// Train every size's stage (a) from scratch instead of from the next smaller size.
         #[arg(long)]
         no_warm_start: bool,
@@ -237,6 +241,10 @@ enum EvalCmd {
         /// Figure 14: noise (m) on position estimates for the noisy curves.
         #[arg(long, default_value_t = 0.1)]
         removal_noise: f64,
+        /// Obstacle layouts: the first writes into `--out` (with Figure 14), each other into
+        /// `--out/<layout>` (Figure 13 and the tables only).
+        #[arg(long, value_delimiter = ',', default_value = "wall,scattered")]
+        layouts: Vec<String>,
         /// Output directory.
         #[arg(long, default_value = "results/formation")]
         out: PathBuf,
@@ -267,6 +275,12 @@ enum EvalCmd {
         /// First scenario seed (training uses seeds far below 1e9).
         #[arg(long, default_value_t = 1_000_000_000)]
         seed: u64,
+        /// Obstacle layout: scattered or wall (default: the config's).
+        #[arg(long)]
+        layout: Option<String>,
+        /// Probability that a broadcast estimate misses an obstacle for a whole episode.
+        #[arg(long, default_value_t = 0.0)]
+        miss: f64,
     },
 }
 
@@ -517,6 +531,7 @@ async fn run() -> Result<()> {
                     ppo_epochs,
                     initial_log_std,
                     obstacle_lr,
+                    wall_fraction,
                     no_warm_start,
                     threads,
                     out,
@@ -544,6 +559,13 @@ async fn run() -> Result<()> {
                     "--iterations takes three counts (stages a,b,c), got {it:?}"
                 );
                 tc.iterations = [it[0], it[1], it[2]];
+            }
+            if let Some(w) = wall_fraction {
+                anyhow::ensure!(
+                    (0.0..=1.0).contains(&w),
+                    "--wall-fraction must be in [0, 1], got {w}"
+                );
+                tc.wall_fraction = w;
             }
             if let Some(e) = n_envs {
                 anyhow::ensure!(e > 0, "--n-envs must be >= 1");
@@ -625,6 +647,7 @@ async fn run() -> Result<()> {
                     removal_sizes,
                     removal_episodes,
                     removal_noise,
+                    layouts,
                     out,
                     threads,
                 },
@@ -649,24 +672,47 @@ async fn run() -> Result<()> {
                 semantic: &semantic,
                 classical: follower::controller::ClassicalController::new(&cfg),
             };
-            let e = launch::eval::formation::FormationEval {
-                sizes,
-                snrs: snr_db,
-                episodes,
-                seed: 2_000_000_000,
-                removal_sizes,
-                removal_every: 80,
-                removal_episodes,
-                removal_noise_m: removal_noise,
-            };
+            let layouts: Vec<Layout> = layouts
+                .iter()
+                .map(|l| {
+                    Layout::from_name(l).with_context(|| {
+                        format!("--layouts: unknown layout {l:?} (scattered, wall)")
+                    })
+                })
+                .collect::<Result<_>>()?;
+            anyhow::ensure!(!layouts.is_empty(), "--layouts needs at least one layout");
             let progress = launch::progress::Progress::new(0);
-            let lines = launch::eval::formation::run(&cfg, &d, &e, &out, &progress)?;
-            progress.finish();
-            println!("| method | SNR | N | success | ticks to formation (mean ± 95% CI) | obstacle collisions |\n|---|---|---:|---:|---:|---:|");
-            for l in lines {
-                println!("{l}");
+            for (k, &layout) in layouts.iter().enumerate() {
+                let mut cfg = cfg.clone();
+                cfg.scenario.layout = layout;
+                let e = launch::eval::formation::FormationEval {
+                    sizes: sizes.clone(),
+                    snrs: snr_db.clone(),
+                    episodes,
+                    seed: 2_000_000_000,
+                    removal_sizes: if k == 0 {
+                        removal_sizes.clone()
+                    } else {
+                        Vec::new()
+                    },
+                    removal_every: 80,
+                    removal_episodes,
+                    removal_noise_m: removal_noise,
+                };
+                let dir = if k == 0 {
+                    out.clone()
+                } else {
+                    out.join(layout.name())
+                };
+                let lines = launch::eval::formation::run(&cfg, &d, &e, &dir, &progress)?;
+                progress.println(&format!("{} obstacles:", layout.name()));
+                println!("| method | SNR | N | success | ticks to formation (mean ± 95% CI) | obstacle collisions |\n|---|---|---:|---:|---:|---:|");
+                for l in lines {
+                    println!("{l}");
+                }
+                println!("files: {}", dir.display());
             }
-            println!("files: {}", out.display());
+            progress.finish();
             Ok(())
         }
         Cmd::Eval {
@@ -679,10 +725,20 @@ async fn run() -> Result<()> {
                     episodes,
                     noise,
                     seed,
+                    layout,
+                    miss,
                 },
         } => {
+            anyhow::ensure!(
+                (0.0..=1.0).contains(&miss),
+                "--miss must be in [0, 1], got {miss}"
+            );
             nn::set_threads(2)?;
-            let cfg = SwarmConfig::load(&common.config)?;
+            let mut cfg = SwarmConfig::load(&common.config)?;
+            if let Some(l) = layout {
+                cfg.scenario.layout = Layout::from_name(&l)
+                    .with_context(|| format!("--layout: unknown layout {l:?} (scattered, wall)"))?;
+            }
             let source = launch::train::source_from_name(&source).with_context(|| {
                 format!("--source: unknown source {source:?} (semantic, decaf)")
             })?;
@@ -698,6 +754,8 @@ async fn run() -> Result<()> {
                     horizon: cfg.lockstep.max_ticks,
                     source,
                     estimate_noise_m: noise,
+                    wall_fraction: 0.0,
+                    estimate_miss: miss,
                 };
                 let e = launch::train::evaluate(&cfg, &p, spec, episodes, seed)?;
                 println!(

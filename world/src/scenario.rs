@@ -1,12 +1,19 @@
 //! The seeded scenario generator: start positions, obstacles, target.
 //!
 //! Followers start uniformly in the start box with a minimum separation (rejection
-//! sampling). Obstacle centres are uniform in the obstacle square, rejected when closer than
-//! `radius + clearance` to the start box, `formation.radius + radius + clearance` to the
-//! target, or `2 * radius + clearance` to another obstacle. The target is drawn from the
-//! configured set. ChaCha8 keeps a seed's scenario identical across platforms and versions.
+//! sampling). The target is drawn from the configured set. Obstacles, by [`Layout`]:
+//! - `scattered`: centres uniform in the obstacle square, rejected when closer than
+//!   `radius + clearance` to the start box, `formation.radius + radius + clearance` to the
+//!   target, or `2 * radius + clearance` to another obstacle;
+//! - `wall`: a row across the line from the arena centre to the target, `wall.distance`
+//!   out, `wall.gap` between neighbours, shifted sideways uniformly within `wall.max_shift`
+//!   (redrawn while a piece would leave the obstacle square or come within
+//!   `radius + clearance` of the start box or the pattern's keep-out).
+//!
+//! ChaCha8 keeps a seed's scenario identical across platforms and versions.
 
 use crate::physics::Obstacle;
+use ipc_types::config::Layout;
 use ipc_types::SwarmConfig;
 use nalgebra::Vector2;
 use rand::{Rng, SeedableRng};
@@ -63,18 +70,33 @@ impl Scenario {
         n_followers: usize,
         n_obstacles: usize,
     ) -> Result<Self, ScenarioError> {
+        Self::generate_layout(cfg, seed, n_followers, n_obstacles, cfg.scenario.layout)
+    }
+
+    /// As [`Self::generate_with`] with another layout.
+    pub fn generate_layout(
+        cfg: &SwarmConfig,
+        seed: u64,
+        n_followers: usize,
+        n_obstacles: usize,
+        layout: Layout,
+    ) -> Result<Self, ScenarioError> {
         let s = &cfg.scenario;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let fail = |what: String| ScenarioError { what, seed };
 
         let t = s.targets[rng.random_range(0..s.targets.len())];
         let target = Vector2::new(t[0], t[1]);
+        let start_half_size = match layout {
+            Layout::Scattered => s.start_half_size,
+            Layout::Wall => s.wall.start_half_size,
+        };
 
         let mut start: Vec<Vector2<f64>> = Vec::with_capacity(n_followers);
         for i in 0..n_followers {
             let mut placed = false;
             for _ in 0..MAX_ATTEMPTS {
-                let h = s.start_half_size;
+                let h = start_half_size;
                 let p = Vector2::new(rng.random_range(-h..=h), rng.random_range(-h..=h));
                 if start
                     .iter()
@@ -94,7 +116,37 @@ impl Scenario {
         let keep_out_target =
             cfg.formation.radius + cfg.physics.agent_radius + r + s.obstacle_clearance;
         let mut obstacles: Vec<Obstacle> = Vec::with_capacity(n_obstacles);
-        for i in 0..n_obstacles {
+        if layout == Layout::Wall {
+            let w = &s.wall;
+            let along = target.normalize();
+            let across = Vector2::new(-along.y, along.x);
+            let pitch = 2.0 * r + w.gap;
+            let centre_offset = (n_obstacles as f64 - 1.0) / 2.0;
+            for _ in 0..MAX_ATTEMPTS {
+                let shift = rng.random_range(-w.max_shift..=w.max_shift);
+                let row: Vec<Vector2<f64>> = (0..n_obstacles)
+                    .map(|i| {
+                        along * w.distance + across * (shift + (i as f64 - centre_offset) * pitch)
+                    })
+                    .collect();
+                let ok = row.iter().all(|p| {
+                    p.x.abs().max(p.y.abs()) <= s.obstacle_half_size
+                        && distance_to_square(*p, start_half_size) >= r + s.obstacle_clearance
+                        && (p - target).norm() >= keep_out_target
+                });
+                if ok {
+                    obstacles.extend(row.iter().map(|p| Obstacle {
+                        pos: [p.x, p.y],
+                        radius: r,
+                    }));
+                    break;
+                }
+            }
+            if obstacles.len() != n_obstacles {
+                return Err(fail(format!("a wall of {n_obstacles} obstacles")));
+            }
+        }
+        for i in obstacles.len()..n_obstacles {
             let mut placed = false;
             for _ in 0..MAX_ATTEMPTS {
                 let h = s.obstacle_half_size;
@@ -184,6 +236,49 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn walls_block_the_way_and_keep_clear_of_start_and_pattern() {
+        let mut cfg = SwarmConfig::default_config();
+        cfg.scenario.layout = Layout::Wall;
+        let s = &cfg.scenario;
+        let mut shifts = Vec::new();
+        for seed in 0..200 {
+            let sc = Scenario::generate(&cfg, seed, 8).unwrap();
+            assert_eq!(sc.obstacles.len(), s.n_obstacles);
+            for p in &sc.start {
+                assert!(p[0].abs().max(p[1].abs()) <= s.wall.start_half_size);
+            }
+            let slots = pattern(8, sc.target(), cfg.formation.radius);
+            for (i, o) in sc.obstacles.iter().enumerate() {
+                assert!(o.pos[0].abs().max(o.pos[1].abs()) <= s.obstacle_half_size);
+                assert!(
+                    distance_to_square(o.center(), s.wall.start_half_size)
+                        >= o.radius + s.obstacle_clearance
+                );
+                for q in &slots {
+                    assert!((q - o.center()).norm() > o.radius + cfg.physics.agent_radius);
+                }
+                // Neighbours too close for a follower to pass between.
+                if let Some(n) = sc.obstacles.get(i + 1) {
+                    let gap = (n.center() - o.center()).norm() - 2.0 * o.radius;
+                    assert!(gap < 2.0 * cfg.physics.agent_radius, "gap {gap}");
+                }
+            }
+            // The row crosses the line from the arena centre to the target, offset sideways.
+            let t = sc.target().normalize();
+            let mid = (sc.obstacles[0].center() + sc.obstacles[5].center()) / 2.0;
+            assert!((mid.dot(&t) - s.wall.distance).abs() < 1e-9);
+            shifts.push(mid.perp(&t));
+        }
+        let max = shifts.iter().cloned().fold(0.0f64, |a, b| a.max(b.abs()));
+        assert!(max <= s.wall.max_shift + 1e-9 && max > 0.5 * s.wall.max_shift);
+        // The scattered layout (codec and detector datasets) is unchanged by the option.
+        let scattered = SwarmConfig::default_config();
+        let a = Scenario::generate(&scattered, 3, 8).unwrap();
+        let b = Scenario::generate_layout(&cfg, 3, 8, 6, Layout::Scattered).unwrap();
+        assert_eq!(a, b);
     }
 
     #[test]

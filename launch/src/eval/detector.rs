@@ -74,6 +74,9 @@ pub struct DetectorEvalArgs {
     /// Broadcast scheme of the reconstructions: raw or semantic (default: the training's).
     #[arg(long)]
     pub scheme: Option<String>,
+    /// Share of wall-layout test scenes (default: the training's).
+    #[arg(long)]
+    pub wall_fraction: Option<f64>,
     /// Threads for candle and the kernels.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
@@ -563,6 +566,10 @@ pub fn evaluate(
     let conf = args.conf.unwrap_or(det.params.conf);
     anyhow::ensure!((0.0..1.0).contains(&conf), "--conf must be in [0, 1)");
     det.params.conf = conf;
+    anyhow::ensure!(
+        args.wall_fraction.is_none_or(|w| (0.0..=1.0).contains(&w)),
+        "--wall-fraction must be in [0, 1]"
+    );
     let targs: DetectorTrainArgs = serde_json::from_value(manifest.training["args"].clone())
         .unwrap_or_else(|_| DetectorTrainArgs::defaults());
     let (_, test_first) = targs.seed_ranges();
@@ -571,7 +578,13 @@ pub fn evaluate(
         sigma: targs.sensor_sigma,
         specks: targs.sensor_specks,
     };
-    let test = scenes(cfg, test_first, n, targs.min_obstacles, targs.max_obstacles)?;
+    let test = scenes(
+        cfg,
+        test_first,
+        n,
+        (targs.min_obstacles, targs.max_obstacles),
+        args.wall_fraction.unwrap_or(targs.wall_fraction),
+    )?;
     let conditions: Vec<Condition> = args
         .conditions
         .iter()
@@ -801,8 +814,10 @@ mod tests {
         // An untrained detector: the files and their shapes are what is tested.
         let det = Detector::new(Default::default(), 2).unwrap();
         let mut m = follower::detector::DetectorManifest::new(det.config.clone());
+        // Scattered scenes: the classical extractor cannot split a wall's bar.
         let targs = DetectorTrainArgs {
             test_images: 3,
+            wall_fraction: 0.0,
             ..DetectorTrainArgs::defaults()
         };
         m.training = serde_json::json!({ "args": targs });
@@ -826,6 +841,7 @@ mod tests {
             match_radius: 0.5,
             conf: None,
             scheme: None,
+            wall_fraction: None,
             threads: 2,
             out: dir.join("out"),
         };

@@ -17,7 +17,7 @@ use follower::extract::ObstacleFinder;
 use follower::observation::{self, OBS_DIM};
 use follower::policy::FormationPolicy;
 use follower::scheme::{decoder, ReceiveScheme};
-use follower::sensor::{fuse, observe, ObstacleEstimate};
+use follower::sensor::{fuse, observe, BroadcastTracks, ObstacleEstimate, ObstacleMemory};
 use ipc_types::config::ChannelKind;
 use ipc_types::{SchemeId, SwarmConfig};
 use leader::broadcaster::camera;
@@ -136,6 +136,8 @@ pub fn run_episode(
     let finder = ObstacleFinder::from_config(cfg)?;
     let mut rewards = Vec::with_capacity(max_ticks as usize);
     let mut formed_at = None;
+    let mut memories = vec![ObstacleMemory::default(); n];
+    let mut tracks = vec![BroadcastTracks::default(); n];
     for tick in 0..max_ticks {
         if removal_every > 0 && tick > 0 && tick % removal_every == 0 && sim.formation_size() > 2 {
             let ids = sim.alive_ids();
@@ -164,12 +166,25 @@ pub fn run_episode(
                     let img = decoders[id].decode(&payload, &mut channels[id])?;
                     let mut est = finder.find(&img, &footprint)?;
                     perturb(&mut est);
-                    fuse(&o.local_obstacles, &est, cfg.extraction.fusion_distance)
+                    tracks[id].update(&est, cfg.extraction.fusion_distance);
+                    fuse(
+                        &o.local_obstacles,
+                        &tracks[id].confirmed(),
+                        cfg.extraction.fusion_distance,
+                    )
                 }
             };
+            let fd = cfg.extraction.fusion_distance;
+            memories[id].remember(&o.local_obstacles, fd);
+            let route = memories[id].with(&obstacles, fd);
             match method {
-                Method::Classical(_) => accel[id] = d.classical.act(&o, &obstacles),
-                _ => obs_rows.push(observation::build(&o, &obstacles, cfg.formation.radius)),
+                Method::Classical(_) => accel[id] = d.classical.act(&o, &obstacles, &route),
+                _ => obs_rows.push(observation::build(
+                    &o,
+                    &obstacles,
+                    &route,
+                    cfg.formation.radius,
+                )),
             }
         }
         if !matches!(method, Method::Classical(_)) && !ids.is_empty() {
@@ -249,8 +264,9 @@ pub struct FormationEval {
     pub removal_noise_m: f64,
 }
 
-/// Runs everything and writes `out/episodes.csv`, `out/summary.csv`, `out/fig13-steps.png`,
-/// `out/fig14-reward.csv`, `out/fig14-reward.png` and `out/paired.csv`.
+/// Runs everything on `cfg`'s obstacle layout and writes `out/episodes.csv`,
+/// `out/summary.csv`, `out/fig13-steps.png`, `out/paired.csv` and, unless `removal_sizes`
+/// is empty, `out/fig14-reward.csv` and `out/fig14-reward.png`.
 pub fn run(
     cfg: &SwarmConfig,
     d: &Deciders,
@@ -337,7 +353,16 @@ pub fn run(
             }
         }
     }
-    plot_steps(&methods, &e.sizes, &steps, &out.join("fig13-steps.png"))?;
+    plot_steps(
+        cfg,
+        &methods,
+        &e.sizes,
+        &steps,
+        &out.join("fig13-steps.png"),
+    )?;
+    if e.removal_sizes.is_empty() {
+        return Ok(lines);
+    }
 
     // Figure 14.
     let mut curves: Vec<(usize, String, Vec<f64>)> = Vec::new();
@@ -384,6 +409,7 @@ pub fn run(
 }
 
 fn plot_steps(
+    cfg: &SwarmConfig,
     methods: &[Method],
     sizes: &[usize],
     steps: &[Vec<Vec<Option<u64>>>],
@@ -407,7 +433,10 @@ fn plot_steps(
     );
     let mut chart = ChartBuilder::on(&root)
         .caption(
-            "Ticks to formation vs swarm size (mean, 95% CI)",
+            format!(
+                "Ticks to formation vs swarm size (mean, 95% CI), {} obstacles",
+                cfg.scenario.layout.name()
+            ),
             ("sans-serif", 22),
         )
         .margin(15)

@@ -36,7 +36,7 @@ use follower::detector::{
     DetectorManifest,
 };
 use follower::scheme::{RawReceiver, ReceiveScheme};
-use ipc_types::config::ChannelKind;
+use ipc_types::config::{ChannelKind, Layout};
 use ipc_types::{GrayImage, SwarmConfig};
 use leader::preprocess::semantic_image;
 use leader::render::AerialCamera;
@@ -204,14 +204,16 @@ pub struct Scene {
 /// Followers drawn (as markers) in every scene: the swarm's size in the demo.
 const SCENE_FOLLOWERS: usize = 8;
 
-/// The scene of scenario `seed` with `n_obstacles` obstacles, seen by `cam`.
+/// The scene of scenario `seed` with `n_obstacles` obstacles laid out by `layout`, seen by
+/// `cam`.
 pub fn scene(
     cfg: &SwarmConfig,
     cam: &AerialCamera,
     seed: u64,
     n_obstacles: usize,
+    layout: Layout,
 ) -> Result<Scene> {
-    let sc = Scenario::generate_with(cfg, seed, SCENE_FOLLOWERS, n_obstacles)?;
+    let sc = Scenario::generate_layout(cfg, seed, SCENE_FOLLOWERS, n_obstacles, layout)?;
     let obstacles: Vec<(Vector2<f64>, f64)> = sc
         .obstacles
         .iter()
@@ -229,21 +231,32 @@ pub fn scene(
 }
 
 /// Scenes of seeds `first .. first + n`; the obstacle count of each drawn from its seed in
-/// `[min_obstacles, max_obstacles]`.
+/// `[min_obstacles, max_obstacles]`, and with probability `wall_fraction` the `wall` layout
+/// (at most the config's obstacle count in the row: longer rows leave the arena).
 pub fn scenes(
     cfg: &SwarmConfig,
     first: u64,
     n: usize,
-    min_obstacles: usize,
-    max_obstacles: usize,
+    (min_obstacles, max_obstacles): (usize, usize),
+    wall_fraction: f64,
 ) -> Result<Vec<Scene>> {
     let cam = leader::broadcaster::camera(cfg);
     (0..n as u64)
         .map(|i| {
             let seed = first + i;
-            let k = ChaCha8Rng::seed_from_u64(seed ^ 0x0B57_AC1E)
-                .random_range(min_obstacles..=max_obstacles.max(min_obstacles));
-            scene(cfg, &cam, seed, k)
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0B57_AC1E);
+            let k = rng.random_range(min_obstacles..=max_obstacles.max(min_obstacles));
+            if rng.random::<f64>() < wall_fraction {
+                scene(
+                    cfg,
+                    &cam,
+                    seed,
+                    k.min(cfg.scenario.n_obstacles),
+                    Layout::Wall,
+                )
+            } else {
+                scene(cfg, &cam, seed, k, cfg.scenario.layout)
+            }
         })
         .collect()
 }
@@ -308,6 +321,11 @@ pub struct DetectorTrainArgs {
     pub min_obstacles: usize,
     #[arg(long, default_value_t = 8)]
     pub max_obstacles: usize,
+    /// Share of scenes with the obstacles in a wall (a bar in the image that must be split
+    /// into its discs; 0 in detectors trained before the layout existed).
+    #[arg(long, default_value_t = 0.25)]
+    #[serde(default)]
+    pub wall_fraction: f64,
     /// Share of noise-free originals among training samples.
     #[arg(long, default_value_t = 0.25)]
     pub clean_fraction: f64,
@@ -406,6 +424,11 @@ impl DetectorTrainArgs {
         anyhow::ensure!(self.batch > 0, "--batch must be >= 1");
         anyhow::ensure!(self.train_images > 0, "--train-images must be >= 1");
         anyhow::ensure!(self.test_images > 0, "--test-images must be >= 1");
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&self.wall_fraction),
+            "--wall-fraction must be in [0, 1], got {}",
+            self.wall_fraction
+        );
         anyhow::ensure!(
             self.min_obstacles <= self.max_obstacles,
             "--min-obstacles must be <= --max-obstacles"
@@ -747,15 +770,15 @@ pub fn train(
         cfg,
         train_first,
         args.train_images,
-        args.min_obstacles,
-        args.max_obstacles,
+        (args.min_obstacles, args.max_obstacles),
+        args.wall_fraction,
     )?;
     let test_scenes = scenes(
         cfg,
         test_first,
         args.test_images,
-        args.min_obstacles,
-        args.max_obstacles,
+        (args.min_obstacles, args.max_obstacles),
+        args.wall_fraction,
     )?;
     let conditions: Vec<Condition> = args
         .test_conditions
@@ -927,8 +950,8 @@ pub fn train(
         cfg,
         val_first,
         args.test_images,
-        args.min_obstacles,
-        args.max_obstacles,
+        (args.min_obstacles, args.max_obstacles),
+        args.wall_fraction,
     )?;
     let mut val = Vec::new();
     for c in &conditions {
@@ -1142,7 +1165,7 @@ mod tests {
     #[test]
     fn scenes_have_boxes_on_their_dark_blobs_and_noise_is_seeded() {
         let cfg = SwarmConfig::default_config();
-        let sc = scenes(&cfg, 100, 3, 2, 6).unwrap();
+        let sc = scenes(&cfg, 100, 3, (2, 6), 0.0).unwrap();
         for s in &sc {
             assert!((2..=6).contains(&s.boxes.len()));
             for b in &s.boxes {
@@ -1171,9 +1194,29 @@ mod tests {
     }
 
     #[test]
+    fn wall_scenes_are_rows_and_the_share_follows_the_fraction() {
+        let cfg = SwarmConfig::default_config();
+        let is_row = |s: &Scene| {
+            s.obstacles.len() >= 2
+                && s.obstacles.windows(2).all(|w| {
+                    let d = (w[1].0 - w[0].0).norm();
+                    (d - (2.0 * w[0].1 + cfg.scenario.wall.gap)).abs() < 1e-9
+                })
+        };
+        let all = scenes(&cfg, 300, 20, (2, 8), 1.0).unwrap();
+        assert!(all.iter().all(|s| is_row(s) && s.obstacles.len() <= 6));
+        let none = scenes(&cfg, 300, 20, (2, 8), 0.0).unwrap();
+        assert!(none.iter().all(|s| !is_row(s)));
+        // The obstacle counts do not depend on the fraction (same seeds, same draws).
+        for (a, b) in all.iter().zip(&none) {
+            assert_eq!(a.obstacles.len(), b.obstacles.len().min(6));
+        }
+    }
+
+    #[test]
     fn a_few_dozen_steps_lower_the_loss() {
         let cfg = SwarmConfig::default_config();
-        let sc = scenes(&cfg, 7, 8, 4, 6).unwrap();
+        let sc = scenes(&cfg, 7, 8, (4, 6), 0.0).unwrap();
         let det = Detector::new(DetectorConfig::default(), 5).unwrap();
         let mut opt = AdamW::new(&det, 5e-4).unwrap();
         let lc = LossConfig::yolov5(&det.config);
@@ -1286,6 +1329,7 @@ mod tests {
             match_radius: 0.5,
             conf: None,
             scheme: None,
+            wall_fraction: None,
             threads: 2,
             out: dir.join("eval"),
         };

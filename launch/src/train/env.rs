@@ -3,10 +3,11 @@
 //! observation vector), so a policy trained here sees the same inputs when deployed.
 
 use follower::observation::{self, ObstacleSource, OBS_DIM};
-use follower::sensor::{fuse, observe, ObstacleEstimate};
+use follower::sensor::{fuse, observe, ObstacleEstimate, ObstacleMemory};
+use ipc_types::config::Layout;
 use ipc_types::SwarmConfig;
 use nalgebra::Vector2;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use world::lockstep::wire_state;
@@ -32,6 +33,12 @@ pub struct EnvSpec {
     /// Standard deviation (m) of the noise on broadcast obstacle estimates: the training
     /// stand-in for the real decode + extraction pipeline.
     pub estimate_noise_m: f64,
+    /// Share of episodes with the `wall` layout; the others use the config's layout.
+    pub wall_fraction: f64,
+    /// Probability that the broadcast misses an obstacle for a whole episode (drawn per
+    /// episode and obstacle): the decoded map's missing wall pieces, so the SemanticBC
+    /// policy also meets obstacles it only discovers by sensing them.
+    pub estimate_miss: f64,
 }
 
 /// Outcome of a finished episode.
@@ -58,6 +65,10 @@ pub struct VecEnv {
     next_seed: u64,
     returns: Vec<f64>,
     formed_at: Vec<Option<u64>>,
+    /// What each follower has sensed so far (env-major, agent-minor), as in the follower.
+    memories: Vec<ObstacleMemory>,
+    /// Per episode, per obstacle: missing from the broadcast estimates.
+    missed: Vec<Vec<bool>>,
 }
 
 impl VecEnv {
@@ -71,23 +82,42 @@ impl VecEnv {
             next_seed: seed,
             returns: vec![0.0; n_envs],
             formed_at: vec![None; n_envs],
+            memories: vec![ObstacleMemory::default(); n_envs * spec.n_agents],
+            missed: Vec::with_capacity(n_envs),
         };
         for _ in 0..n_envs {
             let sim = env.fresh()?;
+            let m = env.draw_misses(sim.obstacles().len());
+            env.missed.push(m);
             env.sims.push(sim);
         }
         Ok(env)
     }
 
     fn fresh(&mut self) -> anyhow::Result<Sim> {
-        let sc = Scenario::generate_with(
+        let layout = if self.spec.wall_fraction > 0.0
+            && self.rng.random::<f64>() < self.spec.wall_fraction
+        {
+            Layout::Wall
+        } else {
+            self.cfg.scenario.layout
+        };
+        let sc = Scenario::generate_layout(
             &self.cfg,
             self.next_seed,
             self.spec.n_agents,
             self.spec.n_obstacles,
+            layout,
         )?;
         self.next_seed += 1;
         Ok(Sim::new(&self.cfg, sc))
+    }
+
+    fn draw_misses(&mut self, n_obstacles: usize) -> Vec<bool> {
+        let p = self.spec.estimate_miss;
+        (0..n_obstacles)
+            .map(|_| p > 0.0 && self.rng.random::<f64>() < p)
+            .collect()
     }
 
     /// Episodes in parallel.
@@ -106,7 +136,8 @@ impl VecEnv {
         let mut obs = Vec::with_capacity(self.sims.len() * n);
         let mut critic = Vec::with_capacity(self.sims.len() * n);
         let noise = Normal::new(0.0, self.spec.estimate_noise_m.max(1e-12)).expect("finite sigma");
-        for sim in &self.sims {
+        let fd = self.cfg.extraction.fusion_distance;
+        for (e, sim) in self.sims.iter().enumerate() {
             let state = wire_state(sim, 0);
             let global = global_state(sim);
             for id in 0..n {
@@ -115,10 +146,13 @@ impl VecEnv {
                 let obstacles: Vec<ObstacleEstimate> = match self.spec.source {
                     ObstacleSource::Local => o.local_obstacles.clone(),
                     ObstacleSource::Broadcast => {
+                        let missed = &self.missed[e];
                         let est: Vec<ObstacleEstimate> = sim
                             .obstacles()
                             .iter()
-                            .map(|ob| ObstacleEstimate {
+                            .zip(missed)
+                            .filter(|(_, m)| !**m)
+                            .map(|(ob, _)| ObstacleEstimate {
                                 center: ob.center()
                                     + Vector2::new(
                                         noise.sample(&mut self.rng),
@@ -134,7 +168,10 @@ impl VecEnv {
                         )
                     }
                 };
-                let v = observation::build(&o, &obstacles, self.cfg.formation.radius);
+                let memory = &mut self.memories[e * n + id];
+                memory.remember(&o.local_obstacles, fd);
+                let route = memory.with(&obstacles, fd);
+                let v = observation::build(&o, &obstacles, &route, self.cfg.formation.radius);
                 let mut c = [0f32; CRITIC_DIM];
                 c[..OBS_DIM].copy_from_slice(&v);
                 c[OBS_DIM..].copy_from_slice(&global);
@@ -179,6 +216,10 @@ impl VecEnv {
                 agent_collisions: sim.stats.agent_collisions,
             });
             self.sims[e] = self.fresh()?;
+            let k = self.sims[e].obstacles().len();
+            self.missed[e] = self.draw_misses(k);
+            let n = self.spec.n_agents;
+            self.memories[e * n..(e + 1) * n].fill(ObstacleMemory::default());
             self.returns[e] = 0.0;
             self.formed_at[e] = None;
         }

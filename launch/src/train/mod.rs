@@ -42,6 +42,13 @@ pub struct PolicyTrainConfig {
     pub ppo: PpoConfig,
     /// Noise (m) on broadcast obstacle estimates during training.
     pub estimate_noise_m: f64,
+    /// Share of the obstacle episodes (stages b, c, distillation) with the `wall` layout:
+    /// the scattered layout alone never makes the route matter.
+    #[serde(default)]
+    pub wall_fraction: f64,
+    /// Probability that the broadcast misses an obstacle for a whole training episode.
+    #[serde(default)]
+    pub estimate_miss: f64,
     /// Distillation: teacher iterations of experience per size.
     pub distill_iterations: usize,
     /// Distillation: passes over the buffer.
@@ -66,6 +73,8 @@ impl Default for PolicyTrainConfig {
             iterations: [30, 30, 120],
             ppo: PpoConfig::default(),
             estimate_noise_m: 0.05,
+            wall_fraction: 0.5,
+            estimate_miss: 0.2,
             distill_iterations: 4,
             distill_epochs: 30,
             distill_lr: 1e-3,
@@ -246,6 +255,12 @@ pub fn stage_spec(
         horizon: tc.horizon,
         source,
         estimate_noise_m: tc.estimate_noise_m,
+        wall_fraction: if stage.obstacles_on() {
+            tc.wall_fraction
+        } else {
+            0.0
+        },
+        estimate_miss: tc.estimate_miss,
     }
 }
 
@@ -349,6 +364,8 @@ pub fn distill(
             horizon: tc.horizon,
             source,
             estimate_noise_m: tc.estimate_noise_m,
+            wall_fraction: tc.wall_fraction,
+            estimate_miss: tc.estimate_miss,
         };
         let mut env = VecEnv::new(
             cfg,
@@ -566,6 +583,8 @@ pub fn train_source(
             horizon: cfg.lockstep.max_ticks,
             source,
             estimate_noise_m: tc.estimate_noise_m,
+            wall_fraction: tc.wall_fraction,
+            estimate_miss: tc.estimate_miss,
         };
         let e = evaluate(
             cfg,
@@ -657,6 +676,8 @@ mod tests {
             horizon: 10,
             source: ObstacleSource::Broadcast,
             estimate_noise_m: 0.05,
+            wall_fraction: 0.5,
+            estimate_miss: 0.2,
         };
         let mut env = VecEnv::new(&cfg, spec, 4, 5).unwrap();
         let before = actor_weights(&l);
@@ -748,6 +769,8 @@ mod tests {
                 horizon: 50,
                 source: ObstacleSource::Local,
                 estimate_noise_m: 0.0,
+                wall_fraction: 0.0,
+                estimate_miss: 0.0,
             };
             evaluate(&cfg, p, spec, 8, 77).unwrap().mean_return
         };
