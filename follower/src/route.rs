@@ -114,15 +114,11 @@ fn convex_hull(mut p: Vec<Vector2<f64>>) -> Vec<Vector2<f64>> {
     if p.len() < 3 {
         return p;
     }
+    // Lower chain left to right, then upper chain right to left.
     let mut hull: Vec<Vector2<f64>> = Vec::with_capacity(p.len() + 1);
-    for pass in 0..2 {
+    for chain in [p.clone(), p.into_iter().rev().collect()] {
         let start = hull.len();
-        let iter: Box<dyn Iterator<Item = &Vector2<f64>>> = if pass == 0 {
-            Box::new(p.iter())
-        } else {
-            Box::new(p.iter().rev())
-        };
-        for &q in iter {
+        for q in chain {
             while hull.len() >= start + 2
                 && cross(hull[hull.len() - 2], hull[hull.len() - 1], q) <= 0.0
             {

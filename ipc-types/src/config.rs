@@ -333,6 +333,15 @@ fn positive(key: &'static str, v: f64) -> Result<(), ConfigError> {
     }
 }
 
+/// A start box half size: positive and inside the arena.
+fn start_box(key: &'static str, half_size: f64, arena_half_size: f64) -> Result<(), ConfigError> {
+    positive(key, half_size)?;
+    if half_size >= arena_half_size {
+        return Err(invalid(key, "the start box must lie inside the arena"));
+    }
+    Ok(())
+}
+
 fn non_negative(key: &'static str, v: f64) -> Result<(), ConfigError> {
     if v.is_finite() && v >= 0.0 {
         Ok(())
@@ -375,13 +384,7 @@ impl SwarmConfig {
         let a = &self.arena;
         positive("arena.half_size", a.half_size)?;
         let s = &self.scenario;
-        positive("scenario.start_half_size", s.start_half_size)?;
-        if s.start_half_size >= a.half_size {
-            return Err(invalid(
-                "scenario.start_half_size",
-                "the start box must lie inside the arena",
-            ));
-        }
+        start_box("scenario.start_half_size", s.start_half_size, a.half_size)?;
         non_negative("scenario.min_start_separation", s.min_start_separation)?;
         if s.n_obstacles > MAX_OBSTACLES {
             return Err(invalid(
@@ -402,13 +405,11 @@ impl SwarmConfig {
         }
         non_negative("scenario.obstacle_clearance", s.obstacle_clearance)?;
         let w = &s.wall;
-        positive("scenario.wall.start_half_size", w.start_half_size)?;
-        if w.start_half_size >= a.half_size {
-            return Err(invalid(
-                "scenario.wall.start_half_size",
-                "the start box must lie inside the arena",
-            ));
-        }
+        start_box(
+            "scenario.wall.start_half_size",
+            w.start_half_size,
+            a.half_size,
+        )?;
         positive("scenario.wall.distance", w.distance)?;
         non_negative("scenario.wall.gap", w.gap)?;
         non_negative("scenario.wall.max_shift", w.max_shift)?;
