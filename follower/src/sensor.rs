@@ -166,14 +166,18 @@ impl ObstacleMemory {
         }
     }
 
-    /// What the route is planned around: `current` (this tick's view) plus the remembered
-    /// obstacles it does not contain.
+    /// What the route is planned around: the remembered obstacles plus those of `current`
+    /// (this tick's view) that none of them explains. Sensed positions win over broadcast
+    /// ones: a decoded wall piece 0.2 m off its sensed position opened a gap between it and
+    /// its neighbour whenever the follower moved out of sensing range, and the route flipped
+    /// between the wall's two ends every few ticks (three SemanticBC wall episodes at 10 dB
+    /// never formed, `swarm eval formation`, before this order).
     pub fn with(
         &self,
         current: &[ObstacleEstimate],
         fusion_distance: f64,
     ) -> Vec<ObstacleEstimate> {
-        fuse(current, &self.known, fusion_distance)
+        fuse(&self.known, current, fusion_distance)
     }
 
     /// The remembered obstacles.
@@ -352,8 +356,17 @@ mod tests {
         };
         m.remember(&[a2], 0.3);
         assert_eq!(m.known(), &[a2, b]);
-        // The route's view: the current one first, then the remembered rest.
-        assert_eq!(m.with(&[b], 0.3), vec![b, a2]);
+        // The route's view: the remembered obstacles, then the current ones they do not
+        // explain; a broadcast estimate 0.2 m off a sensed piece gives way to the sensed one.
+        let far = ObstacleEstimate {
+            center: Vector2::new(6.0, 0.0),
+            radius: 0.25,
+        };
+        let b_decoded = ObstacleEstimate {
+            center: Vector2::new(3.2, 0.0),
+            ..b
+        };
+        assert_eq!(m.with(&[b_decoded, far], 0.3), vec![a2, b, far]);
         for i in 0..2 * ObstacleMemory::CAPACITY {
             let c = ObstacleEstimate {
                 center: Vector2::new(10.0 + i as f64, 0.0),

@@ -108,6 +108,11 @@ pub struct CodecTrainConfig {
     /// reward - V alone, where V cannot tell images apart to the third decimal.
     #[serde(default)]
     pub antithetic: bool,
+    /// SNR groups of the advantage normalisation (1: the whole batch, whose spread the SNR
+    /// draw dominates, so low-SNR pairs, whose rewards differ least, hand their share of
+    /// the gradient to the high-SNR ones; see [`normalise_advantages`]).
+    #[serde(default = "one_group")]
+    pub advantage_groups: usize,
     /// Training SNRs are uniform in this range (dB).
     pub snr_range_db: [f64; 2],
     /// Probability that an image goes over Rayleigh fading instead of AWGN.
@@ -118,6 +123,10 @@ pub struct CodecTrainConfig {
     pub eval_snrs_db: Vec<f64>,
     /// Test images used by the per-epoch evaluation.
     pub eval_images: usize,
+}
+
+fn one_group() -> usize {
+    1
 }
 
 impl Default for CodecTrainConfig {
@@ -149,6 +158,7 @@ impl Default for CodecTrainConfig {
             initial_log_std: -2.3,
             log_std_range: [-4.6, -2.3],
             antithetic: true,
+            advantage_groups: 1,
             snr_range_db: [-8.0, 16.0],
             rayleigh_fraction: 0.5,
             max_grad_norm: 10.0,
@@ -375,6 +385,66 @@ fn reinit(vm: &VarMap, rng: &mut ChaCha8Rng) -> candle_core::Result<()> {
 /// and power-normalised.
 pub fn transmit(a: &Tensor, bits: u8) -> candle_core::Result<Tensor> {
     power_normalise(&quantise_ste(a, bits)?)
+}
+
+/// Normalised advantages. `adv` holds `pairs` rows per image (row `p * b + i` is sample `p`
+/// of image `i`), `mean_snr[i]` is image `i`'s mean receiver SNR. All rows are centred and
+/// divided by their spread R (plain batch normalisation, `groups` <= 1); with G >= 2 the
+/// images are also ranked by SNR and split into G contiguous groups whose rows are centred
+/// on the group's mean and whose spread is evened out: a group's deviations are scaled by
+/// D / d_g, d_g its rms half difference (r+ - r-) / 2 (the part of the advantage the mean's
+/// gradient keeps; the shared part cancels between + and -), D the batch's. The total push
+/// stays that of batch normalisation; every SNR group gets the same share of it however
+/// small its rewards' differences are. Without pairs, d_g and D are the rows' spreads.
+pub fn normalise_advantages(
+    adv: &[f32],
+    mean_snr: &[f64],
+    pairs: usize,
+    groups: usize,
+) -> Vec<f32> {
+    let b = mean_snr.len();
+    assert_eq!(adv.len(), b * pairs, "one advantage per image and sample");
+    let rms = |v: &mut dyn Iterator<Item = f32>| {
+        let (sum, n) = v.fold((0f32, 0usize), |(s, n), x| (s + x * x, n + 1));
+        (sum / n.max(1) as f32).sqrt() + 1e-9
+    };
+    let centred = |rows: &[usize]| {
+        let m = rows.iter().map(|&r| adv[r]).sum::<f32>() / rows.len() as f32;
+        rows.iter().map(|&r| adv[r] - m).collect::<Vec<f32>>()
+    };
+    // Spread that the gradient sees, over some images.
+    let pushed = |images: &[usize], rows: &[usize]| {
+        if pairs == 2 {
+            rms(&mut images.iter().map(|&i| 0.5 * (adv[i] - adv[b + i])))
+        } else {
+            rms(&mut centred(rows).into_iter())
+        }
+    };
+    let rows_of = |images: &[usize]| -> Vec<usize> {
+        (0..pairs)
+            .flat_map(|p| images.iter().map(move |&i| p * b + i))
+            .collect()
+    };
+    let mut order: Vec<usize> = (0..b).collect();
+    order.sort_by(|&x, &y| mean_snr[x].total_cmp(&mean_snr[y]));
+    let all_rows = rows_of(&order);
+    let batch_spread = rms(&mut centred(&all_rows).into_iter());
+    let batch_pushed = pushed(&order, &all_rows);
+    let groups = groups.clamp(1, b);
+    let mut out = vec![0f32; adv.len()];
+    for g in 0..groups {
+        let images = &order[g * b / groups..(g + 1) * b / groups];
+        let rows = rows_of(images);
+        let scale = if groups == 1 {
+            1.0
+        } else {
+            batch_pushed / pushed(images, &rows)
+        };
+        for (&r, d) in rows.iter().zip(centred(&rows)) {
+            out[r] = d * scale / batch_spread;
+        }
+    }
+    out
 }
 
 /// Draws each image's equalised channel noise: `kinds[i]` at `snrs[i]` dB.
@@ -727,10 +797,11 @@ impl Trainer {
             &Device::Cpu,
         )?;
         let adv: Vec<f32> = (&r_t - value_rows.detach())?.to_vec1()?;
-        let am = adv.iter().sum::<f32>() / n_rows as f32;
-        let asd = (adv.iter().map(|a| (a - am).powi(2)).sum::<f32>() / n_rows as f32).sqrt() + 1e-6;
+        let mean_snr: Vec<f64> = (0..b)
+            .map(|i| snrs.iter().map(|s| s[i]).sum::<f64>() / snrs.len() as f64)
+            .collect();
         let adv_t = Tensor::from_vec(
-            adv.iter().map(|a| (a - am) / asd).collect::<Vec<_>>(),
+            normalise_advantages(&adv, &mean_snr, pairs, tc.advantage_groups),
             n_rows,
             &Device::Cpu,
         )?;
@@ -1024,6 +1095,9 @@ pub struct CodecTrainArgs {
     /// `CodecTrainConfig::antithetic`).
     #[arg(long)]
     pub no_antithetic: bool,
+    /// SNR groups the advantages are normalised in (see `CodecTrainConfig::advantage_groups`).
+    #[arg(long)]
+    pub advantage_groups: Option<usize>,
     /// Seed of initialisation, batches, channels and sampling.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -1069,6 +1143,7 @@ impl CodecTrainArgs {
             lr_decoder: self.lr.unwrap_or(d.lr_decoder),
             aux_weight: self.aux_weight.unwrap_or(d.aux_weight),
             antithetic: !self.no_antithetic,
+            advantage_groups: self.advantage_groups.unwrap_or(d.advantage_groups),
             loss: DecoderLoss {
                 w_obstacle: self.w_obstacle.unwrap_or(d.loss.w_obstacle),
                 bce_weight: self.bce_weight.unwrap_or(d.loss.bce_weight),
@@ -1129,6 +1204,32 @@ pub fn run(cfg: &SwarmConfig, args: &CodecTrainArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn advantages_are_normalised_per_snr_group_by_the_pair_differences() {
+        // Two images, antithetic pairs: rows [img0+, img1+, img0-, img1-].
+        let adv = [0.10f32, 0.50, 0.08, 0.30];
+        let snr = [-8.0, 16.0];
+        // One group: plain batch normalisation.
+        let m = 0.245f32;
+        let sd = (adv.iter().map(|a| (a - m).powi(2)).sum::<f32>() / 4.0).sqrt();
+        for groups in [0, 1] {
+            let whole = normalise_advantages(&adv, &snr, 2, groups);
+            for (w, a) in whole.iter().zip(&adv) {
+                assert!((w - (a - m) / sd).abs() < 1e-4, "{w} vs {}", (a - m) / sd);
+            }
+        }
+        // One group per image: every pair gets the same +-D/R, D the batch's rms half
+        // difference, however small its own difference (0.01 vs 0.10).
+        let d = ((0.01f32.powi(2) + 0.10f32.powi(2)) / 2.0).sqrt();
+        let grouped = normalise_advantages(&adv, &snr, 2, 2);
+        for (g, sign) in grouped.iter().zip([1.0f32, 1.0, -1.0, -1.0]) {
+            assert!((g - sign * d / sd).abs() < 1e-3, "{grouped:?}");
+        }
+        // The groups follow the SNR ranking, not the row order.
+        let swapped = normalise_advantages(&[0.50, 0.10, 0.30, 0.08], &[16.0, -8.0], 2, 2);
+        assert!((swapped[1] - d / sd).abs() < 1e-3 && (swapped[3] + d / sd).abs() < 1e-3);
+    }
 
     #[test]
     fn ppo_surrogate_sign_and_clipping_on_a_toy_case() {
