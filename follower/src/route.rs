@@ -73,14 +73,77 @@ pub fn navigation_offset(
         })
         .collect();
     let hull = convex_hull(points);
-    match around_convex(pos, goal, &hull) {
+    // Inside the hull (in the clearance band, or in a row's concave side): the way out is
+    // the nearest point of the boundary, and the route continues from there. Falling back
+    // to the straight line here pointed a follower wedged between two wall pieces into the
+    // wall, where the classical controller's sliding cancelled out and it stayed for good
+    // (16% of its wall episodes never formed, `swarm eval formation`).
+    let (start, lead) = if inside(&hull, pos) && !inside(&hull, goal) {
+        let exit = nearest_on_boundary(&hull, pos);
+        (exit, (exit - pos).norm())
+    } else {
+        (pos, 0.0)
+    };
+    let route = if start != pos && sees(&hull, start, goal) {
+        Some((goal, (goal - start).norm()))
+    } else {
+        around_convex(start, goal, &hull)
+    };
+    match route {
         Some((waypoint, length)) if (waypoint - pos).norm() > 1e-9 => {
-            (waypoint - pos).normalize() * length
+            (waypoint - pos).normalize() * (lead + length)
         }
-        // Inside the hull (hugging a concave row) or on a vertex: the straight line, and the
-        // obstacle part keeps the follower off the obstacle.
+        // The slot inside the hull, or on a vertex: the straight line, and the obstacle part
+        // keeps the follower off the obstacle.
         _ => direct,
     }
+}
+
+/// Whether `p` is inside the convex polygon `hull` (CCW) or on its boundary.
+fn inside(hull: &[Vector2<f64>], p: Vector2<f64>) -> bool {
+    hull.len() >= 3 && (0..hull.len()).all(|i| !faces(hull, i, p))
+}
+
+/// The point of the boundary of `hull` nearest to `p`, pushed a hair outwards so that it
+/// counts as outside.
+fn nearest_on_boundary(hull: &[Vector2<f64>], p: Vector2<f64>) -> Vector2<f64> {
+    let m = hull.len();
+    let mut best = (f64::INFINITY, p, Vector2::zeros());
+    for i in 0..m {
+        let (a, b) = (hull[i], hull[(i + 1) % m]);
+        let e = b - a;
+        let t = ((p - a).dot(&e) / e.dot(&e).max(1e-18)).clamp(0.0, 1.0);
+        let q = a + e * t;
+        let d = (q - p).norm();
+        if d < best.0 {
+            // CCW polygon: the outward normal of edge a -> b is its right-hand side.
+            best = (d, q, Vector2::new(e.y, -e.x).normalize());
+        }
+    }
+    best.1 + best.2 * 1e-6
+}
+
+/// Whether the segment from `a` (outside) to `b` misses the interior of `hull`.
+fn sees(hull: &[Vector2<f64>], a: Vector2<f64>, b: Vector2<f64>) -> bool {
+    // Separating axes: a segment and a convex polygon are disjoint iff their projections
+    // onto one of the polygon's edge normals or the segment's normal do not overlap.
+    let m = hull.len();
+    let separated = |axis: Vector2<f64>| {
+        let (lo, hi) = hull
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| {
+                let d = v.dot(&axis);
+                (l.min(d), h.max(d))
+            });
+        let (sa, sb) = (a.dot(&axis), b.dot(&axis));
+        sa.max(sb) <= lo || sa.min(sb) >= hi
+    };
+    let d = b - a;
+    separated(Vector2::new(-d.y, d.x))
+        || (0..m).any(|i| {
+            let e = hull[(i + 1) % m] - hull[i];
+            separated(Vector2::new(e.y, -e.x))
+        })
 }
 
 /// Fraction along `a -> b` where the segment first enters the disc, if it does (0 when `a`
@@ -248,12 +311,42 @@ mod tests {
     }
 
     #[test]
-    fn inside_a_hull_falls_back_to_the_straight_line() {
-        let pos = Vector2::new(0.0, 0.0);
+    fn inside_a_hull_the_route_leaves_by_the_nearest_side() {
         let goal = Vector2::new(3.0, 0.0);
-        // The follower inside an inflated disc.
+        // In the clearance band of a disc just ahead, a little below the line: the way
+        // round is below, and it starts sideways rather than into the disc.
+        let pos = Vector2::new(0.0, -0.1);
         let v = navigation_offset(pos, goal, &[est(0.3, 0.0, 0.25)]);
-        assert_eq!(v, goal - pos);
+        assert!(v.y < 0.0 && v.y.abs() > v.x.abs(), "{v:?}");
+        assert!(v.norm() > (goal - pos).norm(), "a detour is longer: {v:?}");
+        // Wedged in the pocket between two pieces of a row across the way (the row's
+        // hull contains the follower): out towards the start side first, not into the row.
+        let row: Vec<ObstacleEstimate> = (0..4)
+            .map(|i| est(1.5, (i as f64 - 1.5) * 0.55, 0.25))
+            .collect();
+        let wedged = Vector2::new(1.2, 0.0);
+        let w = navigation_offset(wedged, goal, &row);
+        assert!(w.x <= 0.0, "into the row: {w:?}");
+        // Leaving the band with a clear line to the goal: the goal itself.
+        let beside = Vector2::new(0.3, -0.45);
+        let u = navigation_offset(beside, Vector2::new(3.0, -0.6), &[est(0.3, 0.0, 0.25)]);
+        assert!(u.x > 0.0, "{u:?}");
+        // The slot itself inside the hull: the straight line.
+        let slot = Vector2::new(1.5, 0.0);
+        assert_eq!(navigation_offset(wedged, slot, &row), slot - wedged);
+    }
+
+    #[test]
+    fn a_segment_sees_past_a_polygon_or_not() {
+        let sq: Vec<Vector2<f64>> = [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)]
+            .iter()
+            .map(|&(x, y)| Vector2::new(x, y))
+            .collect();
+        let p = |x: f64, y: f64| Vector2::new(x, y);
+        assert!(sees(&sq, p(-1.0, 2.0), p(2.0, 2.0)));
+        assert!(!sees(&sq, p(-1.0, 0.5), p(2.0, 0.5)));
+        assert!(sees(&sq, p(-1.0, 1.5), p(0.0, 3.0)));
+        assert!(!sees(&sq, p(-1.0, -1.0), p(2.0, 2.0)));
     }
 
     #[test]

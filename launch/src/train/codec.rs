@@ -110,7 +110,11 @@ pub struct CodecTrainConfig {
     pub antithetic: bool,
     /// SNR groups of the advantage normalisation (1: the whole batch, whose spread the SNR
     /// draw dominates, so low-SNR pairs, whose rewards differ least, hand their share of
-    /// the gradient to the high-SNR ones; see [`normalise_advantages`]).
+    /// the gradient to the high-SNR ones; see [`normalise_advantages`]). Measured with
+    /// G = 4 (`swarm eval codec`, 100 test images per point): PPO - MSE SSIM at Rayleigh
+    /// -8 / -6 / -4 dB -0.019 / -0.019 / -0.011 against -0.013 / -0.005 / -0.009 with G = 1,
+    /// AWGN -8 / -6 dB -0.007 / -0.002 against -0.009 / -0.006: evening out the SNR groups
+    /// does not close the low-SNR gap (Rayleigh gets worse), so G = 1 stays.
     #[serde(default = "one_group")]
     pub advantage_groups: usize,
     /// Training SNRs are uniform in this range (dB).
