@@ -138,12 +138,13 @@ impl Controller {
         &self,
         obs: &LocalObservation,
         obstacles: &[ObstacleEstimate],
-        memory: &ObstacleMemory,
+        memory: &mut ObstacleMemory,
         fusion_distance: f64,
     ) -> Result<(Vector2<f64>, u32), FollowerError> {
+        let local = &obs.local_obstacles;
         match self {
             Self::Classical(c) => {
-                let route = memory.with(obstacles, fusion_distance);
+                let route = memory.route_map(local, obstacles, fusion_distance);
                 Ok((c.act(obs, obstacles, &route), ActionMode::CLASSICAL))
             }
             Self::Policy {
@@ -155,7 +156,7 @@ impl Controller {
                     ObstacleSource::Local => &obs.local_obstacles[..],
                     ObstacleSource::Broadcast => obstacles,
                 };
-                let route = memory.with(seen, fusion_distance);
+                let route = memory.route_map(local, seen, fusion_distance);
                 let v = crate::observation::build(obs, seen, &route, *formation_radius);
                 Ok((policy.act(&v)?, ActionMode::POLICY))
             }
@@ -330,10 +331,13 @@ pub fn run(
             ),
             _ => obs.local_obstacles.clone(),
         };
-        memory.remember(&obs.local_obstacles, cfg.extraction.fusion_distance);
         let t0 = Instant::now();
-        let (a, mut mode) =
-            controller.act(&obs, &obstacles, &memory, cfg.extraction.fusion_distance)?;
+        let (a, mut mode) = controller.act(
+            &obs,
+            &obstacles,
+            &mut memory,
+            cfg.extraction.fusion_distance,
+        )?;
         act_time += t0.elapsed();
         if stale {
             mode |= ActionMode::FALLBACK;

@@ -180,6 +180,19 @@ impl ObstacleMemory {
         fuse(&self.known, current, fusion_distance)
     }
 
+    /// One tick of the route's map: remembers this tick's `local` obstacles, then returns
+    /// [`Self::with`] `current`. Every caller does both in this order (a map planned before
+    /// remembering would miss what was sensed this tick).
+    pub fn route_map(
+        &mut self,
+        local: &[ObstacleEstimate],
+        current: &[ObstacleEstimate],
+        fusion_distance: f64,
+    ) -> Vec<ObstacleEstimate> {
+        self.remember(local, fusion_distance);
+        self.with(current, fusion_distance)
+    }
+
     /// The remembered obstacles.
     pub fn known(&self) -> &[ObstacleEstimate] {
         &self.known

@@ -175,8 +175,7 @@ pub fn run_episode(
                 }
             };
             let fd = cfg.extraction.fusion_distance;
-            memories[id].remember(&o.local_obstacles, fd);
-            let route = memories[id].with(&obstacles, fd);
+            let route = memories[id].route_map(&o.local_obstacles, &obstacles, fd);
             match method {
                 Method::Classical(_) => accel[id] = d.classical.act(&o, &obstacles, &route),
                 _ => obs_rows.push(observation::build(

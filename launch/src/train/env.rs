@@ -168,9 +168,7 @@ impl VecEnv {
                         )
                     }
                 };
-                let memory = &mut self.memories[e * n + id];
-                memory.remember(&o.local_obstacles, fd);
-                let route = memory.with(&obstacles, fd);
+                let route = self.memories[e * n + id].route_map(&o.local_obstacles, &obstacles, fd);
                 let v = observation::build(&o, &obstacles, &route, self.cfg.formation.radius);
                 let mut c = [0f32; CRITIC_DIM];
                 c[..OBS_DIM].copy_from_slice(&v);
