@@ -8,8 +8,10 @@
 //! - Figure 9: encoder reward per epoch (AWGN, Rayleigh) and decoder loss per epoch for the
 //!   receiver-count study, from the training CSVs.
 //! - `grid.png`: originals and reconstructions at a few SNRs.
-//! - `export/index.csv` + 8-bit PNGs: every (scheme, channel, SNR, image) of the sweep, so the
-//!   metrics can be recomputed with another tool.
+//! - `paired.csv`: SemanticBC - w/t MSE per channel and SNR, mean and 95% CI of the per-image
+//!   differences (same image, same noise), the comparison the criterion is about.
+//! - `export/index.csv` + 8-bit PNGs: the first `--export-images` test images of every
+//!   (scheme, channel, SNR), so the metrics can be recomputed with another tool.
 //!
 //! PSNR: an image's MSE is floored at (0.5/255)^2, half an 8-bit step (PSNR <= 54.15 dB),
 //! so a perfect reconstruction (the raw scheme at high SNR) has a finite value.
@@ -36,9 +38,14 @@ pub struct CodecEvalArgs {
     /// Directory with `semantic/` and `mse/` codecs.
     #[arg(long, default_value = "models/codec")]
     pub models: PathBuf,
-    /// Test images per SNR point (the first ones of the held-out split).
-    #[arg(long, default_value_t = 100)]
+    /// Test images per SNR point (the first ones of the held-out split; default all 1000:
+    /// the two codecs differ by a few thousandths of SSIM at the low-SNR end, which 100
+    /// images cannot resolve).
+    #[arg(long, default_value_t = 1000)]
     pub images: usize,
+    /// Of those, how many go into the PNG export (per scheme, channel and SNR).
+    #[arg(long, default_value_t = 100)]
+    pub export_images: usize,
     /// Lowest, highest SNR and the step (dB).
     #[arg(long, value_delimiter = ',', default_value = "-8,16,2")]
     pub snr_sweep: Vec<f64>,
@@ -68,6 +75,7 @@ pub fn psnr_floored(a: &[f32], b: &[f32]) -> f64 {
 #[derive(Debug, Clone)]
 struct Row {
     scheme: &'static str,
+    image: usize,
     channel: ChannelKind,
     snr_db: f64,
     ssim: f64,
@@ -197,7 +205,7 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
     let export = args.out.join("export");
     if !args.no_export {
         std::fs::create_dir_all(export.join("original"))?;
-        for (i, img) in originals.iter().enumerate() {
+        for (i, img) in originals.iter().enumerate().take(args.export_images) {
             save_png(
                 &export.join(format!("original/{:06}.png", test_first + i as u64)),
                 img,
@@ -233,12 +241,13 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
                     let decoder = i % k;
                     rows.push(Row {
                         scheme: name,
+                        image: i,
                         channel: kind,
                         snr_db: snr,
                         ssim,
                         psnr,
                     });
-                    if !args.no_export && name != "raw" {
+                    if !args.no_export && name != "raw" && i < args.export_images {
                         let seed = test_first + i as u64;
                         let rel = format!("{dir}/{seed:06}-d{decoder}.png");
                         save_png(&export.join(&rel), &img8)?;
@@ -306,6 +315,9 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
     let p = args.out.join("sweep.csv");
     std::fs::write(&p, &summary)?;
     files.push(p);
+    let p = args.out.join("paired.csv");
+    std::fs::write(&p, paired_differences(&rows, "semantic", "mse", &snrs)?)?;
+    files.push(p);
     for (ki, (kind, fig)) in [(ChannelKind::Awgn, 6), (ChannelKind::Rayleigh, 8)]
         .into_iter()
         .enumerate()
@@ -354,6 +366,41 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
         &semantic, sm.bits, &mse, mm.bits, &originals, &x, &args.out,
     )?);
     Ok(files)
+}
+
+/// `a - b` per channel and SNR: mean and 95% CI of the per-image differences of SSIM and
+/// PSNR (rows of the same image share the image and the noise draw).
+fn paired_differences(rows: &[Row], a: &str, b: &str, snrs: &[f64]) -> Result<String> {
+    let mut csv = String::from(
+        "channel,snr_db,images,ssim_diff_mean,ssim_diff_ci95,psnr_diff_mean,psnr_diff_ci95\n",
+    );
+    for kind in [ChannelKind::Awgn, ChannelKind::Rayleigh] {
+        for &snr in snrs {
+            let of = |scheme: &str| -> Vec<&Row> {
+                let mut v: Vec<&Row> = rows
+                    .iter()
+                    .filter(|r| r.scheme == scheme && r.channel == kind && r.snr_db == snr)
+                    .collect();
+                v.sort_by_key(|r| r.image);
+                v
+            };
+            let (ra, rb) = (of(a), of(b));
+            if ra.len() != rb.len() || ra.iter().zip(&rb).any(|(x, y)| x.image != y.image) {
+                bail!("{a} and {b} were not scored on the same images at {snr} dB");
+            }
+            let ds: Vec<f64> = ra.iter().zip(&rb).map(|(x, y)| x.ssim - y.ssim).collect();
+            let dp: Vec<f64> = ra.iter().zip(&rb).map(|(x, y)| x.psnr - y.psnr).collect();
+            let (sm, sc) = mean_ci(&ds);
+            let (pm, pc) = mean_ci(&dp);
+            writeln!(
+                csv,
+                "{},{snr},{},{sm:.6},{sc:.6},{pm:.4},{pc:.4}",
+                channel_name(kind),
+                ds.len()
+            )?;
+        }
+    }
+    Ok(csv)
 }
 
 fn cbr(m: &leader::codec::EncoderManifest) -> f64 {
@@ -644,6 +691,37 @@ fn grid(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn paired_differences_match_images_and_refuse_unpaired_sets() {
+        let row = |scheme, image, ssim| Row {
+            scheme,
+            image,
+            channel: ChannelKind::Awgn,
+            snr_db: -8.0,
+            ssim,
+            psnr: 10.0 * ssim,
+        };
+        // Out of order on purpose: the pairing is by image, not by position.
+        let rows = vec![
+            row("semantic", 1, 0.9),
+            row("semantic", 0, 0.5),
+            row("mse", 0, 0.4),
+            row("mse", 1, 0.9),
+        ];
+        let csv = paired_differences(&rows, "semantic", "mse", &[-8.0]).unwrap();
+        let awgn = csv.lines().nth(1).unwrap();
+        let f: Vec<&str> = awgn.split(',').collect();
+        assert_eq!(&f[..3], &["awgn", "-8", "2"]);
+        let mean: f64 = f[3].parse().unwrap();
+        assert!((mean - 0.05).abs() < 1e-6, "{awgn}");
+        let psnr: f64 = f[5].parse().unwrap();
+        assert!((psnr - 0.5).abs() < 1e-4, "{awgn}");
+        let mut unpaired = rows.clone();
+        unpaired.pop();
+        let err = paired_differences(&unpaired, "semantic", "mse", &[-8.0]).unwrap_err();
+        assert!(err.to_string().contains("same images"), "{err}");
+    }
 
     #[test]
     fn psnr_floor_by_hand() {
