@@ -37,6 +37,15 @@ pub struct DecoderLoss {
     pub w_background: f64,
     /// Weight of the mask BCE term.
     pub bce_weight: f64,
+    /// Weight of obstacle pixels inside the mask BCE (background pixels weigh 1). Below 1
+    /// the BCE mostly drives the background into the sigmoid's saturation, where channel
+    /// noise no longer ripples it, without making obstacle guesses more confident.
+    #[serde(default = "unit_weight")]
+    pub bce_w_obstacle: f64,
+}
+
+fn unit_weight() -> f64 {
+    1.0
 }
 
 /// What a decoder's manifest says.
@@ -156,7 +165,8 @@ impl DecoderLoss {
         let pred = candle_nn::ops::sigmoid(logits)?;
         let wmse = ((pred - target)?.sqr()? * self.weights(target)?)?.mean_all()?;
         let mask = target.ge(self.threshold)?.to_dtype(DType::F32)?;
-        let bce = bce_with_logits(logits, &mask)?.mean_all()?;
+        let class_weight = ((&mask * (1.0 - self.bce_w_obstacle))? + self.bce_w_obstacle)?;
+        let bce = (bce_with_logits(logits, &mask)? * class_weight)?.mean_all()?;
         Ok((wmse, bce))
     }
 
@@ -316,6 +326,7 @@ mod tests {
             w_obstacle: 4.0,
             w_background: 1.0,
             bce_weight: 0.5,
+            bce_w_obstacle: 1.0,
         };
         // Two pixels: an obstacle (target 0) predicted 0.5, a background pixel (target 1)
         // predicted sigmoid(2).
@@ -338,6 +349,18 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap() as f64;
         assert!((total - (want_wmse + 0.5 * want_bce)).abs() < 1e-6);
+        // The BCE's class weight scales only the obstacle pixel's term.
+        let light = DecoderLoss {
+            bce_w_obstacle: 0.25,
+            ..loss
+        };
+        let (_, bce_light) = light.parts(&logits, &target).unwrap();
+        let want_light = (0.25 * 2f64.ln() + (1.0 + (-2f64).exp()).ln()) / 2.0;
+        let got_light = bce_light.to_scalar::<f32>().unwrap() as f64;
+        assert!(
+            (got_light - want_light).abs() < 1e-6,
+            "{got_light} {want_light}"
+        );
         // Stable at extreme logits.
         let big = Tensor::new(&[[[[-200f32, 200.0]]]], &Device::Cpu).unwrap();
         let (_, bce) = loss.parts(&big, &target).unwrap();

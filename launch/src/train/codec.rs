@@ -155,6 +155,7 @@ impl Default for CodecTrainConfig {
                 w_obstacle: 1.25,
                 w_background: 1.0,
                 bce_weight: 0.05,
+                bce_w_obstacle: 1.0,
             },
             aux_weight: 1e6,
             value_weight: 0.5,
@@ -176,8 +177,16 @@ impl CodecTrainConfig {
     /// Checks values a run cannot start with, naming the field.
     pub fn validate(&self) -> Result<()> {
         leader::codec::check_spec(Path::new("--symbols/--bits"), self.symbols, self.bits)?;
-        let checks: [(&str, bool); 9] = [
+        let l = &self.loss;
+        let checks: [(&str, bool); 10] = [
             ("receivers", self.receivers >= 1),
+            (
+                "loss weights (--w-obstacle, --bce-weight, --bce-w-obstacle)",
+                [l.w_obstacle, l.w_background, l.bce_weight, l.bce_w_obstacle]
+                    .iter()
+                    .all(|w| w.is_finite() && *w >= 0.0)
+                    && l.w_obstacle + l.w_background > 0.0,
+            ),
             ("batch", self.batch >= 2),
             ("epochs", self.epochs >= 1),
             ("batches_per_epoch", self.batches_per_epoch >= 1),
@@ -1095,6 +1104,9 @@ pub struct CodecTrainArgs {
     /// Weight of the mask BCE in the decoders' loss.
     #[arg(long)]
     pub bce_weight: Option<f64>,
+    /// Weight of obstacle pixels inside the mask BCE (background 1).
+    #[arg(long)]
+    pub bce_w_obstacle: Option<f64>,
     /// One independent sample per image for the PPO term instead of antithetic pairs (see
     /// `CodecTrainConfig::antithetic`).
     #[arg(long)]
@@ -1151,6 +1163,7 @@ impl CodecTrainArgs {
             loss: DecoderLoss {
                 w_obstacle: self.w_obstacle.unwrap_or(d.loss.w_obstacle),
                 bce_weight: self.bce_weight.unwrap_or(d.loss.bce_weight),
+                bce_w_obstacle: self.bce_w_obstacle.unwrap_or(d.loss.bce_w_obstacle),
                 ..d.loss
             },
             ..d
@@ -1208,6 +1221,21 @@ pub fn run(cfg: &SwarmConfig, args: &CodecTrainArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn invalid_settings_are_named() {
+        assert!(CodecTrainConfig::default().validate().is_ok());
+        for bad in [-0.5, f64::NAN] {
+            let mut tc = CodecTrainConfig::default();
+            tc.loss.bce_w_obstacle = bad;
+            let err = tc.validate().unwrap_err().to_string();
+            assert!(err.contains("loss weights"), "{err}");
+        }
+        let mut tc = CodecTrainConfig::default();
+        tc.snr_range_db = [4.0, -4.0];
+        let err = tc.validate().unwrap_err().to_string();
+        assert!(err.contains("snr_range_db"), "{err}");
+    }
 
     #[test]
     fn advantages_are_normalised_per_snr_group_by_the_pair_differences() {
