@@ -1231,8 +1231,10 @@ mod tests {
             let err = tc.validate().unwrap_err().to_string();
             assert!(err.contains("loss weights"), "{err}");
         }
-        let mut tc = CodecTrainConfig::default();
-        tc.snr_range_db = [4.0, -4.0];
+        let tc = CodecTrainConfig {
+            snr_range_db: [4.0, -4.0],
+            ..Default::default()
+        };
         let err = tc.validate().unwrap_err().to_string();
         assert!(err.contains("snr_range_db"), "{err}");
     }
