@@ -152,12 +152,12 @@ impl Default for CodecTrainConfig {
             decoder_steps: 1,
             loss: DecoderLoss {
                 threshold: 0.5,
-                w_obstacle: 1.25,
+                w_obstacle: 0.9,
                 w_background: 1.0,
                 bce_weight: 0.05,
-                bce_w_obstacle: 1.0,
+                bce_w_obstacle: 0.1,
             },
-            aux_weight: 1e6,
+            aux_weight: 3e6,
             value_weight: 0.5,
             clip: 0.2,
             initial_log_std: -2.3,
@@ -778,7 +778,10 @@ impl Trainer {
         let mut reward = vec![0f64; b * pairs];
         for (k, dec) in self.codec.decoders.iter().enumerate() {
             let noise = rows(&noises[k])?;
-            let logits = dec.forward(&(&explored + noise)?, true)?;
+            // Inference mode: the reward is what the deployed receiver would make of the
+            // sample, and the exploration code does not leak into the batch-norm statistics
+            // the receivers deploy with.
+            let logits = dec.forward(&(&explored + noise)?, false)?;
             let s = batch_ssim(&candle_nn::ops::sigmoid(&logits)?, &x_rows)?;
             for (r, v) in reward.iter_mut().zip(&s) {
                 *r += v / self.codec.decoders.len() as f64;
