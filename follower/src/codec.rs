@@ -9,7 +9,7 @@
 //! Local loss (the paper's Eq. 9): weighted MSE on the sigmoid output, with weight
 //! `w_obstacle` where the target is below `threshold` (obstacle) and `w_background`
 //! elsewhere, plus `bce_weight` times the mask BCE between the output and the binarised
-//! target.
+//! target, in which obstacle pixels weigh `bce_w_obstacle` and background pixels 1.
 
 use crate::channel::Channel;
 use crate::scheme::{DecodeError, ReceiveScheme};
