@@ -136,15 +136,45 @@ pub fn line_chart<DB: DrawingBackend>(
             )
             .map_err(e)?;
     }
+    let drawn = pts().map(|p| (p.0, p.1));
     chart
         .configure_series_labels()
-        .position(SeriesLabelPosition::LowerRight)
+        .position(emptiest_corner(drawn, (x0 - xpad, x1 + xpad), (y0, y1)))
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
         .label_font(("sans-serif", 13))
         .draw()
         .map_err(e)?;
     Ok(())
+}
+
+/// The legend's corner: the one whose box (a third of the width, a quarter of the height)
+/// covers the fewest data points, so the legend does not hide the curves' ends (a falling
+/// loss curve runs through the lower right, a rising SSIM curve through the upper right).
+/// Ties keep the lower right.
+fn emptiest_corner(
+    points: impl Iterator<Item = (f64, f64)>,
+    (x0, x1): (f64, f64),
+    (y0, y1): (f64, f64),
+) -> SeriesLabelPosition {
+    let (w, h) = ((x1 - x0) / 3.0, (y1 - y0) / 4.0);
+    // (corner, is right, is upper)
+    let corners = [
+        (SeriesLabelPosition::LowerRight, true, false),
+        (SeriesLabelPosition::UpperRight, true, true),
+        (SeriesLabelPosition::LowerLeft, false, false),
+        (SeriesLabelPosition::UpperLeft, false, true),
+    ];
+    let mut counts = [0usize; 4];
+    for (x, y) in points {
+        for (k, &(_, right, upper)) in corners.iter().enumerate() {
+            let in_x = if right { x >= x1 - w } else { x <= x0 + w };
+            let in_y = if upper { y >= y1 - h } else { y <= y0 + h };
+            counts[k] += usize::from(in_x && in_y);
+        }
+    }
+    let best = (0..4).min_by_key(|&k| counts[k]).unwrap_or(0);
+    corners[best].0.clone()
 }
 
 fn disc(c: [f64; 2], r: f64, n: usize) -> Vec<(f64, f64)> {
@@ -302,4 +332,28 @@ pub fn draw_trajectory(rec: &RunRecord, path: &Path) -> Result<(), PlotError> {
         .map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn corner(points: &[(f64, f64)]) -> String {
+        format!(
+            "{:?}",
+            emptiest_corner(points.iter().copied(), (0.0, 10.0), (0.0, 1.0))
+        )
+    }
+
+    #[test]
+    fn legend_goes_where_the_curves_are_not() {
+        // A falling loss curve ends low on the right: the legend moves up.
+        let falling: Vec<(f64, f64)> = (0..=10).map(|i| (i as f64, 1.0 / (1 + i) as f64)).collect();
+        assert_eq!(corner(&falling), "UpperRight");
+        // A rising curve fills the upper right and leaves the lower right free.
+        let rising: Vec<(f64, f64)> = (0..=10).map(|i| (i as f64, i as f64 / 10.0)).collect();
+        assert_eq!(corner(&rising), "LowerRight");
+        // Nothing drawn: the default corner.
+        assert_eq!(corner(&[]), "LowerRight");
+    }
 }
