@@ -5,7 +5,7 @@
 #
 #   launch/swarm.sh [N] [extra `swarm run` options, e.g. --seed 3 --no-kill]
 #
-# Leaves runs/<run-id>/: logs/<process>.log, trajectory.png, trajectory.csv,
+# Leaves runs/<date>-<time>-n<N>/ (UTC, as every `swarm run` names its directory): logs/<process>.log, trajectory.png, trajectory.csv,
 # trajectory.bin (the world's record) and summary.json. Exit 0 when both formations were
 # reached.
 set -euo pipefail
@@ -18,5 +18,4 @@ if ! [[ "$n" =~ ^[0-9]+$ ]]; then
 fi
 command -v cargo >/dev/null || { echo "cargo not found: install Rust (https://rustup.rs)" >&2; exit 2; }
 cargo build --release --workspace --bins --quiet
-run_id="$(date +%Y%m%d-%H%M%S)-n${n}"
-exec target/release/swarm run --followers "$n" --run-id "$run_id" "$@"
+exec target/release/swarm run --followers "$n" "$@"

@@ -1,4 +1,5 @@
-//! The semantic decoder of one receiver, its local loss, and the `semantic` receive scheme.
+//! The semantic decoder of one receiver and its local loss (the `semantic` receive scheme
+//! that wraps it for the follower is [`crate::scheme::SemanticReceiver`]).
 //!
 //! Shapes (B = batch, L = real channel values per frame):
 //! - de-quantisation: (B, L) -> Linear -> ReLU -> (B, 64, 4, 4)
@@ -11,12 +12,9 @@
 //! elsewhere, plus `bce_weight` times the mask BCE between the output and the binarised
 //! target, in which obstacle pixels weigh `bce_w_obstacle` and background pixels 1.
 
-use crate::channel::Channel;
-use crate::scheme::{DecodeError, ReceiveScheme};
 use candle_core::{DType, Device, Module, ModuleT, Tensor};
 use candle_nn::{linear, Linear, VarBuilder, VarMap};
-use ipc_types::broadcast::SemanticFrame;
-use ipc_types::{GrayImage, SchemeId, IMAGE_SIDE};
+use ipc_types::{GrayImage, IMAGE_SIDE};
 use nn::store::{self, StoreError};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -245,59 +243,9 @@ pub fn power_normalise(values: &[f32]) -> Vec<f32> {
         .collect()
 }
 
-/// The `semantic` scheme's receiver: frame -> levels -> power normalisation -> this
-/// follower's channel -> its decoder.
-pub struct SemanticReceiver {
-    decoder: Decoder,
-    bits: u8,
-}
-
-impl SemanticReceiver {
-    /// Loads decoder `index` of the codec directory `dir`.
-    pub fn load(dir: &Path, index: usize) -> Result<Self, StoreError> {
-        let l = load_decoder(dir, index)?;
-        Ok(Self {
-            decoder: l.decoder,
-            bits: l.manifest.bits,
-        })
-    }
-
-    /// The decoder.
-    pub fn decoder(&self) -> &Decoder {
-        &self.decoder
-    }
-}
-
-impl ReceiveScheme for SemanticReceiver {
-    fn id(&self) -> SchemeId {
-        SchemeId::Semantic
-    }
-
-    fn decode(&mut self, payload: &[u8], channel: &mut Channel) -> Result<GrayImage, DecodeError> {
-        let frame = SemanticFrame::from_bytes(payload)
-            .map_err(|e| DecodeError::Malformed(e.to_string()))?;
-        let n = self.decoder.symbols();
-        if frame.bits != self.bits || frame.indices.len() != n {
-            return Err(DecodeError::Malformed(format!(
-                "frame of {} values of {} bits, this decoder reads {n} of {}",
-                frame.indices.len(),
-                frame.bits,
-                self.bits
-            )));
-        }
-        let sent = power_normalise(&frame.values());
-        let noise = channel.equalised_noise_real(n);
-        let received: Vec<f32> = sent.iter().zip(&noise).map(|(s, z)| s + z).collect();
-        self.decoder
-            .reconstruct(&received)
-            .map_err(|e| DecodeError::Model(e.to_string()))
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use ipc_types::config::ChannelKind;
 
     fn decoder(symbols: usize) -> (Decoder, VarMap) {
         let vm = VarMap::new();
@@ -368,50 +316,5 @@ mod tests {
         let wrong = Tensor::new(&[[[[200f32, -200.0]]]], &Device::Cpu).unwrap();
         let (_, bce) = loss.parts(&wrong, &target).unwrap();
         assert!((bce.to_scalar::<f32>().unwrap() - 200.0).abs() < 1e-3);
-    }
-
-    #[test]
-    fn receiver_checks_frames_and_decodes_through_its_channel() {
-        let dir = std::env::temp_dir().join(format!("follower-codec-{}", std::process::id()));
-        let (d, vm) = decoder(16);
-        let manifest = DecoderManifest {
-            index: 1,
-            receivers: 2,
-            symbols: 16,
-            bits: 4,
-            channels: DECODER_CHANNELS.to_vec(),
-            training: serde_json::Value::Null,
-            metrics: serde_json::Value::Null,
-        };
-        store::save(&vm, &manifest, &decoder_stem(&dir, 1)).unwrap();
-        let mut rx = SemanticReceiver::load(&dir, 1).unwrap();
-        let values: Vec<f32> = (0..16).map(|i| (i as f32 / 8.0) - 1.0).collect();
-        let frame = SemanticFrame::from_values(&values, 4);
-        // At 100 dB the receiver decodes exactly what the decoder makes of the clean frame.
-        let mut ch = Channel::new(ChannelKind::Awgn, 100.0, 3);
-        let got = rx.decode(&frame.to_bytes(), &mut ch).unwrap();
-        let want = d.reconstruct(&power_normalise(&frame.values())).unwrap();
-        let diff = got
-            .pixels
-            .iter()
-            .zip(&want.pixels)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
-        assert!(diff < 1e-4, "{diff}");
-        // Wrong bit depth, wrong length, garbage: errors, not panics.
-        let other = SemanticFrame::from_values(&values, 5).to_bytes();
-        assert!(matches!(
-            rx.decode(&other, &mut ch),
-            Err(DecodeError::Malformed(_))
-        ));
-        let short = SemanticFrame::from_values(&values[..8], 4).to_bytes();
-        assert!(rx.decode(&short, &mut ch).is_err());
-        assert!(rx.decode(&[1, 2], &mut ch).is_err());
-        // Wrong index in the manifest, missing files.
-        assert!(SemanticReceiver::load(&dir, 0).is_err());
-        store::save(&vm, &manifest, &decoder_stem(&dir, 0)).unwrap();
-        let e = SemanticReceiver::load(&dir, 0).err().unwrap().to_string();
-        assert!(e.contains("decoder 1"), "{e}");
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -1,8 +1,10 @@
 //! Receive side of the broadcast schemes: frame bytes -> channel -> reconstructed image.
+//! `raw` ([`RawReceiver`]) and `semantic` ([`SemanticReceiver`], around [`crate::codec`]'s
+//! decoder); [`decoder`] picks a follower's receiver.
 
 use crate::channel::Channel;
-use crate::codec::{receivers, SemanticReceiver};
-use ipc_types::broadcast::unpack_bits;
+use crate::codec::{load_decoder, power_normalise, receivers, Decoder};
+use ipc_types::broadcast::{unpack_bits, SemanticFrame};
 use ipc_types::{GrayImage, SchemeId, IMAGE_SIDE};
 use nalgebra::Complex;
 use nn::store::StoreError;
@@ -66,6 +68,55 @@ impl ReceiveScheme for RawReceiver {
     }
 }
 
+/// The `semantic` scheme's receiver: frame -> levels -> power normalisation -> this
+/// follower's channel -> its decoder.
+pub struct SemanticReceiver {
+    decoder: Decoder,
+    bits: u8,
+}
+
+impl SemanticReceiver {
+    /// Loads decoder `index` of the codec directory `dir`.
+    pub fn load(dir: &Path, index: usize) -> Result<Self, StoreError> {
+        let l = load_decoder(dir, index)?;
+        Ok(Self {
+            decoder: l.decoder,
+            bits: l.manifest.bits,
+        })
+    }
+
+    /// The decoder.
+    pub fn decoder(&self) -> &Decoder {
+        &self.decoder
+    }
+}
+
+impl ReceiveScheme for SemanticReceiver {
+    fn id(&self) -> SchemeId {
+        SchemeId::Semantic
+    }
+
+    fn decode(&mut self, payload: &[u8], channel: &mut Channel) -> Result<GrayImage, DecodeError> {
+        let frame = SemanticFrame::from_bytes(payload)
+            .map_err(|e| DecodeError::Malformed(e.to_string()))?;
+        let n = self.decoder.symbols();
+        if frame.bits != self.bits || frame.indices.len() != n {
+            return Err(DecodeError::Malformed(format!(
+                "frame of {} values of {} bits, this decoder reads {n} of {}",
+                frame.indices.len(),
+                frame.bits,
+                self.bits
+            )));
+        }
+        let sent = power_normalise(&frame.values());
+        let noise = channel.equalised_noise_real(n);
+        let received: Vec<f32> = sent.iter().zip(&noise).map(|(s, z)| s + z).collect();
+        self.decoder
+            .reconstruct(&received)
+            .map_err(|e| DecodeError::Model(e.to_string()))
+    }
+}
+
 /// The receiver of a scheme for follower `follower_id`: for `semantic`, decoder
 /// `follower_id mod K` of the codec directory `codec_dir` (K decoders were trained).
 pub fn decoder(
@@ -85,8 +136,12 @@ pub fn decoder(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::codec::{decoder_stem, DecoderManifest, DECODER_CHANNELS};
+    use candle_core::{DType, Device};
+    use candle_nn::{VarBuilder, VarMap};
     use ipc_types::broadcast::pack_bits;
     use ipc_types::config::ChannelKind;
+    use nn::store;
 
     #[test]
     fn raw_bit_error_rate_matches_bpsk_theory() {
@@ -115,5 +170,51 @@ mod tests {
             RawReceiver.decode(&payload[..10], &mut clean),
             Err(DecodeError::TooShort { .. })
         ));
+    }
+
+    #[test]
+    fn receiver_checks_frames_and_decodes_through_its_channel() {
+        let dir = std::env::temp_dir().join(format!("follower-codec-{}", std::process::id()));
+        let vm = VarMap::new();
+        let d = Decoder::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), 16).unwrap();
+        let manifest = DecoderManifest {
+            index: 1,
+            receivers: 2,
+            symbols: 16,
+            bits: 4,
+            channels: DECODER_CHANNELS.to_vec(),
+            training: serde_json::Value::Null,
+            metrics: serde_json::Value::Null,
+        };
+        store::save(&vm, &manifest, &decoder_stem(&dir, 1)).unwrap();
+        let mut rx = SemanticReceiver::load(&dir, 1).unwrap();
+        let values: Vec<f32> = (0..16).map(|i| (i as f32 / 8.0) - 1.0).collect();
+        let frame = SemanticFrame::from_values(&values, 4);
+        // At 100 dB the receiver decodes exactly what the decoder makes of the clean frame.
+        let mut ch = Channel::new(ChannelKind::Awgn, 100.0, 3);
+        let got = rx.decode(&frame.to_bytes(), &mut ch).unwrap();
+        let want = d.reconstruct(&power_normalise(&frame.values())).unwrap();
+        let diff = got
+            .pixels
+            .iter()
+            .zip(&want.pixels)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(diff < 1e-4, "{diff}");
+        // Wrong bit depth, wrong length, garbage: errors, not panics.
+        let other = SemanticFrame::from_values(&values, 5).to_bytes();
+        assert!(matches!(
+            rx.decode(&other, &mut ch),
+            Err(DecodeError::Malformed(_))
+        ));
+        let short = SemanticFrame::from_values(&values[..8], 4).to_bytes();
+        assert!(rx.decode(&short, &mut ch).is_err());
+        assert!(rx.decode(&[1, 2], &mut ch).is_err());
+        // Wrong index in the manifest, missing files.
+        assert!(SemanticReceiver::load(&dir, 0).is_err());
+        store::save(&vm, &manifest, &decoder_stem(&dir, 0)).unwrap();
+        let e = SemanticReceiver::load(&dir, 0).err().unwrap().to_string();
+        assert!(e.contains("decoder 1"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

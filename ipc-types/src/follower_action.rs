@@ -65,7 +65,7 @@ impl FollowerAction {
             format_version: FORMAT_VERSION,
             id,
             tick,
-            stamp_ns: crate::services::now_ns(),
+            stamp_ns: crate::stamp::now_ns(),
             accel,
             mode,
             n_obstacles_seen: 0,

@@ -7,6 +7,7 @@
 //! - [`world_state`], [`follower_action`], [`broadcast`]: one file per message on the wire.
 //! - [`services`]: instance names, service names, and the one place that creates or opens
 //!   every iceoryx2 service with the same limits.
+//! - [`stamp`]: the wall-clock stamp on every message.
 //! - [`footprint`]: the leader's camera footprint (pixel <-> world) and the grayscale image
 //!   type that crosses from the leader's renderer to the followers' decoders.
 //! - [`config`]: `config/default.toml` as typed, validated structs.
@@ -23,6 +24,7 @@ pub mod footprint;
 pub mod limits;
 pub mod process;
 pub mod services;
+pub mod stamp;
 pub mod world_state;
 
 pub use broadcast::{BroadcastHeader, SchemeId};

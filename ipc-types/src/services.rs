@@ -132,14 +132,6 @@ pub fn follower_node_name(id: usize) -> String {
     format!("follower-{id}")
 }
 
-/// Wall clock in ns since the Unix epoch (0 if the clock is before it).
-pub fn now_ns() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0)
-}
-
 type Svc = ipc::Service;
 type FrameFactory = publish_subscribe::PortFactory<Svc, [u8], BroadcastHeader>;
 

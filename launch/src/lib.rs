@@ -1,25 +1,20 @@
-//! The launcher: supervises the swarm's processes and hosts the offline commands.
+//! The launcher: runs a swarm as real processes and reports what happened.
 //!
 //! Layout:
 //! - [`supervisor`]: spawn, watch, fault-inject, stop and reap world, leader, followers.
 //! - [`monitor`]: the launcher's read-only view of the world state over iceoryx2.
 //! - [`report`]: the run summary.
-//! - [`plot`]: `trajectory.png` and its CSV.
-//! - [`bench`]: the lockstep benchmark.
-//! - [`eval`]: offline evaluations (`swarm eval formation`).
-//! - [`train`]: `swarm train policy` (MAPPO teachers and distillation).
-//! - [`progress`]: progress lines for long jobs.
-//! - [`render`]: pictures of what the leader sees and the followers reconstruct.
+//! - [`trajectory`]: `trajectory.png` and its CSV.
+//! - [`bench`]: the lockstep benchmark (real processes per swarm size).
+//!
+//! The offline commands (`swarm train`, `swarm eval`, `swarm bench codec|policy`,
+//! `swarm render`) live in the `lab` crate; the binary only dispatches into it.
 //!
 //! Invariant: only this crate uses tokio; it composes the other crates and never steps the
-//! physics or decides an action itself.
+//! physics or decides an action itself; it holds no training or evaluation code.
 
 pub mod bench;
-pub mod eval;
 pub mod monitor;
-pub mod plot;
-pub mod progress;
-pub mod render;
 pub mod report;
 pub mod supervisor;
-pub mod train;
+pub mod trajectory;

@@ -2,7 +2,6 @@
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use ipc_types::config::Layout;
 use ipc_types::{Instance, SwarmConfig};
 use launch::report::RunReport;
 use launch::supervisor::{self, KillPlan, SwarmSpec};
@@ -59,7 +58,7 @@ enum Cmd {
         /// Run directory (default: runs/<run-id>).
         #[arg(long)]
         run_dir: Option<PathBuf>,
-        /// Run id used for the default run directory.
+        /// Run id used for the default run directory (default: `<date>-<time>-n<N>`, UTC).
         #[arg(long)]
         run_id: Option<String>,
         /// Broadcast scheme, overriding `broadcast.scheme`: semantic or raw.
@@ -119,14 +118,14 @@ enum TrainCmd {
         #[command(flatten)]
         common: Common,
         #[command(flatten)]
-        args: launch::train::detector::DetectorTrainArgs,
+        args: lab::detector::train::DetectorTrainArgs,
     },
     /// The semantic codec: PPO-trained encoder + K decoders, and the w/t MSE baseline.
     Codec {
         #[command(flatten)]
         common: Common,
         #[command(flatten)]
-        args: launch::train::codec::CodecTrainArgs,
+        args: lab::codec::train::CodecTrainArgs,
         /// Threads for candle and the kernels.
         #[arg(long, default_value_t = 2)]
         threads: usize,
@@ -135,57 +134,8 @@ enum TrainCmd {
     Policy {
         #[command(flatten)]
         common: Common,
-        /// Swarm sizes with a teacher each.
-        #[arg(long, value_delimiter = ',', default_value = "3,4,5,6,7,8")]
-        sizes: Vec<usize>,
-        /// Obstacle sources to train: semantic (broadcast estimates) and/or decaf (local).
-        #[arg(long, value_delimiter = ',', default_value = "semantic,decaf")]
-        sources: Vec<String>,
-        /// Iterations of stages a, b, c.
-        #[arg(long, value_delimiter = ',')]
-        iterations: Option<Vec<usize>>,
-        /// Parallel episodes per iteration.
-        #[arg(long)]
-        n_envs: Option<usize>,
-        /// Steps per training episode.
-        #[arg(long)]
-        horizon: Option<u64>,
-        /// Seed of scenarios, initialisation and sampling.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Entropy bonus coefficient.
-        #[arg(long)]
-        entropy: Option<f64>,
-        /// PPO minibatch size (samples).
-        #[arg(long)]
-        minibatch: Option<usize>,
-        /// PPO epochs per iteration.
-        #[arg(long)]
-        ppo_epochs: Option<usize>,
-        /// Initial log standard deviation of the actor's Gaussian.
-        #[arg(long)]
-        initial_log_std: Option<f64>,
-        /// Actor learning rate of stage (b) (the obstacle part alone).
-        #[arg(long)]
-        obstacle_lr: Option<f64>,
-        /// Share of obstacle episodes (stages b, c, distillation) with the wall layout.
-        #[arg(long)]
-        wall_fraction: Option<f64>,
-        /// Train every size's stage (a) from scratch instead of from the next smaller size.
-        #[arg(long)]
-        no_warm_start: bool,
-        /// Threads for candle and the kernels.
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
-        /// Where the shipped weights go.
-        #[arg(long, default_value = "models/policy")]
-        out: PathBuf,
-        /// Checkpoints (resume by running the same command again).
-        #[arg(long, default_value = "runs/train-policy")]
-        work: PathBuf,
-        /// Per-iteration CSVs.
-        #[arg(long, default_value = "results/policy/training")]
-        results: PathBuf,
+        #[command(flatten)]
+        args: lab::policy::train::PolicyTrainArgs,
     },
 }
 
@@ -196,14 +146,14 @@ enum EvalCmd {
         #[command(flatten)]
         common: Common,
         #[command(flatten)]
-        args: launch::eval::detector::DetectorEvalArgs,
+        args: lab::detector::eval::DetectorEvalArgs,
     },
     /// SSIM/PSNR vs SNR of the codecs over AWGN and Rayleigh: Figures 6-9, grid, export.
     Codec {
         #[command(flatten)]
         common: Common,
         #[command(flatten)]
-        args: launch::eval::codec::CodecEvalArgs,
+        args: lab::codec::eval::CodecEvalArgs,
         /// Threads for candle and the kernels.
         #[arg(long, default_value_t = 2)]
         threads: usize,
@@ -212,75 +162,16 @@ enum EvalCmd {
     Formation {
         #[command(flatten)]
         common: Common,
-        /// SemanticBC-DecAF policy stem.
-        #[arg(long, default_value = "models/policy/semantic/hybrid")]
-        semantic_policy: PathBuf,
-        /// DecAF policy stem.
-        #[arg(long, default_value = "models/policy/decaf/hybrid")]
-        decaf_policy: PathBuf,
-        /// Swarm sizes.
-        #[arg(long, value_delimiter = ',', default_value = "3,4,5,6,7,8")]
-        sizes: Vec<usize>,
-        /// Broadcast SNRs (dB).
-        #[arg(
-            long,
-            value_delimiter = ',',
-            default_value = "-2,5,10",
-            allow_negative_numbers = true
-        )]
-        snr_db: Vec<f64>,
-        /// Episodes per point (paired seeds).
-        #[arg(long, default_value_t = 50)]
-        episodes: usize,
-        /// Figure 14: starting sizes.
-        #[arg(long, value_delimiter = ',', default_value = "8,6,4")]
-        removal_sizes: Vec<usize>,
-        /// Figure 14: episodes per curve.
-        #[arg(long, default_value_t = 10)]
-        removal_episodes: usize,
-        /// Figure 14: noise (m) on position estimates for the noisy curves.
-        #[arg(long, default_value_t = 0.1)]
-        removal_noise: f64,
-        /// Obstacle layouts: the first writes into `--out` (with Figure 14), each other into
-        /// `--out/<layout>` (Figure 13 and the tables only).
-        #[arg(long, value_delimiter = ',', default_value = "wall,scattered")]
-        layouts: Vec<String>,
-        /// Output directory.
-        #[arg(long, default_value = "results/formation")]
-        out: PathBuf,
-        /// Episodes run in parallel (one thread each).
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
+        #[command(flatten)]
+        args: lab::formation::FormationEvalArgs,
     },
     /// Success rate and steps to formation of a policy on fresh seeded episodes (in-process,
     /// broadcast estimates modelled as Gaussian noise on the true obstacle positions).
     Policy {
         #[command(flatten)]
         common: Common,
-        /// Policy stem (`<stem>.safetensors` + `<stem>.json`).
-        #[arg(long, default_value = "models/policy/semantic/hybrid")]
-        policy: PathBuf,
-        /// Obstacle source: semantic or decaf.
-        #[arg(long, default_value = "semantic")]
-        source: String,
-        /// Swarm sizes.
-        #[arg(long, value_delimiter = ',', default_value = "3,4,5,6,7,8")]
-        sizes: Vec<usize>,
-        /// Episodes per size.
-        #[arg(long, default_value_t = 50)]
-        episodes: usize,
-        /// Noise (m) on broadcast estimates.
-        #[arg(long, default_value_t = 0.05)]
-        noise: f64,
-        /// First scenario seed (training uses seeds far below 1e9).
-        #[arg(long, default_value_t = 1_000_000_000)]
-        seed: u64,
-        /// Obstacle layout: scattered or wall (default: the config's).
-        #[arg(long)]
-        layout: Option<String>,
-        /// Probability that a broadcast estimate misses an obstacle for a whole episode.
-        #[arg(long, default_value_t = 0.0)]
-        miss: f64,
+        #[command(flatten)]
+        args: lab::policy::eval::PolicyEvalArgs,
     },
 }
 
@@ -332,12 +223,22 @@ fn bin_dir(common: &Common) -> Result<PathBuf> {
     }
 }
 
-fn default_run_id() -> String {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0);
-    format!("run-{secs}")
+/// The run id every run gets unless `--run-id` names one: `<date>-<time>-n<N>` in UTC
+/// (`20261217-143325-n8`), with `-2`, `-3`, ... appended when that directory already exists
+/// (two runs started in the same second).
+fn default_run_id(followers: usize) -> String {
+    let stamp = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string();
+    // "2026-12-17T14:33:25Z" -> "20261217-143325"
+    let digits: String = stamp.chars().filter(|c| c.is_ascii_digit()).collect();
+    let base = format!("{}-{}-n{followers}", &digits[..8], &digits[8..14]);
+    let taken = |id: &str| Path::new("runs").join(id).exists();
+    if !taken(&base) {
+        return base;
+    }
+    (2..)
+        .map(|k| format!("{base}-{k}"))
+        .find(|id| !taken(id))
+        .unwrap_or(base)
 }
 
 fn base_spec(common: &Common, followers: usize, run_dir: PathBuf) -> Result<SwarmSpec> {
@@ -359,8 +260,8 @@ fn base_spec(common: &Common, followers: usize, run_dir: PathBuf) -> Result<Swar
 }
 
 fn write_figures(rec: &RunRecord, run_dir: &Path) -> Result<()> {
-    launch::plot::draw_trajectory(rec, &run_dir.join("trajectory.png"))?;
-    launch::plot::write_csv(rec, &run_dir.join("trajectory.csv"))?;
+    launch::trajectory::draw_trajectory(rec, &run_dir.join("trajectory.png"))?;
+    launch::trajectory::write_csv(rec, &run_dir.join("trajectory.csv"))?;
     Ok(())
 }
 
@@ -393,7 +294,7 @@ async fn run() -> Result<()> {
             controller,
         } => {
             let run_dir = run_dir.unwrap_or_else(|| {
-                PathBuf::from("runs").join(run_id.unwrap_or_else(default_run_id))
+                PathBuf::from("runs").join(run_id.unwrap_or_else(|| default_run_id(followers)))
             });
             let mut spec = base_spec(&common, followers, run_dir.clone())?;
             if scheme.is_some() || extraction.is_some() || controller.is_some() {
@@ -484,7 +385,7 @@ async fn run() -> Result<()> {
                 snr_db.iter().all(|s| s.is_finite()),
                 "--snr-db values must be finite"
             );
-            for f in launch::render::render(&cfg, seed, followers, &snr_db, &out)? {
+            for f in lab::render::render(&cfg, seed, followers, &snr_db, &out)? {
                 println!("{}", f.display());
             }
             Ok(())
@@ -494,14 +395,14 @@ async fn run() -> Result<()> {
         } => {
             ipc_types::process::init_logging(Some(&args.work), "train-detector")?;
             let cfg = SwarmConfig::load(&common.config)?;
-            launch::train::detector::run(&args, &cfg)
+            lab::detector::train::run(&args, &cfg)
         }
         Cmd::Eval {
             which: EvalCmd::Detector { common, args },
         } => {
             ipc_types::process::init_logging(Some(&args.out), "eval-detector")?;
             let cfg = SwarmConfig::load(&common.config)?;
-            launch::eval::detector::run(&args, &cfg)
+            lab::detector::eval::run(&args, &cfg)
         }
         Cmd::Train {
             which:
@@ -514,110 +415,15 @@ async fn run() -> Result<()> {
             nn::set_threads(threads)?;
             ipc_types::process::init_logging(Some(&args.work), "train-codec")?;
             let cfg = SwarmConfig::load(&common.config)?;
-            nn::install(|| launch::train::codec::run(&cfg, &args))
+            nn::install(|| lab::codec::train::run(&cfg, &args))
         }
         Cmd::Train {
-            which:
-                TrainCmd::Policy {
-                    common,
-                    sizes,
-                    sources,
-                    iterations,
-                    n_envs,
-                    horizon,
-                    seed,
-                    entropy,
-                    minibatch,
-                    ppo_epochs,
-                    initial_log_std,
-                    obstacle_lr,
-                    wall_fraction,
-                    no_warm_start,
-                    threads,
-                    out,
-                    work,
-                    results,
-                },
+            which: TrainCmd::Policy { common, args },
         } => {
-            nn::set_threads(threads)?;
-            ipc_types::process::init_logging(Some(&work), "train-policy")?;
+            nn::set_threads(args.threads)?;
+            ipc_types::process::init_logging(Some(&args.work), "train-policy")?;
             let cfg = SwarmConfig::load(&common.config)?;
-            let mut tc = launch::train::PolicyTrainConfig {
-                sizes,
-                seed,
-                ..Default::default()
-            };
-            for &n in &tc.sizes {
-                anyhow::ensure!(
-                    (1..=8).contains(&n),
-                    "--sizes: {n} is outside 1..=8 (the observation holds 7 neighbours)"
-                );
-            }
-            if let Some(it) = iterations {
-                anyhow::ensure!(
-                    it.len() == 3,
-                    "--iterations takes three counts (stages a,b,c), got {it:?}"
-                );
-                tc.iterations = [it[0], it[1], it[2]];
-            }
-            if let Some(w) = wall_fraction {
-                anyhow::ensure!(
-                    (0.0..=1.0).contains(&w),
-                    "--wall-fraction must be in [0, 1], got {w}"
-                );
-                tc.wall_fraction = w;
-            }
-            if let Some(e) = n_envs {
-                anyhow::ensure!(e > 0, "--n-envs must be >= 1");
-                tc.n_envs = e;
-            }
-            if let Some(h) = horizon {
-                anyhow::ensure!(h > 0, "--horizon must be >= 1");
-                tc.horizon = h;
-            }
-            if let Some(e) = entropy {
-                anyhow::ensure!(
-                    e.is_finite() && e >= 0.0,
-                    "--entropy must be a finite number >= 0, got {e}"
-                );
-                tc.ppo.entropy = e;
-            }
-            if let Some(m) = minibatch {
-                anyhow::ensure!(m >= 2, "--minibatch must be >= 2, got {m}");
-                tc.ppo.minibatch = m;
-            }
-            if let Some(e) = ppo_epochs {
-                anyhow::ensure!(e >= 1, "--ppo-epochs must be >= 1, got {e}");
-                tc.ppo.epochs = e;
-            }
-            if let Some(l) = initial_log_std {
-                anyhow::ensure!(
-                    l.is_finite() && (-5.0..=1.0).contains(&l),
-                    "--initial-log-std must be in [-5, 1], got {l}"
-                );
-                tc.initial_log_std = l;
-            }
-            if let Some(l) = obstacle_lr {
-                anyhow::ensure!(
-                    l.is_finite() && l > 0.0 && l < 1.0,
-                    "--obstacle-lr must be in (0, 1), got {l}"
-                );
-                tc.ppo.obstacle_lr = l;
-            }
-            tc.warm_start = !no_warm_start;
-            for s in &sources {
-                let source = launch::train::source_from_name(s).with_context(|| {
-                    format!("--sources: unknown source {s:?} (semantic, decaf)")
-                })?;
-                let evals = launch::train::train_source(&cfg, &tc, source, &out, &work, &results)?;
-                for e in evals {
-                    println!(
-                        "{s} hybrid N={}: success {:.2}, mean steps {:.0}, obstacle collisions {:.2}",
-                        e.n, e.success_rate, e.mean_steps, e.obstacle_collision_rate
-                    );
-                }
-            }
-            Ok(())
+            lab::policy::train::run(&cfg, &args)
         }
         Cmd::Eval {
             which:
@@ -630,140 +436,27 @@ async fn run() -> Result<()> {
             nn::set_threads(threads)?;
             ipc_types::process::init_logging(Some(&args.out), "eval-codec")?;
             let cfg = SwarmConfig::load(&common.config)?;
-            for f in nn::install(|| launch::eval::codec::run(&cfg, &args))? {
+            for f in nn::install(|| lab::codec::eval::run(&cfg, &args))? {
                 println!("{}", f.display());
             }
             Ok(())
         }
         Cmd::Eval {
-            which:
-                EvalCmd::Formation {
-                    common,
-                    semantic_policy,
-                    decaf_policy,
-                    sizes,
-                    snr_db,
-                    episodes,
-                    removal_sizes,
-                    removal_episodes,
-                    removal_noise,
-                    layouts,
-                    out,
-                    threads,
-                },
+            which: EvalCmd::Formation { common, args },
         } => {
             // One rayon worker per episode; the decoders inside each stay single-threaded
             // (nested rayon calls run on the calling worker).
-            nn::set_threads(threads)?;
-            ipc_types::process::init_logging(Some(&out), "eval-formation")?;
+            nn::set_threads(args.threads)?;
+            ipc_types::process::init_logging(Some(&args.out), "eval-formation")?;
             let cfg = SwarmConfig::load(&common.config)?;
-            anyhow::ensure!(episodes > 0, "--episodes must be >= 1");
-            for &n in sizes.iter().chain(&removal_sizes) {
-                anyhow::ensure!((2..=8).contains(&n), "swarm size {n} is outside 2..=8");
-            }
-            anyhow::ensure!(
-                snr_db.iter().all(|s| s.is_finite()),
-                "--snr-db values must be finite"
-            );
-            let (semantic, _, _) = follower::policy::load(&semantic_policy)?;
-            let (decaf, _, _) = follower::policy::load(&decaf_policy)?;
-            let d = launch::eval::formation::Deciders {
-                decaf: &decaf,
-                semantic: &semantic,
-                classical: follower::controller::ClassicalController::new(&cfg),
-            };
-            let layouts: Vec<Layout> = layouts
-                .iter()
-                .map(|l| {
-                    Layout::from_name(l).with_context(|| {
-                        format!("--layouts: unknown layout {l:?} (scattered, wall)")
-                    })
-                })
-                .collect::<Result<_>>()?;
-            anyhow::ensure!(!layouts.is_empty(), "--layouts needs at least one layout");
-            let progress = launch::progress::Progress::new(0);
-            for (k, &layout) in layouts.iter().enumerate() {
-                let mut cfg = cfg.clone();
-                cfg.scenario.layout = layout;
-                let e = launch::eval::formation::FormationEval {
-                    sizes: sizes.clone(),
-                    snrs: snr_db.clone(),
-                    episodes,
-                    seed: 2_000_000_000,
-                    removal_sizes: if k == 0 {
-                        removal_sizes.clone()
-                    } else {
-                        Vec::new()
-                    },
-                    removal_every: 80,
-                    removal_episodes,
-                    removal_noise_m: removal_noise,
-                };
-                let dir = if k == 0 {
-                    out.clone()
-                } else {
-                    out.join(layout.name())
-                };
-                let lines = launch::eval::formation::run(&cfg, &d, &e, &dir, &progress)?;
-                progress.println(&format!("{} obstacles:", layout.name()));
-                println!("| method | SNR | N | success | ticks to formation (mean ± 95% CI) | obstacle collisions |\n|---|---|---:|---:|---:|---:|");
-                for l in lines {
-                    println!("{l}");
-                }
-                println!("files: {}", dir.display());
-            }
-            progress.finish();
-            Ok(())
+            lab::formation::run(&cfg, &args)
         }
         Cmd::Eval {
-            which:
-                EvalCmd::Policy {
-                    common,
-                    policy,
-                    source,
-                    sizes,
-                    episodes,
-                    noise,
-                    seed,
-                    layout,
-                    miss,
-                },
+            which: EvalCmd::Policy { common, args },
         } => {
-            anyhow::ensure!(
-                (0.0..=1.0).contains(&miss),
-                "--miss must be in [0, 1], got {miss}"
-            );
             nn::set_threads(2)?;
-            let mut cfg = SwarmConfig::load(&common.config)?;
-            if let Some(l) = layout {
-                cfg.scenario.layout = Layout::from_name(&l)
-                    .with_context(|| format!("--layout: unknown layout {l:?} (scattered, wall)"))?;
-            }
-            let source = launch::train::source_from_name(&source).with_context(|| {
-                format!("--source: unknown source {source:?} (semantic, decaf)")
-            })?;
-            anyhow::ensure!(episodes > 0, "--episodes must be >= 1");
-            let (p, manifest, _) = follower::policy::load(&policy)?;
-            println!("policy {} ({})", policy.display(), manifest.kind);
-            println!("| N | episodes | success | mean steps | episodes with obstacle contacts |\n|---:|---:|---:|---:|---:|");
-            for n in sizes {
-                anyhow::ensure!((1..=8).contains(&n), "--sizes: {n} is outside 1..=8");
-                let spec = launch::train::env::EnvSpec {
-                    n_agents: n,
-                    n_obstacles: cfg.scenario.n_obstacles,
-                    horizon: cfg.lockstep.max_ticks,
-                    source,
-                    estimate_noise_m: noise,
-                    wall_fraction: 0.0,
-                    estimate_miss: miss,
-                };
-                let e = launch::train::evaluate(&cfg, &p, spec, episodes, seed)?;
-                println!(
-                    "| {n} | {episodes} | {:.2} | {:.1} | {:.3} |",
-                    e.success_rate, e.mean_steps, e.obstacle_collision_rate
-                );
-            }
-            Ok(())
+            let cfg = SwarmConfig::load(&common.config)?;
+            lab::policy::eval::run(&cfg, &args)
         }
         Cmd::Bench {
             which:
@@ -775,8 +468,8 @@ async fn run() -> Result<()> {
         } => {
             nn::set_threads(threads)?;
             let cfg = SwarmConfig::load(&common.config)?;
-            let tc = launch::train::PolicyTrainConfig::default();
-            println!("{}", launch::bench::policy(&cfg, &tc, iterations)?);
+            let tc = lab::policy::train::PolicyTrainConfig::default();
+            println!("{}", lab::policy::bench::policy(&cfg, &tc, iterations)?);
             Ok(())
         }
         Cmd::Bench {
@@ -785,7 +478,7 @@ async fn run() -> Result<()> {
             nn::set_threads(1)?;
             let cfg = SwarmConfig::load(&common.config)?;
             let codec_dir = PathBuf::from(&cfg.broadcast.codec);
-            println!("{}", launch::bench::codec(&cfg, &codec_dir, frames)?);
+            println!("{}", lab::codec::bench::codec(&cfg, &codec_dir, frames)?);
             Ok(())
         }
         Cmd::Bench {

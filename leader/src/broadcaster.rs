@@ -4,7 +4,8 @@
 use crate::preprocess::semantic_image;
 use crate::render::{AerialCamera, Disc};
 use crate::scheme::{encoder, BroadcastScheme};
-use ipc_types::services::{now_ns, StateWatch, WatchError};
+use ipc_types::services::{StateWatch, WatchError};
+use ipc_types::stamp::now_ns;
 use ipc_types::{
     BroadcastHeader, Footprint, Instance, IpcError, SchemeId, SwarmConfig, SwarmNode, WorldState,
     FORMAT_VERSION,

@@ -10,7 +10,8 @@ use crate::formation::formation_error;
 use crate::record::{Death, DeathReason, EndReason, Frame, RunRecord, WorldSummary, RECORD_FORMAT};
 use crate::scenario::{Scenario, ScenarioError};
 use crate::sim::Sim;
-use ipc_types::services::{follower_node_name, now_ns, Outbox};
+use ipc_types::services::{follower_node_name, Outbox};
+use ipc_types::stamp::now_ns;
 use ipc_types::world_state::STATE_FLAG_DONE;
 use ipc_types::{
     ActionMode, Instance, IpcError, SwarmConfig, SwarmNode, WorldState, FORMAT_VERSION,

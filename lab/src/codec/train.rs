@@ -17,8 +17,8 @@
 //! Rayleigh block fading (each with probability 1/2), and every receiver draws its own SNR
 //! uniformly from `snr_range_db`.
 
+use crate::csv::append_csv;
 use crate::progress::Progress;
-use crate::train::append_csv;
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor, Var, D};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
@@ -791,7 +791,7 @@ impl Trainer {
                 let logits = dec.forward(&y, true)?;
                 let loss = tc.loss.loss(&logits, x)?;
                 let mut g = loss.backward()?;
-                crate::train::mappo::clip_grads(&mut g, &self.dec_vars[k], tc.max_grad_norm)?;
+                crate::ppo::clip_grads(&mut g, &self.dec_vars[k], tc.max_grad_norm)?;
                 self.dec_opts[k].step(&g)?;
                 stats.decoder_loss += loss.to_scalar::<f32>()? as f64
                     / (tc.decoder_steps * self.codec.decoders.len()) as f64;
@@ -823,7 +823,7 @@ impl Trainer {
         )?;
         let logp = gaussian_log_prob(&action, &mean_rows, &log_std)?;
         let ratio = (logp - old_logp)?.exp()?;
-        let policy_loss = crate::train::mappo::clipped_surrogate_loss(&ratio, &adv_t, tc.clip)?;
+        let policy_loss = crate::ppo::clipped_surrogate_loss(&ratio, &adv_t, tc.clip)?;
         let value_loss = (&value_rows - &r_t)?.sqr()?.mean_all()?;
         // The decoder-side term: the mean of every decoder's local loss on what it received,
         // differentiated through the channel into the encoder (the decoders are not stepped).
@@ -838,7 +838,7 @@ impl Trainer {
         let aux = (aux.expect("at least one decoder") / self.codec.decoders.len() as f64)?;
         let total = ((&policy_loss + (&value_loss * tc.value_weight)?)? + (&aux * tc.aux_weight)?)?;
         let mut g = total.backward()?;
-        crate::train::mappo::clip_grads(&mut g, &self.enc_vars, tc.max_grad_norm)?;
+        crate::ppo::clip_grads(&mut g, &self.enc_vars, tc.max_grad_norm)?;
         self.enc_opt.step(&g)?;
         stats.policy_loss = policy_loss.to_scalar::<f32>()? as f64;
         stats.value_loss = value_loss.to_scalar::<f32>()? as f64;
@@ -878,7 +878,7 @@ impl Trainer {
             .chain(self.dec_vars.iter().flatten())
             .cloned()
             .collect();
-        crate::train::mappo::clip_grads(&mut g, &all, tc.max_grad_norm)?;
+        crate::ppo::clip_grads(&mut g, &all, tc.max_grad_norm)?;
         self.enc_opt.step(&g)?;
         Self::record_rewards(&mut stats, &kinds, &reward);
         Ok(stats)
@@ -1270,7 +1270,7 @@ mod tests {
 
     #[test]
     fn ppo_surrogate_sign_and_clipping_on_a_toy_case() {
-        use crate::train::mappo::clipped_surrogate_loss;
+        use crate::ppo::clipped_surrogate_loss;
         // Positive advantage: raising the ratio lowers the loss until 1 + clip, then flat.
         let adv = Tensor::new(&[1f32], &Device::Cpu).unwrap();
         let at = |r: f32| {
@@ -1380,7 +1380,7 @@ mod tests {
         assert_eq!(codec.decoders.len(), 2);
         assert_eq!(manifest.symbols, 32);
         // The shipped files drive the process-side scheme objects.
-        let mut rx = follower::codec::SemanticReceiver::load(&paths.out, 1).unwrap();
+        let mut rx = follower::scheme::SemanticReceiver::load(&paths.out, 1).unwrap();
         let tx = leader::codec::SemanticScheme::load(&paths.out).unwrap();
         let img = dataset_image(&cfg, 3).unwrap();
         let frame = tx.frame(&img).unwrap().to_bytes();

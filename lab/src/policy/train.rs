@@ -2,28 +2,24 @@
 //! then policy distillation into one hybrid policy that serves every size, for each obstacle
 //! source (DecAF: local sensing only; SemanticBC-DecAF: broadcast estimates).
 //!
-//! Layout: [`env`] (vectorised in-process episodes), [`mappo`] (the learner), this file
-//! (stages, teachers, distillation, files, CSVs).
+//! This file: stages, teachers, distillation, files, CSVs; the episodes are
+//! [`super::env`], the learner [`super::mappo`].
 
-pub mod codec;
-pub mod detector;
-pub mod env;
-pub mod mappo;
-
+use super::env::{self, EnvSpec, VecEnv};
+use super::eval::{evaluate, EvalStats};
+use super::mappo::{self, Learner, PpoConfig, Stage, UpdateStats};
+use crate::csv::append_csv;
 use crate::progress::Progress;
 use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
-use env::{EnvSpec, VecEnv};
 use follower::observation::{ObstacleSource, OBS_DIM};
 use follower::policy::{self, FormationPolicy, PolicyManifest};
 use ipc_types::SwarmConfig;
-use mappo::{Learner, PpoConfig, Stage, UpdateStats};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -146,23 +142,6 @@ fn episode_row(
         sps: samples as f64 / secs.max(1e-9),
         update: u,
     }
-}
-
-/// Appends rows to a CSV, writing the header first when the file is new.
-pub fn append_csv(path: &Path, header: &str, line: &str) -> Result<()> {
-    let new = !path.exists();
-    if let Some(d) = path.parent() {
-        std::fs::create_dir_all(d)?;
-    }
-    let mut f = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(path)?;
-    if new {
-        writeln!(f, "{header}")?;
-    }
-    writeln!(f, "{line}")?;
-    Ok(())
 }
 
 const ITER_HEADER: &str = "stage,iteration,agent_steps,episodic_return,success_rate,final_error,obstacle_collision_rate,sps,policy_loss,value_loss,entropy,approx_kl,clipfrac,explained_variance";
@@ -469,60 +448,6 @@ pub fn save_policy(
     Ok(())
 }
 
-/// How a policy did on fresh seeded episodes (deterministic actions).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct EvalStats {
-    /// Followers.
-    pub n: usize,
-    /// Episodes.
-    pub episodes: usize,
-    /// Fraction that reached the formation within the cap.
-    pub success_rate: f64,
-    /// Mean ticks to formation over the successful episodes.
-    pub mean_steps: f64,
-    /// Fraction with a follower-obstacle contact.
-    pub obstacle_collision_rate: f64,
-    /// Mean per-agent return.
-    pub mean_return: f64,
-}
-
-/// Runs `episodes` episodes of `spec` with the policy's mean action.
-pub fn evaluate(
-    cfg: &SwarmConfig,
-    policy: &FormationPolicy,
-    spec: EnvSpec,
-    episodes: usize,
-    seed: u64,
-) -> Result<EvalStats> {
-    let (n, horizon) = (spec.n_agents, spec.horizon);
-    let mut env = VecEnv::new(cfg, spec, episodes, seed)?;
-    let m = episodes * n;
-    for _ in 0..horizon {
-        let (obs, _) = env.observe();
-        let flat: Vec<f32> = obs.iter().flatten().copied().collect();
-        let mean: Vec<f32> = policy
-            .forward(&Tensor::from_vec(flat, (m, OBS_DIM), &Device::Cpu)?, true)?
-            .flatten_all()?
-            .to_vec1()?;
-        let accel: Vec<nalgebra::Vector2<f64>> = mean
-            .chunks(2)
-            .map(|a| nalgebra::Vector2::new(a[0] as f64, a[1] as f64) * policy.accel_scale)
-            .collect();
-        env.step(&accel)?;
-    }
-    let eps = env.finish()?;
-    let ok: Vec<u64> = eps.iter().filter_map(|e| e.formed_at).collect();
-    Ok(EvalStats {
-        n,
-        episodes,
-        success_rate: ok.len() as f64 / episodes as f64,
-        mean_steps: ok.iter().sum::<u64>() as f64 / ok.len().max(1) as f64,
-        obstacle_collision_rate: eps.iter().filter(|e| e.obstacle_collisions > 0).count() as f64
-            / episodes as f64,
-        mean_return: eps.iter().map(|e| e.ret).sum::<f64>() / episodes as f64,
-    })
-}
-
 /// Trains every teacher and the hybrid for `source`; writes them under `out/<source>/`.
 pub fn train_source(
     cfg: &SwarmConfig,
@@ -616,6 +541,142 @@ pub fn train_source(
     Ok(evals)
 }
 
+/// The command line of `swarm train policy`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PolicyTrainArgs {
+    /// Swarm sizes with a teacher each.
+    #[arg(long, value_delimiter = ',', default_value = "3,4,5,6,7,8")]
+    pub sizes: Vec<usize>,
+    /// Obstacle sources to train: semantic (broadcast estimates) and/or decaf (local).
+    #[arg(long, value_delimiter = ',', default_value = "semantic,decaf")]
+    pub sources: Vec<String>,
+    /// Iterations of stages a, b, c.
+    #[arg(long, value_delimiter = ',')]
+    pub iterations: Option<Vec<usize>>,
+    /// Parallel episodes per iteration.
+    #[arg(long)]
+    pub n_envs: Option<usize>,
+    /// Steps per training episode.
+    #[arg(long)]
+    pub horizon: Option<u64>,
+    /// Seed of scenarios, initialisation and sampling.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Entropy bonus coefficient.
+    #[arg(long)]
+    pub entropy: Option<f64>,
+    /// PPO minibatch size (samples).
+    #[arg(long)]
+    pub minibatch: Option<usize>,
+    /// PPO epochs per iteration.
+    #[arg(long)]
+    pub ppo_epochs: Option<usize>,
+    /// Initial log standard deviation of the actor's Gaussian.
+    #[arg(long)]
+    pub initial_log_std: Option<f64>,
+    /// Actor learning rate of stage (b) (the obstacle part alone).
+    #[arg(long)]
+    pub obstacle_lr: Option<f64>,
+    /// Share of obstacle episodes (stages b, c, distillation) with the wall layout.
+    #[arg(long)]
+    pub wall_fraction: Option<f64>,
+    /// Train every size's stage (a) from scratch instead of from the next smaller size.
+    #[arg(long)]
+    pub no_warm_start: bool,
+    /// Threads for candle and the kernels.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Where the shipped weights go.
+    #[arg(long, default_value = "models/policy")]
+    pub out: PathBuf,
+    /// Checkpoints (resume by running the same command again).
+    #[arg(long, default_value = "runs/train-policy")]
+    pub work: PathBuf,
+    /// Per-iteration CSVs.
+    #[arg(long, default_value = "results/policy/training")]
+    pub results: PathBuf,
+}
+
+/// `swarm train policy`: validates the options, then trains each source's teachers and
+/// hybrid and prints the hybrids' evaluation.
+pub fn run(cfg: &SwarmConfig, args: &PolicyTrainArgs) -> Result<()> {
+    let mut tc = PolicyTrainConfig {
+        sizes: args.sizes.clone(),
+        seed: args.seed,
+        ..Default::default()
+    };
+    for &n in &tc.sizes {
+        anyhow::ensure!(
+            (1..=8).contains(&n),
+            "--sizes: {n} is outside 1..=8 (the observation holds 7 neighbours)"
+        );
+    }
+    if let Some(it) = &args.iterations {
+        anyhow::ensure!(
+            it.len() == 3,
+            "--iterations takes three counts (stages a,b,c), got {it:?}"
+        );
+        tc.iterations = [it[0], it[1], it[2]];
+    }
+    if let Some(w) = args.wall_fraction {
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&w),
+            "--wall-fraction must be in [0, 1], got {w}"
+        );
+        tc.wall_fraction = w;
+    }
+    if let Some(e) = args.n_envs {
+        anyhow::ensure!(e > 0, "--n-envs must be >= 1");
+        tc.n_envs = e;
+    }
+    if let Some(h) = args.horizon {
+        anyhow::ensure!(h > 0, "--horizon must be >= 1");
+        tc.horizon = h;
+    }
+    if let Some(e) = args.entropy {
+        anyhow::ensure!(
+            e.is_finite() && e >= 0.0,
+            "--entropy must be a finite number >= 0, got {e}"
+        );
+        tc.ppo.entropy = e;
+    }
+    if let Some(m) = args.minibatch {
+        anyhow::ensure!(m >= 2, "--minibatch must be >= 2, got {m}");
+        tc.ppo.minibatch = m;
+    }
+    if let Some(e) = args.ppo_epochs {
+        anyhow::ensure!(e >= 1, "--ppo-epochs must be >= 1, got {e}");
+        tc.ppo.epochs = e;
+    }
+    if let Some(l) = args.initial_log_std {
+        anyhow::ensure!(
+            l.is_finite() && (-5.0..=1.0).contains(&l),
+            "--initial-log-std must be in [-5, 1], got {l}"
+        );
+        tc.initial_log_std = l;
+    }
+    if let Some(l) = args.obstacle_lr {
+        anyhow::ensure!(
+            l.is_finite() && l > 0.0 && l < 1.0,
+            "--obstacle-lr must be in (0, 1), got {l}"
+        );
+        tc.ppo.obstacle_lr = l;
+    }
+    tc.warm_start = !args.no_warm_start;
+    for s in &args.sources {
+        let source = source_from_name(s)
+            .with_context(|| format!("--sources: unknown source {s:?} (semantic, decaf)"))?;
+        let evals = train_source(cfg, &tc, source, &args.out, &args.work, &args.results)?;
+        for e in evals {
+            println!(
+                "{s} hybrid N={}: success {:.2}, mean steps {:.0}, obstacle collisions {:.2}",
+                e.n, e.success_rate, e.mean_steps, e.obstacle_collision_rate
+            );
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -655,7 +716,7 @@ mod tests {
     fn clipped_surrogate_on_a_toy_case() {
         let ratio = Var::new(&[1.5f32, 0.5, 1.1], &Device::Cpu).unwrap();
         let adv = Tensor::new(&[1.0f32, -1.0, 2.0], &Device::Cpu).unwrap();
-        let loss = mappo::clipped_surrogate_loss(ratio.as_tensor(), &adv, 0.2).unwrap();
+        let loss = crate::ppo::clipped_surrogate_loss(ratio.as_tensor(), &adv, 0.2).unwrap();
         // min(1.5, 1.2) = 1.2; min(-0.5, -0.8) = -0.8; min(2.2, 2.2) = 2.2 -> loss -(2.6)/3.
         assert!((loss.to_scalar::<f32>().unwrap() + 2.6 / 3.0).abs() < 1e-6);
         let g = loss.backward().unwrap();

@@ -18,11 +18,11 @@
 //!   index + 1) and the detector's detections (every candidate above 0.001, as mAP uses).
 //! - `summary.json`: everything above in one file.
 
-use crate::plot::{line_chart, register_font, ChartSpec, Curve};
-use crate::train::detector::{
+use crate::detector::train::{
     detect_all, metrics_of, scenes, scheme_reconstruction, test_images, Condition,
     ConditionMetrics, DetectorTrainArgs, Reconstruct, Scene, SensorNoise,
 };
+use crate::plot::{line_chart, register_font, ChartSpec, Curve};
 use anyhow::{Context, Result};
 use follower::detector::metrics::{coco_dets, coco_gt, ConfusionMatrix};
 use follower::detector::{positions, BBox, Detection, Detector};
@@ -785,7 +785,7 @@ pub fn run(args: &DetectorEvalArgs, cfg: &SwarmConfig) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::train::detector::raw_reconstruction;
+    use crate::detector::train::raw_reconstruction;
 
     #[test]
     fn position_matching_and_percentiles_by_hand() {
@@ -828,7 +828,7 @@ mod tests {
             &csv,
             format!(
                 "{}\n0,1,1e-3,0.1,0.01,0,1.0,clean,3,0.5,0.4,0.3,0.1\n0,1,1e-3,0.1,0.01,0,1.0,awgn-5db,3,0.4,0.3,0.2,0.1\n0,1,1e-3,0.1,0.01,0,1.0,awgn-5db-sensor,3,0.3,0.3,0.1,0.05\n1,2,1e-3,0.1,0.01,0,1.0,clean,3,0.6,0.5,0.4,0.2\n1,2,1e-3,0.1,0.01,0,1.0,awgn-5db,3,0.5,0.4,0.3,0.2\n1,2,1e-3,0.1,0.01,0,1.0,awgn-5db-sensor,3,0.4,0.4,0.2,0.1\n",
-                crate::train::detector::EPOCH_HEADER
+                crate::detector::train::EPOCH_HEADER
             ),
         )
         .unwrap();

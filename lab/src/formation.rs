@@ -9,6 +9,8 @@
 //! obstacle position estimates, and the classical controller for reference.
 
 use crate::plot::register_font;
+use crate::progress::Progress;
+use crate::stats::mean_ci;
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use follower::channel::Channel;
@@ -18,7 +20,7 @@ use follower::observation::{self, OBS_DIM};
 use follower::policy::FormationPolicy;
 use follower::scheme::{decoder, ReceiveScheme};
 use follower::sensor::{fuse, observe, BroadcastTracks, ObstacleEstimate, ObstacleMemory};
-use ipc_types::config::ChannelKind;
+use ipc_types::config::{ChannelKind, Layout};
 use ipc_types::{SchemeId, SwarmConfig};
 use leader::broadcaster::camera;
 use leader::preprocess::semantic_image;
@@ -31,7 +33,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use world::lockstep::wire_state;
 use world::{Scenario, Sim};
 
@@ -228,20 +230,6 @@ pub fn run_episode(
     ))
 }
 
-/// Mean and 95% confidence half-width (normal approximation).
-pub fn mean_ci(xs: &[f64]) -> (f64, f64) {
-    if xs.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
-    let n = xs.len() as f64;
-    let m = xs.iter().sum::<f64>() / n;
-    if xs.len() < 2 {
-        return (m, 0.0);
-    }
-    let var = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0);
-    (m, 1.96 * (var / n).sqrt())
-}
-
 /// The evaluation's settings.
 #[derive(Debug, Clone)]
 pub struct FormationEval {
@@ -266,7 +254,7 @@ pub struct FormationEval {
 /// Runs everything on `cfg`'s obstacle layout and writes `out/episodes.csv`,
 /// `out/summary.csv`, `out/fig13-steps.png`, `out/paired.csv` and, unless `removal_sizes`
 /// is empty, `out/fig14-reward.csv` and `out/fig14-reward.png`.
-pub fn run(
+pub fn evaluate_layout(
     cfg: &SwarmConfig,
     d: &Deciders,
     e: &FormationEval,
@@ -549,20 +537,116 @@ fn plot_rewards(curves: &[(usize, String, Vec<f64>)], every: u64, path: &Path) -
     Ok(())
 }
 
+/// The command line of `swarm eval formation`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct FormationEvalArgs {
+    /// SemanticBC-DecAF policy stem.
+    #[arg(long, default_value = "models/policy/semantic/hybrid")]
+    pub semantic_policy: PathBuf,
+    /// DecAF policy stem.
+    #[arg(long, default_value = "models/policy/decaf/hybrid")]
+    pub decaf_policy: PathBuf,
+    /// Swarm sizes.
+    #[arg(long, value_delimiter = ',', default_value = "3,4,5,6,7,8")]
+    pub sizes: Vec<usize>,
+    /// Broadcast SNRs (dB).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "-2,5,10",
+        allow_negative_numbers = true
+    )]
+    pub snr_db: Vec<f64>,
+    /// Episodes per point (paired seeds).
+    #[arg(long, default_value_t = 50)]
+    pub episodes: usize,
+    /// Figure 14: starting sizes.
+    #[arg(long, value_delimiter = ',', default_value = "8,6,4")]
+    pub removal_sizes: Vec<usize>,
+    /// Figure 14: episodes per curve.
+    #[arg(long, default_value_t = 10)]
+    pub removal_episodes: usize,
+    /// Figure 14: noise (m) on position estimates for the noisy curves.
+    #[arg(long, default_value_t = 0.1)]
+    pub removal_noise: f64,
+    /// Obstacle layouts: the first writes into `--out` (with Figure 14), each other into
+    /// `--out/<layout>` (Figure 13 and the tables only).
+    #[arg(long, value_delimiter = ',', default_value = "wall,scattered")]
+    pub layouts: Vec<String>,
+    /// Output directory.
+    #[arg(long, default_value = "results/formation")]
+    pub out: PathBuf,
+    /// Episodes run in parallel (one thread each).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+}
+
+/// `swarm eval formation`: every layout of `--layouts`, printing a table per layout.
+pub fn run(cfg: &SwarmConfig, args: &FormationEvalArgs) -> Result<()> {
+    anyhow::ensure!(args.episodes > 0, "--episodes must be >= 1");
+    for &n in args.sizes.iter().chain(&args.removal_sizes) {
+        anyhow::ensure!((2..=8).contains(&n), "swarm size {n} is outside 2..=8");
+    }
+    anyhow::ensure!(
+        args.snr_db.iter().all(|s| s.is_finite()),
+        "--snr-db values must be finite"
+    );
+    let (semantic, _, _) = follower::policy::load(&args.semantic_policy)?;
+    let (decaf, _, _) = follower::policy::load(&args.decaf_policy)?;
+    let d = Deciders {
+        decaf: &decaf,
+        semantic: &semantic,
+        classical: ClassicalController::new(cfg),
+    };
+    let layouts: Vec<Layout> = args
+        .layouts
+        .iter()
+        .map(|l| {
+            Layout::from_name(l)
+                .with_context(|| format!("--layouts: unknown layout {l:?} (scattered, wall)"))
+        })
+        .collect::<Result<_>>()?;
+    anyhow::ensure!(!layouts.is_empty(), "--layouts needs at least one layout");
+    let progress = Progress::new(0);
+    for (k, &layout) in layouts.iter().enumerate() {
+        let mut cfg = cfg.clone();
+        cfg.scenario.layout = layout;
+        let e = FormationEval {
+            sizes: args.sizes.clone(),
+            snrs: args.snr_db.clone(),
+            episodes: args.episodes,
+            seed: 2_000_000_000,
+            removal_sizes: if k == 0 {
+                args.removal_sizes.clone()
+            } else {
+                Vec::new()
+            },
+            removal_every: 80,
+            removal_episodes: args.removal_episodes,
+            removal_noise_m: args.removal_noise,
+        };
+        let dir = if k == 0 {
+            args.out.clone()
+        } else {
+            args.out.join(layout.name())
+        };
+        let lines = evaluate_layout(&cfg, &d, &e, &dir, &progress)?;
+        progress.println(&format!("{} obstacles:", layout.name()));
+        println!("| method | SNR | N | success | ticks to formation (mean ± 95% CI) | obstacle collisions |\n|---|---|---:|---:|---:|---:|");
+        for l in lines {
+            println!("{l}");
+        }
+        println!("files: {}", dir.display());
+    }
+    progress.finish();
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::DType;
     use candle_nn::{VarBuilder, VarMap};
-
-    #[test]
-    fn mean_ci_by_hand() {
-        let (m, ci) = mean_ci(&[1.0, 2.0, 3.0, 4.0]);
-        assert_eq!(m, 2.5);
-        // sample sd = sqrt(5/3); 1.96 * sd / 2
-        assert!((ci - 1.96 * (5.0f64 / 3.0).sqrt() / 2.0).abs() < 1e-12);
-        assert_eq!(mean_ci(&[7.0]), (7.0, 0.0));
-    }
 
     #[test]
     fn episodes_run_through_the_pipeline_and_removals_shrink_the_swarm() {

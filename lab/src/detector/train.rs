@@ -23,8 +23,8 @@
 //! mAP@0.5:0.95, averaged over the test conditions) is shipped as
 //! `<out>/<name>.safetensors` + `.json`.
 
+use crate::csv::append_csv;
 use crate::progress::Progress;
-use crate::train::append_csv;
 use anyhow::{bail, Context, Result};
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
@@ -1320,7 +1320,7 @@ mod tests {
             println!("{r:?}");
         }
         // The evaluation of the result: comparison table and position errors.
-        let eval = crate::eval::detector::DetectorEvalArgs {
+        let eval = crate::detector::eval::DetectorEvalArgs {
             detector: out.stem.clone(),
             training_csv: dir.join("results/detector.csv"),
             test_images: 100,
@@ -1334,7 +1334,7 @@ mod tests {
             out: dir.join("eval"),
         };
         let (summary, table) =
-            nn::install(|| crate::eval::detector::evaluate(&eval, &cfg, &mut raw_reconstruction()))
+            nn::install(|| crate::detector::eval::evaluate(&eval, &cfg, &mut raw_reconstruction()))
                 .unwrap();
         for l in table {
             println!("{l}");

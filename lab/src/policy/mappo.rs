@@ -8,6 +8,7 @@
 //! `epochs` passes over the batch in minibatches update actor and critic.
 
 use super::env::{EpisodeStats, VecEnv, CRITIC_DIM};
+use crate::ppo::{clip_grads, clipped_surrogate_loss};
 use candle_core::{DType, Device, Tensor, Var, D};
 use candle_nn::{linear, AdamW, Linear, Module, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use follower::observation::OBS_DIM;
@@ -186,17 +187,6 @@ pub fn gae(
     (adv, ret)
 }
 
-/// PPO's clipped surrogate as a loss: `-mean(min(r A, clip(r, 1 - c, 1 + c) A))`.
-pub fn clipped_surrogate_loss(
-    ratio: &Tensor,
-    adv: &Tensor,
-    clip: f64,
-) -> candle_core::Result<Tensor> {
-    let s1 = (ratio * adv)?;
-    let s2 = (ratio.clamp(1.0 - clip, 1.0 + clip)? * adv)?;
-    s1.minimum(&s2)?.mean_all()?.neg()
-}
-
 /// The centralised critic: (B, CRITIC_DIM) -> (B,).
 pub struct Critic {
     l1: Linear,
@@ -324,30 +314,6 @@ pub struct Learner {
 
 fn t2(data: &[f32], rows: usize, cols: usize) -> candle_core::Result<Tensor> {
     Tensor::from_slice(data, (rows, cols), &Device::Cpu)
-}
-
-/// Scales the gradients of `vars` down so that their joint norm is at most `max_norm`.
-pub fn clip_grads(
-    grads: &mut candle_core::backprop::GradStore,
-    vars: &[Var],
-    max_norm: f64,
-) -> candle_core::Result<()> {
-    let mut sq = 0f64;
-    for v in vars {
-        if let Some(g) = grads.get(v.as_tensor()) {
-            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-        }
-    }
-    let norm = sq.sqrt();
-    if norm > max_norm {
-        let s = max_norm / (norm + 1e-6);
-        for v in vars {
-            if let Some(g) = grads.remove(v.as_tensor()) {
-                grads.insert(v.as_tensor(), (g * s)?);
-            }
-        }
-    }
-    Ok(())
 }
 
 impl Learner {

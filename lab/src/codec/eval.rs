@@ -16,8 +16,9 @@
 //! PSNR: an image's MSE is floored at (0.5/255)^2, half an 8-bit step (PSNR <= 54.15 dB),
 //! so a perfect reconstruction (the raw scheme at high SNR) has a finite value.
 
+use crate::codec::train::{reconstruct, Codec, ImageSet};
 use crate::plot::{line_chart, register_font, ChartSpec, Curve};
-use crate::train::codec::{reconstruct, Codec, ImageSet};
+use crate::stats::mean_ci;
 use anyhow::{bail, Context, Result};
 use candle_core::Tensor;
 use follower::channel::Channel;
@@ -159,10 +160,6 @@ fn score(a: &GrayImage, b: &GrayImage) -> Result<(f64, f64)> {
         nn::metrics::ssim(&a.pixels, &b.pixels, a.side, 1.0)?,
         psnr_floored(&a.pixels, &b.pixels),
     ))
-}
-
-fn mean_ci(xs: &[f64]) -> (f64, f64) {
-    crate::eval::formation::mean_ci(xs)
 }
 
 /// Runs the evaluation; returns the files written.

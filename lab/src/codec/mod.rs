@@ -1,0 +1,6 @@
+//! The semantic broadcast codec offline (paper Section 3.1): [`train`] the PPO codec and
+//! the w/t MSE baseline, [`eval`] the transmission figures, [`bench`] the per-frame cost.
+
+pub mod bench;
+pub mod eval;
+pub mod train;
