@@ -21,6 +21,10 @@
 //!   [`metrics::ssim_batch`] and [`metrics::psnr`].
 //! - [`error`]: the error type, [`NnError`].
 //!
+//! # Invariant
+//! Knows nothing of the swarm: depends only on candle, gemm, rayon, serde and thiserror;
+//! all `unsafe` is the one checked wrapper in `gemm`.
+//!
 //! # Threads
 //! The ops use the current rayon pool; candle's own ops read `RAYON_NUM_THREADS` on every
 //! matmul and, when it is unset, re-read `/proc/cpuinfo` each time (70-120 us per call). Call

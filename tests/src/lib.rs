@@ -1,6 +1,14 @@
 //! Harness for the end-to-end tests: starts the real binaries (built by
 //! `cargo build --workspace --bins`) as separate processes in a swarm instance of their own,
 //! watches the world state over iceoryx2, injects faults, and cleans up on drop.
+//!
+//! Layout: this file is the harness ([`Swarm`] starts world, leader and followers with a
+//! config of the test's own, [`run_launcher`] runs the `swarm` binary, [`serial`] keeps the
+//! tests one at a time, [`config_with`] writes an edited config); `tests/e2e.rs` holds the
+//! tests themselves.
+//!
+//! Invariant: the tests observe the processes only as a user could (iceoryx2 services, exit
+//! statuses, the files a run leaves); they never link the processes' loops in-process.
 
 use ipc_types::{Instance, SwarmConfig, SwarmNode, WorldState};
 use nix::sys::signal::{kill, Signal};
