@@ -6,8 +6,9 @@
 #   launch/swarm.sh [N] [extra `swarm run` options, e.g. --seed 3 --no-kill]
 #
 # Leaves runs/<date>-<time>-n<N>/ (UTC, as every `swarm run` names its directory): logs/<process>.log, trajectory.png, trajectory.csv,
-# trajectory.bin (the world's record) and summary.json. Exit 0 when both formations were
-# reached.
+# trajectory.bin (the world's record), images/ (the leader's and follower 0's image logs),
+# run.mcap (all of it for Foxglove, docs/recording.md) and summary.json. Exit 0 when both
+# formations were reached.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 n="${1:-8}"

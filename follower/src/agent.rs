@@ -5,24 +5,30 @@
 //! Fallback: when the newest frame is older than `broadcast.stale_ticks` ticks and
 //! `broadcast.stale_ms` milliseconds (leader dead, or frames lost), obstacles come from local sensing only; the action carries
 //! `ActionMode::FALLBACK` and the switch is logged both ways.
+//!
+//! With `record_images`, each reconstruction the decoder produces is appended to an image
+//! log (what the follower really had, for the run's MCAP recording).
 
 use crate::channel::Channel;
 use crate::controller::ClassicalController;
 use crate::extract::ObstacleFinder;
 use crate::observation::ObstacleSource;
 use crate::policy::FormationPolicy;
+use crate::safety::SafetyLayer;
 use crate::scheme::{decoder, ReceiveScheme};
 use crate::sensor::{
     fuse, observe, BroadcastTracks, LocalObservation, ObstacleEstimate, ObstacleMemory, SensorError,
 };
 use ipc_types::config::ChannelKind;
+use ipc_types::image_log::{ImageLogError, ImageLogWriter, ImageRecord, LinkSide};
 use ipc_types::services::{follower_node_name, StateWatch, WatchError};
+use ipc_types::stamp::now_ns;
 use ipc_types::{
     ActionMode, FollowerAction, Footprint, Instance, IpcError, SchemeId, SwarmConfig, SwarmNode,
 };
 use nalgebra::Vector2;
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 use tracing::{debug, info, info_span, warn};
@@ -40,6 +46,8 @@ pub struct FollowerArgs {
     pub snr_db: f64,
     /// Seed of this follower's channel noise.
     pub channel_seed: u64,
+    /// Image log to append each decoded reconstruction to (none: no recording).
+    pub record_images: Option<PathBuf>,
 }
 
 impl FollowerArgs {
@@ -51,6 +59,7 @@ impl FollowerArgs {
             channel: cfg.channel.kind,
             snr_db: cfg.channel.snr_db,
             channel_seed: cfg.channel.seed + id as u64,
+            record_images: None,
         }
     }
 }
@@ -82,6 +91,9 @@ pub enum FollowerError {
         scheme: &'static str,
         source: nn::store::StoreError,
     },
+    /// The image log asked for cannot be created.
+    #[error(transparent)]
+    ImageLog(#[from] ImageLogError),
 }
 
 /// What the follower did.
@@ -99,8 +111,18 @@ pub struct FollowerSummary {
     pub fallback_entries: u64,
     /// Mean decode + extraction time per frame, microseconds.
     pub mean_decode_us: f64,
-    /// Mean controller time per tick, microseconds.
+    /// Mean controller time per tick (decision + safety layer), microseconds.
     pub mean_act_us: f64,
+    /// Ticks on which the safety layer changed the action.
+    pub safety_changed: u64,
+    /// Ticks on which it found no admissible action.
+    pub safety_infeasible: u64,
+    /// Sum of its corrections |a_safe - a_commanded| (m/s^2), for the mean.
+    pub safety_correction_sum: f64,
+    /// Largest correction (m/s^2).
+    pub safety_correction_max: f64,
+    /// Reconstructions appended to the image log.
+    pub recorded_images: u64,
 }
 
 /// The decision maker: the classical baseline or the learned policy.
@@ -109,7 +131,7 @@ enum Controller {
     Policy {
         policy: FormationPolicy,
         source: ObstacleSource,
-        formation_radius: f64,
+        shape: world::formation::Shape,
     },
 }
 
@@ -126,7 +148,7 @@ impl Controller {
             Ok(Self::Policy {
                 policy,
                 source,
-                formation_radius: cfg.formation.radius,
+                shape: world::formation::Shape::of(&cfg.formation),
             })
         } else {
             Ok(Self::Classical(ClassicalController::new(cfg)))
@@ -150,14 +172,14 @@ impl Controller {
             Self::Policy {
                 policy,
                 source,
-                formation_radius,
+                shape,
             } => {
                 let seen = match source {
                     ObstacleSource::Local => &obs.local_obstacles[..],
                     ObstacleSource::Broadcast => obstacles,
                 };
                 let route = memory.route_map(local, seen, fusion_distance);
-                let v = crate::observation::build(obs, seen, &route, *formation_radius);
+                let v = crate::observation::build(obs, seen, &route, *shape);
                 Ok((policy.act(&v)?, ActionMode::POLICY))
             }
         }
@@ -172,13 +194,19 @@ struct Belief {
 }
 
 /// Runs follower `args.id` until the world ends the episode, the world goes silent, the
-/// world declares us dead, or `stop` is raised.
+/// world declares us dead, or `stop` is raised. A write failure of the image log is logged
+/// and ends the recording, not the follower.
 pub fn run(
     cfg: &SwarmConfig,
     args: &FollowerArgs,
     stop: &AtomicBool,
 ) -> Result<FollowerSummary, FollowerError> {
     let id = args.id;
+    let mut image_log = args
+        .record_images
+        .as_deref()
+        .map(ImageLogWriter::create)
+        .transpose()?;
     let node = SwarmNode::create(&args.instance, &follower_node_name(id))?;
     let mut states = StateWatch::new(
         node.world_state_inbox()?,
@@ -202,6 +230,7 @@ pub fn run(
     );
     let footprint = Footprint::new(Vector2::zeros(), cfg.arena.half_size);
     let controller = Controller::from_config(cfg)?;
+    let safety = SafetyLayer::from_config(cfg);
     let finder = ObstacleFinder::from_config(cfg)?;
     info!(finder = finder.name(), "obstacle finder ready");
     info!(agent = id, instance = args.instance.as_str(), channel = ?args.channel, snr_db = args.snr_db, "follower up");
@@ -282,6 +311,22 @@ pub fn run(
                             .decode(&payload, &mut channel)
                             .map_err(|e| e.to_string())
                     })
+                    .inspect(|image| {
+                        let Some(log) = image_log.as_mut() else {
+                            return;
+                        };
+                        let record = ImageRecord::from_gray(
+                            header.tick,
+                            header.frame_id,
+                            now_ns(),
+                            LinkSide::Follower { id: id as u32 },
+                            image,
+                        );
+                        if let Err(e) = log.append(&record) {
+                            warn!(error = %e, "image log failed; recording stops");
+                            image_log = None;
+                        }
+                    })
                     .and_then(|image| {
                         finder
                             .find(&image, &footprint)
@@ -338,6 +383,33 @@ pub fn run(
             &mut memory,
             cfg.extraction.fusion_distance,
         )?;
+        // Whatever decided, the action passes the safety layer before it leaves.
+        let a = match safety.filter_observed(&obs, a) {
+            Ok(safe) => {
+                if safe.changed {
+                    mode |= ActionMode::SAFETY;
+                    s.safety_changed += 1;
+                    s.safety_correction_sum += safe.correction;
+                    s.safety_correction_max = s.safety_correction_max.max(safe.correction);
+                }
+                if safe.infeasible {
+                    mode |= ActionMode::SAFETY_INFEASIBLE;
+                    s.safety_infeasible += 1;
+                    warn!(
+                        correction = safe.correction,
+                        "safety: no admissible action; sent the least-violating one"
+                    );
+                }
+                safe.accel
+            }
+            Err(e) => {
+                // Only non-finite input gets here (a controller's NaN): brake instead.
+                warn!(error = %e, "safety layer refused the action; braking");
+                mode |= ActionMode::SAFETY;
+                s.safety_changed += 1;
+                safety.brake(obs.vel)
+            }
+        };
         act_time += t0.elapsed();
         if stale {
             mode |= ActionMode::FALLBACK;
@@ -351,5 +423,6 @@ pub fn run(
     }
     s.mean_decode_us = decode_time.as_secs_f64() * 1e6 / s.frames.max(1) as f64;
     s.mean_act_us = act_time.as_secs_f64() * 1e6 / s.ticks.max(1) as f64;
+    s.recorded_images = image_log.map_or(0, |log| log.records());
     Ok(s)
 }

@@ -19,13 +19,13 @@ use crate::route::navigation_offset;
 use crate::sensor::{LocalObservation, ObstacleEstimate};
 use ipc_types::config::{ControllerConfig, SwarmConfig};
 use nalgebra::Vector2;
-use world::formation::slot;
+use world::formation::{slot, Shape};
 
 /// The classical controller.
 #[derive(Debug, Clone)]
 pub struct ClassicalController {
     c: ControllerConfig,
-    formation_radius: f64,
+    shape: Shape,
     agent_radius: f64,
     dt: f64,
     damping: f64,
@@ -42,7 +42,7 @@ impl ClassicalController {
     pub fn new(cfg: &SwarmConfig) -> Self {
         Self {
             c: cfg.controller.clone(),
-            formation_radius: cfg.formation.radius,
+            shape: Shape::of(&cfg.formation),
             agent_radius: cfg.physics.agent_radius,
             dt: cfg.physics.dt,
             damping: cfg.physics.damping,
@@ -57,7 +57,7 @@ impl ClassicalController {
             obs.formation_size,
             obs.rank,
             obs.pos + obs.target_rel,
-            self.formation_radius,
+            self.shape,
         )
     }
 

@@ -5,13 +5,15 @@
 //! Layout:
 //! - [`sensor`]: the sensor model, the only code that reads ground truth; obstacle fusion.
 //! - [`channel`]: AWGN / Rayleigh block fading, one seeded channel per follower.
-//! - [`codec`]: the semantic decoder, its local loss, and the `semantic` receiver.
-//! - [`scheme`]: the receive side of each broadcast scheme.
+//! - [`codec`]: the semantic decoder network and its local loss.
+//! - [`scheme`]: the receive side of each broadcast scheme (`raw`; `semantic` around
+//!   [`codec`]'s decoder).
 //! - [`extract`]: connected components -> obstacle positions (the classical baseline).
 //! - [`controller`]: the classical formation + obstacle-avoidance controller.
 //! - [`observation`]: the formation policy's input vector.
 //! - [`policy`]: the learned formation policy (MAPPO actor) and its weight files.
 //! - [`route`]: the shortest way to the slot around the known obstacles (navigation input).
+//! - [`safety`]: the safety layer every action passes before it is published.
 //! - [`agent`]: the follower's loop over iceoryx2.
 //!
 //! Invariant: a follower never reads another follower's state except through the sensor
@@ -26,5 +28,6 @@ pub mod extract;
 pub mod observation;
 pub mod policy;
 pub mod route;
+pub mod safety;
 pub mod scheme;
 pub mod sensor;

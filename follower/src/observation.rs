@@ -26,7 +26,7 @@ use crate::route::navigation_offset;
 use crate::sensor::{LocalObservation, ObstacleEstimate};
 use nalgebra::Vector2;
 use std::ops::Range;
-use world::formation::slot;
+use world::formation::{slot, Shape};
 
 /// Neighbours in the vector: the largest swarm of the paper (8) minus one.
 pub const MAX_NEIGHBOURS: usize = 7;
@@ -78,7 +78,7 @@ pub fn build(
     obs: &LocalObservation,
     obstacles: &[ObstacleEstimate],
     route_obstacles: &[ObstacleEstimate],
-    formation_radius: f64,
+    shape: Shape,
 ) -> [f32; OBS_DIM] {
     let mut v = [0f32; OBS_DIM];
     v[0] = obs.vel.x as f32;
@@ -86,7 +86,7 @@ pub fn build(
     v[2] = obs.target_rel.x as f32 / TARGET_SCALE;
     v[3] = obs.target_rel.y as f32 / TARGET_SCALE;
     let target = obs.pos + obs.target_rel;
-    let goal = slot(obs.formation_size, obs.rank, target, formation_radius);
+    let goal = slot(obs.formation_size, obs.rank, target, shape);
     let mut to_slot = navigation_offset(obs.pos, goal, route_obstacles);
     v[6] = (to_slot.x * SLOT_FINE_GAIN).clamp(-1.0, 1.0) as f32;
     v[7] = (to_slot.y * SLOT_FINE_GAIN).clamp(-1.0, 1.0) as f32;
@@ -129,6 +129,11 @@ pub fn build(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    const SHAPE: Shape = Shape {
+        radius: 0.5,
+        min_spacing: 0.2,
+    };
     use crate::sensor::Neighbour;
 
     fn obs(neighbours: usize) -> LocalObservation {
@@ -164,7 +169,7 @@ mod tests {
             center: Vector2::new(1.5, 1.0),
             radius: 0.25,
         };
-        let v = build(&obs(2), &[far, near], &[], 0.5);
+        let v = build(&obs(2), &[far, near], &[], SHAPE);
         assert_eq!(&v[0..4], &[0.5, -0.5, 0.5, 0.5]);
         // Slot of rank 0 in the triangle around (3, 3): (3, 3.5); offset (2, 2.5) clipped to 2 m.
         let s = Vector2::new(v[4] as f64, v[5] as f64);
@@ -189,7 +194,7 @@ mod tests {
         let mut at = obs(0);
         at.pos = Vector2::new(3.0, 3.5 - 0.03);
         at.target_rel = Vector2::new(3.0, 3.0) - at.pos;
-        let w = build(&at, &[], &[], 0.5);
+        let w = build(&at, &[], &[], SHAPE);
         assert!(
             (w[7] - 0.3).abs() < 1e-5 && w[6].abs() < 1e-6,
             "{:?}",
@@ -200,14 +205,14 @@ mod tests {
     #[test]
     fn slot_features_follow_the_route_around_route_obstacles_only() {
         let o = obs(2);
-        let plain = build(&o, &[], &[], 0.5);
+        let plain = build(&o, &[], &[], SHAPE);
         // An obstacle on the straight line to the slot (3, 3.5), 1.5 m out.
         let dir = Vector2::new(2.0, 2.5).normalize();
         let block = ObstacleEstimate {
             center: o.pos + dir * 1.5,
             radius: 0.25,
         };
-        let routed = build(&o, &[], &[block], 0.5);
+        let routed = build(&o, &[], &[block], SHAPE);
         let a = Vector2::new(plain[4] as f64, plain[5] as f64);
         let b = Vector2::new(routed[4] as f64, routed[5] as f64);
         let turn = a.angle(&b);
@@ -228,7 +233,7 @@ mod tests {
                 radius: 0.2,
             })
             .collect();
-        let v = build(&obs(10), &many, &[], 0.5);
+        let v = build(&obs(10), &many, &[], SHAPE);
         assert!(v[8..43].chunks(5).all(|c| c[4] == 1.0), "7 neighbours kept");
         assert_eq!(v[8], 0.1, "nearest neighbour first");
         assert!(v[44..68].chunks(4).all(|c| c[3] == 1.0));

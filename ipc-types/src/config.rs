@@ -146,6 +146,10 @@ pub struct FormationConfig {
     pub radius: f64,
     /// Success when the Hausdorff error is at most this, in metres.
     pub success_error: f64,
+    /// Least distance between two slots, metres: beyond what one ring of `radius` holds,
+    /// the pattern becomes concentric rings (`world::formation`). At least what the safety
+    /// layer keeps between two followers (`2 * physics.agent_radius + safety.margin`).
+    pub min_slot_spacing: f64,
 }
 
 /// Weights of the per-agent reward terms (used by the MAPPO training).
@@ -168,6 +172,9 @@ pub struct RewardConfig {
     /// Bonus per agent per step while the swarm is in formation (Hausdorff error at most
     /// `formation.success_error`): the precision the success test asks for.
     pub formed_bonus: f64,
+    /// Weight of the speed penalty (per `max_speed`) while an agent is within
+    /// `formation.success_error` of its slot: a formed follower should hold still.
+    pub hover: f64,
 }
 
 /// Episode and lockstep timing.
@@ -284,6 +291,34 @@ pub struct ControllerConfig {
     pub separation_gain: f64,
 }
 
+/// Which safety layer the followers apply to every action before publishing it.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum SafetyKind {
+    /// No layer: the controller's action is published as it is.
+    None,
+    /// The reciprocal discrete-time barrier on the next velocity (`follower::safety`).
+    #[default]
+    Barrier,
+}
+
+/// The follower's safety layer (`follower::safety`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SafetyConfig {
+    /// `barrier` or `none`.
+    pub kind: SafetyKind,
+    /// Kept free beyond touching: followers' centres stay `2 * agent_radius + margin`
+    /// apart, and `margin` from an obstacle's edge (m).
+    pub margin: f64,
+    /// Share of the braking the pair (or the follower, for an obstacle) could do that the
+    /// barrier counts on, in (0, 1]: the rest is left for the other constraints.
+    pub brake_share: f64,
+    /// Sideways velocity (m/s) added to the objective, to the right of a neighbour the
+    /// command heads straight into: breaks the symmetric stalls of reciprocal avoidance.
+    pub sidestep: f64,
+}
+
 /// The launcher's demo run.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -309,6 +344,7 @@ pub struct SwarmConfig {
     pub channel: ChannelConfig,
     pub extraction: ExtractionConfig,
     pub controller: ControllerConfig,
+    pub safety: SafetyConfig,
     pub launch: LaunchConfig,
 }
 
@@ -445,6 +481,16 @@ impl SwarmConfig {
         let f = &self.formation;
         positive("formation.radius", f.radius)?;
         positive("formation.success_error", f.success_error)?;
+        let held_apart = 2.0 * p.agent_radius + self.safety.margin;
+        if !(f.min_slot_spacing.is_finite() && f.min_slot_spacing >= held_apart) {
+            return Err(invalid(
+                "formation.min_slot_spacing",
+                format!(
+                    "must be at least 2 * physics.agent_radius + safety.margin = {held_apart}, got {}",
+                    f.min_slot_spacing
+                ),
+            ));
+        }
         let r = &self.reward;
         for (k, v) in [
             ("reward.formation", r.formation),
@@ -454,6 +500,7 @@ impl SwarmConfig {
             ("reward.approach", r.approach),
             ("reward.collision", r.collision),
             ("reward.formed_bonus", r.formed_bonus),
+            ("reward.hover", r.hover),
         ] {
             non_negative(k, v)?;
         }
@@ -573,6 +620,15 @@ impl SwarmConfig {
         }
         non_negative("controller.obstacle_gain", c.obstacle_gain)?;
         non_negative("controller.separation_gain", c.separation_gain)?;
+        let sf = &self.safety;
+        non_negative("safety.margin", sf.margin)?;
+        if !(sf.brake_share > 0.0 && sf.brake_share <= 1.0) {
+            return Err(invalid(
+                "safety.brake_share",
+                format!("must be in (0, 1], got {}", sf.brake_share),
+            ));
+        }
+        non_negative("safety.sidestep", sf.sidestep)?;
         Ok(())
     }
 

@@ -14,10 +14,38 @@ impl ActionMode {
     pub const CLASSICAL: u32 = 2;
     /// The learned formation policy produced the action.
     pub const POLICY: u32 = 4;
+    /// The safety layer changed the controller's action.
+    pub const SAFETY: u32 = 8;
+    /// The safety layer found no admissible action and sent its least-violating one.
+    pub const SAFETY_INFEASIBLE: u32 = 16;
+
+    /// Every flag with its name in recordings.
+    pub const NAMED: [(u32, &'static str); 5] = [
+        (Self::FALLBACK, "fallback"),
+        (Self::CLASSICAL, "classical"),
+        (Self::POLICY, "policy"),
+        (Self::SAFETY, "safety"),
+        (Self::SAFETY_INFEASIBLE, "safety_infeasible"),
+    ];
 
     /// Whether `flag` is set.
     pub fn has(self, flag: u32) -> bool {
         self.0 & flag != 0
+    }
+
+    /// The names of the set flags, lowest bit first; a bit this build does not know is
+    /// named `bit<k>` (a newer peer's flag, kept visible rather than dropped).
+    pub fn names(self) -> Vec<String> {
+        (0..u32::BITS)
+            .map(|k| 1u32 << k)
+            .filter(|bit| self.0 & bit != 0)
+            .map(
+                |bit| match Self::NAMED.iter().find(|(flag, _)| *flag == bit) {
+                    Some((_, name)) => name.to_string(),
+                    None => format!("bit{}", bit.trailing_zeros()),
+                },
+            )
+            .collect()
     }
 }
 
@@ -103,6 +131,14 @@ mod tests {
     #[test]
     fn layout_is_deliberate() {
         assert_eq!(core::mem::size_of::<FollowerAction>(), 48);
+    }
+
+    #[test]
+    fn mode_names_decode_every_bit() {
+        assert!(ActionMode(0).names().is_empty());
+        let m = ActionMode(ActionMode::POLICY | ActionMode::FALLBACK | 1 << 9);
+        assert_eq!(m.names(), ["fallback", "policy", "bit9"]);
+        assert_eq!(ActionMode(ActionMode::CLASSICAL).names(), ["classical"]);
     }
 
     #[test]

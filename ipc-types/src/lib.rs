@@ -13,6 +13,8 @@
 //! - [`config`]: `config/default.toml` as typed, validated structs.
 //! - [`process`]: the arguments every process takes, one log file per process, the
 //!   termination flag and the exit status.
+//! - [`image_log`]: the file of images the leader encoded or a follower decoded, which the
+//!   launcher exports to the run's MCAP recording.
 //!
 //! Invariant: nothing here knows about physics, rendering or control; it only fixes what
 //! two processes must agree on.
@@ -21,6 +23,7 @@ pub mod broadcast;
 pub mod config;
 pub mod follower_action;
 pub mod footprint;
+pub mod image_log;
 pub mod limits;
 pub mod process;
 pub mod services;

@@ -18,6 +18,7 @@ use follower::controller::ClassicalController;
 use follower::extract::ObstacleFinder;
 use follower::observation::{self, OBS_DIM};
 use follower::policy::FormationPolicy;
+use follower::safety::SafetyLayer;
 use follower::scheme::{decoder, ReceiveScheme};
 use follower::sensor::{fuse, observe, BroadcastTracks, ObstacleEstimate, ObstacleMemory};
 use ipc_types::config::{ChannelKind, Layout};
@@ -34,6 +35,7 @@ use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use world::formation::Shape;
 use world::lockstep::wire_state;
 use world::{Scenario, Sim};
 
@@ -46,6 +48,9 @@ pub enum Method {
     SemanticBc(f64),
     /// The classical controller with broadcast obstacles at this SNR.
     Classical(f64),
+    /// The classical controller with local obstacles only (the stress runs beyond the
+    /// paper's sizes, where decoding for every follower would dominate the cost).
+    ClassicalLocal,
 }
 
 impl Method {
@@ -55,29 +60,46 @@ impl Method {
             Method::DecAf => "DecAF".into(),
             Method::SemanticBc(_) => "SemanticBC-DecAF".into(),
             Method::Classical(_) => "classical".into(),
+            Method::ClassicalLocal => "classical (local)".into(),
         }
     }
 
     /// SNR of the broadcast, if used.
     pub fn snr(self) -> Option<f64> {
         match self {
-            Method::DecAf => None,
+            Method::DecAf | Method::ClassicalLocal => None,
             Method::SemanticBc(s) | Method::Classical(s) => Some(s),
         }
     }
 }
 
-/// One episode's outcome.
+/// One episode's outcome: everything that happened, contacts of both kinds included.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Episode {
     /// First tick in formation.
     pub formed_at: Option<u64>,
-    /// Follower-obstacle plus follower-follower contact onsets.
-    pub collisions: u64,
+    /// Follower-follower contact onsets.
+    pub agent_contacts: u64,
     /// Follower-obstacle contact onsets.
-    pub obstacle_collisions: u64,
+    pub obstacle_contacts: u64,
+    /// Smallest centre distance between two live followers (m).
+    pub min_separation: f64,
+    /// Smallest gap between a follower's and an obstacle's edge (m).
+    pub min_obstacle_gap: f64,
+    /// Mean speed of the live followers over the held ticks after the formation was first
+    /// reached (m/s); `None` if it was not reached or nothing was held.
+    pub hover_speed: Option<f64>,
+    /// Mean formation error over the same ticks (m).
+    pub hover_error: Option<f64>,
+    /// Mean |a| of the published accelerations over every live follower-tick (m/s^2).
+    pub effort: f64,
+    /// Share of follower-ticks on which the safety layer changed the action.
+    pub safety_changed: f64,
+    /// Mean |a_safe - a_commanded| where it did (m/s^2).
+    pub safety_correction: f64,
+    /// Follower-ticks on which it found no admissible action.
+    pub safety_infeasible: u64,
 }
-
 /// The deciders, shared across episodes.
 pub struct Deciders<'a> {
     /// Policy for DecAF.
@@ -92,6 +114,9 @@ pub struct Deciders<'a> {
 /// (down to two); `estimate_noise_m` adds Gaussian noise to the obstacle positions the
 /// method works from (the decoded ones, or DecAF's local ones).
 /// Returns the outcome and the total reward per tick.
+/// Without removals, the episode goes on for `hold_ticks` after the formation is first
+/// reached, to measure how steadily it is held. Every action passes the follower's own
+/// safety layer (`safety.kind`), as in the processes.
 #[allow(clippy::too_many_arguments)]
 pub fn run_episode(
     cfg: &SwarmConfig,
@@ -102,6 +127,7 @@ pub fn run_episode(
     max_ticks: u64,
     removal_every: u64,
     estimate_noise_m: f64,
+    hold_ticks: u64,
 ) -> Result<(Episode, Vec<f64>)> {
     let sc = Scenario::generate(cfg, seed, n)?;
     let mut sim = Sim::new(cfg, sc);
@@ -132,14 +158,22 @@ pub fn run_episode(
         })
         .collect();
     // Each follower decodes with its own receiver (decoder id mod K of the codec).
-    let mut decoders: Vec<Box<dyn ReceiveScheme>> = (0..n)
-        .map(|id| decoder(scheme, codec_dir, id))
-        .collect::<Result<_, _>>()?;
+    let mut decoders: Vec<Box<dyn ReceiveScheme>> = if method.snr().is_some() {
+        (0..n)
+            .map(|id| decoder(scheme, codec_dir, id))
+            .collect::<Result<_, _>>()?
+    } else {
+        Vec::new()
+    };
     let finder = ObstacleFinder::from_config(cfg)?;
     let mut rewards = Vec::with_capacity(max_ticks as usize);
     let mut formed_at = None;
     let mut memories = vec![ObstacleMemory::default(); n];
     let mut tracks = vec![BroadcastTracks::default(); n];
+    let safety = SafetyLayer::from_config(cfg);
+    let (mut effort_sum, mut follower_ticks) = (0.0, 0u64);
+    let (mut changed, mut correction_sum, mut infeasible) = (0u64, 0.0, 0u64);
+    let (mut hover_speed_sum, mut hover_error_sum, mut held) = (0.0, 0.0, 0u64);
     for tick in 0..max_ticks {
         if removal_every > 0 && tick > 0 && tick % removal_every == 0 && sim.formation_size() > 2 {
             let ids = sim.alive_ids();
@@ -149,6 +183,7 @@ pub fn run_episode(
         let ids = sim.alive_ids();
         let mut obs_rows: Vec<[f32; OBS_DIM]> = Vec::with_capacity(ids.len());
         let mut accel = vec![Vector2::zeros(); n];
+        let mut seen = Vec::with_capacity(ids.len());
         for &id in &ids {
             let o = observe(cfg, &state, id)?;
             let mut perturb = |est: &mut Vec<ObstacleEstimate>| {
@@ -179,16 +214,20 @@ pub fn run_episode(
             let fd = cfg.extraction.fusion_distance;
             let route = memories[id].route_map(&o.local_obstacles, &obstacles, fd);
             match method {
-                Method::Classical(_) => accel[id] = d.classical.act(&o, &obstacles, &route),
+                Method::Classical(_) | Method::ClassicalLocal => {
+                    accel[id] = d.classical.act(&o, &obstacles, &route)
+                }
                 _ => obs_rows.push(observation::build(
                     &o,
                     &obstacles,
                     &route,
-                    cfg.formation.radius,
+                    Shape::of(&cfg.formation),
                 )),
             }
+            seen.push(o);
         }
-        if !matches!(method, Method::Classical(_)) && !ids.is_empty() {
+        let learned = !matches!(method, Method::Classical(_) | Method::ClassicalLocal);
+        if learned && !ids.is_empty() {
             let policy = if method == Method::DecAf {
                 d.decaf
             } else {
@@ -207,7 +246,28 @@ pub fn run_episode(
                     Vector2::new(mean[2 * k] as f64, mean[2 * k + 1] as f64) * policy.accel_scale;
             }
         }
+        for o in &seen {
+            let safe = safety.filter_observed(o, accel[o.id])?;
+            if safe.changed {
+                changed += 1;
+                correction_sum += safe.correction;
+            }
+            infeasible += safe.infeasible as u64;
+            accel[o.id] = safe.accel;
+            effort_sum += safe.accel.norm().min(cfg.physics.max_accel);
+            follower_ticks += 1;
+        }
         sim.step(&accel);
+        if formed_at.is_some() {
+            let live = sim.alive_ids();
+            hover_speed_sum += live.iter().map(|&i| sim.bodies[i].vel.norm()).sum::<f64>()
+                / live.len().max(1) as f64;
+            hover_error_sum += sim.formation_error();
+            held += 1;
+            if held >= hold_ticks {
+                break;
+            }
+        }
         rewards.push(
             sim.rewards()
                 .iter()
@@ -216,15 +276,26 @@ pub fn run_episode(
         );
         if formed_at.is_none() && removal_every == 0 && sim.formed() {
             formed_at = Some(sim.tick);
-            break;
+            if hold_ticks == 0 {
+                break;
+            }
         }
     }
     let s = sim.stats;
+    let per_held = |sum: f64| (held > 0).then(|| sum / held as f64);
     Ok((
         Episode {
             formed_at,
-            collisions: s.obstacle_collisions + s.agent_collisions,
-            obstacle_collisions: s.obstacle_collisions,
+            agent_contacts: s.agent_collisions,
+            obstacle_contacts: s.obstacle_collisions,
+            min_separation: s.min_separation,
+            min_obstacle_gap: s.min_obstacle_gap,
+            hover_speed: per_held(hover_speed_sum),
+            hover_error: per_held(hover_error_sum),
+            effort: effort_sum / follower_ticks.max(1) as f64,
+            safety_changed: changed as f64 / follower_ticks.max(1) as f64,
+            safety_correction: correction_sum / changed.max(1) as f64,
+            safety_infeasible: infeasible,
         },
         rewards,
     ))
@@ -249,6 +320,8 @@ pub struct FormationEval {
     pub removal_episodes: usize,
     /// Figure 14: noise (m) on position estimates for the "with noise" curves.
     pub removal_noise_m: f64,
+    /// Ticks each episode goes on after the formation is first reached (hover statistics).
+    pub hold_ticks: u64,
 }
 
 /// Runs everything on `cfg`'s obstacle layout and writes `out/episodes.csv`,
@@ -268,32 +341,50 @@ pub fn evaluate_layout(
         e.snrs.iter().copied().fold(f64::NAN, f64::max),
     ));
     let mut ep_csv = std::fs::File::create(out.join("episodes.csv"))?;
-    writeln!(ep_csv, "method,n,snr_db,seed,success,steps,collisions")?;
-    // (method index, n) -> per-seed steps (None: not formed)
+    writeln!(
+        ep_csv,
+        "method,n,snr_db,seed,success,steps,agent_contacts,obstacle_contacts,min_separation,\
+         min_obstacle_gap,hover_speed,hover_error,effort,safety_changed,safety_correction,\
+         safety_infeasible"
+    )?;
+    // (method index, n) -> per-seed steps (None: not formed) and outcomes
     let mut steps: Vec<Vec<Vec<Option<u64>>>> =
         vec![vec![Vec::new(); e.sizes.len()]; methods.len()];
-    let mut collided: Vec<Vec<usize>> = vec![vec![0; e.sizes.len()]; methods.len()];
+    let mut episodes: Vec<Vec<Vec<Episode>>> = vec![vec![Vec::new(); e.sizes.len()]; methods.len()];
     let cap = cfg.lockstep.max_ticks;
+    let opt = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v:.5}"));
     for (mi, m) in methods.iter().enumerate() {
         for (ni, &n) in e.sizes.iter().enumerate() {
             // Episodes are independent: run them in parallel, write them in seed order.
             let outcomes: Vec<Episode> = (0..e.episodes)
                 .into_par_iter()
-                .map(|k| Ok(run_episode(cfg, d, *m, n, e.seed + k as u64, cap, 0, 0.0)?.0))
+                .map(|k| {
+                    let seed = e.seed + k as u64;
+                    Ok(run_episode(cfg, d, *m, n, seed, cap, 0, 0.0, e.hold_ticks)?.0)
+                })
                 .collect::<Result<_>>()?;
             for (k, ep) in outcomes.into_iter().enumerate() {
                 let seed = e.seed + k as u64;
                 writeln!(
                     ep_csv,
-                    "{},{n},{},{seed},{},{},{}",
+                    "{},{n},{},{seed},{},{},{},{},{:.5},{:.5},{},{},{:.4},{:.5},{:.4},{}",
                     m.name(),
                     m.snr().map_or(String::new(), |s| s.to_string()),
                     ep.formed_at.is_some() as u8,
                     ep.formed_at.unwrap_or(cap),
-                    ep.collisions
+                    ep.agent_contacts,
+                    ep.obstacle_contacts,
+                    ep.min_separation,
+                    ep.min_obstacle_gap,
+                    opt(ep.hover_speed),
+                    opt(ep.hover_error),
+                    ep.effort,
+                    ep.safety_changed,
+                    ep.safety_correction,
+                    ep.safety_infeasible,
                 )?;
                 steps[mi][ni].push(ep.formed_at);
-                collided[mi][ni] += (ep.obstacle_collisions > 0) as usize;
+                episodes[mi][ni].push(ep);
             }
             progress.tick(&format!("{} N={n}: done", m.name()));
         }
@@ -302,25 +393,53 @@ pub fn evaluate_layout(
     let mut summary = std::fs::File::create(out.join("summary.csv"))?;
     writeln!(
         summary,
-        "method,snr_db,n,episodes,success_rate,mean_steps,ci95_steps,obstacle_collision_rate"
+        "method,snr_db,n,episodes,success_rate,mean_steps,ci95_steps,obstacle_collision_rate,\
+         agent_contacts,obstacle_contacts,episodes_with_agent_contact,min_separation,\
+         hover_speed,hover_error,effort,safety_changed,safety_correction,safety_infeasible"
     )?;
     for (mi, m) in methods.iter().enumerate() {
         for (ni, &n) in e.sizes.iter().enumerate() {
+            let eps = &episodes[mi][ni];
             let ok: Vec<f64> = steps[mi][ni].iter().flatten().map(|s| *s as f64).collect();
             let (mean, ci) = mean_ci(&ok);
-            let sr = ok.len() as f64 / e.episodes as f64;
-            let cr = collided[mi][ni] as f64 / e.episodes as f64;
+            let k = e.episodes as f64;
+            let sr = ok.len() as f64 / k;
+            let cr = eps.iter().filter(|x| x.obstacle_contacts > 0).count() as f64 / k;
+            let agent: u64 = eps.iter().map(|x| x.agent_contacts).sum();
+            let obstacle: u64 = eps.iter().map(|x| x.obstacle_contacts).sum();
+            let with_agent = eps.iter().filter(|x| x.agent_contacts > 0).count();
+            let min_sep = eps
+                .iter()
+                .map(|x| x.min_separation)
+                .fold(f64::INFINITY, f64::min);
+            let mean_of = |f: &dyn Fn(&Episode) -> Option<f64>| {
+                let v: Vec<f64> = eps.iter().filter_map(f).collect();
+                (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+            };
+            let hover = mean_of(&|x| x.hover_speed);
+            let hover_err = mean_of(&|x| x.hover_error);
+            let effort = mean_of(&|x| Some(x.effort)).unwrap_or(f64::NAN);
+            let changed = mean_of(&|x| Some(x.safety_changed)).unwrap_or(f64::NAN);
+            let corr = mean_of(&|x| (x.safety_changed > 0.0).then_some(x.safety_correction));
+            let infeasible: u64 = eps.iter().map(|x| x.safety_infeasible).sum();
             writeln!(
                 summary,
-                "{},{},{n},{},{sr:.3},{mean:.1},{ci:.1},{cr:.3}",
+                "{},{},{n},{},{sr:.3},{mean:.1},{ci:.1},{cr:.3},{agent},{obstacle},{with_agent},\
+                 {min_sep:.4},{},{},{effort:.3},{changed:.4},{},{infeasible}",
                 m.name(),
                 m.snr().map_or(String::new(), |s| s.to_string()),
-                e.episodes
+                e.episodes,
+                opt(hover),
+                opt(hover_err),
+                opt(corr),
             )?;
             lines.push(format!(
-                "| {} | {} | {n} | {sr:.2} | {mean:.1} ± {ci:.1} | {cr:.2} |",
+                "| {} | {} | {n} | {sr:.2} | {mean:.1} ± {ci:.1} | {agent} | {obstacle} | \
+                 {min_sep:.3} | {} | {:.1}% |",
                 m.name(),
-                m.snr().map_or("-".into(), |s| format!("{s} dB"))
+                m.snr().map_or("-".into(), |s| format!("{s} dB")),
+                hover.map_or("-".into(), |h| format!("{h:.3}")),
+                100.0 * changed,
             ));
         }
     }
@@ -367,7 +486,7 @@ pub fn evaluate_layout(
                 .into_par_iter()
                 .map(|k| {
                     let seed = e.seed + 10_000 + k as u64;
-                    Ok(run_episode(cfg, d, m, n0, seed, cap, e.removal_every, noise)?.1)
+                    Ok(run_episode(cfg, d, m, n0, seed, cap, e.removal_every, noise, 0)?.1)
                 })
                 .collect::<Result<_>>()?;
             for r in runs {
@@ -569,6 +688,10 @@ pub struct FormationEvalArgs {
     /// Figure 14: noise (m) on position estimates for the noisy curves.
     #[arg(long, default_value_t = 0.1)]
     pub removal_noise: f64,
+    /// Ticks each episode goes on after the formation is first reached, to measure the
+    /// hover (`hover_speed`, `hover_error`).
+    #[arg(long, default_value_t = 50)]
+    pub hold_ticks: u64,
     /// Obstacle layouts: the first writes into `--out` (with Figure 14), each other into
     /// `--out/<layout>` (Figure 13 and the tables only).
     #[arg(long, value_delimiter = ',', default_value = "wall,scattered")]
@@ -624,6 +747,7 @@ pub fn run(cfg: &SwarmConfig, args: &FormationEvalArgs) -> Result<()> {
             removal_every: 80,
             removal_episodes: args.removal_episodes,
             removal_noise_m: args.removal_noise,
+            hold_ticks: args.hold_ticks,
         };
         let dir = if k == 0 {
             args.out.clone()
@@ -632,13 +756,155 @@ pub fn run(cfg: &SwarmConfig, args: &FormationEvalArgs) -> Result<()> {
         };
         let lines = evaluate_layout(&cfg, &d, &e, &dir, &progress)?;
         progress.println(&format!("{} obstacles:", layout.name()));
-        println!("| method | SNR | N | success | ticks to formation (mean ± 95% CI) | obstacle collisions |\n|---|---|---:|---:|---:|---:|");
+        println!("| method | SNR | N | success | ticks to formation (mean ± 95% CI) | follower-follower contacts | follower-obstacle contacts | min separation (m) | hover speed (m/s) | actions changed by the safety layer |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|");
         for l in lines {
             println!("{l}");
         }
         println!("files: {}", dir.display());
     }
     progress.finish();
+    Ok(())
+}
+
+/// The command line of `swarm eval stress`: swarms beyond the paper's sizes.
+#[derive(Debug, Clone, clap::Args)]
+pub struct StressEvalArgs {
+    /// Swarm sizes.
+    #[arg(long, value_delimiter = ',', default_value = "16,32,64")]
+    pub sizes: Vec<usize>,
+    /// Seeds per size (the same for every controller).
+    #[arg(long, default_value_t = 20)]
+    pub seeds: usize,
+    /// The learned hybrid flown (with local sensing: decoding for every follower of 64
+    /// would dominate the run time, and the scattered obstacles lie off the paths).
+    #[arg(long, default_value = "models/policy/decaf/hybrid")]
+    pub policy: PathBuf,
+    /// Episode cap (ticks).
+    #[arg(long, default_value_t = 600)]
+    pub max_ticks: u64,
+    /// Ticks each episode goes on after forming (hover statistics).
+    #[arg(long, default_value_t = 50)]
+    pub hold_ticks: u64,
+    /// Output directory.
+    #[arg(long, default_value = "results/stress")]
+    pub out: PathBuf,
+    /// Episodes run in parallel (one thread each).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+}
+
+/// `swarm eval stress`: every size of `--sizes` from the default start box to the target
+/// and its (ring) pattern, under the classical controller and the learned hybrid, through
+/// the same safety layer as the processes. Writes `episodes.csv` and `summary.csv`; prints
+/// a table.
+pub fn run_stress(cfg: &SwarmConfig, args: &StressEvalArgs) -> Result<()> {
+    anyhow::ensure!(args.seeds > 0, "--seeds must be >= 1");
+    for &n in &args.sizes {
+        cfg.check_followers(n)?;
+    }
+    let (hybrid, _, _) = follower::policy::load(&args.policy)?;
+    let d = Deciders {
+        decaf: &hybrid,
+        semantic: &hybrid,
+        classical: ClassicalController::new(cfg),
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let ep_path = args.out.join("episodes.csv");
+    let mut ep_csv = std::fs::File::create(&ep_path)
+        .with_context(|| format!("creating {}", ep_path.display()))?;
+    writeln!(
+        ep_csv,
+        "controller,n,seed,success,steps,agent_contacts,obstacle_contacts,min_separation,\
+         hover_speed,hover_error,safety_changed,safety_infeasible"
+    )?;
+    let mut summary = std::fs::File::create(args.out.join("summary.csv"))?;
+    writeln!(
+        summary,
+        "controller,n,episodes,formed,mean_steps,agent_contacts,obstacle_contacts,\
+         min_separation,hover_speed,safety_changed,safety_infeasible"
+    )?;
+    let progress = Progress::new((args.sizes.len() * 2) as u64);
+    let opt = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v:.4}"));
+    println!("| controller | N | formed | mean ticks | follower-follower contacts | follower-obstacle contacts | min separation (m) | hover speed (m/s) | actions changed by the safety layer |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+    for (method, label) in [
+        (Method::ClassicalLocal, "classical"),
+        (Method::DecAf, "learned hybrid"),
+    ] {
+        for &n in &args.sizes {
+            let eps: Vec<Episode> = (0..args.seeds)
+                .into_par_iter()
+                .map(|k| {
+                    let seed = 3_000_000_000 + k as u64;
+                    Ok(run_episode(
+                        cfg,
+                        &d,
+                        method,
+                        n,
+                        seed,
+                        args.max_ticks,
+                        0,
+                        0.0,
+                        args.hold_ticks,
+                    )?
+                    .0)
+                })
+                .collect::<Result<_>>()?;
+            for (k, ep) in eps.iter().enumerate() {
+                writeln!(
+                    ep_csv,
+                    "{label},{n},{},{},{},{},{},{:.5},{},{},{:.5},{}",
+                    3_000_000_000 + k as u64,
+                    ep.formed_at.is_some() as u8,
+                    ep.formed_at.unwrap_or(args.max_ticks),
+                    ep.agent_contacts,
+                    ep.obstacle_contacts,
+                    ep.min_separation,
+                    opt(ep.hover_speed),
+                    opt(ep.hover_error),
+                    ep.safety_changed,
+                    ep.safety_infeasible
+                )?;
+            }
+            let formed: Vec<f64> = eps
+                .iter()
+                .filter_map(|e| e.formed_at.map(|t| t as f64))
+                .collect();
+            let mean_steps = if formed.is_empty() {
+                f64::NAN
+            } else {
+                formed.iter().sum::<f64>() / formed.len() as f64
+            };
+            let agent: u64 = eps.iter().map(|e| e.agent_contacts).sum();
+            let obstacle: u64 = eps.iter().map(|e| e.obstacle_contacts).sum();
+            let min_sep = eps
+                .iter()
+                .map(|e| e.min_separation)
+                .fold(f64::INFINITY, f64::min);
+            let hovers: Vec<f64> = eps.iter().filter_map(|e| e.hover_speed).collect();
+            let hover =
+                (!hovers.is_empty()).then(|| hovers.iter().sum::<f64>() / hovers.len() as f64);
+            let changed = eps.iter().map(|e| e.safety_changed).sum::<f64>() / eps.len() as f64;
+            let infeasible: u64 = eps.iter().map(|e| e.safety_infeasible).sum();
+            writeln!(
+                summary,
+                "{label},{n},{},{},{mean_steps:.1},{agent},{obstacle},{min_sep:.4},{},{changed:.4},{infeasible}",
+                eps.len(),
+                formed.len(),
+                opt(hover)
+            )?;
+            println!(
+                "| {label} | {n} | {}/{} | {mean_steps:.1} | {agent} | {obstacle} | {min_sep:.3} | {} | {:.1}% |",
+                formed.len(),
+                eps.len(),
+                hover.map_or("-".into(), |h| format!("{h:.3}")),
+                100.0 * changed
+            );
+            progress.tick(&format!("stress: {label} N={n} done"));
+        }
+    }
+    progress.finish();
+    println!("files: {}", args.out.display());
     Ok(())
 }
 
@@ -664,10 +930,21 @@ mod tests {
             classical: ClassicalController::new(&cfg),
         };
         // The classical controller forms a triangle through the real broadcast at 10 dB.
-        let (ep, _) = run_episode(&cfg, &d, Method::Classical(10.0), 3, 5, 600, 0, 0.0).unwrap();
+        // It then holds the pattern for 30 ticks: the hover statistics cover them, and the
+        // safety layer kept every pair apart.
+        let (ep, _) =
+            run_episode(&cfg, &d, Method::Classical(10.0), 3, 5, 600, 0, 0.0, 30).unwrap();
         assert!(ep.formed_at.is_some(), "{ep:?}");
+        assert!(ep.hover_speed.is_some_and(|v| v < 0.05), "{ep:?}");
+        assert!(
+            ep.hover_error
+                .is_some_and(|e| e <= cfg.formation.success_error),
+            "{ep:?}"
+        );
+        assert_eq!((ep.agent_contacts, ep.obstacle_contacts), (0, 0), "{ep:?}");
+        assert!(ep.min_separation >= 2.0 * cfg.physics.agent_radius + cfg.safety.margin - 1e-9);
         // Removal every 20 ticks: the reward trace covers every tick.
-        let (_, r) = run_episode(&cfg, &d, Method::SemanticBc(5.0), 4, 6, 60, 20, 0.1).unwrap();
+        let (_, r) = run_episode(&cfg, &d, Method::SemanticBc(5.0), 4, 6, 60, 20, 0.1, 0).unwrap();
         assert_eq!(r.len(), 60);
         assert!(r.iter().all(|v| v.is_finite()));
     }

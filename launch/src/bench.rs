@@ -36,6 +36,8 @@ pub async fn lockstep(
             kill: None,
             max_ticks: Some(ticks),
             progress: false,
+            // The benchmark times the lockstep, not the recording.
+            record_images: false,
             ..base.clone()
         };
         eprintln!("bench: {n} followers, {ticks} ticks ...");

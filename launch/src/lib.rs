@@ -6,6 +6,7 @@
 //! - [`report`]: the run summary.
 //! - [`trajectory`]: `trajectory.png` and its CSV.
 //! - [`bench`]: the lockstep benchmark (real processes per swarm size).
+//! - [`recording`]: `run.mcap`, the run directory exported for Foxglove.
 //!
 //! The offline commands (`swarm train`, `swarm eval`, `swarm bench codec|policy`,
 //! `swarm render`) live in the `lab` crate; the binary only dispatches into it.
@@ -15,6 +16,7 @@
 
 pub mod bench;
 pub mod monitor;
+pub mod recording;
 pub mod report;
 pub mod supervisor;
 pub mod trajectory;

@@ -1,4 +1,5 @@
-//! `swarm`: run the swarm as real processes, or benchmark its lockstep.
+//! `swarm`: run the swarm as real processes, benchmark its lockstep, export a run's
+//! recording; and dispatch the offline commands into `lab`.
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
@@ -109,6 +110,20 @@ enum Cmd {
         #[command(subcommand)]
         which: BenchCmd,
     },
+    /// Export a recorded run.
+    Export {
+        #[command(subcommand)]
+        which: ExportCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum ExportCmd {
+    /// Write `<run-dir>/run.mcap` (Foxglove) from the run's record, image logs and logs.
+    Mcap {
+        /// The run directory (`runs/<run-id>`).
+        run_dir: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -164,6 +179,14 @@ enum EvalCmd {
         common: Common,
         #[command(flatten)]
         args: lab::formation::FormationEvalArgs,
+    },
+    /// Swarms beyond the paper's sizes (16, 32, 64) from the start box to their ring
+    /// patterns: classical controller and learned hybrid, contacts and hover.
+    Stress {
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        args: lab::formation::StressEvalArgs,
     },
     /// Success rate and steps to formation of a policy on fresh seeded episodes (in-process,
     /// broadcast estimates modelled as Gaussian noise on the true obstacle positions).
@@ -256,6 +279,7 @@ fn base_spec(common: &Common, followers: usize, run_dir: PathBuf) -> Result<Swar
         max_ticks: None,
         leader: true,
         progress: true,
+        record_images: false,
     })
 }
 
@@ -324,6 +348,7 @@ async fn run() -> Result<()> {
             spec.seed = seed.unwrap_or(spec.seed);
             spec.max_ticks = max_ticks;
             spec.leader = !no_leader;
+            spec.record_images = true;
             let tick = kill_at_tick.unwrap_or(spec.config.launch.kill_at_tick);
             if !no_kill && tick > 0 {
                 let id = kill_id.unwrap_or(followers / 2);
@@ -350,7 +375,16 @@ async fn run() -> Result<()> {
                 )
             })?;
             write_figures(&rec, &run_dir)?;
-            let report = RunReport::new(&rec, &outcome);
+            let mut report = RunReport::new(&rec, &outcome);
+            // The recording is a view of the run: its failure is reported, not fatal.
+            let recording = launch::recording::export_mcap(&run_dir);
+            match &recording {
+                Ok(export) => tracing::info!("recording written: {}", export.text()),
+                Err(e) => {
+                    tracing::error!(error = %e, "run.mcap not written");
+                    report.recording_error = Some(e.to_string());
+                }
+            }
             std::fs::write(
                 run_dir.join("summary.json"),
                 serde_json::to_string_pretty(&report)?,
@@ -363,6 +397,17 @@ async fn run() -> Result<()> {
                 run_dir.join("trajectory.png").display(),
                 run_dir.join("logs").display()
             );
+            if let Ok(export) = &recording {
+                println!(
+                    "  recording: {} ({} messages, {:.1} MB; open it in Foxglove)",
+                    export.path.display(),
+                    export.topics.iter().map(|t| t.messages).sum::<u64>(),
+                    export.bytes as f64 / 1e6
+                );
+                for n in &export.notes {
+                    println!("    note: {n}");
+                }
+            }
             if outcome.interrupted {
                 // The conventional status of a command stopped by SIGINT.
                 std::process::exit(130);
@@ -370,6 +415,13 @@ async fn run() -> Result<()> {
             if !report.success {
                 std::process::exit(1);
             }
+            Ok(())
+        }
+        Cmd::Export {
+            which: ExportCmd::Mcap { run_dir },
+        } => {
+            let export = launch::recording::export_mcap(&run_dir)?;
+            println!("{}", export.text());
             Ok(())
         }
         Cmd::Render {
@@ -450,6 +502,14 @@ async fn run() -> Result<()> {
             ipc_types::process::init_logging(Some(&args.out), "eval-formation")?;
             let cfg = SwarmConfig::load(&common.config)?;
             lab::formation::run(&cfg, &args)
+        }
+        Cmd::Eval {
+            which: EvalCmd::Stress { common, args },
+        } => {
+            nn::set_threads(args.threads)?;
+            ipc_types::process::init_logging(Some(&args.out), "eval-stress")?;
+            let cfg = SwarmConfig::load(&common.config)?;
+            lab::formation::run_stress(&cfg, &args)
         }
         Cmd::Eval {
             which: EvalCmd::Policy { common, args },

@@ -26,7 +26,7 @@ pub struct Progress {
 /// Starts the monitor; it ends when the episode is done or `stop` is raised.
 pub fn spawn(
     instance: Instance,
-    formation_radius: f64,
+    shape: world::formation::Shape,
     stop: Arc<AtomicBool>,
 ) -> (
     watch::Receiver<Progress>,
@@ -52,7 +52,7 @@ pub fn spawn(
             let p = Progress {
                 tick: s.tick,
                 formation_size: s.formation_size as usize,
-                formation_error: world::formation::formation_error(&live, target, formation_radius),
+                formation_error: world::formation::formation_error(&live, target, shape),
                 done: s.is_done(),
                 started: true,
             };

@@ -1,6 +1,7 @@
 //! The run's summary: what `swarm run` prints and writes to `summary.json`.
 
 use crate::supervisor::{KillEvent, SwarmOutcome};
+use ipc_types::ActionMode;
 use serde::Serialize;
 use world::record::{DeathReason, RunRecord};
 
@@ -31,6 +32,19 @@ pub struct RunReport {
     pub min_separation: f64,
     /// Smallest follower-obstacle edge gap, metres (negative: contact).
     pub min_obstacle_gap: f64,
+    /// Mean speed of the live followers over the ticks after each formation was first
+    /// reached, until the next death or the end (m/s); `None` if no formation was reached.
+    pub hover_speed: Option<f64>,
+    /// Mean formation error over the same ticks (m).
+    pub hover_error: Option<f64>,
+    /// Mean |a| of the accelerations the world stepped with, over live follower-ticks.
+    pub effort: f64,
+    /// Live follower-ticks whose action the safety layer changed.
+    pub safety_changed: u64,
+    /// Live follower-ticks on which it found no admissible action.
+    pub safety_infeasible: u64,
+    /// Live follower-ticks in all.
+    pub follower_ticks: u64,
     /// Follower-ticks in broadcast fallback.
     pub fallback_ticks: u64,
     /// Ticks stepped.
@@ -43,6 +57,8 @@ pub struct RunReport {
     pub round_trip_us_p99: f64,
     /// Both formations reached (or the one, without a kill) and the world exited cleanly.
     pub success: bool,
+    /// Why `run.mcap` could not be written, if it could not (the run's result stands).
+    pub recording_error: Option<String>,
 }
 
 impl RunReport {
@@ -66,6 +82,44 @@ impl RunReport {
                 .find(|p| p.start_tick == d.tick)
                 .and_then(|p| p.ticks_to_form())
         });
+        // Hover: the ticks of each phase after its formation was first reached.
+        let (mut speed_sum, mut error_sum, mut held) = (0.0, 0.0, 0u64);
+        for p in &phases {
+            let Some(formed) = p.formed_tick else {
+                continue;
+            };
+            for f in rec
+                .frames
+                .iter()
+                .filter(|f| f.tick > formed && f.tick <= p.end_tick)
+            {
+                let live: Vec<usize> = (0..f.alive.len()).filter(|&i| f.alive[i]).collect();
+                if live.is_empty() {
+                    continue;
+                }
+                speed_sum += live
+                    .iter()
+                    .map(|&i| (f.vel[i][0].powi(2) + f.vel[i][1].powi(2)).sqrt())
+                    .sum::<f64>()
+                    / live.len() as f64;
+                error_sum += f.formation_error;
+                held += 1;
+            }
+        }
+        let per_held = |x: f64| (held > 0).then(|| x / held as f64);
+        let (mut effort_sum, mut follower_ticks, mut changed, mut infeasible) = (0.0, 0u64, 0, 0);
+        for f in &rec.frames {
+            for i in (0..f.alive.len()).filter(|&i| f.alive[i]) {
+                let a = f.accel.get(i).copied().unwrap_or_default();
+                effort_sum += (a[0].powi(2) + a[1].powi(2))
+                    .sqrt()
+                    .min(rec.config.physics.max_accel);
+                let mode = ActionMode(f.modes.get(i).copied().unwrap_or(0));
+                changed += mode.has(ActionMode::SAFETY) as u64;
+                infeasible += mode.has(ActionMode::SAFETY_INFEASIBLE) as u64;
+                follower_ticks += 1;
+            }
+        }
         let s = &rec.summary;
         let world_ok = outcome.world.map(|st| st.success()).unwrap_or(false);
         let success = world_ok
@@ -86,12 +140,19 @@ impl RunReport {
             obstacle_collisions: s.stats.obstacle_collisions,
             min_separation: s.stats.min_separation,
             min_obstacle_gap: s.stats.min_obstacle_gap,
+            hover_speed: per_held(speed_sum),
+            hover_error: per_held(error_sum),
+            effort: effort_sum / follower_ticks.max(1) as f64,
+            safety_changed: changed,
+            safety_infeasible: infeasible,
+            follower_ticks,
             fallback_ticks: s.fallback_ticks,
             ticks: s.ticks,
             ticks_per_s: s.ticks_per_s,
             round_trip_us_p50: s.round_trip_us_p50,
             round_trip_us_p99: s.round_trip_us_p99,
             success,
+            recording_error: None,
         }
     }
 
@@ -122,6 +183,22 @@ impl RunReport {
             "  collisions: {} follower-follower, {} follower-obstacle; min separation {:.3} m, min obstacle gap {:.3} m\n",
             self.agent_collisions, self.obstacle_collisions, self.min_separation, self.min_obstacle_gap
         );
+        match (self.hover_speed, self.hover_error) {
+            (Some(v), Some(e)) => {
+                out += &format!(
+                    "  hover once formed: mean speed {v:.3} m/s, formation error {e:.3} m; effort {:.2} m/s^2\n",
+                    self.effort
+                )
+            }
+            _ => out += &format!("  hover: never formed; effort {:.2} m/s^2\n", self.effort),
+        }
+        out += &format!(
+            "  safety layer: changed {} of {} actions ({:.1}%), {} without an admissible action\n",
+            self.safety_changed,
+            self.follower_ticks,
+            100.0 * self.safety_changed as f64 / self.follower_ticks.max(1) as f64,
+            self.safety_infeasible
+        );
         out += &format!(
             "  fallbacks: {} follower-ticks without fresh broadcast\n",
             self.fallback_ticks
@@ -130,6 +207,9 @@ impl RunReport {
             "  lockstep: {} ticks at {:.0} ticks/s, round trip p50 {:.0} us, p99 {:.0} us\n",
             self.ticks, self.ticks_per_s, self.round_trip_us_p50, self.round_trip_us_p99
         );
+        if let Some(e) = &self.recording_error {
+            out += &format!("  recording: run.mcap NOT written: {e}\n");
+        }
         out += if self.success {
             "  result: OK"
         } else {

@@ -54,6 +54,9 @@ pub struct SwarmSpec {
     pub leader: bool,
     /// Print progress lines to stdout.
     pub progress: bool,
+    /// Have the leader and follower 0 write the images they encoded and decoded to
+    /// `images/leader.bin` and `images/follower-0.bin` in the run directory.
+    pub record_images: bool,
 }
 
 /// A follower the supervisor killed.
@@ -178,6 +181,11 @@ async fn recv(s: &mut Option<tokio::signal::unix::Signal>) {
     }
 }
 
+/// Where the process `name` (`leader`, `follower-<k>`) of a run writes its image log.
+pub fn image_log_path(run_dir: &Path, name: &str) -> PathBuf {
+    run_dir.join("images").join(format!("{name}.bin"))
+}
+
 /// Runs the swarm to the end of its episode.
 pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     let logs = spec.run_dir.join("logs");
@@ -201,7 +209,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     let stop = Arc::new(AtomicBool::new(false));
     let (mut progress, monitor) = monitor::spawn(
         spec.instance.clone(),
-        spec.config.formation.radius,
+        world::formation::Shape::of(&spec.config.formation),
         Arc::clone(&stop),
     );
 
@@ -218,8 +226,20 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         world_args.extend(["--max-ticks".into(), t.to_string()]);
     }
     let mut world = spawn(spec, &logs, "world", "world", &world_args)?;
+    let image_log = |name: &str| -> Vec<String> {
+        if spec.record_images {
+            vec![
+                "--record-images".into(),
+                image_log_path(&spec.run_dir, name).display().to_string(),
+            ]
+        } else {
+            Vec::new()
+        }
+    };
     let mut leader = if spec.leader {
-        Some(spawn(spec, &logs, "leader", "leader", &common(&[]))?)
+        let mut a = common(&[]);
+        a.extend(image_log("leader"));
+        Some(spawn(spec, &logs, "leader", "leader", &a)?)
     } else {
         None
     };
@@ -227,6 +247,11 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     for k in 0..spec.followers {
         let mut a = common(&[]);
         a.extend(["--id".into(), k.to_string()]);
+        if k == 0 {
+            // One follower's reconstructions show what the channel did; all of them would
+            // multiply the disk traffic without showing more.
+            a.extend(image_log("follower-0"));
+        }
         followers.push(spawn(
             spec,
             &logs,

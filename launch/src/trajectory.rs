@@ -86,7 +86,7 @@ pub fn draw_trajectory(rec: &RunRecord, path: &Path) -> Result<(), PlotError> {
             .map_err(|e| err(&e))?;
     }
     // Target patterns: for N at the start, for N-1 after each death.
-    let r = rec.config.formation.radius;
+    let shape = world::formation::Shape::of(&rec.config.formation);
     let tv = rec.scenario.target();
     let mut sizes = vec![n];
     sizes.extend((1..=rec.deaths.len()).map(|k| n - k));
@@ -99,7 +99,7 @@ pub fn draw_trajectory(rec: &RunRecord, path: &Path) -> Result<(), PlotError> {
         let label = format!("pattern for {size}");
         chart
             .draw_series(
-                pattern(*size, tv, r)
+                pattern(*size, tv, shape)
                     .into_iter()
                     .map(|q| Circle::new((q.x, q.y), 6 + 3 * k as i32, color.stroke_width(2))),
             )

@@ -1,9 +1,11 @@
 //! The leader process: watch ground truth, photograph the arena, extract the semantic
-//! image, encode and broadcast it every `broadcast.every_ticks` ticks.
+//! image, encode and broadcast it every `broadcast.every_ticks` ticks; optionally append
+//! each semantic image it encoded to an image log (`--record-images`).
 
 use crate::preprocess::semantic_image;
 use crate::render::{AerialCamera, Disc};
 use crate::scheme::{encoder, BroadcastScheme};
+use ipc_types::image_log::{ImageLogError, ImageLogWriter, ImageRecord, LinkSide};
 use ipc_types::services::{StateWatch, WatchError};
 use ipc_types::stamp::now_ns;
 use ipc_types::{
@@ -31,6 +33,9 @@ pub enum LeaderError {
         scheme: &'static str,
         source: nn::store::StoreError,
     },
+    /// The image log asked for cannot be created.
+    #[error(transparent)]
+    ImageLog(#[from] ImageLogError),
 }
 
 /// What the leader did.
@@ -48,6 +53,8 @@ pub struct LeaderSummary {
     pub rejected_states: u64,
     /// Frames the encoder failed on (skipped).
     pub failed_frames: u64,
+    /// Semantic images appended to the image log.
+    pub recorded_images: u64,
 }
 
 /// The camera over the configured arena.
@@ -78,10 +85,12 @@ pub fn scene(cfg: &SwarmConfig, s: &WorldState) -> (Vec<Disc>, Vec<Disc>) {
 }
 
 /// Runs the leader until the world says the episode is done, the world goes silent, or
-/// `stop` is raised.
+/// `stop` is raised. With `record_images`, each semantic image it encodes is appended to
+/// that image log; a write failure there is logged and ends the recording, not the leader.
 pub fn run(
     cfg: &SwarmConfig,
     instance: &Instance,
+    record_images: Option<&Path>,
     stop: &AtomicBool,
 ) -> Result<LeaderSummary, LeaderError> {
     let scheme_id = SchemeId::from_name(&cfg.broadcast.scheme).unwrap_or(SchemeId::Raw);
@@ -91,6 +100,7 @@ pub fn run(
             scheme: scheme_id.name(),
             source,
         })?;
+    let mut image_log = record_images.map(ImageLogWriter::create).transpose()?;
     let node = SwarmNode::create(instance, "leader")?;
     let mut states = StateWatch::new(
         node.world_state_inbox()?,
@@ -157,6 +167,19 @@ pub fn run(
             reserved: 0,
         };
         frames.send(header, &bytes)?;
+        if let Some(log) = image_log.as_mut() {
+            let record = ImageRecord::from_gray(
+                header.tick,
+                header.frame_id,
+                header.stamp_ns,
+                LinkSide::Leader,
+                &sem,
+            );
+            if let Err(e) = log.append(&record) {
+                warn!(error = %e, "image log failed; recording stops");
+                image_log = None;
+            }
+        }
         summary.frames += 1;
         summary.frame_bytes = bytes.len();
         summary.last_tick = state.tick;
@@ -165,5 +188,6 @@ pub fn run(
         }
     }
     summary.mean_frame_us = frame_time.as_secs_f64() * 1e6 / summary.frames.max(1) as f64;
+    summary.recorded_images = image_log.map_or(0, |log| log.records());
     Ok(summary)
 }

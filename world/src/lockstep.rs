@@ -10,7 +10,7 @@ use crate::formation::formation_error;
 use crate::record::{Death, DeathReason, EndReason, Frame, RunRecord, WorldSummary, RECORD_FORMAT};
 use crate::scenario::{Scenario, ScenarioError};
 use crate::sim::Sim;
-use ipc_types::services::{follower_node_name, Outbox};
+use ipc_types::services::follower_node_name;
 use ipc_types::stamp::now_ns;
 use ipc_types::world_state::STATE_FLAG_DONE;
 use ipc_types::{
@@ -85,20 +85,24 @@ pub fn wire_state(sim: &Sim, flags: u32) -> WorldState {
     s
 }
 
-fn frame(sim: &Sim, modes: &[u32]) -> Frame {
+/// The record of the current tick: the state published at `stamp_ns`, what the followers
+/// answered (`modes`) and the accelerations the world steps with.
+fn frame(sim: &Sim, stamp_ns: u64, modes: &[u32], accel: &[Vector2<f64>]) -> Frame {
     let live = sim.live_positions();
     Frame {
         tick: sim.tick,
+        stamp_ns,
         pos: sim.bodies.iter().map(|b| [b.pos.x, b.pos.y]).collect(),
         vel: sim.bodies.iter().map(|b| [b.vel.x, b.vel.y]).collect(),
         alive: sim.alive.clone(),
         formation_error: formation_error(
             &live,
             sim.scenario.target(),
-            sim.config().formation.radius,
+            crate::formation::Shape::of(&sim.config().formation),
         ),
         modes: modes.to_vec(),
         reward: sim.rewards().iter().map(|r| r.total()).sum(),
+        accel: accel.iter().map(|a| [a.x, a.y]).collect(),
     }
 }
 
@@ -167,6 +171,7 @@ pub fn run(
         let _span = info_span!("tick", tick).entered();
         let published = Instant::now();
         let state = wire_state(&sim, 0);
+        let stamp_ns = state.stamp_ns;
         states.send(state)?;
         let mut pending: BTreeSet<usize> = sim.alive_ids().into_iter().collect();
         let mut accel = vec![Vector2::zeros(); n];
@@ -261,7 +266,7 @@ pub fn run(
             .iter()
             .filter(|m| ActionMode(**m).has(ActionMode::FALLBACK))
             .count() as u64;
-        frames.push(frame(&sim, &modes));
+        frames.push(frame(&sim, stamp_ns, &modes, &accel));
         if sim.formation_size() == 0 {
             end = EndReason::AllDead;
             break;
@@ -277,11 +282,14 @@ pub fn run(
     }
 
     // The final state tells everyone to exit; history 1 keeps it for late readers.
-    let last = frame(&sim, &vec![0; n]);
+    let done = wire_state(&sim, STATE_FLAG_DONE);
+    let last = frame(&sim, done.stamp_ns, &vec![0; n], &vec![Vector2::zeros(); n]);
     if frames.last().map(|f| f.tick) != Some(last.tick) {
         frames.push(last);
     }
-    send_done(&states, &sim);
+    if let Err(e) = states.send(done) {
+        warn!(error = %e, "could not publish the final state");
+    }
 
     let wall_s = loop_start.map(|t| t.elapsed().as_secs_f64()).unwrap_or(0.0);
     let mut sorted = round_trips_us.clone();
@@ -312,10 +320,4 @@ pub fn run(
         deaths,
         summary,
     })
-}
-
-fn send_done(states: &Outbox<WorldState>, sim: &Sim) {
-    if let Err(e) = states.send(wire_state(sim, STATE_FLAG_DONE)) {
-        warn!(error = %e, "could not publish the final state");
-    }
 }

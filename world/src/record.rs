@@ -1,5 +1,5 @@
 //! The recorded run: what the world writes at exit (bincode) and the launcher reads to make
-//! the summary and `trajectory.png`.
+//! the summary, `trajectory.png` and `run.mcap`.
 
 use crate::scenario::Scenario;
 use crate::sim::SimStats;
@@ -7,14 +7,18 @@ use ipc_types::SwarmConfig;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-/// Version of the record layout; readers refuse other versions.
-pub const RECORD_FORMAT: u32 = 1;
+/// Version of the record layout; readers refuse other versions. 2: frames carry the
+/// state's wall-clock stamp and the commanded accelerations.
+pub const RECORD_FORMAT: u32 = 2;
 
 /// The world's state at the start of one tick, and what the followers answered.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Frame {
     /// Tick.
     pub tick: u64,
+    /// Wall clock (ns since the Unix epoch) the world put on its first publication of
+    /// state(t); heartbeat re-publications of the same tick carry later stamps.
+    pub stamp_ns: u64,
     /// Every follower's position (dead ones frozen where they died).
     pub pos: Vec<[f64; 2]>,
     /// Every follower's velocity.
@@ -25,6 +29,10 @@ pub struct Frame {
     pub formation_error: f64,
     /// `ActionMode` bits each follower reported for this tick (0 for dead or silent ones).
     pub modes: Vec<u32>,
+    /// The acceleration (m/s^2) each follower commanded for this tick, as the world stepped
+    /// with it (the physics clips its norm to `physics.max_accel`); zeros for dead or silent
+    /// ones, and in the final frame, after which nothing was stepped.
+    pub accel: Vec<[f64; 2]>,
     /// Sum over live followers of the reward terms.
     pub reward: f64,
 }
@@ -135,9 +143,19 @@ pub enum RecordError {
         path: String,
         source: std::io::Error,
     },
-    /// Not a record of this format.
-    #[error("record {path} is corrupt or of another version: {detail}")]
+    /// Not a record, or a damaged one.
+    #[error("record {path} is corrupt: {detail}")]
     Decode { path: String, detail: String },
+    /// A record of another layout version.
+    #[error("record {path} has format {found}, this build reads format {expected} (or the file is not a run record)")]
+    Version {
+        path: String,
+        found: u32,
+        expected: u32,
+    },
+    /// The record could not be encoded.
+    #[error("record {path}: cannot encode: {detail}")]
+    Encode { path: String, detail: String },
 }
 
 impl RunRecord {
@@ -152,7 +170,7 @@ impl RunRecord {
         }
         let mut w = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
         bincode::serde::encode_into_std_write(self, &mut w, bincode::config::standard()).map_err(
-            |e| RecordError::Decode {
+            |e| RecordError::Encode {
                 path: path.display().to_string(),
                 detail: e.to_string(),
             },
@@ -161,26 +179,29 @@ impl RunRecord {
         Ok(())
     }
 
-    /// Reads a record and checks its format version.
+    /// Reads a record. The format version (the first field) is checked before the rest is
+    /// decoded, so a record of another version is refused as such, naming both versions.
     pub fn load(path: &Path) -> Result<Self, RecordError> {
-        let p = path.display().to_string();
-        let f = std::fs::File::open(path).map_err(|source| RecordError::Io {
-            path: p.clone(),
-            source,
-        })?;
-        let rec: RunRecord = bincode::serde::decode_from_std_read(
-            &mut std::io::BufReader::new(f),
-            bincode::config::standard(),
-        )
-        .map_err(|e| RecordError::Decode {
-            path: p.clone(),
-            detail: e.to_string(),
-        })?;
-        if rec.format != RECORD_FORMAT {
-            return Err(RecordError::Decode {
-                path: p,
-                detail: format!("format {} (expected {RECORD_FORMAT})", rec.format),
+        let p = || path.display().to_string();
+        let bytes = std::fs::read(path).map_err(|source| RecordError::Io { path: p(), source })?;
+        let corrupt = |detail: String| RecordError::Decode { path: p(), detail };
+        let config = bincode::config::standard();
+        let (found, _): (u32, usize) = bincode::serde::decode_from_slice(&bytes, config)
+            .map_err(|e| corrupt(e.to_string()))?;
+        if found != RECORD_FORMAT {
+            return Err(RecordError::Version {
+                path: p(),
+                found,
+                expected: RECORD_FORMAT,
             });
+        }
+        let (rec, used): (RunRecord, usize) = bincode::serde::decode_from_slice(&bytes, config)
+            .map_err(|e| corrupt(e.to_string()))?;
+        if used != bytes.len() {
+            return Err(corrupt(format!(
+                "{} bytes follow the record",
+                bytes.len() - used
+            )));
         }
         Ok(rec)
     }
@@ -207,5 +228,110 @@ impl RunRecord {
             }
         }
         phases
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::Sim;
+
+    fn small_record() -> RunRecord {
+        let config = SwarmConfig::default_config();
+        let scenario = Scenario::generate(&config, 4, 2).unwrap();
+        let sim = Sim::new(&config, scenario.clone());
+        let frames = (0..3)
+            .map(|t| Frame {
+                tick: t,
+                stamp_ns: 1_700_000_000_000_000_000 + t * 10_000_000,
+                pos: scenario.start.clone(),
+                vel: vec![[0.0, 0.0]; 2],
+                alive: vec![true, t < 2],
+                formation_error: 1.5,
+                modes: vec![4, if t < 2 { 5 } else { 0 }],
+                reward: -3.0,
+                accel: vec![[1.0, -0.5], if t < 2 { [0.25, 2.0] } else { [0.0, 0.0] }],
+            })
+            .collect();
+        RunRecord {
+            format: RECORD_FORMAT,
+            instance: "test".into(),
+            config,
+            scenario,
+            frames,
+            deaths: vec![Death {
+                id: 1,
+                tick: 2,
+                reason: DeathReason::NodeDead,
+            }],
+            summary: WorldSummary {
+                ticks: 2,
+                n_followers: 2,
+                alive_at_end: 1,
+                end: EndReason::MaxTicks,
+                wall_s: 0.02,
+                ticks_per_s: 100.0,
+                round_trip_us_mean: 10.0,
+                round_trip_us_p50: 9.0,
+                round_trip_us_p99: 20.0,
+                stats: sim.stats,
+                fallback_ticks: 2,
+            },
+        }
+    }
+
+    fn scratch(tag: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("record-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        dir
+    }
+
+    #[test]
+    fn a_record_reads_back_as_written() {
+        let dir = scratch("round");
+        let path = dir.join("trajectory.bin");
+        let rec = small_record();
+        rec.save(&path).unwrap();
+        assert_eq!(RunRecord::load(&path).unwrap(), rec);
+        let _ = std::fs::remove_dir_all(dir);
+    }
+
+    #[test]
+    fn another_version_is_refused_naming_the_file_and_both_versions() {
+        let dir = scratch("version");
+        let path = dir.join("trajectory.bin");
+        let old = RunRecord {
+            format: 1,
+            ..small_record()
+        };
+        old.save(&path).unwrap();
+        let e = RunRecord::load(&path).unwrap_err().to_string();
+        assert!(
+            e.contains(&path.display().to_string())
+                && e.contains("format 1")
+                && e.contains(&format!("reads format {RECORD_FORMAT}")),
+            "{e}"
+        );
+        let _ = std::fs::remove_dir_all(dir);
+    }
+
+    #[test]
+    fn damaged_records_are_errors_naming_the_file() {
+        let dir = scratch("damaged");
+        let path = dir.join("trajectory.bin");
+        small_record().save(&path).unwrap();
+        let good = std::fs::read(&path).unwrap();
+        let mut trailing = good.clone();
+        trailing.extend_from_slice(b"junk");
+        for bytes in [&good[..good.len() / 2], &good[..1], &[][..], &trailing[..]] {
+            std::fs::write(&path, bytes).unwrap();
+            let e = RunRecord::load(&path).unwrap_err().to_string();
+            assert!(e.contains(&path.display().to_string()), "{e}");
+        }
+        let e = RunRecord::load(&dir.join("missing.bin"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("missing.bin"), "{e}");
+        let _ = std::fs::remove_dir_all(dir);
     }
 }

@@ -2,7 +2,7 @@
 //! plus a collision penalty). The weights live in `[reward]` of the config; the MAPPO
 //! training sums `total()`.
 
-use crate::formation::pattern;
+use crate::formation::{pattern, Shape};
 use crate::physics::Obstacle;
 use ipc_types::config::{RewardConfig, SwarmConfig};
 use nalgebra::Vector2;
@@ -25,6 +25,9 @@ pub struct RewardTerms {
     pub collision: f64,
     /// `+b` while the swarm is in formation (shared).
     pub formed: f64,
+    /// `-w_h * |v| / max_speed` while the agent is within `formation.success_error` of its
+    /// slot: a follower on its slot should hold still, not dither around it.
+    pub hover: f64,
 }
 
 impl RewardTerms {
@@ -36,6 +39,7 @@ impl RewardTerms {
             + self.approach
             + self.collision
             + self.formed
+            + self.hover
     }
 }
 
@@ -51,7 +55,7 @@ pub fn rewards(
     let w: &RewardConfig = &cfg.reward;
     let r = cfg.physics.agent_radius;
     let max_speed = cfg.physics.max_speed.max(1e-9);
-    let slots = pattern(positions.len(), target, cfg.formation.radius);
+    let slots = pattern(positions.len(), target, Shape::of(&cfg.formation));
     let h = crate::formation::hausdorff(positions, &slots);
     let formed = if !positions.is_empty() && h <= cfg.formation.success_error {
         w.formed_bonus
@@ -93,6 +97,11 @@ pub fn rewards(
                 approach: -w.approach * closing,
                 collision: -w.collision * contacts as f64,
                 formed,
+                hover: if to_slot <= cfg.formation.success_error {
+                    -w.hover * v.norm() / max_speed
+                } else {
+                    0.0
+                },
             }
         })
         .collect()
@@ -106,7 +115,7 @@ mod tests {
     fn terms_by_hand() {
         let cfg = SwarmConfig::default_config();
         let t = Vector2::new(3.0, 3.0);
-        let mut pos = pattern(3, t, cfg.formation.radius);
+        let mut pos = pattern(3, t, Shape::of(&cfg.formation));
         // In formation, far from obstacles: only the formed bonus.
         let far = [Obstacle {
             pos: [-3.0, -3.0],

@@ -3,7 +3,7 @@
 //! Followers start uniformly in the start box with a minimum separation (rejection
 //! sampling). The target is drawn from the configured set. Obstacles, by [`Layout`]:
 //! - `scattered`: centres uniform in the obstacle square, rejected when closer than
-//!   `radius + clearance` to the start box, `formation.radius + radius + clearance` to the
+//!   `radius + clearance` to the start box, `pattern radius + radius + clearance` to the
 //!   target, or `2 * radius + clearance` to another obstacle;
 //! - `wall`: a row across the line from the arena centre to the target, `wall.distance`
 //!   out, `wall.gap` between neighbours, shifted sideways uniformly within `wall.max_shift`
@@ -12,6 +12,7 @@
 //!
 //! ChaCha8 keeps a seed's scenario identical across platforms and versions.
 
+use crate::formation::Shape;
 use crate::physics::Obstacle;
 use ipc_types::config::Layout;
 use ipc_types::SwarmConfig;
@@ -113,8 +114,10 @@ impl Scenario {
         }
 
         let r = s.obstacle_radius;
-        let keep_out_target =
-            cfg.formation.radius + cfg.physics.agent_radius + r + s.obstacle_clearance;
+        // The pattern's outermost ring (the configured radius up to 15 followers).
+        let pattern_radius = crate::formation::outer_radius(n_followers, Shape::of(&cfg.formation))
+            .max(cfg.formation.radius);
+        let keep_out_target = pattern_radius + cfg.physics.agent_radius + r + s.obstacle_clearance;
         let mut obstacles: Vec<Obstacle> = Vec::with_capacity(n_obstacles);
         if layout == Layout::Wall {
             let w = &s.wall;
@@ -223,7 +226,7 @@ mod tests {
                         );
                     }
                 }
-                let slots = pattern(n, sc.target(), cfg.formation.radius);
+                let slots = pattern(n, sc.target(), Shape::of(&cfg.formation));
                 for (i, o) in sc.obstacles.iter().enumerate() {
                     assert!(o.pos[0].abs() + o.radius <= cfg.arena.half_size);
                     assert!(distance_to_square(o.center(), s.start_half_size) >= o.radius);
@@ -250,7 +253,7 @@ mod tests {
             for p in &sc.start {
                 assert!(p[0].abs().max(p[1].abs()) <= s.wall.start_half_size);
             }
-            let slots = pattern(8, sc.target(), cfg.formation.radius);
+            let slots = pattern(8, sc.target(), Shape::of(&cfg.formation));
             for (i, o) in sc.obstacles.iter().enumerate() {
                 assert!(o.pos[0].abs().max(o.pos[1].abs()) <= s.obstacle_half_size);
                 assert!(

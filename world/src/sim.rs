@@ -1,7 +1,7 @@
 //! One episode in memory: scenario, bodies, who is alive, contact statistics. The world
 //! process, the replay tool and offline tools step episodes through [`Sim`].
 
-use crate::formation::{formation_error, pattern};
+use crate::formation::{formation_error, pattern, Shape};
 use crate::physics::{self, Body, Obstacle};
 use crate::reward::{rewards, RewardTerms};
 use crate::scenario::Scenario;
@@ -109,7 +109,7 @@ impl Sim {
         pattern(
             self.formation_size(),
             self.scenario.target(),
-            self.cfg.formation.radius,
+            Shape::of(&self.cfg.formation),
         )
     }
 
@@ -118,7 +118,7 @@ impl Sim {
         formation_error(
             &self.live_positions(),
             self.scenario.target(),
-            self.cfg.formation.radius,
+            Shape::of(&self.cfg.formation),
         )
     }
 

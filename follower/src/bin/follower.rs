@@ -4,6 +4,7 @@ use anyhow::Result;
 use clap::{Parser, ValueEnum};
 use follower::agent::FollowerArgs;
 use ipc_types::config::ChannelKind;
+use std::path::PathBuf;
 
 #[derive(Clone, Copy, ValueEnum)]
 enum ChannelArg {
@@ -25,6 +26,10 @@ struct Cli {
     /// SNR in dB (default: channel.snr_db).
     #[arg(long, allow_negative_numbers = true)]
     snr_db: Option<f64>,
+    /// Append each reconstruction this follower decodes to this image log
+    /// (`ipc_types::image_log`).
+    #[arg(long)]
+    record_images: Option<PathBuf>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -48,6 +53,7 @@ fn run() -> Result<()> {
         anyhow::ensure!(snr.is_finite(), "--snr-db must be finite, got {snr}");
         args.snr_db = snr;
     }
+    args.record_images = cli.record_images;
     let stop = ipc_types::process::termination_flag();
     match follower::agent::run(&cfg, &args, &stop) {
         Ok(s) => {
@@ -60,6 +66,14 @@ fn run() -> Result<()> {
                 fallback_entries = s.fallback_entries,
                 mean_decode_us = format!("{:.0}", s.mean_decode_us),
                 mean_act_us = format!("{:.1}", s.mean_act_us),
+                safety_changed = s.safety_changed,
+                safety_infeasible = s.safety_infeasible,
+                safety_mean_correction = format!(
+                    "{:.3}",
+                    s.safety_correction_sum / s.safety_changed.max(1) as f64
+                ),
+                safety_max_correction = format!("{:.3}", s.safety_correction_max),
+                recorded_images = s.recorded_images,
                 "follower summary"
             );
             Ok(())

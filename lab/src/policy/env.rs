@@ -1,8 +1,11 @@
 //! The vectorised training environment: many episodes in memory, no IPC. Observations are
 //! built exactly as the follower process builds them (world state -> sensor model ->
-//! observation vector), so a policy trained here sees the same inputs when deployed.
+//! observation vector), so a policy trained here sees the same inputs when deployed, and
+//! every action passes the follower's own safety layer before the physics steps (shielded
+//! rollouts: [`VecEnv::step`] returns what was flown, which the learner trains on).
 
 use follower::observation::{self, ObstacleSource, OBS_DIM};
+use follower::safety::{SafetyLayer, SensedNeighbour};
 use follower::sensor::{fuse, observe, ObstacleEstimate, ObstacleMemory};
 use ipc_types::config::Layout;
 use ipc_types::SwarmConfig;
@@ -69,6 +72,22 @@ pub struct VecEnv {
     memories: Vec<ObstacleMemory>,
     /// Per episode, per obstacle: missing from the broadcast estimates.
     missed: Vec<Vec<bool>>,
+    /// The follower's safety layer, applied to every action in [`Self::step`].
+    safety: SafetyLayer,
+    /// What each agent sensed at the last [`Self::observe`] (env-major): the safety layer's
+    /// input, exactly as the follower process has it.
+    sensed: Vec<Sensed>,
+    /// Follower-steps on which the safety layer changed the action, and all follower-steps.
+    shield_counts: (u64, u64),
+}
+
+/// One agent's own state and surroundings as sensed.
+#[derive(Debug, Clone, Default)]
+struct Sensed {
+    pos: Vector2<f64>,
+    vel: Vector2<f64>,
+    neighbours: Vec<SensedNeighbour>,
+    obstacles: Vec<ObstacleEstimate>,
 }
 
 impl VecEnv {
@@ -84,6 +103,9 @@ impl VecEnv {
             formed_at: vec![None; n_envs],
             memories: vec![ObstacleMemory::default(); n_envs * spec.n_agents],
             missed: Vec::with_capacity(n_envs),
+            safety: SafetyLayer::from_config(cfg),
+            sensed: vec![Sensed::default(); n_envs * spec.n_agents],
+            shield_counts: (0, 0),
         };
         for _ in 0..n_envs {
             let sim = env.fresh()?;
@@ -168,8 +190,18 @@ impl VecEnv {
                         )
                     }
                 };
+                let sensed = &mut self.sensed[e * n + id];
+                sensed.pos = o.pos;
+                sensed.vel = o.vel;
+                sensed.neighbours = SensedNeighbour::all_of(&o);
+                sensed.obstacles.clone_from(&o.local_obstacles);
                 let route = self.memories[e * n + id].route_map(&o.local_obstacles, &obstacles, fd);
-                let v = observation::build(&o, &obstacles, &route, self.cfg.formation.radius);
+                let v = observation::build(
+                    &o,
+                    &obstacles,
+                    &route,
+                    world::formation::Shape::of(&self.cfg.formation),
+                );
                 let mut c = [0f32; CRITIC_DIM];
                 c[..OBS_DIM].copy_from_slice(&v);
                 c[OBS_DIM..].copy_from_slice(&global);
@@ -180,14 +212,26 @@ impl VecEnv {
         (obs, critic)
     }
 
-    /// Steps every episode with one acceleration per agent (env-major); returns every
-    /// agent's reward. Episodes run until [`Self::finish`].
-    pub fn step(&mut self, accel: &[Vector2<f64>]) -> anyhow::Result<Vec<f32>> {
+    /// Steps every episode with one acceleration per agent (env-major), after the safety
+    /// layer has filtered each against what that agent sensed at the last
+    /// [`Self::observe`]; `accel` is overwritten with what was flown. Returns every agent's
+    /// reward. Episodes run until [`Self::finish`].
+    pub fn step(&mut self, accel: &mut [Vector2<f64>]) -> anyhow::Result<Vec<f32>> {
         let n = self.spec.n_agents;
         anyhow::ensure!(
             accel.len() == self.sims.len() * n,
             "one acceleration per agent"
         );
+        if self.safety.enabled() {
+            for (a, s) in accel.iter_mut().zip(&self.sensed) {
+                let safe = self
+                    .safety
+                    .filter(s.pos, s.vel, &s.neighbours, &s.obstacles, *a)?;
+                self.shield_counts.0 += safe.changed as u64;
+                *a = safe.accel;
+            }
+            self.shield_counts.1 += accel.len() as u64;
+        }
         let mut rewards = Vec::with_capacity(accel.len());
         for (e, sim) in self.sims.iter_mut().enumerate() {
             sim.step(&accel[e * n..(e + 1) * n]);
@@ -199,6 +243,13 @@ impl VecEnv {
             }
         }
         Ok(rewards)
+    }
+
+    /// Share of follower-steps on which the safety layer changed the action, since the
+    /// last call (then reset).
+    pub fn take_shield_share(&mut self) -> f64 {
+        let (changed, all) = std::mem::take(&mut self.shield_counts);
+        changed as f64 / all.max(1) as f64
     }
 
     /// Ends every episode: returns their statistics and starts new ones (new seeds).

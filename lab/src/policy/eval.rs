@@ -47,11 +47,11 @@ pub fn evaluate(
             .forward(&Tensor::from_vec(flat, (m, OBS_DIM), &Device::Cpu)?, true)?
             .flatten_all()?
             .to_vec1()?;
-        let accel: Vec<nalgebra::Vector2<f64>> = mean
+        let mut accel: Vec<nalgebra::Vector2<f64>> = mean
             .chunks(2)
             .map(|a| nalgebra::Vector2::new(a[0] as f64, a[1] as f64) * policy.accel_scale)
             .collect();
-        env.step(&accel)?;
+        env.step(&mut accel)?;
     }
     let eps = env.finish()?;
     let ok: Vec<u64> = eps.iter().filter_map(|e| e.formed_at).collect();

@@ -417,10 +417,29 @@ impl Learner {
                 r.actions.extend(a);
                 accel.push(Vector2::new(a[0] as f64, a[1] as f64) * self.actor.accel_scale);
             }
+            rewards.extend(env.step(&mut accel)?);
+            // Shielded rollouts: the learner trains on what was flown. Where the safety
+            // layer changed the sampled action, the stored action and its log-probability
+            // under the sampling policy are those of the flown one.
+            let first = r.actions.len() - 2 * m;
+            let first_logp = r.logp.len() - m;
+            for (i, flown) in accel.iter().enumerate() {
+                let a = [
+                    (flown.x / self.actor.accel_scale) as f32,
+                    (flown.y / self.actor.accel_scale) as f32,
+                ];
+                let stored = &mut r.actions[first + 2 * i..first + 2 * i + 2];
+                if a[0] != stored[0] || a[1] != stored[1] {
+                    let z2: f64 = (0..2)
+                        .map(|d| (((a[d] - mean[2 * i + d]) / std[d]) as f64).powi(2))
+                        .sum();
+                    r.logp[first_logp + i] = (-0.5 * z2 + logp_const) as f32;
+                    stored.copy_from_slice(&a);
+                }
+            }
             r.obs.extend(flat_o);
             r.critic_in.extend(flat_c);
             r.mean_actions.extend(mean);
-            rewards.extend(env.step(&accel)?);
         }
         r.episodes = env.finish()?;
         let raw_values: Vec<f32> = r

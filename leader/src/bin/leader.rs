@@ -2,12 +2,17 @@
 
 use anyhow::Result;
 use clap::Parser;
+use std::path::PathBuf;
 
 #[derive(Parser)]
 #[command(about = "The SemanticBC-DecAF leader: aerial camera and semantic broadcast")]
 struct Cli {
     #[command(flatten)]
     process: ipc_types::process::ProcessArgs,
+    /// Append each semantic image the leader encodes to this image log
+    /// (`ipc_types::image_log`).
+    #[arg(long)]
+    record_images: Option<PathBuf>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -20,7 +25,7 @@ fn run() -> Result<()> {
     // The encoder runs on one thread: the leader shares two cores with the followers.
     nn::set_threads(1)?;
     let stop = ipc_types::process::termination_flag();
-    match leader::broadcaster::run(&cfg, &instance, &stop) {
+    match leader::broadcaster::run(&cfg, &instance, cli.record_images.as_deref(), &stop) {
         Ok(s) => {
             tracing::info!(
                 frames = s.frames,
@@ -29,6 +34,7 @@ fn run() -> Result<()> {
                 mean_frame_us = format!("{:.0}", s.mean_frame_us),
                 rejected_states = s.rejected_states,
                 failed_frames = s.failed_frames,
+                recorded_images = s.recorded_images,
                 "leader summary"
             );
             Ok(())
