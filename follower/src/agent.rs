@@ -384,8 +384,10 @@ pub fn run(
             cfg.extraction.fusion_distance,
         )?;
         // Whatever decided, the action passes the safety layer before it leaves.
+        let mut correction = 0.0;
         let a = match safety.filter_observed(&obs, a) {
             Ok(safe) => {
+                correction = safe.correction;
                 if safe.changed {
                     mode |= ActionMode::SAFETY;
                     s.safety_changed += 1;
@@ -417,6 +419,7 @@ pub fn run(
         }
         let mut action = FollowerAction::new(id as u32, tick, [a.x, a.y], mode);
         action.n_obstacles_seen = obstacles.len() as u32;
+        action.safety_correction = correction as f32;
         actions.send(action)?;
         last = Some((tick, action));
         s.ticks += 1;

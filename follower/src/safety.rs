@@ -199,9 +199,9 @@ impl SafetyLayer {
             }
             hi = cap;
         }
-        // Bisection to 1e-9 of `cap`; take the safe end.
+        // Bisection (40 halvings: below 1e-11 m/s); take the safe end.
         let mut lo = 0.0;
-        for _ in 0..32 {
+        for _ in 0..40 {
             let mid = 0.5 * (lo + hi);
             if travel(mid) <= gap {
                 lo = mid;
@@ -714,6 +714,14 @@ mod tests {
         assert!(gap >= cfg.safety.margin - 1e-9, "obstacle gap {gap}");
     }
 
+    /// A neighbour already inside the bound (0.11 m) and closing at 2 m/s.
+    fn closing_fast() -> [SensedNeighbour; 1] {
+        [SensedNeighbour {
+            rel_pos: Vector2::new(0.11, 0.0),
+            rel_vel: Vector2::new(-2.0, 0.0),
+        }]
+    }
+
     #[test]
     fn no_admissible_action_falls_back_to_the_least_violation() {
         // A neighbour already closer than allowed and closing fast: no reachable velocity
@@ -721,10 +729,7 @@ mod tests {
         // does not end up closer than the command would have.
         let cfg = SwarmConfig::default_config();
         let l = layer();
-        let nb = [SensedNeighbour {
-            rel_pos: Vector2::new(0.11, 0.0),
-            rel_vel: Vector2::new(-2.0, 0.0),
-        }];
+        let nb = closing_fast();
         let a = l
             .filter(
                 Vector2::zeros(),
@@ -762,10 +767,7 @@ mod tests {
         let mut cfg = SwarmConfig::default_config();
         cfg.safety.kind = SafetyKind::None;
         let l = SafetyLayer::from_config(&cfg);
-        let nb = [SensedNeighbour {
-            rel_pos: Vector2::new(0.11, 0.0),
-            rel_vel: Vector2::new(-2.0, 0.0),
-        }];
+        let nb = closing_fast();
         let a = l
             .filter(
                 Vector2::zeros(),

@@ -649,6 +649,20 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_raw_classical_config_differs_from_the_default_in_three_values_only() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/raw-classical.toml");
+        let mut c = SwarmConfig::load(&path).unwrap();
+        assert_eq!(c.broadcast.scheme, "raw");
+        assert_eq!(c.extraction.method, "components");
+        assert_eq!(c.controller.kind, "classical");
+        let d = SwarmConfig::default_config();
+        c.broadcast.scheme = d.broadcast.scheme.clone();
+        c.extraction.method = d.extraction.method.clone();
+        c.controller.kind = d.controller.kind.clone();
+        assert_eq!(c, d);
+    }
+
+    #[test]
     fn shipped_defaults_are_valid() {
         let c = SwarmConfig::default_config();
         assert_eq!(c.arena.half_size, 4.0);

@@ -68,6 +68,11 @@ pub struct FollowerAction {
     pub mode: u32,
     /// Obstacles the follower currently believes in (for logs and evaluation).
     pub n_obstacles_seen: u32,
+    /// How much the safety layer changed the controller's action, `|a_sent - a_commanded|`
+    /// in m/s^2 (0 when it did not).
+    pub safety_correction: f32,
+    /// Zero; keeps the layout free of implicit padding.
+    pub reserved: u32,
 }
 
 /// Why a received action cannot be used.
@@ -97,6 +102,8 @@ impl FollowerAction {
             accel,
             mode,
             n_obstacles_seen: 0,
+            safety_correction: 0.0,
+            reserved: 0,
         }
     }
 
@@ -114,7 +121,7 @@ impl FollowerAction {
                 n_followers,
             });
         }
-        if !self.accel.iter().all(|a| a.is_finite()) {
+        if !self.accel.iter().all(|a| a.is_finite()) || !self.safety_correction.is_finite() {
             return Err(ActionError::NonFinite {
                 id: self.id,
                 tick: self.tick,
@@ -130,7 +137,7 @@ mod tests {
 
     #[test]
     fn layout_is_deliberate() {
-        assert_eq!(core::mem::size_of::<FollowerAction>(), 48);
+        assert_eq!(core::mem::size_of::<FollowerAction>(), 56);
     }
 
     #[test]

@@ -2,7 +2,7 @@
 //! [`FORMAT_VERSION`] so that old and new processes refuse each other's frames.
 
 /// Wire format version carried in every message; a mismatch is a stale peer.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 
 /// Largest swarm a world can host (followers, not counting the leader).
 pub const MAX_FOLLOWERS: usize = 64;

@@ -1109,6 +1109,7 @@ mod tests {
                         .iter()
                         .map(|a| if *a { [1.0, -2.0] } else { [0.0, 0.0] })
                         .collect(),
+                    corrections: vec![0.0; 3],
                     alive,
                     reward: -1.0,
                 }

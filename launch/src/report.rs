@@ -43,6 +43,10 @@ pub struct RunReport {
     pub safety_changed: u64,
     /// Live follower-ticks on which it found no admissible action.
     pub safety_infeasible: u64,
+    /// Mean |a_sent - a_commanded| over the changed actions (m/s^2).
+    pub safety_mean_correction: f64,
+    /// Largest such change (m/s^2).
+    pub safety_max_correction: f64,
     /// Live follower-ticks in all.
     pub follower_ticks: u64,
     /// Follower-ticks in broadcast fallback.
@@ -108,6 +112,7 @@ impl RunReport {
         }
         let per_held = |x: f64| (held > 0).then(|| x / held as f64);
         let (mut effort_sum, mut follower_ticks, mut changed, mut infeasible) = (0.0, 0u64, 0, 0);
+        let (mut correction_sum, mut correction_max) = (0.0f64, 0.0f64);
         for f in &rec.frames {
             for i in (0..f.alive.len()).filter(|&i| f.alive[i]) {
                 let a = f.accel.get(i).copied().unwrap_or_default();
@@ -116,6 +121,9 @@ impl RunReport {
                     .min(rec.config.physics.max_accel);
                 let mode = ActionMode(f.modes.get(i).copied().unwrap_or(0));
                 changed += mode.has(ActionMode::SAFETY) as u64;
+                let c = f.corrections.get(i).copied().unwrap_or(0.0) as f64;
+                correction_sum += c;
+                correction_max = correction_max.max(c);
                 infeasible += mode.has(ActionMode::SAFETY_INFEASIBLE) as u64;
                 follower_ticks += 1;
             }
@@ -145,6 +153,8 @@ impl RunReport {
             effort: effort_sum / follower_ticks.max(1) as f64,
             safety_changed: changed,
             safety_infeasible: infeasible,
+            safety_mean_correction: correction_sum / changed.max(1) as f64,
+            safety_max_correction: correction_max,
             follower_ticks,
             fallback_ticks: s.fallback_ticks,
             ticks: s.ticks,
@@ -193,10 +203,12 @@ impl RunReport {
             _ => out += &format!("  hover: never formed; effort {:.2} m/s^2\n", self.effort),
         }
         out += &format!(
-            "  safety layer: changed {} of {} actions ({:.1}%), {} without an admissible action\n",
+            "  safety layer: changed {} of {} actions ({:.1}%) by {:.2} m/s^2 on average (at most {:.2}), {} without an admissible action\n",
             self.safety_changed,
             self.follower_ticks,
             100.0 * self.safety_changed as f64 / self.follower_ticks.max(1) as f64,
+            self.safety_mean_correction,
+            self.safety_max_correction,
             self.safety_infeasible
         );
         out += &format!(
@@ -216,5 +228,89 @@ impl RunReport {
             "  result: FAILED"
         };
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ipc_types::SwarmConfig;
+    use world::record::{EndReason, Frame, WorldSummary, RECORD_FORMAT};
+    use world::sim::SimStats;
+    use world::Scenario;
+
+    /// Two followers: forming at tick 2, then holding still-ish; one safety correction.
+    fn record() -> RunRecord {
+        let config = SwarmConfig::default_config();
+        let scenario = Scenario::generate(&config, 1, 2).unwrap();
+        let frames = (0..5u64)
+            .map(|t| Frame {
+                tick: t,
+                stamp_ns: t,
+                pos: vec![[0.0, 0.0]; 2],
+                vel: vec![[0.3, 0.4], [0.0, if t > 2 { 0.1 } else { 1.0 }]],
+                alive: vec![true, true],
+                formation_error: if t >= 2 { 0.05 } else { 1.0 },
+                modes: vec![
+                    ActionMode::POLICY | if t == 1 { ActionMode::SAFETY } else { 0 },
+                    ActionMode::POLICY,
+                ],
+                accel: vec![[3.0, 4.0], [0.0, 0.0]],
+                corrections: vec![if t == 1 { 2.5 } else { 0.0 }, 0.0],
+                reward: 0.0,
+            })
+            .collect();
+        RunRecord {
+            format: RECORD_FORMAT,
+            instance: "t".into(),
+            config,
+            scenario,
+            frames,
+            deaths: vec![],
+            summary: WorldSummary {
+                ticks: 5,
+                n_followers: 2,
+                alive_at_end: 2,
+                end: EndReason::MaxTicks,
+                wall_s: 1.0,
+                ticks_per_s: 5.0,
+                round_trip_us_mean: 1.0,
+                round_trip_us_p50: 1.0,
+                round_trip_us_p99: 1.0,
+                stats: SimStats {
+                    agent_collisions: 0,
+                    obstacle_collisions: 0,
+                    min_separation: 0.2,
+                    min_obstacle_gap: 1.0,
+                },
+                fallback_ticks: 0,
+            },
+        }
+    }
+
+    #[test]
+    fn hover_effort_and_safety_come_from_the_record() {
+        let outcome = SwarmOutcome {
+            world: None,
+            leader: None,
+            followers: vec![],
+            killed: None,
+            interrupted: false,
+            record_path: "unused".into(),
+        };
+        let r = RunReport::new(&record(), &outcome);
+        assert_eq!(r.ticks_to_formation, Some(2));
+        // Held ticks 3 and 4: speeds 0.5 and 0.1, mean 0.3; error 0.05.
+        assert!((r.hover_speed.unwrap() - 0.3).abs() < 1e-12, "{r:?}");
+        assert!((r.hover_error.unwrap() - 0.05).abs() < 1e-12);
+        // |a| = 5 for one follower, 0 for the other.
+        assert!((r.effort - 2.5).abs() < 1e-12);
+        assert_eq!((r.safety_changed, r.follower_ticks), (1, 10));
+        assert!((r.safety_mean_correction - 2.5).abs() < 1e-6);
+        let text = r.text();
+        assert!(text.contains("changed 1 of 10 actions (10.0%)"), "{text}");
+        assert!(text.contains("mean speed 0.300 m/s"), "{text}");
+        // The world's exit status is unknown here: not a success.
+        assert!(!r.success);
     }
 }

@@ -87,7 +87,13 @@ pub fn wire_state(sim: &Sim, flags: u32) -> WorldState {
 
 /// The record of the current tick: the state published at `stamp_ns`, what the followers
 /// answered (`modes`) and the accelerations the world steps with.
-fn frame(sim: &Sim, stamp_ns: u64, modes: &[u32], accel: &[Vector2<f64>]) -> Frame {
+fn frame(
+    sim: &Sim,
+    stamp_ns: u64,
+    modes: &[u32],
+    accel: &[Vector2<f64>],
+    corrections: &[f32],
+) -> Frame {
     let live = sim.live_positions();
     Frame {
         tick: sim.tick,
@@ -103,6 +109,7 @@ fn frame(sim: &Sim, stamp_ns: u64, modes: &[u32], accel: &[Vector2<f64>]) -> Fra
         modes: modes.to_vec(),
         reward: sim.rewards().iter().map(|r| r.total()).sum(),
         accel: accel.iter().map(|a| [a.x, a.y]).collect(),
+        corrections: corrections.to_vec(),
     }
 }
 
@@ -176,6 +183,7 @@ pub fn run(
         let mut pending: BTreeSet<usize> = sim.alive_ids().into_iter().collect();
         let mut accel = vec![Vector2::zeros(); n];
         let mut modes = vec![0u32; n];
+        let mut corrections = vec![0f32; n];
         let mut window = Instant::now();
         while !pending.is_empty() {
             if stop.load(Ordering::Relaxed) {
@@ -197,6 +205,7 @@ pub fn run(
                 if pending.remove(&id) {
                     accel[id] = Vector2::new(a.accel[0], a.accel[1]);
                     modes[id] = a.mode;
+                    corrections[id] = a.safety_correction;
                     misses[id] = 0;
                 }
             }
@@ -266,7 +275,7 @@ pub fn run(
             .iter()
             .filter(|m| ActionMode(**m).has(ActionMode::FALLBACK))
             .count() as u64;
-        frames.push(frame(&sim, stamp_ns, &modes, &accel));
+        frames.push(frame(&sim, stamp_ns, &modes, &accel, &corrections));
         if sim.formation_size() == 0 {
             end = EndReason::AllDead;
             break;
@@ -283,7 +292,13 @@ pub fn run(
 
     // The final state tells everyone to exit; history 1 keeps it for late readers.
     let done = wire_state(&sim, STATE_FLAG_DONE);
-    let last = frame(&sim, done.stamp_ns, &vec![0; n], &vec![Vector2::zeros(); n]);
+    let last = frame(
+        &sim,
+        done.stamp_ns,
+        &vec![0; n],
+        &vec![Vector2::zeros(); n],
+        &vec![0.0; n],
+    );
     if frames.last().map(|f| f.tick) != Some(last.tick) {
         frames.push(last);
     }

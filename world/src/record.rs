@@ -9,7 +9,7 @@ use std::path::Path;
 
 /// Version of the record layout; readers refuse other versions. 2: frames carry the
 /// state's wall-clock stamp and the commanded accelerations.
-pub const RECORD_FORMAT: u32 = 2;
+pub const RECORD_FORMAT: u32 = 3;
 
 /// The world's state at the start of one tick, and what the followers answered.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -33,6 +33,9 @@ pub struct Frame {
     /// with it (the physics clips its norm to `physics.max_accel`); zeros for dead or silent
     /// ones, and in the final frame, after which nothing was stepped.
     pub accel: Vec<[f64; 2]>,
+    /// How much each follower's safety layer changed its action (m/s^2, as it reported;
+    /// 0 for unchanged, dead or silent ones).
+    pub corrections: Vec<f32>,
     /// Sum over live followers of the reward terms.
     pub reward: f64,
 }
@@ -251,6 +254,7 @@ mod tests {
                 modes: vec![4, if t < 2 { 5 } else { 0 }],
                 reward: -3.0,
                 accel: vec![[1.0, -0.5], if t < 2 { [0.25, 2.0] } else { [0.0, 0.0] }],
+                corrections: vec![0.0, if t == 1 { 0.5 } else { 0.0 }],
             })
             .collect();
         RunRecord {
