@@ -709,6 +709,8 @@ struct ActionJson {
     accel: Vector2Json,
     mode: u32,
     mode_names: Vec<String>,
+    /// |a_sent - a_commanded| of the follower's safety layer, m/s^2.
+    safety_correction: f32,
 }
 
 #[derive(Serialize)]
@@ -734,6 +736,7 @@ fn follower_actions(f: &Frame) -> FollowerActionsJson {
                     accel: v2(a),
                     mode,
                     mode_names: ActionMode(mode).names(),
+                    safety_correction: f.corrections.get(id).copied().unwrap_or(0.0),
                 }
             })
             .collect(),
@@ -1056,8 +1059,9 @@ fn json_schema(schema: Schema) -> Value {
                     "id": integer,
                     "alive": boolean,
                     "accel": schema_vector(&["x", "y"]),
-                    "mode": {"type": "integer", "description": "ActionMode bits: 1 fallback, 2 classical, 4 policy"},
-                    "mode_names": schema_array(string)
+                    "mode": {"type": "integer", "description": "ActionMode bits: 1 fallback, 2 classical, 4 policy, 8 safety layer changed it, 16 no admissible action"},
+                    "mode_names": schema_array(string),
+                    "safety_correction": {"type": "number", "description": "how much the follower's safety layer changed the action, m/s^2"}
                 }
             }))
         }),
@@ -1109,7 +1113,7 @@ mod tests {
                         .iter()
                         .map(|a| if *a { [1.0, -2.0] } else { [0.0, 0.0] })
                         .collect(),
-                    corrections: vec![0.0; 3],
+                    corrections: vec![0.0, if t == 0 { 0.5 } else { 0.0 }, 0.0],
                     alive,
                     reward: -1.0,
                 }
@@ -1364,6 +1368,8 @@ mod tests {
         let actions = &rb.messages[TOPIC_ACTIONS][0].1["actions"];
         assert_eq!(actions[1]["accel"], json!({"x": 1.0, "y": -2.0}));
         assert_eq!(actions[1]["mode_names"], json!(["policy"]));
+        assert_eq!(actions[1]["safety_correction"], json!(0.5));
+        assert_eq!(actions[0]["safety_correction"], json!(0.0));
         let dead = &rb.messages[TOPIC_ACTIONS][3].1["actions"][2];
         assert_eq!(dead["accel"], json!({"x": 0.0, "y": 0.0}));
         assert_eq!(dead["alive"], false);
