@@ -124,7 +124,6 @@ impl HalfPlane {
 /// The layer, configured once per follower.
 #[derive(Debug, Clone)]
 pub struct SafetyLayer {
-    kind: SafetyKind,
     cfg: SafetyConfig,
     dt: f64,
     damping: f64,
@@ -139,7 +138,6 @@ impl SafetyLayer {
     pub fn from_config(cfg: &SwarmConfig) -> Self {
         let p = &cfg.physics;
         Self {
-            kind: cfg.safety.kind,
             cfg: cfg.safety.clone(),
             dt: p.dt,
             damping: p.damping,
@@ -152,7 +150,7 @@ impl SafetyLayer {
 
     /// Whether the layer does anything.
     pub fn enabled(&self) -> bool {
-        self.kind != SafetyKind::None
+        self.cfg.kind != SafetyKind::None
     }
 
     /// The hardest braking the physics allows from velocity `vel`: the acceleration that

@@ -147,7 +147,13 @@ pub fn run_episode(
         .collect();
     let scheme = SchemeId::from_name(&cfg.broadcast.scheme).unwrap_or(SchemeId::Raw);
     let codec_dir = std::path::Path::new(&cfg.broadcast.codec);
-    let payload = encoder(scheme, codec_dir)?.encode(&semantic_image(&cam.render(&discs, &[])))?;
+    // Only the methods that use the broadcast encode and decode it.
+    let decodes = method.snr().is_some();
+    let payload = if decodes {
+        encoder(scheme, codec_dir)?.encode(&semantic_image(&cam.render(&discs, &[])))?
+    } else {
+        Vec::new()
+    };
     let mut channels: Vec<Channel> = (0..n)
         .map(|k| {
             Channel::new(
@@ -158,7 +164,7 @@ pub fn run_episode(
         })
         .collect();
     // Each follower decodes with its own receiver (decoder id mod K of the codec).
-    let mut decoders: Vec<Box<dyn ReceiveScheme>> = if method.snr().is_some() {
+    let mut decoders: Vec<Box<dyn ReceiveScheme>> = if decodes {
         (0..n)
             .map(|id| decoder(scheme, codec_dir, id))
             .collect::<Result<_, _>>()?

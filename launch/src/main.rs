@@ -377,7 +377,7 @@ async fn run() -> Result<()> {
             write_figures(&rec, &run_dir)?;
             let mut report = RunReport::new(&rec, &outcome);
             // The recording is a view of the run: its failure is reported, not fatal.
-            let recording = launch::recording::export_mcap(&run_dir);
+            let recording = launch::recording::export_mcap_of(&run_dir, &rec);
             match &recording {
                 Ok(export) => tracing::info!("recording written: {}", export.text()),
                 Err(e) => {

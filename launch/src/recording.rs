@@ -173,6 +173,11 @@ pub enum RecordingError {
 /// `run_dir/run.mcap`; returns the per-topic message counts.
 pub fn export_mcap(run_dir: &Path) -> Result<McapExport, RecordingError> {
     let rec = RunRecord::load(&run_dir.join("trajectory.bin"))?;
+    export_mcap_of(run_dir, &rec)
+}
+
+/// [`export_mcap`] with the run's record already loaded (as `swarm run` has it).
+pub fn export_mcap_of(run_dir: &Path, rec: &RunRecord) -> Result<McapExport, RecordingError> {
     let mut notes = Vec::new();
     let out = run_dir.join(MCAP_FILE);
 
@@ -181,15 +186,15 @@ pub fn export_mcap(run_dir: &Path) -> Result<McapExport, RecordingError> {
         topics: Vec::new(),
         pending: Vec::new(),
     };
-    export.per_frame(&rec, TOPIC_SCENE, Schema::SceneUpdate, |f| {
-        scene_update(&rec, f)
+    export.per_frame(rec, TOPIC_SCENE, Schema::SceneUpdate, |f| {
+        scene_update(rec, f)
     })?;
-    export.per_frame(&rec, TOPIC_POSES, Schema::PosesInFrame, poses)?;
-    export.per_frame(&rec, TOPIC_STATE, Schema::WorldState, |f| {
-        world_state(&rec, f)
+    export.per_frame(rec, TOPIC_POSES, Schema::PosesInFrame, poses)?;
+    export.per_frame(rec, TOPIC_STATE, Schema::WorldState, |f| {
+        world_state(rec, f)
     })?;
     export.per_frame(
-        &rec,
+        rec,
         TOPIC_ACTIONS,
         Schema::FollowerActions,
         follower_actions,
@@ -244,7 +249,7 @@ pub fn export_mcap(run_dir: &Path) -> Result<McapExport, RecordingError> {
     // Log-time order over the whole file (stable: each topic keeps its own order), so a
     // player streams it front to back.
     pending.sort_by_key(|p| p.log_time);
-    write_mcap(&out, &rec, &mut topics, &pending)?;
+    write_mcap(&out, rec, &mut topics, &pending)?;
     let bytes = std::fs::metadata(&out)
         .map_err(|source| RecordingError::Io {
             path: out.display().to_string(),

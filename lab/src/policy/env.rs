@@ -5,8 +5,8 @@
 //! rollouts: [`VecEnv::step`] returns what was flown, which the learner trains on).
 
 use follower::observation::{self, ObstacleSource, OBS_DIM};
-use follower::safety::{SafetyLayer, SensedNeighbour};
-use follower::sensor::{fuse, observe, ObstacleEstimate, ObstacleMemory};
+use follower::safety::SafetyLayer;
+use follower::sensor::{fuse, observe, LocalObservation, ObstacleEstimate, ObstacleMemory};
 use ipc_types::config::Layout;
 use ipc_types::SwarmConfig;
 use nalgebra::Vector2;
@@ -74,20 +74,9 @@ pub struct VecEnv {
     missed: Vec<Vec<bool>>,
     /// The follower's safety layer, applied to every action in [`Self::step`].
     safety: SafetyLayer,
-    /// What each agent sensed at the last [`Self::observe`] (env-major): the safety layer's
-    /// input, exactly as the follower process has it.
-    sensed: Vec<Sensed>,
-    /// Follower-steps on which the safety layer changed the action, and all follower-steps.
-    shield_counts: (u64, u64),
-}
-
-/// One agent's own state and surroundings as sensed.
-#[derive(Debug, Clone, Default)]
-struct Sensed {
-    pos: Vector2<f64>,
-    vel: Vector2<f64>,
-    neighbours: Vec<SensedNeighbour>,
-    obstacles: Vec<ObstacleEstimate>,
+    /// What each agent observed at the last [`Self::observe`] (env-major): the safety
+    /// layer's input, exactly as the follower process has it.
+    observed: Vec<LocalObservation>,
 }
 
 impl VecEnv {
@@ -104,8 +93,7 @@ impl VecEnv {
             memories: vec![ObstacleMemory::default(); n_envs * spec.n_agents],
             missed: Vec::with_capacity(n_envs),
             safety: SafetyLayer::from_config(cfg),
-            sensed: vec![Sensed::default(); n_envs * spec.n_agents],
-            shield_counts: (0, 0),
+            observed: Vec::with_capacity(n_envs * spec.n_agents),
         };
         for _ in 0..n_envs {
             let sim = env.fresh()?;
@@ -156,6 +144,7 @@ impl VecEnv {
     pub fn observe(&mut self) -> (Vec<[f32; OBS_DIM]>, Vec<[f32; CRITIC_DIM]>) {
         let n = self.spec.n_agents;
         let mut obs = Vec::with_capacity(self.sims.len() * n);
+        self.observed.clear();
         let mut critic = Vec::with_capacity(self.sims.len() * n);
         let noise = Normal::new(0.0, self.spec.estimate_noise_m.max(1e-12)).expect("finite sigma");
         let fd = self.cfg.extraction.fusion_distance;
@@ -190,11 +179,6 @@ impl VecEnv {
                         )
                     }
                 };
-                let sensed = &mut self.sensed[e * n + id];
-                sensed.pos = o.pos;
-                sensed.vel = o.vel;
-                sensed.neighbours = SensedNeighbour::all_of(&o);
-                sensed.obstacles.clone_from(&o.local_obstacles);
                 let route = self.memories[e * n + id].route_map(&o.local_obstacles, &obstacles, fd);
                 let v = observation::build(
                     &o,
@@ -207,6 +191,7 @@ impl VecEnv {
                 c[OBS_DIM..].copy_from_slice(&global);
                 obs.push(v);
                 critic.push(c);
+                self.observed.push(o);
             }
         }
         (obs, critic)
@@ -222,15 +207,12 @@ impl VecEnv {
             accel.len() == self.sims.len() * n,
             "one acceleration per agent"
         );
-        if self.safety.enabled() {
-            for (a, s) in accel.iter_mut().zip(&self.sensed) {
-                let safe = self
-                    .safety
-                    .filter(s.pos, s.vel, &s.neighbours, &s.obstacles, *a)?;
-                self.shield_counts.0 += safe.changed as u64;
-                *a = safe.accel;
-            }
-            self.shield_counts.1 += accel.len() as u64;
+        anyhow::ensure!(
+            self.observed.len() == accel.len(),
+            "step without a preceding observe"
+        );
+        for (a, o) in accel.iter_mut().zip(&self.observed) {
+            *a = self.safety.filter_observed(o, *a)?.accel;
         }
         let mut rewards = Vec::with_capacity(accel.len());
         for (e, sim) in self.sims.iter_mut().enumerate() {
@@ -243,13 +225,6 @@ impl VecEnv {
             }
         }
         Ok(rewards)
-    }
-
-    /// Share of follower-steps on which the safety layer changed the action, since the
-    /// last call (then reset).
-    pub fn take_shield_share(&mut self) -> f64 {
-        let (changed, all) = std::mem::take(&mut self.shield_counts);
-        changed as f64 / all.max(1) as f64
     }
 
     /// Ends every episode: returns their statistics and starts new ones (new seeds).
