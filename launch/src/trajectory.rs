@@ -53,8 +53,15 @@ pub fn draw_trajectory(rec: &RunRecord, path: &Path) -> Result<(), PlotError> {
         path: path.display().to_string(),
         detail: e.to_string(),
     };
-    let h = rec.config.arena.half_size;
     let n = rec.summary.n_followers;
+    // The arena square, widened where a large swarm's outer ring reaches past it (the arena
+    // has no walls).
+    let shape = world::formation::Shape::of(&rec.config.formation);
+    let tv = rec.scenario.target();
+    let reach = tv.x.abs().max(tv.y.abs())
+        + world::formation::outer_radius(n, shape)
+        + 2.0 * rec.config.physics.agent_radius;
+    let h = rec.config.arena.half_size.max(reach);
     let root = BitMapBackend::new(path, (900, 940)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let target = rec.scenario.target;
@@ -86,8 +93,6 @@ pub fn draw_trajectory(rec: &RunRecord, path: &Path) -> Result<(), PlotError> {
             .map_err(|e| err(&e))?;
     }
     // Target patterns: for N at the start, for N-1 after each death.
-    let shape = world::formation::Shape::of(&rec.config.formation);
-    let tv = rec.scenario.target();
     let mut sizes = vec![n];
     sizes.extend((1..=rec.deaths.len()).map(|k| n - k));
     for (k, size) in sizes.iter().enumerate() {

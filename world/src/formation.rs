@@ -3,11 +3,11 @@
 //! Pattern rule (the paper's Figure 2 shows polygons; sizes below 3 and above what one ring
 //! holds are our choice): N >= 3: a regular N-gon of radius R centred on the target, vertex k
 //! at angle pi/2 + 2*pi*k/N, as long as its sides are at least `min_spacing` long (with
-//! R = 0.5 m and 0.2 m, up to N = 15: the paper's sizes 3..8 are untouched); beyond, the
+//! R = 0.5 m and 0.3 m, up to N = 10: the paper's sizes 3..8 are untouched); beyond, the
 //! fewest concentric rings of radii R, R + s, R + 2s, ... (s = `min_spacing`) that hold N with
 //! sides of at least s, the N slots shared among the rings in proportion to what each holds
-//! (largest remainders), each ring a regular polygon with its vertex 0 at pi/2 (N = 64: 15 +
-//! 21 + 28 on rings of 0.5, 0.7 and 0.9 m). N = 2: two points at target +- (R, 0); N = 1:
+//! (largest remainders), each ring a regular polygon with its vertex 0 at pi/2 (N = 64: 9 +
+//! 13 + 18 + 24 on rings of 0.5, 0.8, 1.1 and 1.4 m). N = 2: two points at target +- (R, 0); N = 1:
 //! the target itself. Slots never come closer than `min_spacing`, which the configuration
 //! keeps above what the safety layer holds two followers apart.
 //! The error is the Hausdorff distance between the live followers and the pattern placed at
@@ -143,7 +143,7 @@ mod tests {
 
     const PAPER: Shape = Shape {
         radius: 0.5,
-        min_spacing: 0.2,
+        min_spacing: 0.3,
     };
 
     #[test]
@@ -157,7 +157,7 @@ mod tests {
                 (c - t).norm() < 1e-9,
                 "pattern for {n} is centred on the target"
             );
-            if (2..=15).contains(&n) {
+            if (2..=10).contains(&n) {
                 for q in &p {
                     assert!(((q - t).norm() - 0.5).abs() < 1e-12);
                 }
@@ -183,9 +183,10 @@ mod tests {
         }
         assert_eq!(
             rings(64, PAPER).iter().map(|r| r.1).collect::<Vec<_>>(),
-            [15, 21, 28]
+            [9, 13, 18, 24]
         );
-        assert!((outer_radius(64, PAPER) - 0.9).abs() < 1e-12);
+        assert!((outer_radius(64, PAPER) - 1.4).abs() < 1e-12);
+        assert_eq!(rings(10, PAPER), [(0.5, 10)]);
         assert_eq!(outer_radius(8, PAPER), 0.5);
     }
 

@@ -114,7 +114,7 @@ impl Scenario {
         }
 
         let r = s.obstacle_radius;
-        // The pattern's outermost ring (the configured radius up to 15 followers).
+        // The pattern's outermost ring (the configured radius up to 10 followers).
         let pattern_radius = crate::formation::outer_radius(n_followers, Shape::of(&cfg.formation))
             .max(cfg.formation.radius);
         let keep_out_target = pattern_radius + cfg.physics.agent_radius + r + s.obstacle_clearance;
