@@ -1,6 +1,8 @@
 //! Detector speed at batch 1 on one thread (what a follower runs per frame):
 //! `cargo bench -p follower --bench detector`. Prints the network's size and a table of
-//! forward (network only) and detect (network + decode + NMS) times.
+//! forward (network only) and detect (network + decode + NMS) times, as trained and with the
+//! BatchNorms folded into the convolutions (what a follower runs,
+//! `Detector::load_for_inference`).
 //!
 //! Set `DETECTOR_STEM=models/detector/<name>` to time a trained detector instead of a fresh
 //! one (the forward cost is the same; NMS sees realistic candidate counts).
@@ -39,8 +41,6 @@ fn main() -> anyhow::Result<()> {
         &follower::detector::DetectorManifest::new(det.config.clone()),
     )?;
     let bytes = std::fs::metadata(stem.with_extension("safetensors"))?.len();
-    let _ = std::fs::remove_file(stem.with_extension("safetensors"));
-    let _ = std::fs::remove_file(stem.with_extension("json"));
     println!(
         "detector {:?}: {} parameters, {:.2} MB safetensors",
         det.config.widths,
@@ -50,28 +50,40 @@ fn main() -> anyhow::Result<()> {
     let img = scene();
     let x = det.input(&[&img])?;
     let iters = 300;
-    let (fwd, full) = nn::install(|| -> anyhow::Result<(Vec<f64>, Vec<f64>)> {
-        for _ in 0..30 {
-            det.net.forward_t(&x, false)?;
-        }
-        let mut fwd = Vec::with_capacity(iters);
-        for _ in 0..iters {
-            let t0 = Instant::now();
-            let o = det.net.forward_t(&x, false)?;
-            std::hint::black_box(o);
-            fwd.push(t0.elapsed().as_secs_f64() * 1e3);
-        }
-        let mut full = Vec::with_capacity(iters);
-        for _ in 0..iters {
-            let t0 = Instant::now();
-            std::hint::black_box(det.detect(&img)?);
-            full.push(t0.elapsed().as_secs_f64() * 1e3);
-        }
-        Ok((fwd, full))
-    })?;
+    let time = |det: &Detector| {
+        nn::install(|| -> anyhow::Result<(Vec<f64>, Vec<f64>)> {
+            for _ in 0..30 {
+                det.net.forward_t(&x, false)?;
+            }
+            let mut fwd = Vec::with_capacity(iters);
+            for _ in 0..iters {
+                let t0 = Instant::now();
+                let o = det.net.forward_t(&x, false)?;
+                std::hint::black_box(o);
+                fwd.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+            let mut full = Vec::with_capacity(iters);
+            for _ in 0..iters {
+                let t0 = Instant::now();
+                std::hint::black_box(det.detect(&img)?);
+                full.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+            Ok((fwd, full))
+        })
+    };
+    let (fwd, full) = time(&det)?;
+    let (folded, _) = Detector::load_for_inference(&stem)?;
+    let _ = std::fs::remove_file(stem.with_extension("safetensors"));
+    let _ = std::fs::remove_file(stem.with_extension("json"));
+    let (fwd_folded, full_folded) = time(&folded)?;
     println!("| batch 1, 1 thread | min ms | median ms | mean ms |");
     println!("|---|---|---|---|");
-    for (name, t) in [("forward", fwd), ("detect (forward + decode + NMS)", full)] {
+    for (name, t) in [
+        ("forward", fwd),
+        ("detect (forward + decode + NMS)", full),
+        ("forward, BatchNorm folded", fwd_folded),
+        ("detect, BatchNorm folded", full_folded),
+    ] {
         let (min, med, mean) = stats(t);
         println!("| {name} | {min:.3} | {med:.3} | {mean:.3} |");
     }

@@ -21,8 +21,10 @@ use crate::policy::FormationPolicy;
 use crate::safety::SafetyLayer;
 use crate::scheme::{FrameReceiver, FrameRejection};
 use crate::sensor::{
-    fuse, observe, BroadcastTracks, LocalObservation, ObstacleEstimate, ObstacleMemory, SensorError,
+    fuse, observe, BroadcastTracks, DecodeGate, LocalObservation, ObstacleEstimate, ObstacleMemory,
+    SensorError,
 };
+use crate::timing::{Stage, StageClock, StageTimes};
 use ipc_types::config::ChannelKind;
 use ipc_types::image_log::{ImageLogError, ImageLogWriter, ImageRecord, LinkSide};
 use ipc_types::rejections::Rejections;
@@ -101,12 +103,14 @@ pub enum FollowerError {
 }
 
 /// What the follower did.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct FollowerSummary {
     /// Ticks answered.
     pub ticks: u64,
     /// Broadcast frames decoded.
     pub frames: u64,
+    /// Valid frames left undecoded because the belief had settled (`DecodeGate`).
+    pub skipped_frames: u64,
     /// Frames rejected (version, scheme, length, tick, decode errors).
     pub rejected_frames: u64,
     /// The same by kind (`kind: count, ...`).
@@ -133,6 +137,8 @@ pub struct FollowerSummary {
     pub safety_correction_max: f64,
     /// Reconstructions appended to the image log.
     pub recorded_images: u64,
+    /// Mean CPU time per answered tick, by stage (`crate::timing`).
+    pub cpu_us: StageTimes,
 }
 
 /// The decision maker: the classical baseline or the learned policy.
@@ -172,12 +178,16 @@ impl Controller {
         obstacles: &[ObstacleEstimate],
         memory: &mut ObstacleMemory,
         fusion_distance: f64,
+        clock: &mut StageClock,
     ) -> Result<(Vector2<f64>, u32), FollowerError> {
         let local = &obs.local_obstacles;
         match self {
             Self::Classical(c) => {
                 let route = memory.route_map(local, obstacles, fusion_distance);
-                Ok((c.act(obs, obstacles, &route), ActionMode::CLASSICAL))
+                clock.lap(Stage::Route);
+                let a = c.act(obs, obstacles, &route);
+                clock.lap(Stage::Policy);
+                Ok((a, ActionMode::CLASSICAL))
             }
             Self::Policy {
                 policy,
@@ -189,8 +199,11 @@ impl Controller {
                     ObstacleSource::Broadcast => obstacles,
                 };
                 let route = memory.route_map(local, seen, fusion_distance);
+                clock.lap(Stage::Route);
                 let v = crate::observation::build(obs, seen, &route, *shape);
-                Ok((policy.act(&v)?, ActionMode::POLICY))
+                let a = policy.act(&v)?;
+                clock.lap(Stage::Policy);
+                Ok((a, ActionMode::POLICY))
             }
         }
     }
@@ -248,7 +261,9 @@ pub fn run(
     let mut in_fallback = false;
     let mut memory = ObstacleMemory::default();
     let mut tracks = BroadcastTracks::default();
+    let mut gate = DecodeGate::from_config(cfg, id);
     let (mut decode_time, mut act_time) = (Duration::ZERO, Duration::ZERO);
+    let mut clock = StageClock::new();
     loop {
         if stop.load(Ordering::Relaxed) {
             info!(agent = id, "termination requested");
@@ -285,6 +300,7 @@ pub fn run(
             }
         }
         let _span = info_span!("tick", tick, agent = id).entered();
+        clock.lap(Stage::Ipc);
         let obs = match observe(cfg, &state, id) {
             Ok(o) => o,
             Err(SensorError::NotAlive { .. }) => {
@@ -296,6 +312,7 @@ pub fn run(
             }
         };
 
+        clock.lap(Stage::Fuse);
         // The newest broadcast frame that is new and passes every check short of decoding;
         // every frame that fails one is counted, whichever publisher sent it.
         frames.clear_wakeups()?;
@@ -309,11 +326,19 @@ pub fn run(
                 bad_frames.record(&e);
             },
         );
-        if let Some((header, payload)) = newest {
+        if let Some((header, _)) = newest.as_ref().filter(|_| !gate.wants(tick)) {
+            // Settled: this frame would not change the belief, but it proves the broadcast
+            // alive.
+            last_frame_id = Some(header.frame_id);
+            if let Some(b) = belief.as_mut() {
+                b.tick = header.tick;
+                b.received = Instant::now();
+            }
+        } else if let Some((header, payload)) = newest {
             last_frame_id = Some(header.frame_id);
             let t0 = Instant::now();
             let found = receiver
-                .decode(&header, &payload, tick, &mut channel)
+                .decode(&header, &payload, tick, &mut channel, &mut clock)
                 .inspect(|image| {
                     let Some(log) = image_log.as_mut() else {
                         return;
@@ -335,6 +360,7 @@ pub fn run(
                         .find(&image, &footprint)
                         .map_err(|e| FrameRejection::Finder(e.to_string()))
                 });
+            clock.lap(Stage::Detect);
             match found {
                 Ok(obstacles) => {
                     debug!(
@@ -343,10 +369,12 @@ pub fn run(
                         "frame decoded"
                     );
                     tracks.update(&obstacles, cfg.extraction.fusion_distance);
+                    let believed = tracks.confirmed();
+                    gate.decoded(tick, &believed);
                     belief = Some(Belief {
                         tick: header.tick,
                         received: Instant::now(),
-                        obstacles: tracks.confirmed(),
+                        obstacles: believed,
                     });
                     s.frames += 1;
                     decode_time += t0.elapsed();
@@ -377,12 +405,14 @@ pub fn run(
             ),
             _ => obs.local_obstacles.clone(),
         };
+        clock.lap(Stage::Fuse);
         let t0 = Instant::now();
         let (a, mut mode) = controller.act(
             &obs,
             &obstacles,
             &mut memory,
             cfg.extraction.fusion_distance,
+            &mut clock,
         )?;
         // Whatever decided, the action passes the safety layer before it leaves.
         let mut correction = 0.0;
@@ -414,6 +444,7 @@ pub fn run(
             }
         };
         act_time += t0.elapsed();
+        clock.lap(Stage::Safety);
         if stale {
             mode |= ActionMode::FALLBACK;
             s.fallback_ticks += 1;
@@ -430,7 +461,9 @@ pub fn run(
     }
     s.mean_decode_us = decode_time.as_secs_f64() * 1e6 / s.frames.max(1) as f64;
     s.mean_act_us = act_time.as_secs_f64() * 1e6 / s.ticks.max(1) as f64;
+    s.cpu_us = clock.per_tick(s.ticks);
     s.recorded_images = image_log.map_or(0, |log| log.records());
+    s.skipped_frames = gate.skipped();
     s.rejected_frames = bad_frames.total();
     s.rejected_frame_kinds = bad_frames.by_kind();
     s.rejected_states = bad_states.total();

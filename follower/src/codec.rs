@@ -70,6 +70,9 @@ pub struct Decoder {
     dequantise: Linear,
     deconvs: Vec<nn::ConvTranspose2d>,
     bns: Vec<nn::BatchNorm>,
+    /// The deconvolutions with the BatchNorms folded in (inference only,
+    /// [`Decoder::fold_batch_norm`]).
+    folded: Option<Vec<nn::ConvTranspose2d>>,
     out: nn::Conv2d,
     symbols: usize,
 }
@@ -108,6 +111,7 @@ impl Decoder {
             dequantise: linear(symbols, c[0] * MAP_SIDE * MAP_SIDE, vb.pp("dequantise"))?,
             deconvs,
             bns,
+            folded: None,
             out: nn::conv2d(c[4], 1, 3, out_cfg, vb.pp("out"))?,
             symbols,
         })
@@ -118,8 +122,42 @@ impl Decoder {
         self.symbols
     }
 
+    /// Folds each BatchNorm (eval mode: y = a x + b per channel) into the deconvolution
+    /// before it, for deployment: one pass per layer instead of three. Exact up to float
+    /// rounding; training the folded decoder is an error.
+    pub fn fold_batch_norm(&mut self) -> candle_core::Result<()> {
+        let mut folded = Vec::with_capacity(self.deconvs.len());
+        for (deconv, bn) in self.deconvs.iter().zip(&self.bns) {
+            let c = bn.running_mean().dim(0)?;
+            let rm = bn.running_mean().detach();
+            let rv = bn.running_var().detach();
+            let (gamma, beta) = match bn.weight_and_bias() {
+                Some((g, b)) => (g.detach(), b.detach()),
+                None => (
+                    Tensor::ones(c, rm.dtype(), rm.device())?,
+                    Tensor::zeros(c, rm.dtype(), rm.device())?,
+                ),
+            };
+            let a = (gamma / (rv + bn.config().eps)?.sqrt()?)?;
+            let bias = (beta - (rm * &a)?)?;
+            // Transposed-convolution weights are (in, out, k, k): scale each output channel.
+            let w = deconv
+                .weight()
+                .detach()
+                .broadcast_mul(&a.reshape((1, c, 1, 1))?)?;
+            folded.push(nn::ConvTranspose2d::new(w, Some(bias), *deconv.config()));
+        }
+        self.folded = Some(folded);
+        Ok(())
+    }
+
     /// Received values (B, L) -> logits (B, 1, 64, 64). `train` selects batch statistics.
     pub fn forward(&self, received: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+        if train && self.folded.is_some() {
+            return Err(candle_core::Error::Msg(
+                "this decoder was folded for deployment and cannot train".into(),
+            ));
+        }
         let b = received.dim(0)?;
         let mut x = self.dequantise.forward(received)?.relu()?.reshape((
             b,
@@ -127,8 +165,17 @@ impl Decoder {
             MAP_SIDE,
             MAP_SIDE,
         ))?;
-        for (deconv, bn) in self.deconvs.iter().zip(&self.bns) {
-            x = nn::ops::relu(&bn.forward_t(&deconv.forward(&x)?, train)?)?;
+        match &self.folded {
+            Some(folded) => {
+                for deconv in folded {
+                    x = nn::ops::relu(&deconv.forward(&x)?)?;
+                }
+            }
+            None => {
+                for (deconv, bn) in self.deconvs.iter().zip(&self.bns) {
+                    x = nn::ops::relu(&bn.forward_t(&deconv.forward(&x)?, train)?)?;
+                }
+            }
         }
         self.out.forward(&x)
     }
@@ -265,6 +312,29 @@ mod tests {
         let img = d.reconstruct(&[0.1; 32]).unwrap();
         assert_eq!(img.pixels.len(), 64 * 64);
         assert!(img.pixels.iter().all(|p| (0.0..=1.0).contains(p)));
+    }
+
+    #[test]
+    fn folding_batch_norm_changes_no_reconstruction_and_forbids_training() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/codec/semantic");
+        let plain = load_decoder(&dir, 0).unwrap().decoder;
+        let mut folded = load_decoder(&dir, 0).unwrap().decoder;
+        folded.fold_batch_norm().unwrap();
+        let y: Vec<f32> = (0..plain.symbols())
+            .map(|k| ((k * 37 % 11) as f32 - 5.0) / 4.0)
+            .collect();
+        let a = plain.reconstruct(&y).unwrap();
+        let b = folded.reconstruct(&y).unwrap();
+        let worst = a
+            .pixels
+            .iter()
+            .zip(&b.pixels)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "folded pixels differ by {worst}");
+        let t = Tensor::from_slice(&y, (1, y.len()), &Device::Cpu).unwrap();
+        let err = folded.forward(&t, true).unwrap_err().to_string();
+        assert!(err.contains("folded for deployment"), "{err}");
     }
 
     #[test]

@@ -77,7 +77,8 @@ impl ObstacleFinder {
     ) -> Result<Self, crate::detector::DetectorError> {
         let e = &cfg.extraction;
         if e.method == "detector" {
-            let (d, _) = crate::detector::Detector::load(std::path::Path::new(&e.detector))?;
+            let (d, _) =
+                crate::detector::Detector::load_for_inference(std::path::Path::new(&e.detector))?;
             Ok(Self::Detector(Box::new(d)))
         } else {
             Ok(Self::Components {

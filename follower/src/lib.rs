@@ -31,3 +31,4 @@ pub mod route;
 pub mod safety;
 pub mod scheme;
 pub mod sensor;
+pub mod timing;

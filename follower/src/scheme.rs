@@ -5,7 +5,8 @@
 //! to the reason it was refused.
 
 use crate::channel::Channel;
-use crate::codec::{load_decoder, power_normalise, receivers, Decoder};
+use crate::codec::{decoder_stem, load_decoder, power_normalise, receivers, Decoder};
+use crate::timing::{Stage, StageClock};
 use ipc_types::broadcast::{unpack_bits, FrameError, SemanticFrame};
 use ipc_types::rejections::RejectionKind;
 use ipc_types::{BroadcastHeader, GrayImage, SchemeId, IMAGE_SIDE};
@@ -51,8 +52,16 @@ pub trait ReceiveScheme {
     /// [`Self::decode`] refuses exactly what this refuses, and may fail later only in its
     /// model.
     fn check(&self, payload: &[u8]) -> Result<(), DecodeError>;
-    /// Passes the frame's channel input through `channel` and reconstructs the image.
-    fn decode(&mut self, payload: &[u8], channel: &mut Channel) -> Result<GrayImage, DecodeError>;
+    /// Passes the frame's channel input through `channel`: the equalised real values the
+    /// receiver reconstructs from.
+    fn receive(&mut self, payload: &[u8], channel: &mut Channel) -> Result<Vec<f32>, DecodeError>;
+    /// Reconstructs the image from what [`Self::receive`] returned.
+    fn reconstruct(&mut self, received: &[f32]) -> Result<GrayImage, DecodeError>;
+    /// [`Self::receive`], then [`Self::reconstruct`].
+    fn decode(&mut self, payload: &[u8], channel: &mut Channel) -> Result<GrayImage, DecodeError> {
+        let received = self.receive(payload, channel)?;
+        self.reconstruct(&received)
+    }
 }
 
 /// The raw scheme's receiver: BPSK per bit (1 -> -1, 0 -> +1), hard decision after
@@ -78,7 +87,7 @@ impl ReceiveScheme for RawReceiver {
         Ok(())
     }
 
-    fn decode(&mut self, payload: &[u8], channel: &mut Channel) -> Result<GrayImage, DecodeError> {
+    fn receive(&mut self, payload: &[u8], channel: &mut Channel) -> Result<Vec<f32>, DecodeError> {
         self.check(payload)?;
         let n = IMAGE_SIDE * IMAGE_SIDE;
         let Some(bits) = unpack_bits(payload, n) else {
@@ -91,11 +100,22 @@ impl ReceiveScheme for RawReceiver {
             .map(|&b| Complex::new(if b { -1.0 } else { 1.0 }, 0.0))
             .collect();
         let (received, _h) = channel.transmit(&symbols);
+        Ok(received.iter().map(|y| y.re as f32).collect())
+    }
+
+    fn reconstruct(&mut self, received: &[f32]) -> Result<GrayImage, DecodeError> {
+        if received.len() != IMAGE_SIDE * IMAGE_SIDE {
+            return Err(DecodeError::Malformed(format!(
+                "{} received values for an image of {} pixels",
+                received.len(),
+                IMAGE_SIDE * IMAGE_SIDE
+            )));
+        }
         Ok(GrayImage {
             side: IMAGE_SIDE,
             pixels: received
                 .iter()
-                .map(|y| if y.re < 0.0 { 0.0 } else { 1.0 })
+                .map(|&y| if y < 0.0 { 0.0 } else { 1.0 })
                 .collect(),
         })
     }
@@ -111,7 +131,14 @@ pub struct SemanticReceiver {
 impl SemanticReceiver {
     /// Loads decoder `index` of the codec directory `dir`.
     pub fn load(dir: &Path, index: usize) -> Result<Self, StoreError> {
-        let l = load_decoder(dir, index)?;
+        let mut l = load_decoder(dir, index)?;
+        l.decoder.fold_batch_norm().map_err(|e| {
+            nn::store::incompatible(
+                &decoder_stem(dir, index),
+                e.to_string(),
+                "a decoder whose BatchNorms fold".into(),
+            )
+        })?;
         Ok(Self {
             decoder: l.decoder,
             bits: l.manifest.bits,
@@ -149,14 +176,17 @@ impl ReceiveScheme for SemanticReceiver {
         self.frame(payload).map(|_| ())
     }
 
-    fn decode(&mut self, payload: &[u8], channel: &mut Channel) -> Result<GrayImage, DecodeError> {
+    fn receive(&mut self, payload: &[u8], channel: &mut Channel) -> Result<Vec<f32>, DecodeError> {
         let frame = self.frame(payload)?;
         let n = self.decoder.symbols();
         let sent = power_normalise(&frame.values());
         let noise = channel.equalised_noise_real(n);
-        let received: Vec<f32> = sent.iter().zip(&noise).map(|(s, z)| s + z).collect();
+        Ok(sent.iter().zip(&noise).map(|(s, z)| s + z).collect())
+    }
+
+    fn reconstruct(&mut self, received: &[f32]) -> Result<GrayImage, DecodeError> {
         self.decoder
-            .reconstruct(&received)
+            .reconstruct(received)
             .map_err(|e| DecodeError::Model(e.to_string()))
     }
 }
@@ -293,16 +323,24 @@ impl FrameReceiver {
     }
 
     /// Checks a frame off the bus against the world's `tick` ([`Self::check`]) and decodes
-    /// it through `channel`.
+    /// it through `channel`, charging the channel and the reconstruction to their stages of
+    /// `clock`.
     pub fn decode(
         &mut self,
         header: &BroadcastHeader,
         payload: &[u8],
         tick: u64,
         channel: &mut Channel,
+        clock: &mut StageClock,
     ) -> Result<GrayImage, FrameRejection> {
         let scheme = Self::check_header(header, payload.len(), tick)?;
-        Ok(self.receiver(scheme)?.decode(payload, channel)?)
+        let rx = self.receiver(scheme)?;
+        clock.lap(Stage::Ipc);
+        let received = rx.receive(payload, channel)?;
+        clock.lap(Stage::Channel);
+        let image = rx.reconstruct(&received)?;
+        clock.lap(Stage::Decode);
+        Ok(image)
     }
 
     /// Of the frames taken off the bus at once, the one to decode: the newest by the world

@@ -305,6 +305,105 @@ impl BroadcastTracks {
     }
 }
 
+/// Which broadcast frames a follower decodes. Decoding and detecting is almost all of a
+/// follower's CPU per tick (`swarm bench lockstep`), and the obstacles are static: once
+/// the believed obstacles have stopped changing, a frame every few ticks keeps them as
+/// current as every frame would. So while the belief is unsettled every new frame is
+/// decoded; once `settle_frames` decoded frames in a row left it unchanged (the same
+/// number of believed obstacles, none moved more than `settle_distance`), only one frame
+/// in `settled_decode_every` ticks is; any change of the belief makes it unsettled again.
+/// `settled_decode_every = 1` decodes every frame (the behaviour before the gate).
+/// Followers settle at about the same tick; each one's first settled decode is put off by
+/// its own phase (`id mod settled_decode_every` ticks) so that they do not all decode on
+/// the same tick ever after (at 64 followers that tick took 64 decodes: the round trip's
+/// p99).
+/// A frame that is skipped still proves the broadcast alive (it passed every check short
+/// of decoding), so skipping never sends a follower into the fallback.
+#[derive(Debug, Clone)]
+pub struct DecodeGate {
+    settle_frames: u32,
+    settle_distance: f64,
+    settled_every: u64,
+    phase: u64,
+    /// Decoded frames in a row that left the belief unchanged.
+    unchanged: u32,
+    /// The tick from which a settled gate decodes the next frame.
+    next_due: u64,
+    last_belief: Vec<ObstacleEstimate>,
+    skipped: u64,
+}
+
+impl DecodeGate {
+    /// The gate `broadcast` configures for follower `id`.
+    pub fn from_config(cfg: &SwarmConfig, id: usize) -> Self {
+        let b = &cfg.broadcast;
+        Self::new(
+            b.settle_frames,
+            b.settle_distance,
+            b.settled_decode_every,
+            id as u64,
+        )
+    }
+
+    /// A gate settling after `settle_frames` unchanged frames (tolerance `settle_distance`
+    /// metres), then decoding every `settled_every` ticks, the first time `phase mod
+    /// settled_every` ticks later.
+    pub fn new(settle_frames: u32, settle_distance: f64, settled_every: u64, phase: u64) -> Self {
+        let settled_every = settled_every.max(1);
+        Self {
+            settle_frames,
+            settle_distance,
+            settled_every,
+            phase: phase % settled_every,
+            unchanged: 0,
+            next_due: 0,
+            last_belief: Vec::new(),
+            skipped: 0,
+        }
+    }
+
+    /// Whether the belief has settled.
+    pub fn settled(&self) -> bool {
+        self.unchanged >= self.settle_frames
+    }
+
+    /// Whether a new frame arriving at `tick` is worth decoding; a `false` is counted.
+    pub fn wants(&mut self, tick: u64) -> bool {
+        let due = !self.settled() || tick >= self.next_due;
+        if !due {
+            self.skipped += 1;
+        }
+        due
+    }
+
+    /// Frames not decoded so far.
+    pub fn skipped(&self) -> u64 {
+        self.skipped
+    }
+
+    /// Records a decoded frame of `tick` and the belief after it.
+    pub fn decoded(&mut self, tick: u64, belief: &[ObstacleEstimate]) {
+        let same = belief.len() == self.last_belief.len()
+            && belief.iter().all(|b| {
+                self.last_belief
+                    .iter()
+                    .any(|o| (o.center - b.center).norm() <= self.settle_distance)
+            });
+        let was_settled = self.settled();
+        self.unchanged = if same {
+            self.unchanged.saturating_add(1)
+        } else {
+            0
+        };
+        self.next_due = tick + self.settled_every;
+        if self.settled() && !was_settled {
+            self.next_due += self.phase;
+        }
+        self.last_belief.clear();
+        self.last_belief.extend_from_slice(belief);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -345,6 +444,60 @@ mod tests {
             u.update(&[at(0.0), at(0.2)], 0.3);
         }
         assert_eq!(u.confirmed().len(), 2);
+    }
+
+    #[test]
+    fn the_gate_skips_frames_only_while_the_belief_is_settled() {
+        let at = |x: f64| ObstacleEstimate {
+            center: Vector2::new(x, 0.0),
+            radius: 0.25,
+        };
+        let mut g = DecodeGate::new(3, 0.02, 10, 0);
+        // Unsettled: every frame. The first decoded belief differs from the empty start.
+        for tick in 0..4 {
+            assert!(g.wants(tick), "tick {tick} is decoded while unsettled");
+            g.decoded(tick, &[at(1.0 + 0.005 * tick as f64)]);
+        }
+        assert!(g.settled(), "three unchanged frames after the first");
+        // Settled: one frame in ten.
+        let mut wanted = Vec::new();
+        for tick in 4..30 {
+            if g.wants(tick) {
+                wanted.push(tick);
+                g.decoded(tick, &[at(1.015)]);
+            }
+        }
+        assert_eq!(wanted, [13, 23], "decoded 10 ticks after the last decode");
+        assert_eq!(g.skipped(), 24);
+        assert!(g.settled());
+        // A new obstacle in the belief: every frame again.
+        g.decoded(30, &[at(1.015), at(3.0)]);
+        assert!(!g.settled());
+        assert!(g.wants(31) && g.wants(32));
+        // A moved obstacle counts as a change too.
+        let mut h = DecodeGate::new(1, 0.02, 5, 0);
+        h.decoded(0, &[at(1.0)]);
+        h.decoded(1, &[at(1.0)]);
+        assert!(h.settled());
+        h.decoded(6, &[at(1.05)]);
+        assert!(!h.settled());
+        // settled_decode_every = 1: every frame, always.
+        let mut every = DecodeGate::new(1, 0.02, 1, 7);
+        for tick in 0..20 {
+            assert!(every.wants(tick));
+            every.decoded(tick, &[at(1.0)]);
+        }
+        assert_eq!(every.skipped(), 0);
+        // Followers settling on the same tick decode on different ticks after it.
+        let mut first_settled_decode = Vec::new();
+        for id in 0..10u64 {
+            let mut g = DecodeGate::new(1, 0.02, 10, id);
+            g.decoded(0, &[at(1.0)]);
+            g.decoded(1, &[at(1.0)]);
+            let t = (2..40).find(|&t| g.wants(t)).unwrap();
+            first_settled_decode.push(t);
+        }
+        assert_eq!(first_settled_decode, (11..21).collect::<Vec<u64>>());
     }
 
     #[test]

@@ -11,6 +11,7 @@ use follower::codec::{decoder_stem, Decoder, DecoderManifest, DECODER_CHANNELS};
 use follower::extract::ObstacleFinder;
 use follower::scheme::{DecodeError, FrameReceiver, FrameRejection, RawReceiver, ReceiveScheme};
 use follower::sensor::{observe, SensorError};
+use follower::timing::StageClock;
 use ipc_types::broadcast::{pack_bits, SemanticFrame};
 use ipc_types::config::ChannelKind;
 use ipc_types::rejections::RejectionKind;
@@ -142,7 +143,7 @@ proptest! {
         let mut rx = FrameReceiver::new(configured, codec_dir(), 0).unwrap();
         let mut ch = channel(seed);
         let checked = rx.check(&h, &bytes, tick);
-        let decoded = rx.decode(&h, &bytes, tick, &mut ch);
+        let decoded = rx.decode(&h, &bytes, tick, &mut ch, &mut StageClock::new());
         // The check short of decoding refuses what decoding refuses, for the same reason
         // (the test decoder's model never fails).
         match (&checked, &decoded) {
@@ -187,7 +188,7 @@ proptest! {
         }
         // The header's own length check holds for lengths beyond the limit too.
         let huge = BroadcastHeader { len: u32::MAX, ..h };
-        prop_assert!(rx.decode(&huge, &bytes, tick, &mut ch).is_err());
+        prop_assert!(rx.decode(&huge, &bytes, tick, &mut ch, &mut StageClock::new()).is_err());
     }
 
     #[test]
@@ -239,7 +240,7 @@ proptest! {
         );
         // What is picked decodes.
         if let Some((h, b)) = picked {
-            prop_assert!(rx.decode(&h, &b, tick, &mut channel(1)).is_ok());
+            prop_assert!(rx.decode(&h, &b, tick, &mut channel(1), &mut StageClock::new()).is_ok());
         }
     }
 

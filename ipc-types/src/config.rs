@@ -221,6 +221,13 @@ pub struct BroadcastConfig {
     pub stale_ticks: u64,
     /// See `stale_ticks`.
     pub stale_ms: u64,
+    /// A follower's obstacle belief is settled after this many decoded frames in a row
+    /// left it unchanged (see `follower::sensor::DecodeGate`).
+    pub settle_frames: u32,
+    /// Metres a believed obstacle may move between frames and still count as unchanged.
+    pub settle_distance: f64,
+    /// Once settled, a follower decodes one frame in this many ticks (1: every frame).
+    pub settled_decode_every: u64,
     /// Seed of the leader's ground texture.
     pub texture_seed: u64,
 }
@@ -550,6 +557,24 @@ impl SwarmConfig {
                 "must be >= broadcast.every_ticks, or every frame would be stale",
             ));
         }
+        if b.settle_frames == 0 {
+            return Err(invalid("broadcast.settle_frames", "must be >= 1"));
+        }
+        if !(b.settle_distance.is_finite() && b.settle_distance >= 0.0) {
+            return Err(invalid(
+                "broadcast.settle_distance",
+                format!(
+                    "must be a finite distance >= 0 m, got {}",
+                    b.settle_distance
+                ),
+            ));
+        }
+        if b.settled_decode_every == 0 {
+            return Err(invalid(
+                "broadcast.settled_decode_every",
+                "must be >= 1 (1 decodes every frame)",
+            ));
+        }
         if b.stale_ms == 0 {
             return Err(invalid("broadcast.stale_ms", "must be >= 1"));
         }
@@ -705,6 +730,24 @@ mod tests {
                 "scheme",
                 toml::Value::String("jpeg".into()),
                 "broadcast.scheme",
+            ),
+            (
+                "broadcast",
+                "settled_decode_every",
+                toml::Value::Integer(0),
+                "broadcast.settled_decode_every",
+            ),
+            (
+                "broadcast",
+                "settle_distance",
+                toml::Value::Float(f64::NAN),
+                "broadcast.settle_distance",
+            ),
+            (
+                "broadcast",
+                "settle_frames",
+                toml::Value::Integer(0),
+                "broadcast.settle_frames",
             ),
             (
                 "lockstep",

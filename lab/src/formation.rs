@@ -20,7 +20,9 @@ use follower::observation::{self, OBS_DIM};
 use follower::policy::FormationPolicy;
 use follower::safety::SafetyLayer;
 use follower::scheme::{decoder, ReceiveScheme};
-use follower::sensor::{fuse, observe, BroadcastTracks, ObstacleEstimate, ObstacleMemory};
+use follower::sensor::{
+    fuse, observe, BroadcastTracks, DecodeGate, ObstacleEstimate, ObstacleMemory,
+};
 use ipc_types::config::{ChannelKind, Layout};
 use ipc_types::{SchemeId, SwarmConfig};
 use leader::broadcaster::camera;
@@ -176,6 +178,7 @@ pub fn run_episode(
     let mut formed_at = None;
     let mut memories = vec![ObstacleMemory::default(); n];
     let mut tracks = vec![BroadcastTracks::default(); n];
+    let mut gates: Vec<DecodeGate> = (0..n).map(|id| DecodeGate::from_config(cfg, id)).collect();
     let safety = SafetyLayer::from_config(cfg);
     let (mut effort_sum, mut follower_ticks) = (0.0, 0u64);
     let (mut changed, mut correction_sum, mut infeasible) = (0u64, 0.0, 0u64);
@@ -206,10 +209,15 @@ pub fn run_episode(
                     local
                 }
                 Some(_) => {
-                    let img = decoders[id].decode(&payload, &mut channels[id])?;
-                    let mut est = finder.find(&img, &footprint)?;
-                    perturb(&mut est);
-                    tracks[id].update(&est, cfg.extraction.fusion_distance);
+                    // The same decode gate as the processes: a settled belief decodes one
+                    // frame in `broadcast.settled_decode_every`.
+                    if gates[id].wants(tick) {
+                        let img = decoders[id].decode(&payload, &mut channels[id])?;
+                        let mut est = finder.find(&img, &footprint)?;
+                        perturb(&mut est);
+                        tracks[id].update(&est, cfg.extraction.fusion_distance);
+                        gates[id].decoded(tick, &tracks[id].confirmed());
+                    }
                     fuse(
                         &o.local_obstacles,
                         &tracks[id].confirmed(),

@@ -1,7 +1,9 @@
-//! `swarm bench lockstep`: real processes, no kill, the world's own timing per swarm size.
+//! `swarm bench lockstep`: real processes, no kill, the world's own timing per swarm size
+//! and configuration, and where each follower's CPU went (its exit summary's stages).
 
-use crate::supervisor::{self, SwarmSpec};
+use crate::supervisor::{self, follower_summary_path, SwarmSpec};
 use anyhow::{Context, Result};
+use follower::timing::{Stage, StageTimes};
 use ipc_types::Instance;
 use std::io::Write;
 use std::path::Path;
@@ -10,6 +12,8 @@ use world::record::RunRecord;
 /// One row of the table.
 #[derive(Debug, Clone)]
 pub struct BenchRow {
+    /// The configuration's label (its file stem).
+    pub config: String,
     /// Followers.
     pub followers: usize,
     /// Ticks stepped.
@@ -18,73 +22,160 @@ pub struct BenchRow {
     pub ticks_per_s: f64,
     /// Round trip state -> all actions, mean / p50 / p99, microseconds.
     pub rt_us: [f64; 3],
+    /// Mean CPU microseconds per follower-tick, by stage, over the followers that reported.
+    pub cpu_us: StageTimes,
+    /// Followers whose exit summary was read.
+    pub reported: usize,
+    /// Frames each of them decoded per tick answered (mean; the decode gate skips the rest).
+    pub decoded_per_tick: f64,
 }
 
-/// Runs the lockstep benchmark for each swarm size; `base` provides binaries and config.
+/// The mean of the followers' stage times in `run_dir` (those that wrote a summary).
+fn follower_cpu(run_dir: &Path, followers: usize) -> Result<(StageTimes, usize, f64)> {
+    let mut sum = [0.0; 8];
+    let mut reported = 0;
+    let mut decoded = 0.0;
+    for k in 0..followers {
+        let path = follower_summary_path(run_dir, k);
+        let Ok(text) = std::fs::read_to_string(&path) else {
+            continue;
+        };
+        let v: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        let t: StageTimes = serde_json::from_value(v["cpu_us"].clone())
+            .with_context(|| format!("reading cpu_us of {}", path.display()))?;
+        for (s, x) in sum.iter_mut().zip(t.values()) {
+            *s += x;
+        }
+        let count = |k: &str| v[k].as_f64().unwrap_or(0.0);
+        decoded += count("frames") / count("ticks").max(1.0);
+        reported += 1;
+    }
+    let m = |i: usize| sum[i] / reported.max(1) as f64;
+    Ok((
+        StageTimes {
+            ipc: m(0),
+            channel: m(1),
+            decode: m(2),
+            detect: m(3),
+            fuse: m(4),
+            route: m(5),
+            policy: m(6),
+            safety: m(7),
+        },
+        reported,
+        decoded / reported.max(1) as f64,
+    ))
+}
+
+/// Runs the lockstep benchmark for each configuration (`(label, base spec)`) and swarm
+/// size; writes `out_dir/lockstep.csv`.
 pub async fn lockstep(
-    base: &SwarmSpec,
+    bases: &[(String, SwarmSpec)],
     sizes: &[usize],
     ticks: u64,
     out_dir: &Path,
 ) -> Result<Vec<BenchRow>> {
     let mut rows = Vec::new();
-    for &n in sizes {
-        let spec = SwarmSpec {
-            instance: Instance::new(&format!("bench-{n}-{}", std::process::id()))?,
-            followers: n,
-            run_dir: out_dir.join(format!("n{n}")),
-            kill: None,
-            max_ticks: Some(ticks),
-            progress: false,
-            // The benchmark times the lockstep, not the recording.
-            record_images: false,
-            ..base.clone()
-        };
-        eprintln!("bench: {n} followers, {ticks} ticks ...");
-        let outcome = supervisor::run(&spec).await?;
-        anyhow::ensure!(
-            outcome.world.success(),
-            "the world failed with {n} followers: see {}",
-            spec.run_dir.join("logs/world.log").display()
-        );
-        let rec = RunRecord::load(&outcome.record_path).context("reading the bench record")?;
-        let s = &rec.summary;
-        rows.push(BenchRow {
-            followers: n,
-            ticks: s.ticks,
-            ticks_per_s: s.ticks_per_s,
-            rt_us: [
-                s.round_trip_us_mean,
-                s.round_trip_us_p50,
-                s.round_trip_us_p99,
-            ],
-        });
+    for (label, base) in bases {
+        for &n in sizes {
+            let spec = SwarmSpec {
+                instance: Instance::new(&format!("bench-{n}-{}", std::process::id()))?,
+                followers: n,
+                run_dir: out_dir.join(label).join(format!("n{n}")),
+                kill: None,
+                max_ticks: Some(ticks),
+                progress: false,
+                // The benchmark times the lockstep, not the recording.
+                record_images: false,
+                ..base.clone()
+            };
+            eprintln!("bench: {label}, {n} followers, {ticks} ticks ...");
+            let outcome = supervisor::run(&spec).await?;
+            anyhow::ensure!(
+                outcome.world.success(),
+                "the world failed with {n} followers ({label}): see {}",
+                spec.run_dir.join("logs/world.log").display()
+            );
+            let rec = RunRecord::load(&outcome.record_path).context("reading the bench record")?;
+            let s = &rec.summary;
+            let (cpu_us, reported, decoded_per_tick) = follower_cpu(&spec.run_dir, n)?;
+            rows.push(BenchRow {
+                config: label.clone(),
+                followers: n,
+                ticks: s.ticks,
+                ticks_per_s: s.ticks_per_s,
+                rt_us: [
+                    s.round_trip_us_mean,
+                    s.round_trip_us_p50,
+                    s.round_trip_us_p99,
+                ],
+                cpu_us,
+                reported,
+                decoded_per_tick,
+            });
+        }
     }
     let csv = out_dir.join("lockstep.csv");
     let mut w =
         std::fs::File::create(&csv).with_context(|| format!("creating {}", csv.display()))?;
+    let stages: Vec<String> = Stage::ALL
+        .iter()
+        .map(|s| format!("cpu_{}_us", s.name()))
+        .collect();
     writeln!(
         w,
-        "followers,ticks,ticks_per_s,rt_mean_us,rt_p50_us,rt_p99_us"
+        "config,followers,ticks,ticks_per_s,rt_mean_us,rt_p50_us,rt_p99_us,followers_reported,decoded_per_tick,{},cpu_total_us",
+        stages.join(",")
     )?;
     for r in &rows {
+        let cpu: Vec<String> = r
+            .cpu_us
+            .values()
+            .iter()
+            .map(|v| format!("{v:.1}"))
+            .collect();
         writeln!(
             w,
-            "{},{},{:.1},{:.1},{:.1},{:.1}",
-            r.followers, r.ticks, r.ticks_per_s, r.rt_us[0], r.rt_us[1], r.rt_us[2]
+            "{},{},{},{:.1},{:.1},{:.1},{:.1},{},{:.4},{},{:.1}",
+            r.config,
+            r.followers,
+            r.ticks,
+            r.ticks_per_s,
+            r.rt_us[0],
+            r.rt_us[1],
+            r.rt_us[2],
+            r.reported,
+            r.decoded_per_tick,
+            cpu.join(","),
+            r.cpu_us.total()
         )?;
     }
     Ok(rows)
 }
 
-/// The table as Markdown.
+/// The tables as Markdown: the lockstep, then each follower's CPU per tick by stage.
 pub fn table(rows: &[BenchRow]) -> String {
-    let mut s = String::from("| followers | ticks | ticks/s | round trip mean (us) | p50 (us) | p99 (us) |\n|---:|---:|---:|---:|---:|---:|\n");
+    let mut s = String::from("| config | followers | ticks | ticks/s | round trip mean (us) | p50 (us) | p99 (us) |\n|---|---:|---:|---:|---:|---:|---:|\n");
     for r in rows {
         s += &format!(
-            "| {} | {} | {:.0} | {:.0} | {:.0} | {:.0} |\n",
-            r.followers, r.ticks, r.ticks_per_s, r.rt_us[0], r.rt_us[1], r.rt_us[2]
+            "| {} | {} | {} | {:.0} | {:.0} | {:.0} | {:.0} |\n",
+            r.config, r.followers, r.ticks, r.ticks_per_s, r.rt_us[0], r.rt_us[1], r.rt_us[2]
         );
+    }
+    s += "\nCPU per follower-tick (us, mean over the followers):\n\n| config | followers |";
+    for st in Stage::ALL {
+        s += &format!(" {} |", st.name());
+    }
+    s += " total | frames decoded per tick |\n|---|---:|";
+    s += &"---:|".repeat(Stage::ALL.len() + 2);
+    s += "\n";
+    for r in rows {
+        s += &format!("| {} | {} |", r.config, r.followers);
+        for v in r.cpu_us.values() {
+            s += &format!(" {v:.0} |");
+        }
+        s += &format!(" {:.0} | {:.3} |\n", r.cpu_us.total(), r.decoded_per_tick);
     }
     s
 }

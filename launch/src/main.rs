@@ -229,8 +229,13 @@ enum BenchCmd {
     },
     /// Lockstep ticks per second and state->action round trip per swarm size.
     Lockstep {
-        #[command(flatten)]
-        common: Common,
+        /// Configuration files, each benchmarked in turn and labelled by its file stem
+        /// (repeat or comma-separate: `--config config/default.toml,config/raw-classical.toml`).
+        #[arg(long, value_delimiter = ',', default_value = "config/default.toml")]
+        config: Vec<PathBuf>,
+        /// Directory with the world, leader and follower binaries (default: next to `swarm`).
+        #[arg(long)]
+        bin_dir: Option<PathBuf>,
         /// Swarm sizes, comma separated.
         #[arg(long, value_delimiter = ',', default_value = "1,8,32,64")]
         followers: Vec<usize>,
@@ -556,7 +561,8 @@ async fn run() -> Result<()> {
         Cmd::Bench {
             which:
                 BenchCmd::Lockstep {
-                    common,
+                    config,
+                    bin_dir,
                     followers,
                     ticks,
                     out,
@@ -564,8 +570,23 @@ async fn run() -> Result<()> {
         } => {
             ipc_types::process::init_logging(Some(&out), "bench")?;
             let max = followers.iter().copied().max().unwrap_or(1);
-            let base = base_spec(&common, max, out.clone())?;
-            let rows = launch::bench::lockstep(&base, &followers, ticks, &out).await?;
+            let mut bases = Vec::new();
+            for path in &config {
+                let label = path
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    .with_context(|| format!("--config {}: no file name", path.display()))?;
+                anyhow::ensure!(
+                    bases.iter().all(|(l, _)| l != &label),
+                    "--config: two files named {label}"
+                );
+                let common = Common {
+                    config: path.clone(),
+                    bin_dir: bin_dir.clone(),
+                };
+                bases.push((label, base_spec(&common, max, out.clone())?));
+            }
+            let rows = launch::bench::lockstep(&bases, &followers, ticks, &out).await?;
             println!("{}", launch::bench::table(&rows));
             println!("csv: {}", out.join("lockstep.csv").display());
             Ok(())

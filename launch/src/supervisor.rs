@@ -221,6 +221,11 @@ async fn recv(s: &mut Option<tokio::signal::unix::Signal>) {
     }
 }
 
+/// Where follower `k` of a run writes its exit summary (`follower::agent::FollowerSummary`).
+pub fn follower_summary_path(run_dir: &Path, k: usize) -> PathBuf {
+    run_dir.join("followers").join(format!("follower-{k}.json"))
+}
+
 /// Where the process `name` (`leader`, `follower-<k>`) of a run writes its image log.
 pub fn image_log_path(run_dir: &Path, name: &str) -> PathBuf {
     run_dir.join("images").join(format!("{name}.bin"))
@@ -283,10 +288,22 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     } else {
         None
     };
+    let summaries = spec.run_dir.join("followers");
+    std::fs::create_dir_all(&summaries).map_err(|source| SuperviseError::RunDir {
+        path: summaries.display().to_string(),
+        source,
+    })?;
     let mut followers = Vec::with_capacity(spec.followers);
     for k in 0..spec.followers {
         let mut a = common(&[]);
-        a.extend(["--id".into(), k.to_string()]);
+        a.extend([
+            "--id".into(),
+            k.to_string(),
+            "--summary-json".into(),
+            follower_summary_path(&spec.run_dir, k)
+                .display()
+                .to_string(),
+        ]);
         if k == 0 {
             // One follower's reconstructions show what the channel did; all of them would
             // multiply the disk traffic without showing more.

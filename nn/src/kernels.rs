@@ -482,6 +482,19 @@ pub(crate) fn tanh<T: Elem>(x: &[T]) -> Vec<T> {
     map(x, T::tanh_elem)
 }
 
+/// `x sigmoid(x)`.
+pub(crate) fn silu<T: Elem>(x: &[T]) -> Vec<T> {
+    map(x, T::silu_elem)
+}
+
+/// `dy s (1 + x (1 - s))` with `s = sigmoid(x)`, the gradient through `silu(x)`.
+pub(crate) fn silu_bwd<T: Elem>(dy: &[T], x: &[T]) -> Vec<T> {
+    map2(dy, x, |d, x| {
+        let s = x.sigmoid_elem();
+        d * s * (T::one() + x * (T::one() - s))
+    })
+}
+
 /// `dy (1 - y^2)`, the gradient through `y = tanh(x)`.
 pub(crate) fn tanh_bwd<T: Elem>(dy: &[T], y: &[T]) -> Vec<T> {
     map2(dy, y, |d, y| d * (T::one() - y * y))

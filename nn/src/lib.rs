@@ -90,6 +90,36 @@ mod sealed {
         fn scratch() -> &'static LocalKey<RefCell<Vec<Self>>>;
         /// The hyperbolic tangent, as [`crate::ops::tanh`] computes it.
         fn tanh_elem(self) -> Self;
+        /// `x / (1 + exp(-x))`, as [`crate::ops::silu`] computes it.
+        fn silu_elem(self) -> Self;
+        /// The logistic sigmoid, as [`crate::ops::silu`]'s backward computes it.
+        fn sigmoid_elem(self) -> Self;
+    }
+    /// `exp(x)` for f32 without a libm call, so that a loop of it vectorises: 2^(x log2 e)
+    /// split into 2^n (built in the exponent bits) times 2^f, |f| <= 1/2, by its Taylor
+    /// polynomial of degree 7 (truncation < 6e-9 relative, below f32's rounding). Inputs
+    /// are clamped to [-87, 88], where 2^n stays a normal float. Why by hand: libm's `expf`
+    /// is a call per element (the detector's SiLU spent 18% of a follower's CPU in it), and no
+    /// maintained crate offers a vectorisable f32 exp on stable Rust.
+    #[inline(always)]
+    fn exp_f32(x: f32) -> f32 {
+        let t = x.clamp(-87.0, 88.0) * std::f32::consts::LOG2_E;
+        // Round to nearest with the 1.5 * 2^23 trick (branch-free, vectorises).
+        let n = (t + 12_582_912.0) - 12_582_912.0;
+        let f = t - n;
+        const C: [f32; 7] = [
+            std::f32::consts::LN_2,
+            0.240_226_5,
+            0.055_504_11,
+            0.009_618_129,
+            0.001_333_356,
+            1.540_353e-4,
+            1.525_273e-5,
+        ];
+        let p = 1.0
+            + f * (C[0]
+                + f * (C[1] + f * (C[2] + f * (C[3] + f * (C[4] + f * (C[5] + f * C[6]))))));
+        f32::from_bits(((n as i32 + 127) as u32) << 23) * p
     }
     impl Sealed for f32 {
         fn scratch() -> &'static LocalKey<RefCell<Vec<f32>>> {
@@ -108,6 +138,14 @@ mod sealed {
             let e = (-2.0 * a.min(10.0)).exp();
             ((1.0 - e) / (1.0 + e)).copysign(self)
         }
+        #[inline(always)]
+        fn silu_elem(self) -> f32 {
+            self / (1.0 + exp_f32(-self))
+        }
+        #[inline(always)]
+        fn sigmoid_elem(self) -> f32 {
+            1.0 / (1.0 + exp_f32(-self))
+        }
     }
     impl Sealed for f64 {
         fn scratch() -> &'static LocalKey<RefCell<Vec<f64>>> {
@@ -115,6 +153,12 @@ mod sealed {
         }
         fn tanh_elem(self) -> f64 {
             self.tanh()
+        }
+        fn silu_elem(self) -> f64 {
+            self / (1.0 + (-self).exp())
+        }
+        fn sigmoid_elem(self) -> f64 {
+            1.0 / (1.0 + (-self).exp())
         }
     }
 }

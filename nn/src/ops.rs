@@ -886,6 +886,64 @@ impl CustomOp2 for ActivationBwdOp {
     }
 }
 
+/// SiLU, whose gradient needs the input: forward `x sigmoid(x)`, backward from x.
+struct SiluOp;
+
+impl SiluOp {
+    fn fwd<T: Elem>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = slice::<T>("nn-silu", s, l)?;
+        Ok((T::to_cpu_storage_owned(kernels::silu(x)), l.shape().clone()))
+    }
+}
+
+impl CustomOp1 for SiluOp {
+    fn name(&self) -> &'static str {
+        "nn-silu"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        dispatch!(self.name(), s, self.fwd(s, l))
+    }
+    fn bwd(&self, x: &Tensor, _y: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(dy.contiguous()?.apply_op2_no_bwd(x, &SiluBwdOp)?))
+    }
+}
+
+/// `(dy, x) -> dx` through SiLU, forward only.
+struct SiluBwdOp;
+
+impl SiluBwdOp {
+    fn fwd<T: Elem>(
+        &self,
+        dy: (&CpuStorage, &Layout),
+        x: (&CpuStorage, &Layout),
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = "nn-silu-bwd";
+        if dy.1.dims() != x.1.dims() {
+            return Err(shape_err(op, "gradient and input shapes differ"));
+        }
+        let (d, x) = (slice::<T>(op, dy.0, dy.1)?, slice(op, x.0, x.1)?);
+        Ok((
+            T::to_cpu_storage_owned(kernels::silu_bwd(d, x)),
+            dy.1.shape().clone(),
+        ))
+    }
+}
+
+impl CustomOp2 for SiluBwdOp {
+    fn name(&self) -> &'static str {
+        "nn-silu-bwd"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        dispatch!(self.name(), s1, self.fwd((s1, l1), (s2, l2)))
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // public functions
 
@@ -894,6 +952,15 @@ impl CustomOp2 for ActivationBwdOp {
 pub fn tanh(x: &Tensor) -> Result<Tensor> {
     check_cpu("nn-tanh", &[x])?;
     x.contiguous()?.apply_op1(ActivationOp(Activation::Tanh))
+}
+
+/// `x sigmoid(x)` (SiLU) elementwise, any shape: `Tensor::silu`'s values within 1e-6
+/// relative (f32, through a vectorisable exp; f64 is libm's), with a one-pass parallel
+/// backward from the input.
+pub fn silu(x: &Tensor) -> Result<Tensor> {
+    check_cpu("nn-silu", &[x])?;
+    let x = x.contiguous()?;
+    x.apply_op1(SiluOp)
 }
 
 /// `max(x, 0)` elementwise, any shape, with a one-pass parallel backward (same values and

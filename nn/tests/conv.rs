@@ -423,6 +423,35 @@ fn relu_matches_candle() -> Result<()> {
 }
 
 #[test]
+fn silu_matches_candle() -> Result<()> {
+    for dtype in [DType::F32, DType::F64] {
+        // Inputs over [-100, 100]: the exp's clamp at both ends is exercised too.
+        let x = (rand_t(&mut rng(17), (4, 6, 33), dtype)? * 100.0)?;
+        let x = Tensor::cat(&[&x, &(rand_t(&mut rng(18), (4, 6, 33), dtype)? * 4.0)?], 0)?;
+        let xv = Var::from_tensor(&x)?;
+        let r = rand_t(&mut rng(19), x.shape(), dtype)?;
+        let g0 = (xv.as_tensor().silu()? * &r)?.sum_all()?.backward()?;
+        let dx0 = g0.get(xv.as_tensor()).unwrap().clone();
+        let y1 = nn::ops::silu(xv.as_tensor())?;
+        assert_close("silu fwd", &y1, &x.silu()?, 1e-6);
+        let g1 = (y1 * &r)?.sum_all()?.backward()?;
+        assert_close("silu bwd", g1.get(xv.as_tensor()).unwrap(), &dx0, 1e-5);
+    }
+    // Relative precision over the range the detector sees, element by element.
+    let xs: Vec<f32> = (-2000..=2000).map(|k| k as f32 / 100.0).collect();
+    let y: Vec<f32> = nn::ops::silu(&Tensor::new(xs.as_slice(), &Device::Cpu)?)?.to_vec1()?;
+    for (a, x) in y.iter().zip(&xs) {
+        let want = (*x as f64) / (1.0 + (-(*x as f64)).exp());
+        let err = ((*a as f64 - want) / want.abs().max(1e-30)).abs();
+        assert!(
+            err < 1e-6 || want.abs() < 1e-30,
+            "silu({x}) = {a}, want {want}"
+        );
+    }
+    Ok(())
+}
+
+#[test]
 fn tanh_matches_candle() -> Result<()> {
     for dtype in [DType::F32, DType::F64] {
         // Inputs spread over [-12, 12] so the small, middle and saturated ranges all occur.

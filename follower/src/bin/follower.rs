@@ -30,6 +30,9 @@ struct Cli {
     /// (`ipc_types::image_log`).
     #[arg(long)]
     record_images: Option<PathBuf>,
+    /// Write the exit summary (counts and CPU per tick by stage) to this JSON file.
+    #[arg(long)]
+    summary_json: Option<PathBuf>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -55,12 +58,17 @@ fn run() -> Result<()> {
     }
     args.record_images = cli.record_images;
     let stop = ipc_types::process::termination_flag();
-    match follower::agent::run(&cfg, &args, &stop) {
+    // The whole loop runs on the pool's one thread: the models' parallel kernels then run
+    // inline instead of being handed to that thread op by op, which left it spinning for
+    // work after each op (CPU per decoded frame 1.1 + 4.6 ms in the process vs 0.4 + 1.3
+    // ms in the models' benches).
+    match nn::install(|| follower::agent::run(&cfg, &args, &stop)) {
         Ok(s) => {
             tracing::info!(
                 agent = cli.id,
                 ticks = s.ticks,
                 frames = s.frames,
+                skipped_frames = s.skipped_frames,
                 rejected_frames = s.rejected_frames,
                 rejected_frame_kinds = %s.rejected_frame_kinds,
                 rejected_states = s.rejected_states,
@@ -77,8 +85,20 @@ fn run() -> Result<()> {
                 ),
                 safety_max_correction = format!("{:.3}", s.safety_correction_max),
                 recorded_images = s.recorded_images,
+                cpu_us_per_tick = format!("{:.0}", s.cpu_us.total()),
+                cpu_us = %follower::timing::Stage::ALL
+                    .iter()
+                    .zip(s.cpu_us.values())
+                    .map(|(st, v)| format!("{}={v:.0}", st.name()))
+                    .collect::<Vec<_>>()
+                    .join(" "),
                 "follower summary"
             );
+            if let Some(path) = &cli.summary_json {
+                let text = serde_json::to_string_pretty(&s)?;
+                std::fs::write(path, text)
+                    .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;
+            }
             Ok(())
         }
         Err(e) => {

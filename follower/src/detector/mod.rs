@@ -547,6 +547,14 @@ impl Detector {
         ))
     }
 
+    /// [`Self::load`] for inference: every BatchNorm folded into its convolution
+    /// ([`model::YoloNet::fold_batch_norm`]); the result cannot train.
+    pub fn load_for_inference(stem: &Path) -> Result<(Self, DetectorManifest), DetectorError> {
+        let (mut d, m) = Self::load(stem)?;
+        d.net.fold_batch_norm()?;
+        Ok((d, m))
+    }
+
     /// Writes `<stem>.safetensors` and `<stem>.json` (the manifest's config and params are
     /// this detector's).
     pub fn save(&self, stem: &Path, manifest: &DetectorManifest) -> Result<(), DetectorError> {
@@ -713,6 +721,47 @@ mod tests {
         assert!((b.width() - (2.0 * s).powi(2) * 4.0).abs() < 1e-9);
         assert!((b.height() - 4.0).abs() < 1e-9);
         assert!((d[0][0].score - 1.0 / (1.0 + (-3.0f64).exp())).abs() < 1e-9);
+    }
+
+    #[test]
+    fn folding_batch_norm_changes_no_output_and_forbids_training() {
+        let stem = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/detector/detector");
+        let (plain, _) = Detector::load(&stem).unwrap();
+        let (folded, _) = Detector::load_for_inference(&stem).unwrap();
+        // A few obstacles on an empty scene (the network's input is the inverted image).
+        let mut img = GrayImage::filled(64, 1.0);
+        for (r0, c0) in [(10, 12), (30, 40), (50, 20), (33, 44)] {
+            for r in r0..r0 + 4 {
+                for c in c0..c0 + 4 {
+                    img.set(c, r, 0.0);
+                }
+            }
+        }
+        let x = plain.input(&[&img]).unwrap();
+        let a = plain.net.forward_t(&x, false).unwrap();
+        let b = folded.net.forward_t(&x, false).unwrap();
+        for (a, b) in a.iter().zip(&b) {
+            let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+            let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+            let worst = a
+                .iter()
+                .zip(&b)
+                .map(|(p, q)| (p - q).abs() / (1.0 + p.abs()))
+                .fold(0.0f32, f32::max);
+            assert!(worst < 1e-4, "folded outputs differ by {worst}");
+        }
+        let (p, q) = (plain.detect(&img).unwrap(), folded.detect(&img).unwrap());
+        assert_eq!(p.len(), 4, "{p:?}");
+        assert_eq!(p.len(), q.len());
+        for (p, q) in p.iter().zip(&q) {
+            assert!(
+                (p.bbox.center() - q.bbox.center()).norm() < 1e-4,
+                "{p:?} vs {q:?}"
+            );
+            assert!((p.score - q.score).abs() < 1e-5, "{p:?} vs {q:?}");
+        }
+        let err = folded.net.forward_t(&x, true).unwrap_err().to_string();
+        assert!(err.contains("folded for inference"), "{err}");
     }
 
     #[test]

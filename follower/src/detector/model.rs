@@ -45,6 +45,9 @@ fn bn_config() -> nn::BatchNormConfig {
 pub struct Conv {
     conv: nn::Conv2d,
     bn: nn::BatchNorm,
+    /// The convolution with the BatchNorm's running statistics folded in (inference only,
+    /// [`YoloNet::fold_batch_norm`]).
+    folded: Option<nn::Conv2d>,
 }
 
 impl Conv {
@@ -70,11 +73,43 @@ impl Conv {
         Ok(Self {
             conv: nn::conv2d_no_bias(c1, c2, k, cfg, vb.pp("conv"))?,
             bn: nn::batch_norm(c2, bn_config(), vb.pp("bn"))?,
+            folded: None,
         })
     }
 
+    /// BatchNorm in eval mode is y = a x + b per channel (a = gamma / sqrt(var + eps), b =
+    /// beta - mean a), so conv then BatchNorm is one convolution with weights a w and bias b.
+    fn fold_batch_norm(&mut self) -> Result<()> {
+        let bn = &self.bn;
+        let c = bn.running_mean().dim(0)?;
+        let rm = bn.running_mean().detach();
+        let rv = bn.running_var().detach();
+        let (gamma, beta) = match bn.weight_and_bias() {
+            Some((g, b)) => (g.detach(), b.detach()),
+            None => (
+                Tensor::ones(c, rm.dtype(), rm.device())?,
+                Tensor::zeros(c, rm.dtype(), rm.device())?,
+            ),
+        };
+        let a = (gamma / (rv + bn.config().eps)?.sqrt()?)?;
+        let b = (beta - (rm * &a)?)?;
+        let w = self
+            .conv
+            .weight()
+            .detach()
+            .broadcast_mul(&a.reshape((c, 1, 1, 1))?)?;
+        self.folded = Some(nn::Conv2d::new(w, Some(b), *self.conv.config()));
+        Ok(())
+    }
+
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.bn.forward_t(&self.conv.forward(x)?, train)?.silu()
+        match &self.folded {
+            Some(_) if train => Err(candle_core::Error::Msg(
+                "this detector was folded for inference and cannot train".into(),
+            )),
+            Some(f) => nn::ops::silu(&f.forward(x)?),
+            None => nn::ops::silu(&self.bn.forward_t(&self.conv.forward(x)?, train)?),
+        }
     }
 }
 
@@ -93,6 +128,11 @@ impl Bottleneck {
             cv2: Conv::new(c, c, 3, 1, vb.pp("cv2"))?,
             shortcut,
         })
+    }
+
+    fn fold_batch_norm(&mut self) -> Result<()> {
+        self.cv1.fold_batch_norm()?;
+        self.cv2.fold_batch_norm()
     }
 
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
@@ -127,6 +167,13 @@ impl C3 {
         })
     }
 
+    fn fold_batch_norm(&mut self) -> Result<()> {
+        self.cv1.fold_batch_norm()?;
+        self.cv2.fold_batch_norm()?;
+        self.cv3.fold_batch_norm()?;
+        self.m.iter_mut().try_for_each(Bottleneck::fold_batch_norm)
+    }
+
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let mut a = self.cv1.forward_t(x, train)?;
         for b in &self.m {
@@ -153,6 +200,11 @@ impl Sppf {
             cv2: Conv::new(4 * c_, c2, 1, 1, vb.pp("cv2"))?,
             k,
         })
+    }
+
+    fn fold_batch_norm(&mut self) -> Result<()> {
+        self.cv1.fold_batch_norm()?;
+        self.cv2.fold_batch_norm()
     }
 
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
@@ -214,6 +266,34 @@ impl YoloNet {
                 nn::conv2d(w2, out, 1, head_cfg, vb.pp("head.1"))?,
             ],
         })
+    }
+
+    /// Folds every BatchNorm into its convolution for inference: one pass per layer instead
+    /// of three, and no per-call arithmetic on the statistics. Exact up to float rounding.
+    /// Training the folded network is an error (it would train weights inference ignores).
+    pub fn fold_batch_norm(&mut self) -> Result<()> {
+        for c in [
+            &mut self.stem,
+            &mut self.down1,
+            &mut self.down2,
+            &mut self.down3,
+            &mut self.lat1,
+            &mut self.lat2,
+            &mut self.down4,
+        ] {
+            c.fold_batch_norm()?;
+        }
+        for c3 in [
+            &mut self.c3_1,
+            &mut self.c3_2,
+            &mut self.c3_3,
+            &mut self.td1,
+            &mut self.out4,
+            &mut self.out8,
+        ] {
+            c3.fold_batch_norm()?;
+        }
+        self.sppf.fold_batch_norm()
     }
 
     /// Raw head outputs for `x` (B, 1, 64, 64) (already inverted): one (B, na (5 + nc'), H, W)

@@ -25,7 +25,10 @@ fn run() -> Result<()> {
     // The encoder runs on one thread: the leader shares two cores with the followers.
     nn::set_threads(1)?;
     let stop = ipc_types::process::termination_flag();
-    match leader::broadcaster::run(&cfg, &instance, cli.record_images.as_deref(), &stop) {
+    // On the pool's one thread, so the encoder's kernels run inline (see the follower).
+    match nn::install(|| {
+        leader::broadcaster::run(&cfg, &instance, cli.record_images.as_deref(), &stop)
+    }) {
         Ok(s) => {
             tracing::info!(
                 frames = s.frames,
