@@ -164,6 +164,17 @@ enum EvalCmd {
         #[command(flatten)]
         args: lab::detector::eval::DetectorEvalArgs,
     },
+    /// A follower's obstacle belief after K broadcast frames (BroadcastTracks): recall,
+    /// precision and centre error per layout, channel and SNR: results/detector/belief.*.
+    Belief {
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        args: lab::detector::belief::BeliefEvalArgs,
+        /// Threads for candle and the kernels.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+    },
     /// SSIM/PSNR vs SNR of the codecs over AWGN and Rayleigh: Figures 6-9, grid, export.
     Codec {
         #[command(flatten)]
@@ -463,6 +474,19 @@ async fn run() -> Result<()> {
             ipc_types::process::init_logging(Some(&args.out), "eval-detector")?;
             let cfg = SwarmConfig::load(&common.config)?;
             lab::detector::eval::run(&args, &cfg)
+        }
+        Cmd::Eval {
+            which:
+                EvalCmd::Belief {
+                    common,
+                    args,
+                    threads,
+                },
+        } => {
+            nn::set_threads(threads)?;
+            ipc_types::process::init_logging(Some(&args.out), "eval-belief")?;
+            let cfg = SwarmConfig::load(&common.config)?;
+            lab::detector::belief::run(&cfg, &args)
         }
         Cmd::Train {
             which:
