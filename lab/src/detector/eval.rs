@@ -27,7 +27,7 @@ use anyhow::{Context, Result};
 use follower::detector::metrics::{coco_dets, coco_gt, ConfusionMatrix};
 use follower::detector::{positions, BBox, Detection, Detector};
 use follower::extract::extract_obstacles;
-use ipc_types::config::ChannelKind;
+use ipc_types::config::{ChannelKind, Layout};
 use ipc_types::{Footprint, GrayImage, SwarmConfig};
 use nalgebra::Vector2;
 use plotters::prelude::*;
@@ -195,6 +195,8 @@ fn classical(cfg: &SwarmConfig, fp: &Footprint, img: &GrayImage) -> Vec<Detectio
 #[derive(Debug, Clone, Serialize)]
 pub struct ComparisonRow {
     pub method: String,
+    /// The scenes it is over: `all`, `scattered` or `wall`.
+    pub layout: String,
     #[serde(flatten)]
     pub metrics: ConditionMetrics,
     pub position: PositionStats,
@@ -204,6 +206,8 @@ pub struct ComparisonRow {
 
 struct MethodResult {
     row: ComparisonRow,
+    /// The same over the scattered scenes and over the wall scenes alone.
+    by_layout: Vec<ComparisonRow>,
     confusion: ConfusionMatrix,
     /// mAP-setting detections (detector) for the COCO export.
     dets: Vec<Vec<Detection>>,
@@ -242,24 +246,61 @@ fn evaluate_condition(
     for (s, d) in scenes.iter().zip(&cdets) {
         ccm.add(&s.boxes, d, 0.5, 0.5);
     }
+    // The same metrics over each layout's scenes alone, from the same detections.
+    let split = |method: &str,
+                 map_dets: &[Vec<Detection>],
+                 deployed: &[Vec<Detection>],
+                 est: &[Vec<Vector2<f64>>],
+                 ms: f64|
+     -> Vec<ComparisonRow> {
+        [(Layout::Scattered, "scattered"), (Layout::Wall, "wall")]
+            .into_iter()
+            .filter_map(|(layout, label)| {
+                let keep: Vec<usize> = (0..scenes.len())
+                    .filter(|&i| scenes[i].layout == layout)
+                    .collect();
+                if keep.is_empty() {
+                    return None;
+                }
+                let pick = |v: &[Vec<Detection>]| -> Vec<Vec<Detection>> {
+                    keep.iter().map(|&i| v[i].clone()).collect()
+                };
+                let sc: Vec<Scene> = keep.iter().map(|&i| scenes[i].clone()).collect();
+                let es: Vec<Vec<Vector2<f64>>> = keep.iter().map(|&i| est[i].clone()).collect();
+                Some(ComparisonRow {
+                    method: method.into(),
+                    layout: label.into(),
+                    metrics: metrics_of(&name, &sc, &pick(map_dets), &pick(deployed)),
+                    position: position_stats(method, &name, &sc, &es, radius),
+                    ms_per_frame: ms,
+                })
+            })
+            .collect()
+    };
+    let det_by_layout = split("detector", &dets, &deployed, &est, det_ms);
+    let cl_by_layout = split("classical", &cdets, &cdets, &cest, cl_ms);
     Ok([
         MethodResult {
             row: ComparisonRow {
                 method: "detector".into(),
+                layout: "all".into(),
                 metrics,
                 position: position_stats("detector", &name, scenes, &est, radius),
                 ms_per_frame: det_ms,
             },
+            by_layout: det_by_layout,
             confusion: cm,
             dets,
         },
         MethodResult {
             row: ComparisonRow {
                 method: "classical".into(),
+                layout: "all".into(),
                 metrics: metrics_of(&name, scenes, &cdets, &cdets),
                 position: position_stats("classical", &name, scenes, &cest, radius),
                 ms_per_frame: cl_ms,
             },
+            by_layout: cl_by_layout,
             confusion: ccm,
             dets: cdets,
         },
@@ -548,6 +589,8 @@ pub struct EvalSummary {
     pub test_scene_seeds: [u64; 2],
     pub conf: f64,
     pub comparison: Vec<ComparisonRow>,
+    /// The same over the scattered scenes and over the wall scenes alone.
+    pub comparison_by_layout: Vec<ComparisonRow>,
     pub confusion_pooled: ConfusionMatrix,
     pub confusion_conditions: Vec<String>,
     pub positions: Vec<PositionStats>,
@@ -562,7 +605,8 @@ pub fn evaluate(
 ) -> Result<(EvalSummary, Vec<String>)> {
     let out = &args.out;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let (mut det, manifest) = Detector::load(&args.detector)?;
+    // As the followers run it: BatchNorm folded (outputs within 1e-4 of the trained form).
+    let (mut det, manifest) = Detector::load_for_inference(&args.detector)?;
     let conf = args.conf.unwrap_or(det.params.conf);
     anyhow::ensure!((0.0..1.0).contains(&conf), "--conf must be in [0, 1)");
     det.params.conf = conf;
@@ -609,6 +653,7 @@ pub fn evaluate(
     std::fs::write(out.join("gt.json"), serde_json::to_string(&gt)?)?;
 
     let mut comparison = Vec::new();
+    let mut by_layout = Vec::new();
     let mut pooled = ConfusionMatrix::default();
     let mut pooled_names = Vec::new();
     let mut cm_csv = std::fs::File::create(out.join("fig10-confusion.csv"))?;
@@ -647,6 +692,8 @@ pub fn evaluate(
         }
         comparison.push(d.row);
         comparison.push(c.row);
+        by_layout.extend(d.by_layout);
+        by_layout.extend(c.by_layout);
     }
     let x = pooled.matrix;
     writeln!(
@@ -697,17 +744,18 @@ pub fn evaluate(
     }
 
     let mut ccsv = std::fs::File::create(out.join("comparison.csv"))?;
-    writeln!(ccsv, "method,condition,images,precision,recall,map50,map50_95,obstacles,matched,false_estimates,position_mean_m,position_p95_m,ms_per_frame")?;
+    writeln!(ccsv, "method,layout,condition,images,precision,recall,map50,map50_95,obstacles,matched,false_estimates,position_mean_m,position_p95_m,ms_per_frame")?;
     let mut table = vec![
-        "| method | condition | precision | recall | mAP@0.5 | mAP@0.5:0.95 | position error mean / p95 (m) | missed | false | ms/frame |".to_string(),
-        "|---|---|---|---|---|---|---|---|---|---|".to_string(),
+        "| method | scenes | condition | precision | recall | mAP@0.5 | mAP@0.5:0.95 | position error mean / p95 (m) | missed | false | ms/frame |".to_string(),
+        "|---|---|---|---|---|---|---|---|---|---|---|".to_string(),
     ];
-    for r in &comparison {
+    for r in comparison.iter().chain(&by_layout) {
         let (m, p) = (&r.metrics, &r.position);
         writeln!(
             ccsv,
-            "{},{},{},{:.5},{:.5},{:.5},{:.5},{},{},{},{:.5},{:.5},{:.4}",
+            "{},{},{},{},{:.5},{:.5},{:.5},{:.5},{},{},{},{:.5},{:.5},{:.4}",
             r.method,
+            r.layout,
             m.condition,
             m.images,
             m.precision,
@@ -722,8 +770,9 @@ pub fn evaluate(
             r.ms_per_frame
         )?;
         table.push(format!(
-            "| {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} / {:.3} | {} | {} | {:.2} |",
+            "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} / {:.3} | {} | {} | {:.2} |",
             r.method,
+            r.layout,
             m.condition,
             m.precision,
             m.recall,
@@ -749,6 +798,7 @@ pub fn evaluate(
         test_scene_seeds: [test_first, test_first + n as u64],
         conf,
         comparison,
+        comparison_by_layout: by_layout,
         confusion_pooled: pooled,
         confusion_conditions: pooled_names,
         positions: pos_rows.into_iter().map(|r| r.0).collect(),
@@ -850,7 +900,22 @@ mod tests {
         assert_eq!(s.comparison.len(), 4);
         assert_eq!(s.comparison[0].metrics.images, 3);
         assert_eq!(s.positions.len(), 8);
-        assert_eq!(table.len(), 6);
+        assert_eq!(table.len(), 10, "header, all scenes, then by layout");
+        // Only scattered scenes: the split has one layout, equal to the whole.
+        assert_eq!(s.comparison_by_layout.len(), 4);
+        for (all, part) in s.comparison.iter().zip(&s.comparison_by_layout) {
+            assert_eq!(
+                (all.layout.as_str(), part.layout.as_str()),
+                ("all", "scattered")
+            );
+            assert_eq!(all.method, part.method);
+            // Through Debug: an untrained detector's empty errors are NaN, and NaN != NaN.
+            assert_eq!(format!("{:?}", all.metrics), format!("{:?}", part.metrics));
+            assert_eq!(
+                format!("{:?}", all.position),
+                format!("{:?}", part.position)
+            );
+        }
         // The classical extractor finds every obstacle of a clean image at its centre.
         let cl = &s.comparison[1];
         assert_eq!(cl.method, "classical");

@@ -199,6 +199,8 @@ pub struct Scene {
     pub obstacles: Vec<(Vector2<f64>, f64)>,
     /// Their boxes in pixels.
     pub boxes: Vec<BBox>,
+    /// How the obstacles were laid out.
+    pub layout: Layout,
 }
 
 /// Followers drawn (as markers) in every scene: the swarm's size in the demo.
@@ -227,6 +229,7 @@ pub fn scene(
         image,
         obstacles,
         boxes,
+        layout,
     })
 }
 
