@@ -126,27 +126,12 @@ impl Decoder {
     /// before it, for deployment: one pass per layer instead of three. Exact up to float
     /// rounding; training the folded decoder is an error.
     pub fn fold_batch_norm(&mut self) -> candle_core::Result<()> {
-        let mut folded = Vec::with_capacity(self.deconvs.len());
-        for (deconv, bn) in self.deconvs.iter().zip(&self.bns) {
-            let c = bn.running_mean().dim(0)?;
-            let rm = bn.running_mean().detach();
-            let rv = bn.running_var().detach();
-            let (gamma, beta) = match bn.weight_and_bias() {
-                Some((g, b)) => (g.detach(), b.detach()),
-                None => (
-                    Tensor::ones(c, rm.dtype(), rm.device())?,
-                    Tensor::zeros(c, rm.dtype(), rm.device())?,
-                ),
-            };
-            let a = (gamma / (rv + bn.config().eps)?.sqrt()?)?;
-            let bias = (beta - (rm * &a)?)?;
-            // Transposed-convolution weights are (in, out, k, k): scale each output channel.
-            let w = deconv
-                .weight()
-                .detach()
-                .broadcast_mul(&a.reshape((1, c, 1, 1))?)?;
-            folded.push(nn::ConvTranspose2d::new(w, Some(bias), *deconv.config()));
-        }
+        let folded = self
+            .deconvs
+            .iter()
+            .zip(&self.bns)
+            .map(|(deconv, bn)| deconv.fold_batch_norm(bn))
+            .collect::<candle_core::Result<Vec<_>>>()?;
         self.folded = Some(folded);
         Ok(())
     }

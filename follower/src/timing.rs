@@ -101,17 +101,10 @@ impl StageClock {
 
     /// Mean CPU microseconds per tick of each stage over `ticks` ticks.
     pub fn per_tick(&self, ticks: u64) -> StageTimes {
-        let us = |s: Stage| self.totals_ns[s as usize] as f64 / 1e3 / ticks.max(1) as f64;
-        StageTimes {
-            ipc: us(Stage::Ipc),
-            channel: us(Stage::Channel),
-            decode: us(Stage::Decode),
-            detect: us(Stage::Detect),
-            fuse: us(Stage::Fuse),
-            route: us(Stage::Route),
-            policy: us(Stage::Policy),
-            safety: us(Stage::Safety),
-        }
+        StageTimes::from_values(
+            self.totals_ns
+                .map(|ns| ns as f64 / 1e3 / ticks.max(1) as f64),
+        )
     }
 }
 
@@ -137,6 +130,21 @@ pub struct StageTimes {
 }
 
 impl StageTimes {
+    /// From every stage's time, in [`Stage::ALL`] order.
+    pub fn from_values(v: [f64; 8]) -> Self {
+        let [ipc, channel, decode, detect, fuse, route, policy, safety] = v;
+        Self {
+            ipc,
+            channel,
+            decode,
+            detect,
+            fuse,
+            route,
+            policy,
+            safety,
+        }
+    }
+
     /// Every stage's time, in [`Stage::ALL`] order.
     pub fn values(&self) -> [f64; 8] {
         [

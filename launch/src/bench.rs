@@ -51,18 +51,8 @@ fn follower_cpu(run_dir: &Path, followers: usize) -> Result<(StageTimes, usize, 
         decoded += count("frames") / count("ticks").max(1.0);
         reported += 1;
     }
-    let m = |i: usize| sum[i] / reported.max(1) as f64;
     Ok((
-        StageTimes {
-            ipc: m(0),
-            channel: m(1),
-            decode: m(2),
-            detect: m(3),
-            fuse: m(4),
-            route: m(5),
-            policy: m(6),
-            safety: m(7),
-        },
+        StageTimes::from_values(sum.map(|t| t / reported.max(1) as f64)),
         reported,
         decoded / reported.max(1) as f64,
     ))

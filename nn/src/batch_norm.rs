@@ -85,14 +85,29 @@ impl BatchNorm {
         Ok(y)
     }
 
-    fn forward_eval(&self, x: &Tensor) -> Result<Tensor> {
+    /// Eval mode as a per-channel affine map y = a x + b in `x`'s dtype: a = gamma /
+    /// sqrt(running var + eps), b = beta - running mean a (differentiable in gamma and beta,
+    /// for updates made in eval mode).
+    fn eval_affine(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let (gamma, beta) = self.gamma_beta(x)?;
         let rm = self.running_mean.as_detached_tensor().to_dtype(x.dtype())?;
         let rv = self.running_var.as_detached_tensor().to_dtype(x.dtype())?;
-        // y = x a + b with a = gamma / sqrt(rv + eps), b = beta - rm a: one pass over x, and
-        // still differentiable in gamma and beta (for updates made in eval mode).
         let a = gamma.broadcast_div(&(rv + self.config.eps)?.sqrt()?)?;
         let b = (beta - (rm * &a)?)?;
+        Ok((a, b))
+    }
+
+    /// [`Self::eval_affine`] for folding into the layer before it at deployment: detached,
+    /// in the running statistics' dtype.
+    pub fn folding_affine(&self) -> Result<(Tensor, Tensor)> {
+        let like = self.running_mean.as_detached_tensor();
+        let (a, b) = self.eval_affine(&like)?;
+        Ok((a.detach(), b.detach()))
+    }
+
+    fn forward_eval(&self, x: &Tensor) -> Result<Tensor> {
+        // One pass over x.
+        let (a, b) = self.eval_affine(x)?;
         ops::channel_affine(x, &a, &b)
     }
 }

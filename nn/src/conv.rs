@@ -12,6 +12,19 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::ops;
+use crate::BatchNorm;
+
+/// `bias` (or 0) through the BatchNorm's eval-mode affine map, and the map's scale `a`:
+/// conv then BatchNorm is one convolution with weights scaled by `a` per output channel
+/// and this bias.
+fn folded_bias(bias: Option<&Tensor>, bn: &BatchNorm) -> Result<(Tensor, Tensor)> {
+    let (a, b) = bn.folding_affine()?;
+    let bias = match bias {
+        Some(b0) => ((b0.detach() * &a)? + b)?,
+        None => b,
+    };
+    Ok((a, bias))
+}
 
 /// Padding, stride and dilation of a [`Conv2d`] (candle-nn's fields minus groups and cudnn).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -56,6 +69,17 @@ impl Conv2d {
     }
     pub fn bias(&self) -> Option<&Tensor> {
         self.bias.as_ref()
+    }
+
+    /// This convolution followed by `bn` in eval mode, as one convolution (for deployment:
+    /// detached, exact up to float rounding).
+    pub fn fold_batch_norm(&self, bn: &BatchNorm) -> Result<Self> {
+        let (a, bias) = folded_bias(self.bias.as_ref(), bn)?;
+        let w = self
+            .weight
+            .detach()
+            .broadcast_mul(&a.reshape((a.dim(0)?, 1, 1, 1))?)?;
+        Ok(Self::new(w, Some(bias), self.config))
     }
 }
 
@@ -157,6 +181,17 @@ impl ConvTranspose2d {
     }
     pub fn bias(&self) -> Option<&Tensor> {
         self.bias.as_ref()
+    }
+
+    /// This transposed convolution followed by `bn` in eval mode, as one (weights are
+    /// (in, out, k, k): each output channel scaled).
+    pub fn fold_batch_norm(&self, bn: &BatchNorm) -> Result<Self> {
+        let (a, bias) = folded_bias(self.bias.as_ref(), bn)?;
+        let w = self
+            .weight
+            .detach()
+            .broadcast_mul(&a.reshape((1, a.dim(0)?, 1, 1))?)?;
+        Ok(Self::new(w, Some(bias), self.config))
     }
 }
 

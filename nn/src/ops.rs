@@ -802,9 +802,10 @@ impl CustomOp3 for ChannelAffineOp {
 }
 
 // ---------------------------------------------------------------------------------------------
-// activations (ReLU, tanh): one parallel pass each way, the backward from the output
+// activations (ReLU, tanh, SiLU): one parallel pass each way
 
-/// The activations, whose gradient is a function of the output alone.
+/// The activations: the gradient of ReLU and tanh is a function of the output, SiLU's of
+/// the input ([`Activation::saves_input`]).
 #[derive(Clone, Copy)]
 enum Activation {
     /// `max(x, 0)`, backward `dy [y > 0]`. candle's own relu backward builds a zeros tensor,
@@ -813,6 +814,15 @@ enum Activation {
     Relu,
     /// `tanh(x)`, backward `dy (1 - y^2)`; the forward via `expf` (see `Sealed::tanh_elem`).
     Tanh,
+    /// `x sigmoid(x)`, backward `dy s (1 + x (1 - s))` from the input.
+    Silu,
+}
+
+impl Activation {
+    /// Whether the backward reads the input rather than the output.
+    fn saves_input(self) -> bool {
+        matches!(self, Activation::Silu)
+    }
 }
 
 struct ActivationOp(Activation);
@@ -823,6 +833,7 @@ impl ActivationOp {
         let out = match self.0 {
             Activation::Relu => kernels::relu(x),
             Activation::Tanh => kernels::tanh(x),
+            Activation::Silu => kernels::silu(x),
         };
         Ok((T::to_cpu_storage_owned(out), l.shape().clone()))
     }
@@ -833,20 +844,22 @@ impl CustomOp1 for ActivationOp {
         match self.0 {
             Activation::Relu => "nn-relu",
             Activation::Tanh => "nn-tanh",
+            Activation::Silu => "nn-silu",
         }
     }
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         dispatch!(self.name(), s, self.fwd(s, l))
     }
-    fn bwd(&self, _x: &Tensor, y: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
+    fn bwd(&self, x: &Tensor, y: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
+        let saved = if self.0.saves_input() { x } else { y };
         Ok(Some(
             dy.contiguous()?
-                .apply_op2_no_bwd(y, &ActivationBwdOp(self.0))?,
+                .apply_op2_no_bwd(saved, &ActivationBwdOp(self.0))?,
         ))
     }
 }
 
-/// `(dy, y) -> dx`, forward only.
+/// `(dy, y) -> dx` (`(dy, x) -> dx` for SiLU), forward only.
 struct ActivationBwdOp(Activation);
 
 impl ActivationBwdOp {
@@ -857,12 +870,13 @@ impl ActivationBwdOp {
     ) -> Result<(CpuStorage, Shape)> {
         let op = self.name();
         if dy.1.dims() != y.1.dims() {
-            return Err(shape_err(op, "gradient and output shapes differ"));
+            return Err(shape_err(op, "gradient and saved tensor shapes differ"));
         }
         let (d, y) = (slice::<T>(op, dy.0, dy.1)?, slice(op, y.0, y.1)?);
         let out = match self.0 {
             Activation::Relu => kernels::relu_bwd(d, y),
             Activation::Tanh => kernels::tanh_bwd(d, y),
+            Activation::Silu => kernels::silu_bwd(d, y),
         };
         Ok((T::to_cpu_storage_owned(out), dy.1.shape().clone()))
     }
@@ -873,65 +887,8 @@ impl CustomOp2 for ActivationBwdOp {
         match self.0 {
             Activation::Relu => "nn-relu-bwd",
             Activation::Tanh => "nn-tanh-bwd",
+            Activation::Silu => "nn-silu-bwd",
         }
-    }
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        dispatch!(self.name(), s1, self.fwd((s1, l1), (s2, l2)))
-    }
-}
-
-/// SiLU, whose gradient needs the input: forward `x sigmoid(x)`, backward from x.
-struct SiluOp;
-
-impl SiluOp {
-    fn fwd<T: Elem>(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = slice::<T>("nn-silu", s, l)?;
-        Ok((T::to_cpu_storage_owned(kernels::silu(x)), l.shape().clone()))
-    }
-}
-
-impl CustomOp1 for SiluOp {
-    fn name(&self) -> &'static str {
-        "nn-silu"
-    }
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        dispatch!(self.name(), s, self.fwd(s, l))
-    }
-    fn bwd(&self, x: &Tensor, _y: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(dy.contiguous()?.apply_op2_no_bwd(x, &SiluBwdOp)?))
-    }
-}
-
-/// `(dy, x) -> dx` through SiLU, forward only.
-struct SiluBwdOp;
-
-impl SiluBwdOp {
-    fn fwd<T: Elem>(
-        &self,
-        dy: (&CpuStorage, &Layout),
-        x: (&CpuStorage, &Layout),
-    ) -> Result<(CpuStorage, Shape)> {
-        let op = "nn-silu-bwd";
-        if dy.1.dims() != x.1.dims() {
-            return Err(shape_err(op, "gradient and input shapes differ"));
-        }
-        let (d, x) = (slice::<T>(op, dy.0, dy.1)?, slice(op, x.0, x.1)?);
-        Ok((
-            T::to_cpu_storage_owned(kernels::silu_bwd(d, x)),
-            dy.1.shape().clone(),
-        ))
-    }
-}
-
-impl CustomOp2 for SiluBwdOp {
-    fn name(&self) -> &'static str {
-        "nn-silu-bwd"
     }
     fn cpu_fwd(
         &self,
@@ -959,8 +916,7 @@ pub fn tanh(x: &Tensor) -> Result<Tensor> {
 /// backward from the input.
 pub fn silu(x: &Tensor) -> Result<Tensor> {
     check_cpu("nn-silu", &[x])?;
-    let x = x.contiguous()?;
-    x.apply_op1(SiluOp)
+    x.contiguous()?.apply_op1(ActivationOp(Activation::Silu))
 }
 
 /// `max(x, 0)` elementwise, any shape, with a one-pass parallel backward (same values and

@@ -384,6 +384,48 @@ impl DetectorManifest {
             metrics: serde_json::json!({}),
         }
     }
+
+    /// Reads and checks `<stem>.json` alone (format, config, inference settings), without
+    /// the weights.
+    pub fn read(stem: &Path) -> Result<Self, DetectorError> {
+        let (_, m) = detector_paths(stem);
+        let mpath = m.display().to_string();
+        let text = std::fs::read_to_string(&m).map_err(|e| DetectorError::Manifest {
+            path: mpath.clone(),
+            detail: e.to_string(),
+        })?;
+        let manifest: DetectorManifest =
+            serde_json::from_str(&text).map_err(|e| DetectorError::Manifest {
+                path: mpath.clone(),
+                detail: e.to_string(),
+            })?;
+        if manifest.format != FORMAT_VERSION {
+            return Err(DetectorError::Incompatible {
+                path: mpath,
+                detail: format!(
+                    "format {} (this build reads {FORMAT_VERSION})",
+                    manifest.format
+                ),
+            });
+        }
+        manifest
+            .config
+            .validate()
+            .map_err(|detail| DetectorError::Incompatible {
+                path: mpath.clone(),
+                detail,
+            })?;
+        let p = manifest.params;
+        let conf_ok = p.conf.is_finite() && (0.0..1.0).contains(&p.conf);
+        let iou_ok = p.iou.is_finite() && (0.0..=1.0).contains(&p.iou);
+        if !(conf_ok && iou_ok) {
+            return Err(DetectorError::Incompatible {
+                path: mpath,
+                detail: format!("params {p:?} (conf in [0, 1), iou in [0, 1])"),
+            });
+        }
+        Ok(manifest)
+    }
 }
 
 /// Paths of a detector: `<stem>.safetensors` and `<stem>.json`.
@@ -491,42 +533,8 @@ impl Detector {
 
     /// Loads `<stem>.json` and `<stem>.safetensors` written by [`Detector::save`].
     pub fn load(stem: &Path) -> Result<(Self, DetectorManifest), DetectorError> {
-        let (w, m) = detector_paths(stem);
-        let mpath = m.display().to_string();
-        let text = std::fs::read_to_string(&m).map_err(|e| DetectorError::Manifest {
-            path: mpath.clone(),
-            detail: e.to_string(),
-        })?;
-        let manifest: DetectorManifest =
-            serde_json::from_str(&text).map_err(|e| DetectorError::Manifest {
-                path: mpath.clone(),
-                detail: e.to_string(),
-            })?;
-        if manifest.format != FORMAT_VERSION {
-            return Err(DetectorError::Incompatible {
-                path: mpath,
-                detail: format!(
-                    "format {} (this build reads {FORMAT_VERSION})",
-                    manifest.format
-                ),
-            });
-        }
-        manifest
-            .config
-            .validate()
-            .map_err(|detail| DetectorError::Incompatible {
-                path: mpath.clone(),
-                detail,
-            })?;
-        let p = manifest.params;
-        let conf_ok = p.conf.is_finite() && (0.0..1.0).contains(&p.conf);
-        let iou_ok = p.iou.is_finite() && (0.0..=1.0).contains(&p.iou);
-        if !(conf_ok && iou_ok) {
-            return Err(DetectorError::Incompatible {
-                path: mpath,
-                detail: format!("params {p:?} (conf in [0, 1), iou in [0, 1])"),
-            });
-        }
+        let manifest = DetectorManifest::read(stem)?;
+        let (w, _) = detector_paths(stem);
         let mut varmap = VarMap::new();
         let net = model::YoloNet::new(
             &manifest.config,

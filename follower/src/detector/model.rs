@@ -77,28 +77,9 @@ impl Conv {
         })
     }
 
-    /// BatchNorm in eval mode is y = a x + b per channel (a = gamma / sqrt(var + eps), b =
-    /// beta - mean a), so conv then BatchNorm is one convolution with weights a w and bias b.
+    /// Folds the BatchNorm's running statistics into the convolution (inference only).
     fn fold_batch_norm(&mut self) -> Result<()> {
-        let bn = &self.bn;
-        let c = bn.running_mean().dim(0)?;
-        let rm = bn.running_mean().detach();
-        let rv = bn.running_var().detach();
-        let (gamma, beta) = match bn.weight_and_bias() {
-            Some((g, b)) => (g.detach(), b.detach()),
-            None => (
-                Tensor::ones(c, rm.dtype(), rm.device())?,
-                Tensor::zeros(c, rm.dtype(), rm.device())?,
-            ),
-        };
-        let a = (gamma / (rv + bn.config().eps)?.sqrt()?)?;
-        let b = (beta - (rm * &a)?)?;
-        let w = self
-            .conv
-            .weight()
-            .detach()
-            .broadcast_mul(&a.reshape((c, 1, 1, 1))?)?;
-        self.folded = Some(nn::Conv2d::new(w, Some(b), *self.conv.config()));
+        self.folded = Some(self.conv.fold_batch_norm(&self.bn)?);
         Ok(())
     }
 

@@ -13,14 +13,15 @@
 //! index picks `i`, so every decoder is represented.
 
 use super::eval::{match_positions, mean_p95};
-use super::train::{scenes, DetectorTrainArgs};
+use super::train::{scenes, semantic_codec, DetectorTrainArgs};
 use crate::plot::{line_chart, ChartSpec, Curve};
 use anyhow::{Context, Result};
 use follower::channel::Channel;
+use follower::detector::DetectorManifest;
 use follower::extract::ObstacleFinder;
 use follower::sensor::BroadcastTracks;
 use ipc_types::config::ChannelKind;
-use ipc_types::{Footprint, SchemeId, SwarmConfig};
+use ipc_types::{Footprint, SwarmConfig};
 use nalgebra::Vector2;
 use plotters::prelude::*;
 use std::io::Write;
@@ -105,19 +106,13 @@ pub fn evaluate(cfg: &SwarmConfig, args: &BeliefEvalArgs) -> Result<Vec<BeliefRo
         "--match-radius must be > 0"
     );
     let max_frames = *args.frames.iter().max().unwrap_or(&1);
-    let dir = PathBuf::from(&cfg.broadcast.codec);
-    let mut enc = leader::scheme::encoder(SchemeId::Semantic, &dir)
-        .with_context(|| format!("semantic encoder in {}", dir.display()))?;
-    let k = follower::codec::receivers(&dir)?.max(1);
-    let mut decoders = (0..k)
-        .map(|i| follower::scheme::decoder(SchemeId::Semantic, &dir, i))
-        .collect::<Result<Vec<_>, _>>()
-        .with_context(|| format!("semantic decoders in {}", dir.display()))?;
+    let (mut enc, mut decoders) = semantic_codec(cfg)?;
+    let k = decoders.len();
     // The follower's own finder (the detector folded for inference, as deployed).
     let finder = ObstacleFinder::from_config(cfg)?;
     let footprint = Footprint::new(Vector2::zeros(), cfg.arena.half_size);
     // The held-out scenes of the shipped detector's own training run.
-    let (_, manifest) = follower::detector::Detector::load(Path::new(&cfg.extraction.detector))?;
+    let manifest = DetectorManifest::read(Path::new(&cfg.extraction.detector))?;
     let targs: DetectorTrainArgs = serde_json::from_value(manifest.training["args"].clone())
         .unwrap_or_else(|_| DetectorTrainArgs::defaults());
     let (_, test_first) = targs.seed_ranges();

@@ -814,7 +814,7 @@ pub fn evaluate(
 /// the training's) and prints the comparison table. Sets the thread count itself.
 pub fn run(args: &DetectorEvalArgs, cfg: &SwarmConfig) -> Result<()> {
     nn::set_threads(args.threads)?;
-    let (_, manifest) = Detector::load(&args.detector)?;
+    let manifest = follower::detector::DetectorManifest::read(&args.detector)?;
     let scheme = args.scheme.clone().unwrap_or_else(|| {
         manifest.training["args"]["scheme"]
             .as_str()

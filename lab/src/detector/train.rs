@@ -1050,18 +1050,11 @@ fn manifest(
 /// encoder and the followers' decoders of `cfg.broadcast.codec`, decoder `seed mod K` for a
 /// sample, so all K receivers are represented).
 pub fn scheme_reconstruction(cfg: &SwarmConfig, scheme: &str) -> Result<Box<Reconstruct<'static>>> {
-    use ipc_types::SchemeId;
     match scheme {
         "raw" => Ok(Box::new(raw_reconstruction())),
         "semantic" => {
-            let dir = PathBuf::from(&cfg.broadcast.codec);
-            let mut enc = leader::scheme::encoder(SchemeId::Semantic, &dir)
-                .with_context(|| format!("semantic encoder in {}", dir.display()))?;
-            let k = follower::codec::receivers(&dir)?.max(1);
-            let mut decoders = (0..k)
-                .map(|i| follower::scheme::decoder(SchemeId::Semantic, &dir, i))
-                .collect::<Result<Vec<_>, _>>()
-                .with_context(|| format!("semantic decoders in {}", dir.display()))?;
+            let (mut enc, mut decoders) = semantic_codec(cfg)?;
+            let k = decoders.len();
             Ok(Box::new(move |img: &GrayImage, kind, snr, seed| {
                 let payload = enc.encode(img)?;
                 let mut ch = Channel::new(kind, snr, seed);
@@ -1070,6 +1063,26 @@ pub fn scheme_reconstruction(cfg: &SwarmConfig, scheme: &str) -> Result<Box<Reco
         }
         other => bail!("--scheme {other:?}: raw or semantic"),
     }
+}
+
+/// The leader's semantic encoder and the followers' K receivers.
+pub type SemanticCodec = (
+    Box<dyn leader::scheme::BroadcastScheme>,
+    Vec<Box<dyn follower::scheme::ReceiveScheme>>,
+);
+
+/// The [`SemanticCodec`] of `cfg.broadcast.codec` (decoder i of the K at index i).
+pub fn semantic_codec(cfg: &SwarmConfig) -> Result<SemanticCodec> {
+    use ipc_types::SchemeId;
+    let dir = PathBuf::from(&cfg.broadcast.codec);
+    let enc = leader::scheme::encoder(SchemeId::Semantic, &dir)
+        .with_context(|| format!("semantic encoder in {}", dir.display()))?;
+    let k = follower::codec::receivers(&dir)?.max(1);
+    let decoders = (0..k)
+        .map(|i| follower::scheme::decoder(SchemeId::Semantic, &dir, i))
+        .collect::<Result<Vec<_>, _>>()
+        .with_context(|| format!("semantic decoders in {}", dir.display()))?;
+    Ok((enc, decoders))
 }
 
 /// Names what `scheme` reconstructs with: `raw`, or `semantic:<hash>` over the codec's
