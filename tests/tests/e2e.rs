@@ -628,13 +628,14 @@ fn malformed_broadcast_frames_are_refused_counted_and_the_swarm_still_forms() {
     let dir = scratch("garbage");
     let name = instance("garbage");
     // A second publisher on the broadcast service, beside the leader, sending a malformed
-    // frame every 10 ms from the world's start to its final state.
+    // frame every 2 ms from the world's start to its final state (300 ticks take well under
+    // a second since the decode gate, so 10 ms gave fewer than 50 frames).
     let mut rogue = std::process::Command::new(env!("CARGO_BIN_EXE_bad-broadcaster"))
         .args([
             "--instance",
             &name,
             "--period-ms",
-            "10",
+            "2",
             "--startup-ms",
             "30000",
         ])
