@@ -95,7 +95,7 @@ pub enum FollowerError {
     #[error("broadcast scheme {scheme}: {source}")]
     Scheme {
         scheme: &'static str,
-        source: nn::store::StoreError,
+        source: crate::scheme::ReceiverError,
     },
     /// The image log asked for cannot be created.
     #[error(transparent)]
@@ -115,6 +115,8 @@ pub struct FollowerSummary {
     pub rejected_frames: u64,
     /// The same by kind (`kind: count, ...`).
     pub rejected_frame_kinds: String,
+    /// Digital frames dropped on a failed syndrome or CRC (the channel's losses).
+    pub dropped_frames: u64,
     /// World states rejected as malformed.
     pub rejected_states: u64,
     /// The same by kind.
@@ -240,7 +242,7 @@ pub fn run(
     let actions = node.action_outbox()?;
     let mut channel = Channel::new(args.channel, args.snr_db, args.channel_seed);
     let configured = SchemeId::from_name(&cfg.broadcast.scheme).unwrap_or(SchemeId::Raw);
-    let mut receiver = FrameReceiver::new(configured, Path::new(&cfg.broadcast.codec), id)
+    let mut receiver = FrameReceiver::new(configured, Path::new(&cfg.broadcast.codec), id, cfg)
         .map_err(|source| FollowerError::Scheme {
             scheme: configured.name(),
             source,
@@ -339,25 +341,26 @@ pub fn run(
             let t0 = Instant::now();
             let found = receiver
                 .decode(&header, &payload, tick, &mut channel, &mut clock)
-                .inspect(|image| {
+                .inspect(|decoded| {
                     let Some(log) = image_log.as_mut() else {
                         return;
                     };
+                    let image = decoded.to_image();
                     let record = ImageRecord::from_gray(
                         header.tick,
                         header.frame_id,
                         now_ns(),
                         LinkSide::Follower { id: id as u32 },
-                        image,
+                        &image,
                     );
                     if let Err(e) = log.append(&record) {
                         warn!(error = %e, "image log failed; recording stops");
                         image_log = None;
                     }
                 })
-                .and_then(|image| {
+                .and_then(|decoded| {
                     finder
-                        .find(&image, &footprint)
+                        .find_decoded(&decoded, &footprint)
                         .map_err(|e| FrameRejection::Finder(e.to_string()))
                 });
             clock.lap(Stage::Detect);
@@ -378,6 +381,11 @@ pub fn run(
                     });
                     s.frames += 1;
                     decode_time += t0.elapsed();
+                }
+                Err(FrameRejection::Decode(e)) if e.is_drop() => {
+                    // The channel lost it: keep what we believed, as for a lost frame.
+                    debug!(frame = header.frame_id, error = %e, "frame dropped");
+                    s.dropped_frames += 1;
                 }
                 Err(e) => {
                     bad_frames.record(&e);
@@ -455,6 +463,7 @@ pub fn run(
         // Cumulative, so the world's record (and the run summary) has it even when an
         // action is lost; the kinds stay in this process's summary line.
         action.rejected_frames = u32::try_from(bad_frames.total()).unwrap_or(u32::MAX);
+        action.dropped_frames = u32::try_from(s.dropped_frames).unwrap_or(u32::MAX);
         actions.send(action)?;
         last = Some((tick, action));
         s.ticks += 1;

@@ -40,6 +40,11 @@ impl Channel {
         self.snr_db
     }
 
+    /// Noise variance per complex symbol before equalisation, N0 = 10^(-SNR/10).
+    pub fn noise_variance(&self) -> f64 {
+        10f64.powf(-self.snr_db / 10.0)
+    }
+
     /// Noise standard deviation per real component.
     pub fn noise_sigma(&self) -> f64 {
         (1.0 / (2.0 * 10f64.powf(self.snr_db / 10.0))).sqrt()

@@ -2,7 +2,9 @@
 //! components, size filter, centroid, pixel -> world through the leader's footprint. The
 //! baseline that the learned detector replaces.
 
+use crate::scheme::Decoded;
 use crate::sensor::ObstacleEstimate;
+use ipc_types::digital::ListedObstacle;
 use ipc_types::{Footprint, GrayImage};
 use nalgebra::Vector2;
 
@@ -14,38 +16,13 @@ pub fn extract_obstacles(
     threshold: f32,
     min_pixels: usize,
 ) -> Vec<ObstacleEstimate> {
-    let side = image.side;
-    let dark: Vec<bool> = image.pixels.iter().map(|v| *v < threshold).collect();
-    let mut seen = vec![false; side * side];
     let mut out = Vec::new();
-    let mut stack = Vec::new();
-    for start in 0..side * side {
-        if !dark[start] || seen[start] {
-            continue;
-        }
-        seen[start] = true;
-        stack.push(start);
-        let (mut count, mut su, mut sv) = (0usize, 0.0f64, 0.0f64);
-        while let Some(i) = stack.pop() {
-            let (row, col) = (i / side, i % side);
-            count += 1;
-            su += col as f64 + 0.5;
-            sv += row as f64 + 0.5;
-            for dr in -1i64..=1 {
-                for dc in -1i64..=1 {
-                    let (r, c) = (row as i64 + dr, col as i64 + dc);
-                    if r < 0 || c < 0 || r as usize >= side || c as usize >= side {
-                        continue;
-                    }
-                    let j = r as usize * side + c as usize;
-                    if dark[j] && !seen[j] {
-                        seen[j] = true;
-                        stack.push(j);
-                    }
-                }
-            }
-        }
+    for component in image.dark_components(threshold) {
+        let count = component.len();
         if count >= min_pixels {
+            let (su, sv) = component.iter().fold((0.0, 0.0), |(su, sv), &(c, r)| {
+                (su + c as f64 + 0.5, sv + r as f64 + 0.5)
+            });
             let centroid = Vector2::new(su / count as f64, sv / count as f64);
             out.push(ObstacleEstimate {
                 center: footprint.pixel_to_world(centroid),
@@ -96,6 +73,19 @@ impl ObstacleFinder {
         }
     }
 
+    /// The obstacles of a reconstruction: [`Self::find`] on an image; a `digital-list`
+    /// list needs no finder, its obstacles are the estimates ([`listed_obstacles`]).
+    pub fn find_decoded(
+        &self,
+        decoded: &Decoded,
+        footprint: &Footprint,
+    ) -> Result<Vec<ObstacleEstimate>, crate::detector::DetectorError> {
+        match decoded {
+            Decoded::Image(image) => self.find(image, footprint),
+            Decoded::List(list) => Ok(listed_obstacles(list, footprint)),
+        }
+    }
+
     /// The obstacles in `image`, in world coordinates through `footprint`.
     pub fn find(
         &self,
@@ -119,6 +109,17 @@ impl ObstacleFinder {
             }
         }
     }
+}
+
+/// A decoded obstacle list in world coordinates through the leader's `footprint`.
+pub fn listed_obstacles(list: &[ListedObstacle], footprint: &Footprint) -> Vec<ObstacleEstimate> {
+    let mpp = footprint.metres_per_pixel();
+    list.iter()
+        .map(|o| ObstacleEstimate {
+            center: footprint.pixel_to_world(Vector2::new(o.center_px[0], o.center_px[1])),
+            radius: o.radius_px * mpp,
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -7,7 +7,8 @@
 //! - [`channel`]: AWGN / Rayleigh block fading, one seeded channel per follower.
 //! - [`codec`]: the semantic decoder network and its local loss.
 //! - [`scheme`]: the receive side of each broadcast scheme (`raw`; `semantic` around
-//!   [`codec`]'s decoder).
+//!   [`codec`]'s decoder; `digital`, `digital-list` around [`digital`]).
+//! - [`digital`]: the digital chain's receiver (QAM, LDPC, CRC through `phy`; WebP).
 //! - [`extract`]: connected components -> obstacle positions (the classical baseline).
 //! - [`controller`]: the classical formation + obstacle-avoidance controller.
 //! - [`observation`]: the formation policy's input vector.
@@ -24,6 +25,7 @@ pub mod channel;
 pub mod codec;
 pub mod controller;
 pub mod detector;
+pub mod digital;
 pub mod extract;
 pub mod observation;
 pub mod policy;

@@ -1,6 +1,6 @@
 //! Receive side of the broadcast schemes: frame bytes -> channel -> reconstructed image.
-//! `raw` ([`RawReceiver`]) and `semantic` ([`SemanticReceiver`], around [`crate::codec`]'s
-//! decoder); [`decoder`] picks a follower's receiver; [`FrameReceiver`] picks the frame to
+//! `raw` ([`RawReceiver`]), `semantic` ([`SemanticReceiver`], around [`crate::codec`]'s
+//! decoder), `digital` and `digital-list` ([`crate::digital::DigitalReceiver`]); [`decoder`] picks a follower's receiver; [`FrameReceiver`] picks the frame to
 //! decode from those taken off the bus at once and takes it (header and bytes) to an image or
 //! to the reason it was refused.
 
@@ -8,8 +8,9 @@ use crate::channel::Channel;
 use crate::codec::{decoder_stem, load_decoder, power_normalise, receivers, Decoder};
 use crate::timing::{Stage, StageClock};
 use ipc_types::broadcast::{unpack_bits, FrameError, SemanticFrame};
+use ipc_types::digital::ListedObstacle;
 use ipc_types::rejections::RejectionKind;
-use ipc_types::{BroadcastHeader, GrayImage, SchemeId, IMAGE_SIDE};
+use ipc_types::{BroadcastHeader, GrayImage, SchemeId, SwarmConfig, IMAGE_SIDE};
 use nalgebra::Complex;
 use nn::store::StoreError;
 use std::collections::HashMap;
@@ -31,6 +32,87 @@ pub enum DecodeError {
     /// The decoder's network failed (or produced non-finite values).
     #[error("decoder failed: {0}")]
     Model(String),
+    /// A digital frame that did not survive the channel (a block failed its syndrome or
+    /// CRC): dropped, like a lost frame. Not malformed input: counted apart.
+    #[error("dropped: {0}")]
+    Dropped(String),
+}
+
+impl DecodeError {
+    /// Whether this is the channel's loss rather than a refused frame.
+    pub fn is_drop(&self) -> bool {
+        matches!(self, Self::Dropped(_))
+    }
+}
+
+/// What a receiver hands from its channel to its reconstruction.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Received {
+    /// Equalised real values (raw's BPSK, semantic's latent).
+    Values(Vec<f32>),
+    /// Equalised complex symbols y / h with the frame's fading coefficient and the noise
+    /// variance per symbol before equalisation (the digital chain's LLRs need both).
+    Symbols {
+        equalised: Vec<Complex<f64>>,
+        fade: Complex<f64>,
+        noise_variance: f64,
+    },
+}
+
+impl Received {
+    /// The real values, or an error for a receiver that needs them.
+    fn values(&self) -> Result<&[f32], DecodeError> {
+        match self {
+            Self::Values(v) => Ok(v),
+            Self::Symbols { .. } => Err(DecodeError::Malformed(
+                "this receiver reconstructs from real values, got symbols".into(),
+            )),
+        }
+    }
+}
+
+/// A reconstruction: the semantic image, or (`digital-list`) the leader's obstacles.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Decoded {
+    /// The image, obstacles dark on white.
+    Image(GrayImage),
+    /// Obstacles in the leader's image coordinates.
+    List(Vec<ListedObstacle>),
+}
+
+impl Decoded {
+    /// As an image: a list is drawn as dark discs (pixels whose centre lies inside), so
+    /// logs, pictures and image metrics treat every scheme alike.
+    pub fn into_image(self) -> GrayImage {
+        match self {
+            Self::Image(img) => img,
+            list => list.to_image(),
+        }
+    }
+
+    /// [`Self::into_image`] of a borrowed reconstruction.
+    pub fn to_image(&self) -> GrayImage {
+        match self {
+            Self::Image(img) => img.clone(),
+            Self::List(list) => {
+                let mut img = GrayImage::filled(IMAGE_SIDE, 1.0);
+                for o in list {
+                    for row in 0..IMAGE_SIDE {
+                        for col in 0..IMAGE_SIDE {
+                            let (dx, dy) = (
+                                col as f64 + 0.5 - o.center_px[0],
+                                row as f64 + 0.5 - o.center_px[1],
+                            );
+                            if dx * dx + dy * dy <= o.radius_px * o.radius_px {
+                                img.set(col, row, 0.0);
+                            }
+                        }
+                    }
+                }
+                img
+            }
+        }
+    }
 }
 
 impl ipc_types::rejections::RejectionKind for DecodeError {
@@ -39,6 +121,7 @@ impl ipc_types::rejections::RejectionKind for DecodeError {
             Self::Length { .. } => "length for the scheme",
             Self::Malformed(_) => "malformed payload",
             Self::Model(_) => "decoder failed",
+            Self::Dropped(_) => "dropped (CRC)",
         }
     }
 }
@@ -54,13 +137,21 @@ pub trait ReceiveScheme {
     fn check(&self, payload: &[u8]) -> Result<(), DecodeError>;
     /// Passes the frame's channel input through `channel`: the equalised real values the
     /// receiver reconstructs from.
-    fn receive(&mut self, payload: &[u8], channel: &mut Channel) -> Result<Vec<f32>, DecodeError>;
-    /// Reconstructs the image from what [`Self::receive`] returned.
-    fn reconstruct(&mut self, received: &[f32]) -> Result<GrayImage, DecodeError>;
+    fn receive(&mut self, payload: &[u8], channel: &mut Channel) -> Result<Received, DecodeError>;
+    /// Reconstructs the image (or list) from what [`Self::receive`] returned.
+    fn reconstruct(&mut self, received: &Received) -> Result<Decoded, DecodeError>;
     /// [`Self::receive`], then [`Self::reconstruct`].
-    fn decode(&mut self, payload: &[u8], channel: &mut Channel) -> Result<GrayImage, DecodeError> {
+    fn decode(&mut self, payload: &[u8], channel: &mut Channel) -> Result<Decoded, DecodeError> {
         let received = self.receive(payload, channel)?;
         self.reconstruct(&received)
+    }
+    /// [`Self::decode`] as an image ([`Decoded::into_image`]).
+    fn decode_image(
+        &mut self,
+        payload: &[u8],
+        channel: &mut Channel,
+    ) -> Result<GrayImage, DecodeError> {
+        Ok(self.decode(payload, channel)?.into_image())
     }
 }
 
@@ -87,7 +178,7 @@ impl ReceiveScheme for RawReceiver {
         Ok(())
     }
 
-    fn receive(&mut self, payload: &[u8], channel: &mut Channel) -> Result<Vec<f32>, DecodeError> {
+    fn receive(&mut self, payload: &[u8], channel: &mut Channel) -> Result<Received, DecodeError> {
         self.check(payload)?;
         let n = IMAGE_SIDE * IMAGE_SIDE;
         let Some(bits) = unpack_bits(payload, n) else {
@@ -100,10 +191,13 @@ impl ReceiveScheme for RawReceiver {
             .map(|&b| Complex::new(if b { -1.0 } else { 1.0 }, 0.0))
             .collect();
         let (received, _h) = channel.transmit(&symbols);
-        Ok(received.iter().map(|y| y.re as f32).collect())
+        Ok(Received::Values(
+            received.iter().map(|y| y.re as f32).collect(),
+        ))
     }
 
-    fn reconstruct(&mut self, received: &[f32]) -> Result<GrayImage, DecodeError> {
+    fn reconstruct(&mut self, received: &Received) -> Result<Decoded, DecodeError> {
+        let received = received.values()?;
         if received.len() != IMAGE_SIDE * IMAGE_SIDE {
             return Err(DecodeError::Malformed(format!(
                 "{} received values for an image of {} pixels",
@@ -111,13 +205,13 @@ impl ReceiveScheme for RawReceiver {
                 IMAGE_SIDE * IMAGE_SIDE
             )));
         }
-        Ok(GrayImage {
+        Ok(Decoded::Image(GrayImage {
             side: IMAGE_SIDE,
             pixels: received
                 .iter()
                 .map(|&y| if y < 0.0 { 0.0 } else { 1.0 })
                 .collect(),
-        })
+        }))
     }
 }
 
@@ -176,33 +270,52 @@ impl ReceiveScheme for SemanticReceiver {
         self.frame(payload).map(|_| ())
     }
 
-    fn receive(&mut self, payload: &[u8], channel: &mut Channel) -> Result<Vec<f32>, DecodeError> {
+    fn receive(&mut self, payload: &[u8], channel: &mut Channel) -> Result<Received, DecodeError> {
         let frame = self.frame(payload)?;
         let n = self.decoder.symbols();
         let sent = power_normalise(&frame.values());
         let noise = channel.equalised_noise_real(n);
-        Ok(sent.iter().zip(&noise).map(|(s, z)| s + z).collect())
+        Ok(Received::Values(
+            sent.iter().zip(&noise).map(|(s, z)| s + z).collect(),
+        ))
     }
 
-    fn reconstruct(&mut self, received: &[f32]) -> Result<GrayImage, DecodeError> {
+    fn reconstruct(&mut self, received: &Received) -> Result<Decoded, DecodeError> {
         self.decoder
-            .reconstruct(received)
+            .reconstruct(received.values()?)
+            .map(Decoded::Image)
             .map_err(|e| DecodeError::Model(e.to_string()))
     }
 }
 
+/// Why a scheme's receiver could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum ReceiverError {
+    /// The semantic decoder's files are missing or unusable.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// The digital chain's configuration is unusable.
+    #[error(transparent)]
+    Phy(#[from] phy::PhyError),
+}
+
 /// The receiver of a scheme for follower `follower_id`: for `semantic`, decoder
-/// `follower_id mod K` of the codec directory `codec_dir` (K decoders were trained).
+/// `follower_id mod K` of the codec directory `codec_dir` (K decoders were trained); for the
+/// digital schemes, the chain `cfg.broadcast.digital` names.
 pub fn decoder(
     id: SchemeId,
     codec_dir: &Path,
     follower_id: usize,
-) -> Result<Box<dyn ReceiveScheme>, StoreError> {
+    cfg: &SwarmConfig,
+) -> Result<Box<dyn ReceiveScheme>, ReceiverError> {
     Ok(match id {
         SchemeId::Raw => Box::new(RawReceiver),
         SchemeId::Semantic => {
             let k = receivers(codec_dir)?.max(1);
             Box::new(SemanticReceiver::load(codec_dir, follower_id % k)?)
+        }
+        SchemeId::Digital | SchemeId::DigitalList => {
+            Box::new(crate::digital::DigitalReceiver::from_config(cfg, id)?)
         }
     })
 }
@@ -253,6 +366,7 @@ impl RejectionKind for FrameRejection {
 pub struct FrameReceiver {
     codec_dir: PathBuf,
     follower_id: usize,
+    cfg: SwarmConfig,
     receivers: HashMap<SchemeId, Box<dyn ReceiveScheme>>,
 }
 
@@ -263,12 +377,17 @@ impl FrameReceiver {
         configured: SchemeId,
         codec_dir: &Path,
         follower_id: usize,
-    ) -> Result<Self, StoreError> {
+        cfg: &SwarmConfig,
+    ) -> Result<Self, ReceiverError> {
         let mut receivers = HashMap::new();
-        receivers.insert(configured, decoder(configured, codec_dir, follower_id)?);
+        receivers.insert(
+            configured,
+            decoder(configured, codec_dir, follower_id, cfg)?,
+        );
         Ok(Self {
             codec_dir: codec_dir.to_path_buf(),
             follower_id,
+            cfg: cfg.clone(),
             receivers,
         })
     }
@@ -293,18 +412,18 @@ impl FrameReceiver {
 
     /// The receiver of `scheme`, loaded if this is its first frame.
     fn receiver(&mut self, scheme: SchemeId) -> Result<&mut dyn ReceiveScheme, FrameRejection> {
-        let rx = match self.receivers.entry(scheme) {
-            std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
-            std::collections::hash_map::Entry::Vacant(v) => {
-                let rx = decoder(scheme, &self.codec_dir, self.follower_id).map_err(|e| {
-                    FrameRejection::Receiver {
-                        scheme: scheme.name(),
-                        detail: e.to_string(),
-                    }
-                })?;
-                v.insert(rx)
-            }
-        };
+        let rx =
+            match self.receivers.entry(scheme) {
+                std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
+                std::collections::hash_map::Entry::Vacant(v) => {
+                    let rx = decoder(scheme, &self.codec_dir, self.follower_id, &self.cfg)
+                        .map_err(|e| FrameRejection::Receiver {
+                            scheme: scheme.name(),
+                            detail: e.to_string(),
+                        })?;
+                    v.insert(rx)
+                }
+            };
         Ok(rx.as_mut())
     }
 
@@ -332,7 +451,7 @@ impl FrameReceiver {
         tick: u64,
         channel: &mut Channel,
         clock: &mut StageClock,
-    ) -> Result<GrayImage, FrameRejection> {
+    ) -> Result<Decoded, FrameRejection> {
         let scheme = Self::check_header(header, payload.len(), tick)?;
         let rx = self.receiver(scheme)?;
         clock.lap(Stage::Ipc);
@@ -389,7 +508,7 @@ mod tests {
         let mut errors = 0usize;
         let frames = 50;
         for _ in 0..frames {
-            let img = RawReceiver.decode(&payload, &mut ch).unwrap();
+            let img = RawReceiver.decode_image(&payload, &mut ch).unwrap();
             errors += img
                 .pixels
                 .iter()
@@ -401,16 +520,16 @@ mod tests {
         assert!((ber - 0.0786).abs() < 0.005, "BER {ber}");
         // High SNR: exact.
         let mut clean = Channel::new(ChannelKind::Awgn, 30.0, 1);
-        let img = RawReceiver.decode(&payload, &mut clean).unwrap();
+        let img = RawReceiver.decode_image(&payload, &mut clean).unwrap();
         assert!(img.pixels.iter().zip(&bits).all(|(p, b)| (*p == 0.0) == *b));
         assert!(matches!(
-            RawReceiver.decode(&payload[..10], &mut clean),
+            RawReceiver.decode_image(&payload[..10], &mut clean),
             Err(DecodeError::Length { .. })
         ));
         let mut long = payload.clone();
         long.push(0);
         assert_eq!(
-            RawReceiver.decode(&long, &mut clean),
+            RawReceiver.decode_image(&long, &mut clean),
             Err(DecodeError::Length {
                 scheme: "raw",
                 got: 513,
@@ -439,7 +558,7 @@ mod tests {
         let frame = SemanticFrame::from_values(&values, 4);
         // At 100 dB the receiver decodes exactly what the decoder makes of the clean frame.
         let mut ch = Channel::new(ChannelKind::Awgn, 100.0, 3);
-        let got = rx.decode(&frame.to_bytes(), &mut ch).unwrap();
+        let got = rx.decode_image(&frame.to_bytes(), &mut ch).unwrap();
         let want = d.reconstruct(&power_normalise(&frame.values())).unwrap();
         let diff = got
             .pixels

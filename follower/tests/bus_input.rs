@@ -14,6 +14,7 @@ use follower::sensor::{observe, SensorError};
 use follower::timing::StageClock;
 use ipc_types::broadcast::{pack_bits, SemanticFrame};
 use ipc_types::config::ChannelKind;
+use ipc_types::digital::{BudgetKind, ChainId, DigitalFrame};
 use ipc_types::rejections::RejectionKind;
 use ipc_types::{
     BroadcastHeader, Footprint, SchemeId, SwarmConfig, WorldState, FORMAT_VERSION, IMAGE_SIDE,
@@ -59,6 +60,33 @@ fn channel(seed: u64) -> Channel {
     Channel::new(ChannelKind::Awgn, 5.0, seed)
 }
 
+fn config() -> SwarmConfig {
+    SwarmConfig::default_config()
+}
+
+/// A well-formed digital frame of `scheme`'s configured chain with arbitrary coded bits.
+fn digital_frame(scheme: SchemeId, seed: u64) -> Vec<u8> {
+    let rx = follower::digital::DigitalReceiver::from_config(&config(), scheme).unwrap();
+    let codec = rx.codec();
+    let (num, den) = codec.pair().rate.fraction();
+    let (budget_kind, budget) = match codec.budget() {
+        phy::Budget::ChannelUses(u) => (BudgetKind::ChannelUses, u as u16),
+        phy::Budget::PaperCodewords(c) => (BudgetKind::Codewords, c as u16),
+    };
+    DigitalFrame {
+        chain: ChainId {
+            bits_per_symbol: codec.pair().modulation.bits_per_symbol() as u8,
+            rate: (num as u8, den as u8),
+            budget_kind,
+            budget,
+        },
+        coded: (0..codec.coded_bits())
+            .map(|k| (seed.rotate_left(k as u32 % 64) & 1) as u8)
+            .collect(),
+    }
+    .to_bytes()
+}
+
 fn finder() -> ObstacleFinder {
     let mut cfg = SwarmConfig::default_config();
     cfg.extraction.method = "components".into();
@@ -78,6 +106,15 @@ fn payload() -> impl Strategy<Value = Vec<u8>> {
         }),
         proptest::collection::vec(-1.5f32..1.5, SYMBOLS)
             .prop_map(|v| SemanticFrame::from_values(&v, BITS).to_bytes()),
+        (
+            prop_oneof![Just(SchemeId::Digital), Just(SchemeId::DigitalList)],
+            any::<u64>()
+        )
+            .prop_map(|(scheme, seed)| digital_frame(scheme, seed)),
+        (any::<u64>(), 0usize..40).prop_map(|(seed, cut)| {
+            let f = digital_frame(SchemeId::Digital, seed);
+            f[..f.len().saturating_sub(cut)].to_vec()
+        }),
     ]
 }
 
@@ -88,6 +125,8 @@ fn header() -> impl Strategy<Value = (BroadcastHeader, bool)> {
         prop_oneof![
             Just(SchemeId::Raw as u32),
             Just(SchemeId::Semantic as u32),
+            Just(SchemeId::Digital as u32),
+            Just(SchemeId::DigitalList as u32),
             any::<u32>()
         ],
         prop_oneof![0u64..200, Just(u64::MAX)],
@@ -114,7 +153,7 @@ proptest! {
 
     #[test]
     fn raw_frames_of_any_bytes_decode_or_are_refused(bytes in proptest::collection::vec(any::<u8>(), 0..1200), seed in any::<u64>()) {
-        match RawReceiver.decode(&bytes, &mut channel(seed)) {
+        match RawReceiver.decode_image(&bytes, &mut channel(seed)) {
             Ok(img) => {
                 prop_assert_eq!(bytes.len(), RAW_BYTES);
                 prop_assert_eq!(img.pixels.len(), IMAGE_SIDE * IMAGE_SIDE);
@@ -135,24 +174,32 @@ proptest! {
         bytes in payload(),
         tick in 0u64..200,
         seed in any::<u64>(),
-        configured in prop_oneof![Just(SchemeId::Raw), Just(SchemeId::Semantic)],
+        configured in prop_oneof![
+            Just(SchemeId::Raw),
+            Just(SchemeId::Semantic),
+            Just(SchemeId::Digital),
+            Just(SchemeId::DigitalList)
+        ],
     ) {
         if set_len {
             h.len = bytes.len() as u32;
         }
-        let mut rx = FrameReceiver::new(configured, codec_dir(), 0).unwrap();
+        let mut rx = FrameReceiver::new(configured, codec_dir(), 0, &config()).unwrap();
         let mut ch = channel(seed);
         let checked = rx.check(&h, &bytes, tick);
         let decoded = rx.decode(&h, &bytes, tick, &mut ch, &mut StageClock::new());
         // The check short of decoding refuses what decoding refuses, for the same reason
-        // (the test decoder's model never fails).
+        // (the test decoder's model never fails); past the check a digital frame may still
+        // be lost to the channel.
         match (&checked, &decoded) {
             (Ok(_), Ok(_)) => {}
+            (Ok(_), Err(FrameRejection::Decode(d))) if d.is_drop() => {}
             (Err(c), Err(d)) => prop_assert_eq!(c.kind(), d.kind()),
             _ => prop_assert!(false, "check {:?} but decode {:?}", checked, decoded.map(|_| ())),
         }
         match decoded {
-            Ok(img) => {
+            Ok(decoded) => {
+                let img = decoded.to_image();
                 prop_assert_eq!(h.format_version, FORMAT_VERSION);
                 prop_assert_eq!(h.len as usize, bytes.len());
                 prop_assert!(h.tick <= tick);
@@ -160,6 +207,7 @@ proptest! {
                 let want = match scheme {
                     SchemeId::Raw => RAW_BYTES,
                     SchemeId::Semantic => 4 + (SYMBOLS * BITS as usize).div_ceil(8),
+                    SchemeId::Digital | SchemeId::DigitalList => digital_frame(scheme, 0).len(),
                 };
                 prop_assert_eq!(bytes.len(), want);
                 prop_assert_eq!(img.pixels.len(), IMAGE_SIDE * IMAGE_SIDE);
@@ -180,6 +228,7 @@ proptest! {
                     }
                     FrameRejection::Decode(DecodeError::Length { got, .. }) => *got == bytes.len(),
                     FrameRejection::Decode(DecodeError::Malformed(m)) => !m.is_empty(),
+                    FrameRejection::Decode(DecodeError::Dropped(m)) => m.contains("block"),
                     other => return Err(TestCaseError::fail(format!("unexpected {other:?}"))),
                 };
                 prop_assert!(named, "{}: {}", e.kind(), message);
@@ -224,7 +273,7 @@ proptest! {
             .enumerate()
             .map(|(k, (h, b))| (BroadcastHeader { frame_id: k as u64, ..h }, b))
             .collect();
-        let mut rx = FrameReceiver::new(SchemeId::Semantic, codec_dir(), 0).unwrap();
+        let mut rx = FrameReceiver::new(SchemeId::Semantic, codec_dir(), 0, &config()).unwrap();
         let good: Vec<&(BroadcastHeader, Vec<u8>)> = frames
             .iter()
             .filter(|(h, b)| rx.check(h, b, tick).is_ok())
@@ -238,9 +287,14 @@ proptest! {
             picked.as_ref().map(|(h, _)| h.frame_id),
             last_of_newest.map(|(h, _)| h.frame_id)
         );
-        // What is picked decodes.
+        // What is picked decodes, or (a digital frame of arbitrary coded bits) is lost to
+        // the channel.
         if let Some((h, b)) = picked {
-            prop_assert!(rx.decode(&h, &b, tick, &mut channel(1), &mut StageClock::new()).is_ok());
+            match rx.decode(&h, &b, tick, &mut channel(1), &mut StageClock::new()) {
+                Ok(_) => {}
+                Err(FrameRejection::Decode(e)) if e.is_drop() => {}
+                Err(e) => prop_assert!(false, "picked but refused: {}", e),
+            }
         }
     }
 

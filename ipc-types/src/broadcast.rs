@@ -11,6 +11,8 @@
 //!   the amplitude [`level`]`(i, bits)` in [-1, 1], power-normalises the vector (pairs of
 //!   values are the real and imaginary parts of one complex channel symbol) and sends it
 //!   through its channel.
+//! - [`SchemeId::Digital`] and [`SchemeId::DigitalList`]: [`crate::digital::DigitalFrame`],
+//!   the coded bits of the digital chain.
 
 use crate::limits::{FORMAT_VERSION, MAX_BROADCAST_BYTES};
 use iceoryx2::prelude::ZeroCopySend;
@@ -23,11 +25,22 @@ pub enum SchemeId {
     Raw = 1,
     /// The PPO-trained semantic encoder's latent, quantised to B bits per value.
     Semantic = 2,
+    /// The conventional baseline: the semantic image through an image codec, CRC, 5G NR
+    /// LDPC and QAM ([`crate::digital::DigitalFrame`] holding a bitstream).
+    Digital = 3,
+    /// The leader's obstacle list through the same chain ([`crate::digital::DigitalFrame`]
+    /// holding an [`crate::digital::ObstacleList`]).
+    DigitalList = 4,
 }
 
 impl SchemeId {
     /// Every scheme this build knows.
-    pub const ALL: &'static [SchemeId] = &[SchemeId::Raw, SchemeId::Semantic];
+    pub const ALL: &'static [SchemeId] = &[
+        SchemeId::Raw,
+        SchemeId::Semantic,
+        SchemeId::Digital,
+        SchemeId::DigitalList,
+    ];
 
     /// Parses the wire value.
     pub fn from_wire(v: u32) -> Option<Self> {
@@ -39,6 +52,8 @@ impl SchemeId {
         match self {
             Self::Raw => "raw",
             Self::Semantic => "semantic",
+            Self::Digital => "digital",
+            Self::DigitalList => "digital-list",
         }
     }
 

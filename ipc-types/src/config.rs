@@ -230,7 +230,34 @@ pub struct BroadcastConfig {
     pub settled_decode_every: u64,
     /// Seed of the leader's ground texture.
     pub texture_seed: u64,
+    /// The digital schemes' chains (`digital`, `digital-list`).
+    pub digital: DigitalConfig,
 }
+
+/// The conventional digital baseline's chain (`digital`: the semantic image through a WebP
+/// bitstream) and the obstacle list's (`digital-list`): CRC + 5G NR LDPC + QAM, `phy`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DigitalConfig {
+    /// QAM order of `digital`: 4 or 16.
+    pub qam: u32,
+    /// LDPC code rate of `digital`: "1/3" or "2/3".
+    pub rate: String,
+    /// Channel budget of `digital`: "equal-bandwidth" (the semantic scheme's 256 channel
+    /// uses per frame) or "paper" (one 4608-bit codeword, the paper's code lengths).
+    pub budget: String,
+    /// QAM order of `digital-list`.
+    pub list_qam: u32,
+    /// Code rate of `digital-list`.
+    pub list_rate: String,
+    /// Complex channel uses of a `digital-list` frame.
+    pub list_channel_uses: u32,
+}
+
+/// The code rates the digital chains know.
+pub const DIGITAL_RATES: [&str; 2] = ["1/3", "2/3"];
+/// The budgets the digital chain knows.
+pub const DIGITAL_BUDGETS: [&str; 2] = ["equal-bandwidth", "paper"];
 
 /// Channel model.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
@@ -539,7 +566,10 @@ impl SwarmConfig {
         if crate::SchemeId::from_name(&b.scheme).is_none() {
             return Err(invalid(
                 "broadcast.scheme",
-                format!("unknown scheme {:?} (known: semantic, raw)", b.scheme),
+                format!(
+                    "unknown scheme {:?} (known: semantic, raw, digital, digital-list)",
+                    b.scheme
+                ),
             ));
         }
         if b.scheme == "semantic" && b.codec.is_empty() {
@@ -577,6 +607,38 @@ impl SwarmConfig {
         }
         if b.stale_ms == 0 {
             return Err(invalid("broadcast.stale_ms", "must be >= 1"));
+        }
+        let d = &b.digital;
+        for (key, qam) in [
+            ("broadcast.digital.qam", d.qam),
+            ("broadcast.digital.list_qam", d.list_qam),
+        ] {
+            if qam != 4 && qam != 16 {
+                return Err(invalid(key, format!("QAM order {qam}: known 4 and 16")));
+            }
+        }
+        for (key, rate) in [
+            ("broadcast.digital.rate", &d.rate),
+            ("broadcast.digital.list_rate", &d.list_rate),
+        ] {
+            if !DIGITAL_RATES.contains(&rate.as_str()) {
+                return Err(invalid(
+                    key,
+                    format!("code rate {rate:?}: known {DIGITAL_RATES:?}"),
+                ));
+            }
+        }
+        if !DIGITAL_BUDGETS.contains(&d.budget.as_str()) {
+            return Err(invalid(
+                "broadcast.digital.budget",
+                format!("budget {:?}: known {DIGITAL_BUDGETS:?}", d.budget),
+            ));
+        }
+        if d.list_channel_uses == 0 || d.list_channel_uses > u32::from(u16::MAX) {
+            return Err(invalid(
+                "broadcast.digital.list_channel_uses",
+                format!("must be 1..=65535, got {}", d.list_channel_uses),
+            ));
         }
         if !self.channel.snr_db.is_finite() {
             return Err(invalid("channel.snr_db", "must be finite"));

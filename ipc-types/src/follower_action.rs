@@ -77,6 +77,11 @@ pub struct FollowerAction {
     /// count each follower reported and the run summary shows it. The counts by kind stay
     /// in the follower's summary line (its log). (Format 2 had a zero `reserved` here.)
     pub rejected_frames: u32,
+    /// Digital frames this follower dropped because a code block failed its syndrome or
+    /// CRC (the channel's losses, not malformed input), cumulative like `rejected_frames`.
+    pub dropped_frames: u32,
+    /// Padding kept explicit.
+    pub reserved: u32,
 }
 
 /// Why a received action cannot be used.
@@ -121,6 +126,8 @@ impl FollowerAction {
             n_obstacles_seen: 0,
             safety_correction: 0.0,
             rejected_frames: 0,
+            dropped_frames: 0,
+            reserved: 0,
         }
     }
 
@@ -154,7 +161,7 @@ mod tests {
 
     #[test]
     fn layout_is_deliberate() {
-        assert_eq!(core::mem::size_of::<FollowerAction>(), 56);
+        assert_eq!(core::mem::size_of::<FollowerAction>(), 64);
         // The count sits where format 2 had its zero padding word: no implicit padding.
         assert_eq!(core::mem::offset_of!(FollowerAction, rejected_frames), 52);
     }

@@ -88,6 +88,44 @@ impl GrayImage {
     pub fn set(&mut self, col: usize, row: usize, v: f32) {
         self.pixels[row * self.side + col] = v;
     }
+
+    /// The 8-connected components of the pixels darker than `threshold`, each as its
+    /// (col, row) pixels, in raster order of their first pixel. Shared by the followers'
+    /// classical obstacle extraction and the leader's obstacle list.
+    pub fn dark_components(&self, threshold: f32) -> Vec<Vec<(usize, usize)>> {
+        let side = self.side;
+        let dark: Vec<bool> = self.pixels.iter().map(|v| *v < threshold).collect();
+        let mut seen = vec![false; side * side];
+        let mut out = Vec::new();
+        let mut stack = Vec::new();
+        for start in 0..side * side {
+            if !dark[start] || seen[start] {
+                continue;
+            }
+            seen[start] = true;
+            stack.push(start);
+            let mut component = Vec::new();
+            while let Some(i) = stack.pop() {
+                let (row, col) = (i / side, i % side);
+                component.push((col, row));
+                for dr in -1i64..=1 {
+                    for dc in -1i64..=1 {
+                        let (r, c) = (row as i64 + dr, col as i64 + dc);
+                        if r < 0 || c < 0 || r as usize >= side || c as usize >= side {
+                            continue;
+                        }
+                        let j = r as usize * side + c as usize;
+                        if dark[j] && !seen[j] {
+                            seen[j] = true;
+                            stack.push(j);
+                        }
+                    }
+                }
+            }
+            out.push(component);
+        }
+        out
+    }
 }
 
 #[cfg(test)]

@@ -23,6 +23,7 @@
 
 pub mod broadcast;
 pub mod config;
+pub mod digital;
 pub mod follower_action;
 pub mod footprint;
 pub mod image_log;

@@ -79,6 +79,8 @@ fn action_from_bytes(bytes: &[u8]) -> FollowerAction {
         n_obstacles_seen: f.u32(),
         safety_correction: f.f32(),
         rejected_frames: f.u32(),
+        dropped_frames: f.u32(),
+        reserved: f.u32(),
     };
     assert!(f.0.is_empty(), "every byte of the action read");
     a

@@ -101,6 +101,10 @@ pub struct Episode {
     pub safety_correction: f64,
     /// Follower-ticks on which it found no admissible action.
     pub safety_infeasible: u64,
+    /// Digital frames the followers dropped on a failed CRC (0 for the other schemes).
+    pub dropped_frames: u64,
+    /// Frames the followers decoded.
+    pub decoded_frames: u64,
 }
 /// The deciders, shared across episodes.
 pub struct Deciders<'a> {
@@ -152,7 +156,7 @@ pub fn run_episode(
     // Only the methods that use the broadcast encode and decode it.
     let decodes = method.snr().is_some();
     let payload = if decodes {
-        encoder(scheme, codec_dir)?.encode(&semantic_image(&cam.render(&discs, &[])))?
+        encoder(scheme, codec_dir, cfg)?.encode(&semantic_image(&cam.render(&discs, &[])))?
     } else {
         Vec::new()
     };
@@ -168,7 +172,7 @@ pub fn run_episode(
     // Each follower decodes with its own receiver (decoder id mod K of the codec).
     let mut decoders: Vec<Box<dyn ReceiveScheme>> = if decodes {
         (0..n)
-            .map(|id| decoder(scheme, codec_dir, id))
+            .map(|id| decoder(scheme, codec_dir, id, cfg))
             .collect::<Result<_, _>>()?
     } else {
         Vec::new()
@@ -182,6 +186,7 @@ pub fn run_episode(
     let safety = SafetyLayer::from_config(cfg);
     let (mut effort_sum, mut follower_ticks) = (0.0, 0u64);
     let (mut changed, mut correction_sum, mut infeasible) = (0u64, 0.0, 0u64);
+    let (mut dropped_frames, mut decoded_frames) = (0u64, 0u64);
     let (mut hover_speed_sum, mut hover_error_sum, mut held) = (0.0, 0.0, 0u64);
     for tick in 0..max_ticks {
         if removal_every > 0 && tick > 0 && tick % removal_every == 0 && sim.formation_size() > 2 {
@@ -212,11 +217,19 @@ pub fn run_episode(
                     // The same decode gate as the processes: a settled belief decodes one
                     // frame in `broadcast.settled_decode_every`.
                     if gates[id].wants(tick) {
-                        let img = decoders[id].decode(&payload, &mut channels[id])?;
-                        let mut est = finder.find(&img, &footprint)?;
-                        perturb(&mut est);
-                        tracks[id].update(&est, cfg.extraction.fusion_distance);
-                        gates[id].decoded(tick, &tracks[id].confirmed());
+                        match decoders[id].decode(&payload, &mut channels[id]) {
+                            Ok(decoded) => {
+                                decoded_frames += 1;
+                                let mut est = finder.find_decoded(&decoded, &footprint)?;
+                                perturb(&mut est);
+                                tracks[id].update(&est, cfg.extraction.fusion_distance);
+                                gates[id].decoded(tick, &tracks[id].confirmed());
+                            }
+                            // A digital frame lost to the channel: the belief stays, as in
+                            // the follower process.
+                            Err(e) if e.is_drop() => dropped_frames += 1,
+                            Err(e) => return Err(e.into()),
+                        }
                     }
                     fuse(
                         &o.local_obstacles,
@@ -310,6 +323,8 @@ pub fn run_episode(
             safety_changed: changed as f64 / follower_ticks.max(1) as f64,
             safety_correction: correction_sum / changed.max(1) as f64,
             safety_infeasible: infeasible,
+            dropped_frames,
+            decoded_frames,
         },
         rewards,
     ))

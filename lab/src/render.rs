@@ -102,7 +102,7 @@ pub fn render(
     let fp = *cam.footprint();
     for (k, &snr) in snrs.iter().enumerate() {
         let mut ch = Channel::new(ChannelKind::Awgn, snr, cfg.channel.seed + k as u64);
-        let rx = RawReceiver.decode(&payload, &mut ch)?;
+        let rx = RawReceiver.decode_image(&payload, &mut ch)?;
         let found = extract_obstacles(
             &rx,
             &fp,

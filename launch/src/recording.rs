@@ -1155,6 +1155,7 @@ mod tests {
                 fallback_ticks: 0,
                 rejected_actions: 0,
                 follower_rejected_frames: vec![0; 3],
+                follower_dropped_frames: vec![0; 3],
             },
         }
     }

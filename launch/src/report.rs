@@ -148,6 +148,11 @@ pub struct RunReport {
     pub follower_rejected_frames: Vec<u64>,
     /// Their sum over the followers.
     pub follower_rejected_frames_total: u64,
+    /// Digital frames each follower dropped on a failed CRC (the channel's losses; a
+    /// dropped frame leaves the follower with what it knew), by id.
+    pub follower_dropped_frames: Vec<u64>,
+    /// Their sum over the followers.
+    pub follower_dropped_frames_total: u64,
     /// Ticks stepped.
     pub ticks: u64,
     /// Lockstep ticks per second.
@@ -360,6 +365,8 @@ impl RunReport {
             monitor_rejected_states: outcome.monitor_rejected_states,
             follower_rejected_frames: s.follower_rejected_frames.clone(),
             follower_rejected_frames_total: s.follower_rejected_frames.iter().sum(),
+            follower_dropped_frames: s.follower_dropped_frames.clone(),
+            follower_dropped_frames_total: s.follower_dropped_frames.iter().sum(),
             ticks: s.ticks,
             ticks_per_s: s.ticks_per_s,
             round_trip_us_p50: s.round_trip_us_p50,
@@ -501,6 +508,7 @@ impl RunReport {
             out += &format!("  recording: run.mcap NOT written: {e}\n");
         }
         out += &self.bus_text();
+        out += &self.dropped_text();
         let unexpected = match self.unexpected_deaths {
             0 => String::new(),
             1 => "1 unexpected death".to_string(),
@@ -549,6 +557,26 @@ impl RunReport {
             );
         }
         line + "\n"
+    }
+
+    /// The line on digital frames lost to the channel (none when no follower dropped one).
+    fn dropped_text(&self) -> String {
+        let total = self.follower_dropped_frames_total;
+        if total == 0 {
+            return String::new();
+        }
+        let by_id: Vec<String> = self
+            .follower_dropped_frames
+            .iter()
+            .enumerate()
+            .filter(|(_, n)| **n > 0)
+            .map(|(id, n)| format!("{id}: {n}"))
+            .collect();
+        format!(
+            "  channel: the followers dropped {total} digital frames on a failed CRC (by \
+             follower {})\n",
+            by_id.join(", ")
+        )
     }
 
     /// The leader's line: what happened to it, in order.
@@ -613,6 +641,7 @@ mod tests {
             fallback_ticks: 0,
             rejected_actions: 0,
             follower_rejected_frames: vec![0; n_followers],
+            follower_dropped_frames: vec![0; n_followers],
         }
     }
 

@@ -32,7 +32,7 @@ pub enum LeaderError {
     #[error("broadcast scheme {scheme}: {source}")]
     Scheme {
         scheme: &'static str,
-        source: nn::store::StoreError,
+        source: crate::scheme::SchemeError,
     },
     /// The image log asked for cannot be created.
     #[error(transparent)]
@@ -98,10 +98,12 @@ pub fn run(
 ) -> Result<LeaderSummary, LeaderError> {
     let scheme_id = SchemeId::from_name(&cfg.broadcast.scheme).unwrap_or(SchemeId::Raw);
     // Load the model before joining the swarm: a bad weight file fails fast and alone.
-    let mut scheme: Box<dyn BroadcastScheme> = encoder(scheme_id, Path::new(&cfg.broadcast.codec))
-        .map_err(|source| LeaderError::Scheme {
-            scheme: scheme_id.name(),
-            source,
+    let mut scheme: Box<dyn BroadcastScheme> =
+        encoder(scheme_id, Path::new(&cfg.broadcast.codec), cfg).map_err(|source| {
+            LeaderError::Scheme {
+                scheme: scheme_id.name(),
+                source,
+            }
         })?;
     let mut image_log = record_images.map(ImageLogWriter::create).transpose()?;
     let node = SwarmNode::create(instance, "leader")?;

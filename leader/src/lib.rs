@@ -6,7 +6,10 @@
 //! - [`preprocess`]: mask extraction into the sparse semantic image (obstacles dark on white).
 //! - [`codec`]: the semantic encoder with its PPO heads, the quantiser and power
 //!   normalisation (shared with training).
-//! - [`scheme`]: the [`scheme::BroadcastScheme`] encoders (`semantic`, `raw`).
+//! - [`digital`]: the digital schemes' transmitter (WebP source coding with a byte budget,
+//!   the obstacle list, CRC + 5G NR LDPC + QAM through `phy`).
+//! - [`scheme`]: the [`scheme::BroadcastScheme`] encoders (`semantic`, `raw`, `digital`,
+//!   `digital-list`).
 //! - [`broadcaster`]: the leader's loop over iceoryx2.
 //!
 //! Invariant: the leader never talks to a follower directly and never reads follower
@@ -14,6 +17,7 @@
 
 pub mod broadcaster;
 pub mod codec;
+pub mod digital;
 pub mod preprocess;
 pub mod render;
 pub mod scheme;

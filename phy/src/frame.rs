@@ -49,6 +49,14 @@ impl CodeRate {
             Self::TwoThirds => "2/3",
         }
     }
+
+    /// The rate a [`Self::label`] names.
+    pub fn from_label(label: &str) -> Result<Self, PhyError> {
+        [Self::OneThird, Self::TwoThirds]
+            .into_iter()
+            .find(|r| r.label() == label)
+            .ok_or_else(|| PhyError::Config(format!("code rate {label:?}: known 1/3 and 2/3")))
+    }
 }
 
 /// A (modulation, code rate) pair.
@@ -81,6 +89,20 @@ impl Pair {
         },
     ];
 
+    /// The pair of a QAM order (4 or 16) and a rate label ("1/3", "2/3"), as configs name
+    /// them.
+    pub fn from_config(qam_order: u32, rate: &str) -> Result<Self, PhyError> {
+        let modulation = match qam_order {
+            4 => Modulation::Qam4,
+            16 => Modulation::Qam16,
+            q => return Err(PhyError::Config(format!("QAM order {q}: known 4 and 16"))),
+        };
+        Ok(Self {
+            modulation,
+            rate: CodeRate::from_label(rate)?,
+        })
+    }
+
     /// "4-QAM 1/3" and so on.
     pub fn label(&self) -> String {
         let m = match self.modulation {
@@ -106,6 +128,18 @@ pub enum Budget {
 impl Budget {
     /// Equal bandwidth with the semantic scheme.
     pub const EQUAL_BANDWIDTH: Budget = Budget::ChannelUses(SEMANTIC_CHANNEL_USES);
+
+    /// The budget a config names: "equal-bandwidth" ([`Self::EQUAL_BANDWIDTH`]) or "paper"
+    /// (one 4608-bit codeword).
+    pub fn from_config(name: &str) -> Result<Self, PhyError> {
+        match name {
+            "equal-bandwidth" => Ok(Self::EQUAL_BANDWIDTH),
+            "paper" => Ok(Self::PaperCodewords(1)),
+            other => Err(PhyError::Config(format!(
+                "budget {other:?}: known equal-bandwidth and paper"
+            ))),
+        }
+    }
 
     /// Short name for files and labels.
     pub fn name(&self) -> String {
@@ -256,8 +290,15 @@ impl FrameCodec {
         self.decoder.row_count()
     }
 
-    /// The frame's symbols for exactly [`Self::payload_bits`] bits, each 0 or 1.
+    /// The frame's symbols for exactly [`Self::payload_bits`] bits, each 0 or 1:
+    /// [`Self::modulate`] of [`Self::encode_bits`].
     pub fn encode(&self, payload: &[u8]) -> Result<Vec<Complex<f64>>, PhyError> {
+        Ok(self.modulate(&self.encode_bits(payload)?))
+    }
+
+    /// Rate-matched coded bits of the whole frame ([`Self::coded_bits`] of them, block after
+    /// block): what goes on the air before modulation, and what the leader broadcasts.
+    pub fn encode_bits(&self, payload: &[u8]) -> Result<Vec<u8>, PhyError> {
         if payload.len() != self.payload_bits() {
             return Err(PhyError::Length {
                 what: "payload",
@@ -271,14 +312,23 @@ impl FrameCodec {
                 value: payload[index],
             });
         }
-        let mut symbols = Vec::with_capacity(self.channel_uses());
+        let mut coded = Vec::with_capacity(self.coded_bits());
         for chunk in payload.chunks_exact(self.payload_per_block) {
             let block = self.crc.attach(chunk);
             let word = self.code.encode(&block)?;
-            let bits = self.rate_matcher.transmit(&word)?;
-            symbols.extend(self.pair.modulation.modulate(&bits));
+            coded.extend(self.rate_matcher.transmit(&word)?);
         }
-        Ok(symbols)
+        Ok(coded)
+    }
+
+    /// Rate-matched bits per frame: [`Self::channel_uses`] times the bits per symbol.
+    pub fn coded_bits(&self) -> usize {
+        self.blocks * self.rate_matcher.len()
+    }
+
+    /// Maps coded bits (0/1, a whole number of symbols) to the pair's QAM symbols.
+    pub fn modulate(&self, coded: &[u8]) -> Vec<Complex<f64>> {
+        self.pair.modulation.modulate(coded)
     }
 
     /// Decodes equalised symbols y / h, received through a channel with coefficient `h`

@@ -117,6 +117,9 @@ pub enum PhyError {
     /// A budget that cannot hold a frame.
     #[error("budget: {0}")]
     Budget(String),
+    /// A chain's configuration names an unknown modulation, rate or budget.
+    #[error("digital chain configuration: {0}")]
+    Config(String),
 }
 
 /// A received frame that is not returned.

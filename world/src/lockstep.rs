@@ -191,6 +191,7 @@ pub fn run(
     let mut fallback_ticks = 0u64;
     let mut bad_actions = Rejections::new("action");
     let mut follower_rejected_frames = vec![0u64; n];
+    let mut follower_dropped_frames = vec![0u64; n];
     let started = Instant::now();
     let mut loop_start = None;
     let end;
@@ -224,6 +225,8 @@ pub fn run(
                 // order actions (and heartbeat re-sends) arrive in.
                 follower_rejected_frames[id] =
                     follower_rejected_frames[id].max(u64::from(a.rejected_frames));
+                follower_dropped_frames[id] =
+                    follower_dropped_frames[id].max(u64::from(a.dropped_frames));
                 if a.tick != tick {
                     debug!(agent = id, got = a.tick, "stale action ignored");
                     continue;
@@ -361,6 +364,7 @@ pub fn run(
         fallback_ticks,
         rejected_actions: bad_actions.total(),
         follower_rejected_frames,
+        follower_dropped_frames,
     };
     if bad_actions.total() > 0 {
         info!(by_kind = %bad_actions.by_kind(), "rejected actions");

@@ -10,8 +10,8 @@ use std::path::Path;
 /// Version of the record layout; readers refuse other versions. 2: frames carry the
 /// state's wall-clock stamp and the commanded accelerations; 3: the safety corrections;
 /// 4: the leader's comings and goings and the count of refused actions; 5: the broadcast
-/// frames each follower refused.
-pub const RECORD_FORMAT: u32 = 5;
+/// frames each follower refused; 6: the digital frames each follower dropped.
+pub const RECORD_FORMAT: u32 = 6;
 
 /// The world's state at the start of one tick, and what the followers answered.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -137,6 +137,9 @@ pub struct WorldSummary {
     /// it took off the bus itself: one bad frame seen by every follower counts once per
     /// follower. The kinds are in each follower's log.
     pub follower_rejected_frames: Vec<u64>,
+    /// Digital frames each follower dropped on a failed CRC or syndrome, by id, counted as
+    /// `follower_rejected_frames` is (`FollowerAction::dropped_frames`).
+    pub follower_dropped_frames: Vec<u64>,
 }
 
 /// One stretch of the run with a constant formation size.
@@ -336,6 +339,7 @@ mod tests {
                 fallback_ticks: 2,
                 rejected_actions: 3,
                 follower_rejected_frames: vec![0, 7],
+                follower_dropped_frames: vec![0, 0],
             },
         }
     }

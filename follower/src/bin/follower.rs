@@ -70,6 +70,7 @@ fn run() -> Result<()> {
                 frames = s.frames,
                 skipped_frames = s.skipped_frames,
                 rejected_frames = s.rejected_frames,
+                dropped_frames = s.dropped_frames,
                 rejected_frame_kinds = %s.rejected_frame_kinds,
                 rejected_states = s.rejected_states,
                 rejected_state_kinds = %s.rejected_state_kinds,

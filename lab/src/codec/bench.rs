@@ -40,11 +40,11 @@ pub fn codec(cfg: &ipc_types::SwarmConfig, codec_dir: &Path, frames: usize) -> R
     let payloads: Vec<Vec<u8>> = images
         .iter()
         .map(|i| enc.encode(i))
-        .collect::<candle_core::Result<_>>()?;
+        .collect::<Result<_, _>>()?;
     let raw_payloads: Vec<Vec<u8>> = images
         .iter()
         .map(|i| leader::scheme::RawScheme.encode(i))
-        .collect::<candle_core::Result<_>>()?;
+        .collect::<Result<_, _>>()?;
     let rows = [
         (
             "semantic encode (leader)",

@@ -125,7 +125,7 @@ fn raw_images(originals: &[GrayImage], kind: ChannelKind, snr: f64) -> Result<Ve
         .map(|(i, img)| {
             let payload = RawScheme.encode(img)?;
             let mut ch = Channel::new(kind, snr, noise_seed(kind, snr) ^ i as u64);
-            Ok(RawReceiver.decode(&payload, &mut ch)?)
+            Ok(RawReceiver.decode_image(&payload, &mut ch)?)
         })
         .collect()
 }

@@ -1386,7 +1386,7 @@ mod tests {
         let frame = tx.frame(&img).unwrap().to_bytes();
         let mut ch = Channel::new(ChannelKind::Awgn, 5.0, 1);
         use follower::scheme::ReceiveScheme;
-        let out = rx.decode(&frame, &mut ch).unwrap();
+        let out = rx.decode_image(&frame, &mut ch).unwrap();
         assert_eq!(out.pixels.len(), PIXELS);
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -143,7 +143,7 @@ pub fn evaluate(cfg: &SwarmConfig, args: &BeliefEvalArgs) -> Result<Vec<BeliefRo
                     let mut ch = Channel::new(channel, snr, seed);
                     let mut tracks = BroadcastTracks::default();
                     for frame in 1..=max_frames {
-                        let img = decoders[i % k].decode(payload, &mut ch)?;
+                        let img = decoders[i % k].decode_image(payload, &mut ch)?;
                         let found = finder.find(&img, &footprint)?;
                         tracks.update(&found, fd);
                         if let Some(j) = args.frames.iter().position(|&f| f == frame) {

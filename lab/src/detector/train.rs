@@ -62,7 +62,7 @@ pub fn raw_reconstruction() -> impl FnMut(&GrayImage, ChannelKind, f64, u64) -> 
         let bits: Vec<bool> = img.pixels.iter().map(|v| *v < 0.5).collect();
         let payload = ipc_types::broadcast::pack_bits(&bits);
         let mut ch = Channel::new(kind, snr, seed);
-        Ok(RawReceiver.decode(&payload, &mut ch)?)
+        Ok(RawReceiver.decode_image(&payload, &mut ch)?)
     }
 }
 
@@ -1058,7 +1058,7 @@ pub fn scheme_reconstruction(cfg: &SwarmConfig, scheme: &str) -> Result<Box<Reco
             Ok(Box::new(move |img: &GrayImage, kind, snr, seed| {
                 let payload = enc.encode(img)?;
                 let mut ch = Channel::new(kind, snr, seed);
-                Ok(decoders[(seed % k as u64) as usize].decode(&payload, &mut ch)?)
+                Ok(decoders[(seed % k as u64) as usize].decode_image(&payload, &mut ch)?)
             }))
         }
         other => bail!("--scheme {other:?}: raw or semantic"),
@@ -1075,11 +1075,11 @@ pub type SemanticCodec = (
 pub fn semantic_codec(cfg: &SwarmConfig) -> Result<SemanticCodec> {
     use ipc_types::SchemeId;
     let dir = PathBuf::from(&cfg.broadcast.codec);
-    let enc = leader::scheme::encoder(SchemeId::Semantic, &dir)
+    let enc = leader::scheme::encoder(SchemeId::Semantic, &dir, cfg)
         .with_context(|| format!("semantic encoder in {}", dir.display()))?;
     let k = follower::codec::receivers(&dir)?.max(1);
     let decoders = (0..k)
-        .map(|i| follower::scheme::decoder(SchemeId::Semantic, &dir, i))
+        .map(|i| follower::scheme::decoder(SchemeId::Semantic, &dir, i, cfg))
         .collect::<Result<Vec<_>, _>>()
         .with_context(|| format!("semantic decoders in {}", dir.display()))?;
     Ok((enc, decoders))

@@ -103,6 +103,7 @@ fn run() -> Result<()> {
                     .collect::<Vec<_>>(),
                 rejected_actions = s.rejected_actions,
                 follower_rejected_frames = s.follower_rejected_frames.iter().sum::<u64>(),
+                follower_dropped_frames = s.follower_dropped_frames.iter().sum::<u64>(),
                 ticks_per_s = format!("{:.0}", s.ticks_per_s),
                 rt_p50_us = format!("{:.0}", s.round_trip_us_p50),
                 rt_p99_us = format!("{:.0}", s.round_trip_us_p99),
