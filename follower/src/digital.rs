@@ -69,6 +69,7 @@ pub fn decode_webp(vp8: &[u8], side: usize) -> Result<GrayImage, DecodeError> {
 }
 
 /// The receiver of `digital` or `digital-list`.
+#[derive(Debug, Clone)]
 pub struct DigitalReceiver {
     id: SchemeId,
     codec: FrameCodec,

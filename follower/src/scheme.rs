@@ -133,7 +133,7 @@ pub trait ReceiveScheme {
     /// Whether the payload is a frame this receiver can decode (its length and structure),
     /// without decoding it: cheap, so a follower checks every frame it takes off the bus.
     /// [`Self::decode`] refuses exactly what this refuses, and may fail later only in its
-    /// model.
+    /// model or (digital schemes) in the channel ([`DecodeError::Dropped`]).
     fn check(&self, payload: &[u8]) -> Result<(), DecodeError>;
     /// Passes the frame's channel input through `channel`: the equalised real values the
     /// receiver reconstructs from.

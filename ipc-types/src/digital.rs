@@ -11,7 +11,8 @@
 //! - The information bits inside the chain (bits as `u8` 0/1, as `phy` takes them), of
 //!   exactly the chain's payload length: [`pack_bitstream`] (a 16-bit byte count, then the
 //!   image codec's bytes, then zeros) or [`ObstacleList`] (a 5-bit count, then per obstacle
-//!   10 + 10 bits of centre and 6 bits of radius, then zeros).
+//!   9 + 9 bits of centre and 5 bits of radius, then zeros: six obstacles in 143 bits, inside
+//!   the 154 information bits of 4-QAM 1/3 at the semantic scheme's 256 channel uses).
 
 use crate::limits::MAX_OBSTACLES;
 
@@ -209,11 +210,11 @@ pub fn unpack_bitstream(bits: &[u8]) -> Result<Vec<u8>, DigitalWireError> {
 
 /// Bits of the obstacle count.
 pub const LIST_COUNT_BITS: usize = 5;
-/// Bits of each centre coordinate: [0, side) pixels in 1024 steps (0.0625 px, 7.8 mm at
-/// the default 0.125 m per pixel).
-pub const LIST_COORDINATE_BITS: usize = 10;
-/// Bits of each radius: [0, [`LIST_MAX_RADIUS_PX`]) pixels in 64 steps (0.125 px).
-pub const LIST_RADIUS_BITS: usize = 6;
+/// Bits of each centre coordinate: [0, side) pixels in 512 steps (0.125 px, 1.6 cm at the
+/// default 0.125 m per pixel; the error is at most half of that).
+pub const LIST_COORDINATE_BITS: usize = 9;
+/// Bits of each radius: [0, [`LIST_MAX_RADIUS_PX`]) pixels in 32 steps (0.25 px).
+pub const LIST_RADIUS_BITS: usize = 5;
 /// Largest radius a list entry holds, pixels.
 pub const LIST_MAX_RADIUS_PX: f64 = 8.0;
 /// Bits per list entry.
@@ -389,11 +390,12 @@ mod tests {
         assert_eq!(back.obstacles.len(), 2);
         for (a, b) in list.obstacles.iter().zip(&back.obstacles) {
             for k in 0..2 {
-                assert!((a.center_px[k] - b.center_px[k]).abs() <= 64.0 / 2048.0 + 1e-9);
+                assert!((a.center_px[k] - b.center_px[k]).abs() <= 64.0 / 1024.0 + 1e-9);
             }
-            assert!((a.radius_px - b.radius_px).abs() <= 8.0 / 128.0 + 1e-9);
+            assert!((a.radius_px - b.radius_px).abs() <= 8.0 / 64.0 + 1e-9);
         }
-        assert_eq!(ObstacleList::capacity(170), 6);
+        // The scenarios' six obstacles fit 4-QAM 1/3 at 256 channel uses (154 bits).
+        assert_eq!(ObstacleList::capacity(154), 6);
     }
 
     proptest! {

@@ -8,7 +8,7 @@
 //! `removal_every` ticks, for several starting sizes, with and without Gaussian noise on the
 //! obstacle position estimates, and the classical controller for reference.
 
-use crate::plot::register_font;
+use crate::plot::{register_font, Curve};
 use crate::progress::Progress;
 use crate::stats::mean_ci;
 use anyhow::{Context, Result};
@@ -35,6 +35,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
+use std::fmt::Write as _;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use world::formation::Shape;
@@ -731,6 +732,147 @@ pub struct FormationEvalArgs {
     /// Episodes run in parallel (one thread each).
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
+    /// Instead of the paper's evaluation: time to formation vs SNR of the
+    /// SemanticBC-DecAF policy over each of these broadcast schemes (issue 18), with DecAF
+    /// as the reference, into `--out/schemes.{csv,png}` per layout. A scheme is `semantic`,
+    /// `raw`, `digital-list`, `digital` (the chain of `broadcast.digital`) or
+    /// `digital:<qam>:<rate>:<budget>` (e.g. `digital:4:1/3:paper`).
+    #[arg(long, value_delimiter = ',')]
+    pub schemes: Vec<String>,
+}
+
+/// A broadcast scheme of `--schemes` applied to a configuration: the scheme and, for
+/// `digital:<qam>:<rate>:<budget>`, its chain.
+pub fn scheme_config(cfg: &SwarmConfig, spec: &str) -> Result<SwarmConfig> {
+    let mut c = cfg.clone();
+    let mut parts = spec.split(':');
+    let name = parts.next().unwrap_or_default();
+    c.broadcast.scheme = name.to_string();
+    let rest: Vec<&str> = parts.collect();
+    if !rest.is_empty() {
+        anyhow::ensure!(
+            name == "digital" && rest.len() == 3,
+            "--schemes {spec:?}: only digital takes a chain, as digital:<qam>:<rate>:<budget>"
+        );
+        c.broadcast.digital.qam = rest[0]
+            .parse()
+            .with_context(|| format!("--schemes {spec:?}: QAM order {:?}", rest[0]))?;
+        c.broadcast.digital.rate = rest[1].to_string();
+        c.broadcast.digital.budget = rest[2].to_string();
+    }
+    c.validate()
+        .with_context(|| format!("--schemes {spec:?}"))?;
+    Ok(c)
+}
+
+/// Time to formation vs SNR per broadcast scheme at each size of `e.sizes` (the
+/// SemanticBC-DecAF policy on every scheme's obstacles; DecAF, which uses none, as the
+/// reference): `out/schemes.csv` and `out/schemes.png`. Returns table lines.
+pub fn evaluate_schemes(
+    cfg: &SwarmConfig,
+    d: &Deciders,
+    schemes: &[String],
+    e: &FormationEval,
+    out: &Path,
+    progress: &crate::progress::Progress,
+) -> Result<Vec<String>> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let cap = cfg.lockstep.max_ticks;
+    let mut csv = String::from(
+        "scheme,snr_db,n,episodes,success_rate,mean_steps,ci95_steps,agent_contacts,\
+         obstacle_contacts,min_separation,decoded_frames,dropped_frames,frame_loss\n",
+    );
+    let mut lines = Vec::new();
+    let mut curves = Vec::new();
+    let run = |c: &SwarmConfig, m: Method, n: usize| -> Result<Vec<Episode>> {
+        (0..e.episodes)
+            .into_par_iter()
+            .map(|k| Ok(run_episode(c, d, m, n, e.seed + k as u64, cap, 0, 0.0, e.hold_ticks)?.0))
+            .collect()
+    };
+    let mut row =
+        |label: &str, snr: Option<f64>, n: usize, eps: &[Episode]| -> Result<(f64, f64)> {
+            let ok: Vec<f64> = eps
+                .iter()
+                .filter_map(|x| x.formed_at)
+                .map(|s| s as f64)
+                .collect();
+            let (mean, ci) = mean_ci(&ok);
+            let agent: u64 = eps.iter().map(|x| x.agent_contacts).sum();
+            let obstacle: u64 = eps.iter().map(|x| x.obstacle_contacts).sum();
+            let min_sep = eps
+                .iter()
+                .map(|x| x.min_separation)
+                .fold(f64::INFINITY, f64::min);
+            let decoded: u64 = eps.iter().map(|x| x.decoded_frames).sum();
+            let dropped: u64 = eps.iter().map(|x| x.dropped_frames).sum();
+            let loss = dropped as f64 / (decoded + dropped).max(1) as f64;
+            let sr = ok.len() as f64 / eps.len().max(1) as f64;
+            let snr_s = snr.map_or(String::new(), |s| s.to_string());
+            writeln!(
+                csv,
+                "{label},{snr_s},{n},{},{sr:.3},{mean:.1},{ci:.1},{agent},{obstacle},{min_sep:.4},\
+             {decoded},{dropped},{loss:.4}",
+                eps.len()
+            )?;
+            lines.push(format!(
+            "| {label} | {snr_s} | {n} | {sr:.2} | {mean:.1} ± {ci:.1} | {agent} | {obstacle} | \
+             {min_sep:.3} | {loss:.2} |"
+        ));
+            Ok((mean, ci))
+        };
+    for &n in &e.sizes {
+        let reference = run(cfg, Method::DecAf, n)?;
+        let (mean, ci) = row("DecAF (no broadcast)", None, n, &reference)?;
+        progress.tick(&format!("DecAF N={n}: done"));
+        let mut points_of = Vec::new();
+        for spec in schemes {
+            let c = scheme_config(cfg, spec)?;
+            let mut points = Vec::new();
+            for &snr in &e.snrs {
+                let eps = run(&c, Method::SemanticBc(snr), n)?;
+                let (m, ci) = row(spec, Some(snr), n, &eps)?;
+                points.push((snr, m, ci));
+                progress.tick(&format!("{spec} {snr} dB N={n}: done"));
+            }
+            points_of.push(Curve {
+                label: format!("SemanticBC-DecAF policy over {spec}, N = {n}"),
+                points,
+            });
+        }
+        let (lo, hi) = e
+            .snrs
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), s| {
+                (a.min(*s), b.max(*s))
+            });
+        points_of.push(Curve {
+            label: format!("DecAF (local sensing only), N = {n}"),
+            points: vec![(lo, mean, ci), (hi, mean, ci)],
+        });
+        curves.extend(points_of);
+    }
+    let p = out.join("schemes.csv");
+    std::fs::write(&p, csv)?;
+    let png = out.join("schemes.png");
+    let root = BitMapBackend::new(&png, (1000, 640)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
+    crate::plot::line_chart(
+        &root,
+        &crate::plot::ChartSpec {
+            title: &format!(
+                "Ticks to formation vs broadcast SNR ({} obstacles, AWGN)",
+                cfg.scenario.layout.name()
+            ),
+            x_desc: "SNR (dB)",
+            y_desc: "ticks to formation (mean, 95% CI)",
+            y_range: None,
+        },
+        &curves,
+    )
+    .map_err(|e| anyhow::anyhow!(e))?;
+    root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok(lines)
 }
 
 /// `swarm eval formation`: every layout of `--layouts`, printing a table per layout.
@@ -783,6 +925,19 @@ pub fn run(cfg: &SwarmConfig, args: &FormationEvalArgs) -> Result<()> {
         } else {
             args.out.join(layout.name())
         };
+        if !args.schemes.is_empty() {
+            let lines = evaluate_schemes(&cfg, &d, &args.schemes, &e, &dir, &progress)?;
+            progress.println(&format!(
+                "{} obstacles, by broadcast scheme:",
+                layout.name()
+            ));
+            println!("| scheme | SNR | N | success | ticks to formation (mean ± 95% CI) | follower-follower contacts | follower-obstacle contacts | min separation (m) | frames lost |\n|---|---|---:|---:|---:|---:|---:|---:|---:|");
+            for l in lines {
+                println!("{l}");
+            }
+            println!("files: {}", dir.display());
+            continue;
+        }
         let lines = evaluate_layout(&cfg, &d, &e, &dir, &progress)?;
         progress.println(&format!("{} obstacles:", layout.name()));
         println!("| method | SNR | N | success | ticks to formation (mean ± 95% CI) | follower-follower contacts | follower-obstacle contacts | min separation (m) | hover speed (m/s) | actions changed by the safety layer |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|");

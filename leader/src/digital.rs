@@ -326,6 +326,16 @@ impl DigitalScheme {
                 self.stats.last_list = Some((list.obstacles.len(), left_out));
                 if left_out > 0 {
                     self.stats.truncated_lists += 1;
+                    // Followers will not know of these obstacles from this frame: say so
+                    // (the first time and every 100th after).
+                    if self.stats.truncated_lists % 100 == 1 {
+                        tracing::warn!(
+                            obstacles = list.obstacles.len(),
+                            left_out,
+                            truncated_lists = self.stats.truncated_lists,
+                            "obstacle list longer than the frame holds; the last ones left out"
+                        );
+                    }
                 }
                 Ok(list.to_bits(image.side, bits))
             }

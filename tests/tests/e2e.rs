@@ -739,3 +739,95 @@ fn malformed_broadcast_frames_are_refused_counted_and_the_swarm_still_forms() {
         assert!(log.contains(&format!("{name} summary")), "{name}:\n{log}");
     }
 }
+
+/// Runs `followers` followers on `scheme` at `snr_db` (AWGN) for `ticks` ticks; returns the
+/// run's summary and the launcher's output.
+fn run_scheme(
+    tag: &str,
+    scheme: &str,
+    snr_db: &str,
+    followers: &str,
+    ticks: &str,
+) -> (serde_json::Value, String, std::path::PathBuf) {
+    let dir = scratch(tag);
+    let cfg = config_with(&dir, &[("snr_db = 5.0", &format!("snr_db = {snr_db}"))]);
+    let (status, out) = run_launcher(&[
+        "--followers",
+        followers,
+        "--no-kill",
+        "--max-ticks",
+        ticks,
+        "--scheme",
+        scheme,
+        "--config",
+        cfg.to_str().unwrap(),
+        "--instance",
+        &instance(tag),
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(status.success(), "{out}");
+    (summary(&dir), out, dir)
+}
+
+/// The followers' summary lines' `field`, per follower.
+fn follower_counts(dir: &std::path::Path, n: usize, field: &str) -> Vec<u64> {
+    (0..n)
+        .map(|id| {
+            let log = std::fs::read_to_string(dir.join(format!("logs/follower-{id}.log"))).unwrap();
+            let line = log
+                .lines()
+                .find(|l| l.contains("follower summary"))
+                .unwrap_or_else(|| panic!("follower {id} did not exit cleanly:\n{log}"));
+            log_field(line, field)
+                .and_then(|v| v.parse().ok())
+                .unwrap_or_else(|| panic!("no {field} in {line}"))
+        })
+        .collect()
+}
+
+#[test]
+fn the_digital_schemes_run_end_to_end_and_count_what_the_channel_drops() {
+    let _g = serial();
+    // The obstacle list at 5 dB (4-QAM 1/3): every frame decodes, no image, no detector.
+    let (s, out, dir) = run_scheme("dlist", "digital-list", "5.0", "3", "300");
+    assert_eq!(s["scheme"], "digital-list", "{out}");
+    assert_eq!(s["success"], true, "{out}");
+    assert_eq!(s["follower_dropped_frames_total"], 0, "{out}");
+    assert_eq!(s["follower_rejected_frames_total"], 0, "{out}");
+    assert!(
+        follower_counts(&dir, 3, "frames").iter().all(|&f| f > 0),
+        "{out}"
+    );
+
+    // The paper's baseline (WebP + 16-QAM 2/3 at the semantic scheme's bandwidth) at 20 dB:
+    // above its cliff, frames decode and none is dropped.
+    let (s, out, dir) = run_scheme("dclear", "digital", "20.0", "3", "300");
+    assert_eq!(s["success"], true, "{out}");
+    assert_eq!(s["follower_dropped_frames_total"], 0, "{out}");
+    assert!(
+        follower_counts(&dir, 3, "frames").iter().all(|&f| f > 0),
+        "{out}"
+    );
+
+    // At 3 dB, below it: every frame fails its CRC, is dropped and counted as a drop (not as
+    // a malformed frame), the followers fall back to local sensing, and the swarm still forms.
+    let (s, out, dir) = run_scheme("dcliff", "digital", "3.0", "3", "300");
+    assert_eq!(s["success"], true, "{out}");
+    let dropped = s["follower_dropped_frames_total"].as_u64().unwrap();
+    assert!(dropped > 0, "{out}");
+    assert_eq!(s["follower_rejected_frames_total"], 0, "{out}");
+    assert!(
+        out.contains(&format!("dropped {dropped} digital frames")),
+        "{out}"
+    );
+    assert_eq!(follower_counts(&dir, 3, "frames"), [0, 0, 0], "{out}");
+    assert_eq!(
+        follower_counts(&dir, 3, "dropped_frames")
+            .iter()
+            .sum::<u64>(),
+        dropped,
+        "{out}"
+    );
+    assert!(s["fallback_ticks"].as_u64().unwrap() > 0, "{out}");
+}

@@ -5,7 +5,11 @@ use std::path::Path;
 
 /// Per-frame cost of the semantic codec as the processes run it, on one thread at batch 1:
 /// the leader's encode (network + quantiser + packing) and a follower's decode (unpacking,
-/// power normalisation, its channel, network), plus the raw scheme for reference.
+/// power normalisation, its channel, network), plus the raw scheme for reference, and the
+/// digital schemes (issue 18): the leader's source coding (WebP bisection) + CRC + LDPC
+/// encoding, and a follower's QAM + channel + LDPC decoding + CRC + WebP decoding, for every
+/// (modulation, rate) pair in both budgets and for the obstacle list, at an SNR above each
+/// one's cliff (20 dB) and at 0 dB, where the long codes run into the iteration cap.
 pub fn codec(cfg: &ipc_types::SwarmConfig, codec_dir: &Path, frames: usize) -> Result<String> {
     use follower::channel::Channel;
     use follower::scheme::ReceiveScheme;
@@ -68,6 +72,62 @@ pub fn codec(cfg: &ipc_types::SwarmConfig, codec_dir: &Path, frames: usize) -> R
             })?,
         ),
     ];
+    let mut rows: Vec<(String, [f64; 3])> =
+        rows.into_iter().map(|(n, r)| (n.to_string(), r)).collect();
+    let mpp = 2.0 * cfg.arena.half_size / ipc_types::IMAGE_SIDE as f64;
+    let mut setups = Vec::new();
+    for budget in [phy::Budget::EQUAL_BANDWIDTH, phy::Budget::PaperCodewords(1)] {
+        for pair in phy::Pair::ALL {
+            setups.push((ipc_types::SchemeId::Digital, pair, budget, None));
+        }
+    }
+    let d = &cfg.broadcast.digital;
+    setups.push((
+        ipc_types::SchemeId::DigitalList,
+        phy::Pair::from_config(d.list_qam, &d.list_rate)?,
+        phy::Budget::ChannelUses(d.list_channel_uses as usize),
+        Some(cfg.scenario.obstacle_radius / mpp),
+    ));
+    for (id, pair, budget, list) in setups {
+        let mut tx = leader::digital::DigitalScheme::new(pair, budget, list)?;
+        let mut rx = follower::digital::DigitalReceiver::new(id, pair, budget)?;
+        let name = format!("{} {} {}", id.name(), pair.label(), budget.name());
+        // The 4-QAM 1/3 frame at 256 uses holds no image: its source coder fails at once.
+        let Ok(frames_of) = images
+            .iter()
+            .map(|i| tx.frame(i))
+            .collect::<Result<Vec<_>, _>>()
+        else {
+            rows.push((format!("{name}: no image fits"), [f64::NAN; 3]));
+            continue;
+        };
+        rows.push((
+            format!("{name} encode (leader)"),
+            time(&mut |i| {
+                tx.frame(&images[i % 16])?;
+                Ok(())
+            })?,
+        ));
+        for snr in [20.0, 0.0] {
+            let mut ch = Channel::new(ChannelKind::Awgn, snr, 1);
+            let mut drops = 0usize;
+            let timing = time(&mut |i| {
+                match rx.decode(&frames_of[i % 16], &mut ch) {
+                    Ok(_) => {}
+                    Err(e) if e.is_drop() => drops += 1,
+                    Err(e) => return Err(e.into()),
+                }
+                Ok(())
+            })?;
+            rows.push((
+                format!(
+                    "{name} decode at {snr} dB (follower; {:.0}% dropped)",
+                    100.0 * drops as f64 / (frames + frames.min(20)) as f64
+                ),
+                timing,
+            ));
+        }
+    }
     let mut t = String::from(
         "| per frame, batch 1, 1 thread | mean us | p50 us | p99 us |\n|---|---|---|---|\n",
     );

@@ -59,6 +59,168 @@ pub struct CodecEvalArgs {
     /// Skip writing the PNG export of every reconstruction.
     #[arg(long)]
     pub no_export: bool,
+    /// Of the exported images, how many per digital scheme, channel and SNR (nine digital
+    /// configurations would otherwise quintuple the export).
+    #[arg(long, default_value_t = 10)]
+    pub export_digital_images: usize,
+}
+
+/// One digital configuration of the sweep: the leader's frames of every test image (coded
+/// once: the source and channel coding do not depend on the noise) and a receiver.
+struct DigitalSetup {
+    /// Name in CSVs and the export (no spaces).
+    name: String,
+    /// Legend label, with the bandwidth ratio to the semantic scheme.
+    label: String,
+    /// The frame of each image; `None` where no image fit the budget.
+    frames: Vec<Option<Vec<u8>>>,
+    /// The follower's receiver.
+    rx: follower::digital::DigitalReceiver,
+    /// The source coder's outcome for `source.csv`.
+    source: String,
+}
+
+/// Every (modulation, rate) pair in both budgets, and the obstacle list.
+fn digital_setups(cfg: &SwarmConfig, originals: &[GrayImage]) -> Result<Vec<DigitalSetup>> {
+    use ipc_types::SchemeId;
+    use leader::digital::DigitalScheme;
+    use phy::{Budget, Pair};
+    let semantic_uses = phy::frame::SEMANTIC_CHANNEL_USES as f64;
+    let mut configs: Vec<(SchemeId, Pair, Budget)> = Vec::new();
+    for budget in [Budget::EQUAL_BANDWIDTH, Budget::PaperCodewords(1)] {
+        for pair in Pair::ALL {
+            configs.push((SchemeId::Digital, pair, budget));
+        }
+    }
+    let d = &cfg.broadcast.digital;
+    configs.push((
+        SchemeId::DigitalList,
+        Pair::from_config(d.list_qam, &d.list_rate)?,
+        Budget::ChannelUses(d.list_channel_uses as usize),
+    ));
+    let mpp = 2.0 * cfg.arena.half_size / IMAGE_SIDE as f64;
+    let mut out = Vec::new();
+    for (id, pair, budget) in configs {
+        let list = (id == SchemeId::DigitalList).then_some(cfg.scenario.obstacle_radius / mpp);
+        let mut tx = DigitalScheme::new(pair, budget, list)?;
+        let rx = follower::digital::DigitalReceiver::new(id, pair, budget)?;
+        let uses = tx.codec().channel_uses();
+        let slug = pair.label().replace("-QAM ", "qam-").replace('/', "of");
+        let name = format!("{}-{slug}-{}", id.name(), budget.name());
+        let what = if list.is_some() {
+            "obstacle list".to_string()
+        } else {
+            "WebP".to_string()
+        };
+        let label = format!(
+            "{what} + LDPC {}, {} uses (BW x{:.1})",
+            pair.label(),
+            uses,
+            uses as f64 / semantic_uses
+        );
+        let capacity = ipc_types::digital::bitstream_capacity(tx.codec().payload_bits());
+        let (mut fitted, mut bytes, mut quality, mut ssim) = (0usize, 0usize, 0usize, 0.0);
+        let mut sides = [0usize; 3];
+        let mut smallest = usize::MAX;
+        let mut frames = Vec::with_capacity(originals.len());
+        for img in originals {
+            match tx.frame(img) {
+                Ok(f) => {
+                    fitted += 1;
+                    // The codec alone: its own reconstruction, no channel.
+                    let alone = match list {
+                        Some(_) => follower::scheme::Decoded::List(
+                            ipc_types::digital::ObstacleList {
+                                obstacles: leader::digital::list_obstacles(img, list.unwrap()),
+                            }
+                            .obstacles,
+                        )
+                        .into_image(),
+                        None => {
+                            let coded = leader::digital::fit_webp(img, capacity)?;
+                            bytes += coded.bytes.len();
+                            quality += coded.quality as usize;
+                            if let Some(k) = leader::digital::SOURCE_SIDES
+                                .iter()
+                                .position(|s| *s == coded.side)
+                            {
+                                sides[k] += 1;
+                            }
+                            follower::digital::decode_webp(&coded.bytes, IMAGE_SIDE)?
+                        }
+                    };
+                    ssim += score(img, &quantise8(&alone))?.0;
+                    frames.push(Some(f));
+                }
+                Err(leader::digital::DigitalError::NoImageFits { smallest: b, .. }) => {
+                    smallest = smallest.min(b);
+                    frames.push(None);
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+        let n = fitted.max(1) as f64;
+        let source = format!(
+            "{name},{},{},{uses},{:.3},{},{capacity},{fitted},{},{},{},{},{:.1},{:.1},{:.6}",
+            pair.label(),
+            budget.name(),
+            uses as f64 / semantic_uses,
+            tx.codec().payload_bits(),
+            originals.len(),
+            sides[0],
+            sides[1],
+            sides[2],
+            bytes as f64 / n,
+            quality as f64 / n,
+            if fitted > 0 { ssim / n } else { f64::NAN },
+        ) + &if fitted == 0 {
+            format!(",no image fits: the smallest takes {smallest} bytes")
+        } else {
+            ",".to_string()
+        };
+        out.push(DigitalSetup {
+            name,
+            label,
+            frames,
+            rx,
+            source,
+        });
+    }
+    Ok(out)
+}
+
+/// Reconstructions of the test images through `setup` at `snr`: image `i` through noise
+/// seeded as the raw scheme's. A dropped frame (failed CRC) or a budget no image fits
+/// leaves the follower with nothing from this frame: scored as a blank (all-background)
+/// image. Returns the images and the count of dropped frames.
+fn digital_images(
+    setup: &DigitalSetup,
+    kind: ChannelKind,
+    snr: f64,
+) -> Result<(Vec<GrayImage>, usize)> {
+    use rayon::prelude::*;
+    let out: Vec<(GrayImage, bool)> = setup
+        .frames
+        .par_iter()
+        .enumerate()
+        .map_init(
+            || setup.rx.clone(),
+            |rx, (i, frame)| -> Result<(GrayImage, bool)> {
+                let blank = GrayImage::filled(IMAGE_SIDE, 1.0);
+                let Some(frame) = frame else {
+                    return Ok((blank, false));
+                };
+                let mut ch = Channel::new(kind, snr, noise_seed(kind, snr) ^ i as u64);
+                match rx.decode(frame, &mut ch) {
+                    Ok(d) => Ok((d.into_image(), false)),
+                    Err(e) if e.is_drop() => Ok((blank, true)),
+                    Err(e) => Err(e.into()),
+                }
+            },
+        )
+        .collect::<Result<_>>()?;
+    let drops = out.iter().filter(|(_, d)| *d).count();
+    Ok((out.into_iter().map(|(img, _)| img).collect(), drops))
 }
 
 /// PSNR with the MSE floored at [`MSE_FLOOR`].
@@ -75,7 +237,7 @@ pub fn psnr_floored(a: &[f32], b: &[f32]) -> f64 {
 /// One reconstruction's scores.
 #[derive(Debug, Clone)]
 struct Row {
-    scheme: &'static str,
+    scheme: String,
     image: usize,
     channel: ChannelKind,
     snr_db: f64,
@@ -210,6 +372,18 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
         }
     }
 
+    // The digital schemes' frames, and the source coder alone.
+    let digital = digital_setups(cfg, &originals)?;
+    let mut source_csv = String::from(
+        "scheme,pair,budget,channel_uses,bandwidth_ratio,payload_bits,bitstream_capacity_bytes,\
+         images_fitted,images,side64,side32,side16,mean_bytes,mean_quality,ssim_codec_alone,note\n",
+    );
+    for d in &digital {
+        writeln!(source_csv, "{}", d.source)?;
+    }
+    // (scheme, channel, snr) -> frames dropped on a failed CRC.
+    let mut losses: Vec<(String, ChannelKind, f64, usize)> = Vec::new();
+
     // The sweep.
     let mut rows: Vec<Row> = Vec::new();
     let mut index =
@@ -218,18 +392,30 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
         [("semantic", &semantic, sm.bits), ("mse", &mse, mm.bits)];
     for kind in [ChannelKind::Awgn, ChannelKind::Rayleigh] {
         for &snr in &snrs {
-            let mut sets: Vec<(&'static str, usize, Vec<GrayImage>)> = Vec::new();
+            // (name, receivers, reconstructions, images exported)
+            let mut sets: Vec<(String, usize, Vec<GrayImage>, usize)> = Vec::new();
             for (name, codec, bits) in codecs {
                 sets.push((
-                    name,
+                    name.to_string(),
                     codec.decoders.len(),
                     codec_images(codec, bits, &x, kind, snr)?,
+                    args.export_images,
                 ));
             }
-            sets.push(("raw", 1, raw_images(&originals, kind, snr)?));
-            for (name, k, imgs) in sets {
+            sets.push(("raw".into(), 1, raw_images(&originals, kind, snr)?, 0));
+            for d in &digital {
+                let (imgs, drops) = digital_images(d, kind, snr)?;
+                losses.push((d.name.clone(), kind, snr, drops));
+                sets.push((
+                    d.name.clone(),
+                    1,
+                    imgs,
+                    args.export_digital_images.min(args.export_images),
+                ));
+            }
+            for (name, k, imgs, exported) in sets {
                 let dir = format!("{name}/{}/{snr:+05.1}", channel_name(kind));
-                if !args.no_export && name != "raw" {
+                if !args.no_export && exported > 0 {
                     std::fs::create_dir_all(export.join(&dir))?;
                 }
                 for (i, img) in imgs.iter().enumerate() {
@@ -237,14 +423,14 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
                     let (ssim, psnr) = score(&originals[i], &img8)?;
                     let decoder = i % k;
                     rows.push(Row {
-                        scheme: name,
+                        scheme: name.clone(),
                         image: i,
                         channel: kind,
                         snr_db: snr,
                         ssim,
                         psnr,
                     });
-                    if !args.no_export && name != "raw" && i < args.export_images {
+                    if !args.no_export && i < exported {
                         let seed = test_first + i as u64;
                         let rel = format!("{dir}/{seed:06}-d{decoder}.png");
                         save_png(&export.join(&rel), &img8)?;
@@ -265,37 +451,58 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
         files.push(p);
     }
 
+    let p = args.out.join("source.csv");
+    std::fs::write(&p, &source_csv)?;
+    files.push(p);
+
     // Summary CSV and Figures 6 and 8.
-    let schemes = ["semantic", "mse", "raw"];
-    let mut summary =
-        String::from("scheme,channel,snr_db,images,ssim_mean,ssim_ci95,psnr_mean,psnr_ci95\n");
+    let mut schemes: Vec<(String, String)> = vec![
+        (
+            "semantic".into(),
+            format!("SemanticBC (PPO), CBR {:.4}", cbr(&sm)),
+        ),
+        ("mse".into(), format!("w/t MSE, CBR {:.4}", cbr(&mm))),
+        ("raw".into(), "raw (1 bit/pixel BPSK), CBR 1".into()),
+    ];
+    // A budget no image fits has no curve (source.csv says so).
+    schemes.extend(
+        digital
+            .iter()
+            .filter(|d| d.frames.iter().any(|f| f.is_some()))
+            .map(|d| (d.name.clone(), d.label.clone())),
+    );
+    let mut summary = String::from(
+        "scheme,channel,snr_db,images,ssim_mean,ssim_ci95,psnr_mean,psnr_ci95,frame_loss\n",
+    );
     let mut curves: Vec<Vec<(Curve, Curve)>> = Vec::new();
     for kind in [ChannelKind::Awgn, ChannelKind::Rayleigh] {
         let mut per_kind = Vec::new();
-        for scheme in schemes {
+        for (scheme, label) in &schemes {
             let mut ssim_pts = Vec::new();
             let mut psnr_pts = Vec::new();
             for &snr in &snrs {
                 let sel: Vec<&Row> = rows
                     .iter()
-                    .filter(|r| r.scheme == scheme && r.channel == kind && r.snr_db == snr)
+                    .filter(|r| &r.scheme == scheme && r.channel == kind && r.snr_db == snr)
                     .collect();
                 let (sm_, sc) = mean_ci(&sel.iter().map(|r| r.ssim).collect::<Vec<_>>());
                 let (pm, pc) = mean_ci(&sel.iter().map(|r| r.psnr).collect::<Vec<_>>());
+                // Frames lost to a failed CRC (digital schemes; 0 for the others).
+                let lost = losses
+                    .iter()
+                    .find(|(n, k, s, _)| n == scheme && *k == kind && *s == snr)
+                    .map_or(0, |l| l.3);
                 writeln!(
                     summary,
-                    "{scheme},{},{snr},{},{sm_:.6},{sc:.6},{pm:.4},{pc:.4}",
+                    "{scheme},{},{snr},{},{sm_:.6},{sc:.6},{pm:.4},{pc:.4},{:.4}",
                     channel_name(kind),
-                    sel.len()
+                    sel.len(),
+                    lost as f64 / sel.len().max(1) as f64
                 )?;
                 ssim_pts.push((snr, sm_, sc));
                 psnr_pts.push((snr, pm, pc));
             }
-            let label = match scheme {
-                "semantic" => format!("SemanticBC (PPO), CBR {:.4}", cbr(&sm)),
-                "mse" => format!("w/t MSE, CBR {:.4}", cbr(&mm)),
-                _ => "raw (1 bit/pixel BPSK), CBR 1".to_string(),
-            };
+            let label = label.clone();
             per_kind.push((
                 Curve {
                     label: label.clone(),
@@ -322,9 +529,9 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
         let path = args
             .out
             .join(format!("fig{fig}-{}.png", channel_name(kind)));
-        let root = BitMapBackend::new(&path, (1400, 560)).into_drawing_area();
+        let root = BitMapBackend::new(&path, (1600, 900)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
-        let (l, r) = root.split_horizontally(700);
+        let (l, r) = root.split_horizontally(800);
         let (ss, ps): (Vec<Curve>, Vec<Curve>) = curves[ki]
             .iter()
             .map(|(a, b)| (clone_curve(a), clone_curve(b)))
@@ -691,8 +898,8 @@ mod tests {
 
     #[test]
     fn paired_differences_match_images_and_refuse_unpaired_sets() {
-        let row = |scheme, image, ssim| Row {
-            scheme,
+        let row = |scheme: &str, image, ssim| Row {
+            scheme: scheme.to_string(),
             image,
             channel: ChannelKind::Awgn,
             snr_db: -8.0,
