@@ -231,7 +231,8 @@ mod tests {
         match rx.decode(&frame, &mut clean).unwrap() {
             Decoded::List(got) => {
                 assert_eq!(got.len(), 1);
-                assert!((got[0].center_px[0] - 20.0).abs() < 0.05);
+                // Within half a quantisation step (64 px / 512 / 2).
+                assert!((got[0].center_px[0] - 20.0).abs() <= 0.0625 + 1e-9);
             }
             other => panic!("{other:?}"),
         }

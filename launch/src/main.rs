@@ -63,9 +63,20 @@ enum Cmd {
         /// Run id used for the default run directory (default: `<date>-<time>-n<N>`, UTC).
         #[arg(long)]
         run_id: Option<String>,
-        /// Broadcast scheme, overriding `broadcast.scheme`: semantic or raw.
+        /// Broadcast scheme, overriding `broadcast.scheme`: semantic, raw, digital or
+        /// digital-list.
         #[arg(long)]
         scheme: Option<String>,
+        /// QAM order of the digital scheme, overriding `broadcast.digital.qam`: 4 or 16.
+        #[arg(long)]
+        digital_qam: Option<u32>,
+        /// LDPC code rate of the digital scheme, overriding `broadcast.digital.rate`: 1/3 or 2/3.
+        #[arg(long)]
+        digital_rate: Option<String>,
+        /// Budget of the digital scheme, overriding `broadcast.digital.budget`:
+        /// equal-bandwidth or paper.
+        #[arg(long)]
+        digital_budget: Option<String>,
         /// How followers find obstacles, overriding `extraction.method`: detector or
         /// components.
         #[arg(long)]
@@ -337,6 +348,9 @@ async fn run() -> Result<()> {
             run_dir,
             run_id,
             scheme,
+            digital_qam,
+            digital_rate,
+            digital_budget,
             extraction,
             controller,
         } => {
@@ -344,12 +358,23 @@ async fn run() -> Result<()> {
                 PathBuf::from("runs").join(run_id.unwrap_or_else(|| default_run_id(followers)))
             });
             let mut spec = base_spec(&common, followers, run_dir.clone())?;
-            if scheme.is_some() || extraction.is_some() || controller.is_some() {
+            let digital_set =
+                digital_qam.is_some() || digital_rate.is_some() || digital_budget.is_some();
+            if scheme.is_some() || extraction.is_some() || controller.is_some() || digital_set {
                 // Every process reads one file: write the overridden configuration into the
                 // run directory and hand that to them.
                 let mut cfg = spec.config.clone();
                 if let Some(s) = scheme {
                     cfg.broadcast.scheme = s;
+                }
+                if let Some(q) = digital_qam {
+                    cfg.broadcast.digital.qam = q;
+                }
+                if let Some(r) = digital_rate {
+                    cfg.broadcast.digital.rate = r;
+                }
+                if let Some(b) = digital_budget {
+                    cfg.broadcast.digital.budget = b;
                 }
                 if let Some(e) = extraction {
                     cfg.extraction.method = e;

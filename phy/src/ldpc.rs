@@ -26,6 +26,13 @@ const CORE_PARITY_COLUMNS: usize = 4;
 /// 40 or so flooding iterations of typical 5G NR link simulations.
 pub const MAX_ITERATIONS: usize = 20;
 
+/// Iterations without a new lowest count of unsatisfied checks after which the decoder
+/// gives a frame up before the cap: a frame far below the code's threshold wanders instead
+/// of converging, and its 20 iterations would cost a follower 2-3 ms for nothing (a
+/// stopping rule of this kind is common in practical decoders; its cost in BLER is
+/// measured in docs/experiments/digital.md).
+pub const STALL_ITERATIONS: usize = 5;
+
 /// Normalisation of the min-sum check messages. Min-sum overestimates the sum-product
 /// magnitudes; 0.75 is the usual factor for the 5G base graphs (Chen, Fossorier et al.,
 /// "Reduced-complexity decoding of LDPC codes", IEEE Trans. Commun. 2005, for the method).
@@ -448,8 +455,9 @@ impl LayeredDecoder {
         let (mut min1, mut min2) = (vec![0f32; z], vec![0f32; z]);
         let (mut argmin, mut sign) = (vec![0u32; z], vec![0u32; z]);
         let mut iterations = 0;
-        let mut syndrome_ok = self.syndrome_ok(&posterior, &mut sign);
-        while !syndrome_ok && iterations < max_iterations {
+        let mut unsatisfied = self.unsatisfied_checks(&posterior, &mut sign);
+        let (mut fewest, mut since_fewest) = (unsatisfied, 0);
+        while unsatisfied > 0 && iterations < max_iterations && since_fewest < STALL_ITERATIONS {
             let mut offset = 0;
             for layer in &self.layers {
                 let messages = &mut check_messages[offset * z..(offset + layer.len()) * z];
@@ -499,27 +507,35 @@ impl LayeredDecoder {
                 }
             }
             iterations += 1;
-            syndrome_ok = self.syndrome_ok(&posterior, &mut sign);
+            unsatisfied = self.unsatisfied_checks(&posterior, &mut sign);
+            if unsatisfied < fewest {
+                (fewest, since_fewest) = (unsatisfied, 0);
+            } else {
+                since_fewest += 1;
+            }
         }
         Ok(DecodeOutcome {
             bits: posterior.iter().map(|&l| u8::from(l < 0.0)).collect(),
-            syndrome_ok,
+            syndrome_ok: unsatisfied == 0,
             iterations,
         })
     }
 
-    /// Every used check row has an even number of negative LLRs (`parity` is scratch).
-    fn syndrome_ok(&self, llrs: &[f32], parity: &mut [u32]) -> bool {
+    /// Used check rows with an odd number of negative LLRs (`parity` is scratch).
+    fn unsatisfied_checks(&self, llrs: &[f32], parity: &mut [u32]) -> usize {
         let z = self.z;
-        self.layers.iter().all(|layer| {
-            parity.fill(0);
-            for &(k, shift) in layer {
-                for_shifted(&llrs[k * z..(k + 1) * z], shift, |i, l| {
-                    parity[i] ^= u32::from(l < 0.0);
-                });
-            }
-            parity.iter().all(|&p| p == 0)
-        })
+        self.layers
+            .iter()
+            .map(|layer| {
+                parity.fill(0);
+                for &(k, shift) in layer {
+                    for_shifted(&llrs[k * z..(k + 1) * z], shift, |i, l| {
+                        parity[i] ^= u32::from(l < 0.0);
+                    });
+                }
+                parity.iter().map(|&p| p as usize).sum::<usize>()
+            })
+            .sum()
     }
 }
 
@@ -649,7 +665,12 @@ mod tests {
             .collect();
         let out = decoder.decode(&noise, MAX_ITERATIONS).unwrap();
         assert!(!out.syndrome_ok);
-        assert_eq!(out.iterations, MAX_ITERATIONS);
+        // It stalls and is given up before the cap, but not before the stall window.
+        assert!(
+            (STALL_ITERATIONS..MAX_ITERATIONS).contains(&out.iterations),
+            "{} iterations",
+            out.iterations
+        );
         // Wrong length and NaN are errors.
         assert!(decoder.decode(&llrs[1..], 5).is_err());
         llrs[7] = f32::NAN;

@@ -434,6 +434,31 @@ fn bad_cli_and_config_values_are_clear_errors() {
         command("world").args(["run", "--followers", "3", "--config", "/nonexistent.toml"]),
         "/nonexistent.toml",
     );
+    // The digital chain's settings, from the command line and from a file.
+    fails_naming(
+        command("swarm").args([
+            "run",
+            "--followers",
+            "3",
+            "--scheme",
+            "digital",
+            "--digital-qam",
+            "8",
+            "--run-dir",
+            dir.join("badqam").to_str().unwrap(),
+        ]),
+        "broadcast.digital.qam",
+    );
+    let badbudget = dir.join("bad-budget.toml");
+    std::fs::write(
+        &badbudget,
+        text.replace("budget = \"equal-bandwidth\"", "budget = \"whatever\""),
+    )
+    .unwrap();
+    fails_naming(
+        command("leader").args(["--config", badbudget.to_str().unwrap()]),
+        "broadcast.digital.budget",
+    );
 }
 
 #[test]
