@@ -101,6 +101,18 @@ pub enum ActionError {
          correction"
     )]
     NonFinite { id: u32, tick: u64 },
+    /// Another publisher than the one that first answered for this follower id (a process
+    /// speaking for a follower it is not).
+    #[error(
+        "action for follower {id} (tick {tick}) from publisher {from}, but publisher {bound} \
+         answers for that follower"
+    )]
+    Impostor {
+        id: u32,
+        tick: u64,
+        from: String,
+        bound: String,
+    },
 }
 
 impl crate::rejections::RejectionKind for ActionError {
@@ -109,6 +121,7 @@ impl crate::rejections::RejectionKind for ActionError {
             Self::Version { .. } => "version",
             Self::Id { .. } => "id",
             Self::NonFinite { .. } => "non-finite",
+            Self::Impostor { .. } => "impostor",
         }
     }
 }

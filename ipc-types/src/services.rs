@@ -9,6 +9,9 @@
 //! spare ports on every service, no notifier created/dropped/dead events and no event deadline
 //! (deadlines live on the receiving side), liveness from payload heartbeats.
 
+/// The publisher a sample came from.
+pub type PublisherId = iceoryx2::identifiers::UniquePublisherId;
+
 use crate::broadcast::BroadcastHeader;
 use crate::follower_action::FollowerAction;
 use crate::limits::{MAX_BROADCAST_BYTES, MAX_FOLLOWERS, SPARE_PORTS};
@@ -553,13 +556,24 @@ impl<T: Debug + Copy + ZeroCopySend + 'static> Inbox<T> {
 
     /// Takes every message received so far, oldest first.
     pub fn drain(&self) -> Result<Vec<T>, IpcError> {
+        Ok(self
+            .drain_with_origin()?
+            .into_iter()
+            .map(|(_, v)| v)
+            .collect())
+    }
+
+    /// [`Self::drain`] with the publisher each message came from (iceoryx2's port id in
+    /// the sample header, which a sender cannot choose): what binds a follower id to the
+    /// process that answers for it.
+    pub fn drain_with_origin(&self) -> Result<Vec<(PublisherId, T)>, IpcError> {
         let mut out = Vec::new();
         while let Some(sample) = self
             .subscriber
             .receive()
             .map_err(|e| err_io("receive", &self.service, e))?
         {
-            out.push(*sample.payload());
+            out.push((sample.origin(), *sample.payload()));
         }
         Ok(out)
     }

@@ -647,26 +647,22 @@ fn log_field<'a>(line: &'a str, field: &str) -> Option<&'a str> {
     }
 }
 
-#[test]
-fn malformed_broadcast_frames_are_refused_counted_and_the_swarm_still_forms() {
-    let _g = serial();
-    let dir = scratch("garbage");
-    let name = instance("garbage");
-    // A second publisher on the broadcast service, beside the leader, sending a malformed
-    // frame every 2 ms from the world's start to its final state (300 ticks take well under
-    // a second since the decode gate, so 10 ms gave fewer than 50 frames).
-    let mut rogue = std::process::Command::new(env!("CARGO_BIN_EXE_bad-broadcaster"))
-        .args([
-            "--instance",
-            &name,
-            "--period-ms",
-            "2",
-            "--startup-ms",
-            "30000",
-        ])
+/// Runs 3 followers for 300 ticks in instance `name` beside a rogue process `exe args...`
+/// (its output in `dir/<tag>.out` and `.err`) and waits for the rogue to stop after the
+/// run. Returns the launcher's status and output and how many messages the rogue says it
+/// sent ("sent N").
+fn run_beside_rogue(
+    dir: &std::path::Path,
+    name: &str,
+    tag: &str,
+    exe: &str,
+    args: &[&str],
+) -> (std::process::ExitStatus, String, u64) {
+    let mut rogue = std::process::Command::new(exe)
+        .args(args)
         .stdin(std::process::Stdio::null())
-        .stdout(std::fs::File::create(dir.join("bad-broadcaster.out")).unwrap())
-        .stderr(std::fs::File::create(dir.join("bad-broadcaster.err")).unwrap())
+        .stdout(std::fs::File::create(dir.join(format!("{tag}.out"))).unwrap())
+        .stderr(std::fs::File::create(dir.join(format!("{tag}.err"))).unwrap())
         .spawn()
         .unwrap();
     let (status, out) = run_launcher(&[
@@ -676,7 +672,7 @@ fn malformed_broadcast_frames_are_refused_counted_and_the_swarm_still_forms() {
         "--max-ticks",
         "300",
         "--instance",
-        &name,
+        name,
         "--run-dir",
         dir.to_str().unwrap(),
     ]);
@@ -687,20 +683,45 @@ fn malformed_broadcast_frames_are_refused_counted_and_the_swarm_still_forms() {
         }
         if t0.elapsed() > Duration::from_secs(5) {
             let _ = rogue.kill();
-            panic!("bad-broadcaster did not stop after the run: {out}");
+            panic!("{tag} did not stop after the run: {out}");
         }
         std::thread::sleep(Duration::from_millis(20));
     };
-    let rogue_out = std::fs::read_to_string(dir.join("bad-broadcaster.out")).unwrap()
-        + &std::fs::read_to_string(dir.join("bad-broadcaster.err")).unwrap();
-    assert!(rogue_status.success(), "{rogue_out}");
-    let sent: u64 = rogue_out
+    let said = std::fs::read_to_string(dir.join(format!("{tag}.out"))).unwrap()
+        + &std::fs::read_to_string(dir.join(format!("{tag}.err"))).unwrap();
+    assert!(rogue_status.success(), "{said}");
+    let sent: u64 = said
         .split("sent ")
         .nth(1)
         .and_then(|r| r.split_whitespace().next())
         .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("{rogue_out}"));
-    assert!(sent > 50, "{rogue_out}");
+        .unwrap_or_else(|| panic!("{said}"));
+    (status, out, sent)
+}
+
+#[test]
+fn malformed_broadcast_frames_are_refused_counted_and_the_swarm_still_forms() {
+    let _g = serial();
+    let dir = scratch("garbage");
+    let name = instance("garbage");
+    // A second publisher on the broadcast service, beside the leader, sending a malformed
+    // frame every 2 ms from the world's start to its final state (300 ticks take well under
+    // a second since the decode gate, so 10 ms gave fewer than 50 frames).
+    let (status, out, sent) = run_beside_rogue(
+        &dir,
+        &name,
+        "bad-broadcaster",
+        env!("CARGO_BIN_EXE_bad-broadcaster"),
+        &[
+            "--instance",
+            &name,
+            "--period-ms",
+            "2",
+            "--startup-ms",
+            "30000",
+        ],
+    );
+    assert!(sent > 50, "{sent} frames sent");
 
     // The swarm formed and nobody died or crashed.
     assert!(status.success(), "{out}");
@@ -855,4 +876,56 @@ fn the_digital_schemes_run_end_to_end_and_count_what_the_channel_drops() {
         "{out}"
     );
     assert!(s["fallback_ticks"].as_u64().unwrap() > 0, "{out}");
+}
+
+#[test]
+fn a_process_speaking_for_another_follower_is_ignored_and_the_swarm_forms() {
+    let _g = serial();
+    let dir = scratch("impostor");
+    let name = instance("impostor");
+    // Once follower 1 has answered (and is bound), a second process answers every state
+    // for it, at full throttle towards the arena's corner.
+    let (status, out, sent) = run_beside_rogue(
+        &dir,
+        &name,
+        "impostor",
+        env!("CARGO_BIN_EXE_impostor"),
+        &[
+            "--instance",
+            &name,
+            "--id",
+            "1",
+            "--after-tick",
+            "3",
+            "--push",
+            "5,5",
+        ],
+    );
+    assert!(sent > 50, "{sent} actions sent");
+
+    assert!(status.success(), "{out}");
+    let s = summary(&dir);
+    assert_eq!(s["success"], true, "{out}");
+    assert_eq!(s["agent_collisions"], 0, "{out}");
+    assert_eq!(s["obstacle_collisions"], 0, "{out}");
+    // Every impostor action that reached the world was refused and counted by kind.
+    let refused = s["rejected_actions"].as_u64().unwrap();
+    assert!(
+        refused > 0 && refused <= sent,
+        "refused {refused} of {sent}: {out}"
+    );
+    let world = std::fs::read_to_string(dir.join("logs/world.log")).unwrap();
+    assert!(
+        world.contains("impostor") && world.contains("answers for that follower"),
+        "{world}"
+    );
+    // Follower 1 flew on its own actions: no acceleration the world stepped it with is the
+    // impostor's (the record keeps them as commanded).
+    let rec = world::RunRecord::load(&dir.join("trajectory.bin")).unwrap();
+    let pushed = rec
+        .frames
+        .iter()
+        .filter(|f| f.accel[1] == [5.0, 5.0])
+        .count();
+    assert_eq!(pushed, 0, "follower 1 was steered by the impostor");
 }

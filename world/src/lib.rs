@@ -9,6 +9,7 @@
 //! - [`sim`]: one episode in memory (bodies, liveness, contact statistics).
 //! - [`lockstep`]: the world process's loop over iceoryx2.
 //! - [`leader_watch`]: whether the leader is up, from the instance's node listing.
+//! - [`speakers`]: each follower id bound to the publisher that first answered for it.
 //! - [`record`]: the recorded run the launcher turns into a summary and a picture.
 //! - [`replay`]: headless JSON-lines replay for tests and cross-checks.
 //!
@@ -24,6 +25,7 @@ pub mod replay;
 pub mod reward;
 pub mod scenario;
 pub mod sim;
+pub mod speakers;
 
 pub use lockstep::{run, WorldArgs, WorldError};
 pub use record::RunRecord;

@@ -192,6 +192,7 @@ pub fn run(
     let mut bad_actions = Rejections::new("action");
     let mut follower_rejected_frames = vec![0u64; n];
     let mut follower_dropped_frames = vec![0u64; n];
+    let mut speakers = crate::speakers::Speakers::new(n);
     let started = Instant::now();
     let mut loop_start = None;
     let end;
@@ -215,12 +216,17 @@ pub fn run(
             }
             let left = deadline.saturating_sub(window.elapsed());
             actions.wait(left.max(Duration::from_micros(50)))?;
-            for a in actions.drain()? {
+            for (origin, a) in actions.drain_with_origin()? {
                 if let Err(e) = a.validate(n as u32) {
                     bad_actions.record(&e);
                     continue;
                 }
                 let id = a.id as usize;
+                // Only the process that first answered for a follower speaks for it.
+                if let Err(e) = speakers.admit(id, a.tick, origin) {
+                    bad_actions.record(&e);
+                    continue;
+                }
                 // Cumulative on the follower's side: the largest is the newest, whatever
                 // order actions (and heartbeat re-sends) arrive in.
                 follower_rejected_frames[id] =
