@@ -209,6 +209,8 @@ struct MethodResult {
     /// The same over the scattered scenes and over the wall scenes alone.
     by_layout: Vec<ComparisonRow>,
     confusion: ConfusionMatrix,
+    /// The confusion matrix over each layout's scenes alone.
+    confusion_by_layout: Vec<(&'static str, ConfusionMatrix)>,
     /// mAP-setting detections (detector) for the COCO export.
     dets: Vec<Vec<Detection>>,
 }
@@ -238,6 +240,20 @@ fn evaluate_condition(
     for (s, d) in scenes.iter().zip(&deployed) {
         cm.add(&s.boxes, d, f64::NEG_INFINITY, 0.5);
     }
+    let confusion_of =
+        |dets: &[Vec<Detection>], conf: f64| -> Vec<(&'static str, ConfusionMatrix)> {
+            [Layout::Scattered, Layout::Wall]
+                .into_iter()
+                .filter(|l| scenes.iter().any(|s| s.layout == *l))
+                .map(|l| {
+                    let mut m = ConfusionMatrix::default();
+                    for (s, d) in scenes.iter().zip(dets).filter(|(s, _)| s.layout == l) {
+                        m.add(&s.boxes, d, conf, 0.5);
+                    }
+                    (l.name(), m)
+                })
+                .collect()
+        };
     let t0 = Instant::now();
     let cdets: Vec<Vec<Detection>> = images.iter().map(|i| classical(cfg, &fp, i)).collect();
     let cl_ms = t0.elapsed().as_secs_f64() * 1e3 / images.len().max(1) as f64;
@@ -290,6 +306,7 @@ fn evaluate_condition(
             },
             by_layout: det_by_layout,
             confusion: cm,
+            confusion_by_layout: confusion_of(&deployed, f64::NEG_INFINITY),
             dets,
         },
         MethodResult {
@@ -302,6 +319,7 @@ fn evaluate_condition(
             },
             by_layout: cl_by_layout,
             confusion: ccm,
+            confusion_by_layout: confusion_of(&cdets, 0.5),
             dets: cdets,
         },
     ])
@@ -333,15 +351,27 @@ fn read_csv(path: &Path) -> Result<Vec<HashMap<String, String>>> {
 /// Points of a [`Curve`]: (x, y, error half-width).
 type Points = Vec<(f64, f64, f64)>;
 
-/// Curves `metric` vs epoch of the CSV rows, one per condition accepted by `keep`.
+/// The layout a training-CSV row is over (`all` in CSVs from before the layout split).
+fn row_layout(r: &HashMap<String, String>) -> &str {
+    r.get("layout").map_or("all", String::as_str)
+}
+
+/// Curves `metric` vs epoch of the CSV rows over `layout`'s scenes, one per condition
+/// accepted by `keep`; the label names the layout unless it is `all`.
 fn epoch_curves(
     rows: &[HashMap<String, String>],
     metric: &str,
     label: &str,
+    layout: &str,
     keep: &dyn Fn(&Condition) -> bool,
 ) -> Vec<Curve> {
+    let label = if layout == "all" {
+        label.to_string()
+    } else {
+        format!("{label} {layout}")
+    };
     let mut by: Vec<(String, Points)> = Vec::new();
-    for r in rows {
+    for r in rows.iter().filter(|r| row_layout(r) == layout) {
         let (Some(c), Some(e), Some(v)) = (r.get("condition"), r.get("epoch"), r.get(metric))
         else {
             continue;
@@ -386,25 +416,22 @@ pub fn training_figures(csv: &Path, out: &Path) -> Result<Vec<PathBuf>> {
     let rows = read_csv(csv)?;
     let no_sensor_awgn_or_clean =
         |c: &Condition| !c.sensor && matches!(c.channel, None | Some((ChannelKind::Awgn, _)));
-    let mut map_curves = epoch_curves(&rows, "map50", "mAP@0.5", &no_sensor_awgn_or_clean);
-    map_curves.extend(epoch_curves(
-        &rows,
-        "map50_95",
-        "mAP@0.5:0.95",
-        &no_sensor_awgn_or_clean,
-    ));
-    let mut pr_curves = epoch_curves(&rows, "precision", "precision", &no_sensor_awgn_or_clean);
-    pr_curves.extend(epoch_curves(
-        &rows,
-        "recall",
-        "recall",
-        &no_sensor_awgn_or_clean,
-    ));
+    let keep = &no_sensor_awgn_or_clean;
+    let mut map_curves = epoch_curves(&rows, "map50", "mAP@0.5", "all", keep);
+    map_curves.extend(epoch_curves(&rows, "map50_95", "mAP@0.5:0.95", "all", keep));
+    let mut pr_curves = epoch_curves(&rows, "precision", "precision", "all", keep);
+    pr_curves.extend(epoch_curves(&rows, "recall", "recall", "all", keep));
+    // (c): mAP@0.5 over each layout's scenes alone (training CSVs from before the split
+    // have none: the panel is then left out).
+    let mut layout_curves = epoch_curves(&rows, "map50", "mAP@0.5", "scattered", keep);
+    layout_curves.extend(epoch_curves(&rows, "map50", "mAP@0.5", "wall", keep));
     let f11 = out.join("fig11-training.png");
     {
-        let root = BitMapBackend::new(&f11, (1500, 600)).into_drawing_area();
+        let height = if layout_curves.is_empty() { 600 } else { 1200 };
+        let root = BitMapBackend::new(&f11, (1500, height)).into_drawing_area();
         root.fill(&WHITE)?;
-        let (a, b) = root.split_horizontally(750);
+        let (top, bottom) = root.split_vertically(600);
+        let (a, b) = top.split_horizontally(750);
         line_chart(
             &a,
             &ChartSpec {
@@ -427,11 +454,28 @@ pub fn training_figures(csv: &Path, out: &Path) -> Result<Vec<PathBuf>> {
             &pr_curves,
         )
         .map_err(anyhow::Error::msg)?;
+        if !layout_curves.is_empty() {
+            line_chart(
+                &bottom,
+                &ChartSpec {
+                    title: "(c) test mAP@0.5 per epoch, scattered and wall scenes apart",
+                    x_desc: "epoch",
+                    y_desc: "mAP@0.5",
+                    y_range: Some((0.0, 1.02)),
+                },
+                &layout_curves,
+            )
+            .map_err(anyhow::Error::msg)?;
+        }
         root.present()?;
     }
     write_curves_csv(
         &out.join("fig11-training.csv"),
-        &[("map", &map_curves), ("precision_recall", &pr_curves)],
+        &[
+            ("map", &map_curves),
+            ("precision_recall", &pr_curves),
+            ("map_by_layout", &layout_curves),
+        ],
     )?;
     // Figure 12: every condition that has a sensor-noise twin, with and without.
     let names: Vec<String> = rows
@@ -443,7 +487,10 @@ pub fn training_figures(csv: &Path, out: &Path) -> Result<Vec<PathBuf>> {
         other.sensor = !c.sensor;
         names.contains(&other.name())
     };
-    let f12_curves = epoch_curves(&rows, "map50_95", "mAP@0.5:0.95", &twins);
+    let f12_curves: Vec<Curve> = ["all", "scattered", "wall"]
+        .into_iter()
+        .flat_map(|layout| epoch_curves(&rows, "map50_95", "mAP@0.5:0.95", layout, &twins))
+        .collect();
     let f12 = out.join("fig12-sensor-noise.png");
     {
         let root = BitMapBackend::new(&f12, (900, 600)).into_drawing_area();
@@ -451,7 +498,8 @@ pub fn training_figures(csv: &Path, out: &Path) -> Result<Vec<PathBuf>> {
         line_chart(
             &root,
             &ChartSpec {
-                title: "mAP@0.5:0.95 with and without sensor background noise",
+                title:
+                    "mAP@0.5:0.95 with and without sensor background noise (all, scattered, wall)",
                 x_desc: "epoch",
                 y_desc: "mAP@0.5:0.95",
                 y_range: Some((0.0, 1.02)),
@@ -654,12 +702,14 @@ pub fn evaluate(
 
     let mut comparison = Vec::new();
     let mut by_layout = Vec::new();
+    // Pooled over the channel conditions: all scenes, then each layout's.
     let mut pooled = ConfusionMatrix::default();
+    let mut pooled_by_layout: Vec<(&'static str, ConfusionMatrix)> = Vec::new();
     let mut pooled_names = Vec::new();
     let mut cm_csv = std::fs::File::create(out.join("fig10-confusion.csv"))?;
     writeln!(
         cm_csv,
-        "condition,method,tp,fn_pred_background,fp_true_background"
+        "condition,method,layout,tp,fn_pred_background,fp_true_background"
     )?;
     for cond in &conditions {
         let name = cond.name();
@@ -675,17 +725,29 @@ pub fn evaluate(
             serde_json::to_string(&coco_dets(&ids))?,
         )?;
         for m in [&d, &c] {
-            let x = m.confusion.matrix;
-            writeln!(
-                cm_csv,
-                "{name},{},{},{},{}",
-                m.row.method, x[0][0], x[1][0], x[0][1]
-            )?;
+            let all = std::iter::once(("all", &m.confusion));
+            for (layout, cm) in all.chain(m.confusion_by_layout.iter().map(|(l, c)| (*l, c))) {
+                let x = cm.matrix;
+                writeln!(
+                    cm_csv,
+                    "{name},{},{layout},{},{},{}",
+                    m.row.method, x[0][0], x[1][0], x[0][1]
+                )?;
+            }
         }
         if cond.channel.is_some() && !cond.sensor {
-            for p in 0..2 {
-                for t in 0..2 {
-                    pooled.matrix[p][t] += d.confusion.matrix[p][t];
+            let add = |into: &mut ConfusionMatrix, from: &ConfusionMatrix| {
+                for p in 0..2 {
+                    for t in 0..2 {
+                        into.matrix[p][t] += from.matrix[p][t];
+                    }
+                }
+            };
+            add(&mut pooled, &d.confusion);
+            for (layout, cm) in &d.confusion_by_layout {
+                match pooled_by_layout.iter_mut().find(|(l, _)| l == layout) {
+                    Some((_, p)) => add(p, cm),
+                    None => pooled_by_layout.push((layout, *cm)),
                 }
             }
             pooled_names.push(name.clone());
@@ -698,7 +760,7 @@ pub fn evaluate(
     let x = pooled.matrix;
     writeln!(
         cm_csv,
-        "pooled,detector,{},{},{}",
+        "pooled,detector,all,{},{},{}",
         x[0][0], x[1][0], x[0][1]
     )?;
     draw_confusion(
@@ -706,6 +768,22 @@ pub fn evaluate(
         &format!("Detector confusion matrix ({})", pooled_names.join(", ")),
         &out.join("fig10-confusion.png"),
     )?;
+    for (layout, cm) in &pooled_by_layout {
+        let x = cm.matrix;
+        writeln!(
+            cm_csv,
+            "pooled,detector,{layout},{},{},{}",
+            x[0][0], x[1][0], x[0][1]
+        )?;
+        draw_confusion(
+            cm,
+            &format!(
+                "Detector confusion matrix, {layout} scenes ({})",
+                pooled_names.join(", ")
+            ),
+            &out.join(format!("fig10-confusion-{layout}.png")),
+        )?;
+    }
 
     // Position error vs SNR, both channels, both methods.
     let mut pos_rows = Vec::new();
@@ -877,7 +955,7 @@ mod tests {
         std::fs::write(
             &csv,
             format!(
-                "{}\n0,1,1e-3,0.1,0.01,0,1.0,clean,3,0.5,0.4,0.3,0.1\n0,1,1e-3,0.1,0.01,0,1.0,awgn-5db,3,0.4,0.3,0.2,0.1\n0,1,1e-3,0.1,0.01,0,1.0,awgn-5db-sensor,3,0.3,0.3,0.1,0.05\n1,2,1e-3,0.1,0.01,0,1.0,clean,3,0.6,0.5,0.4,0.2\n1,2,1e-3,0.1,0.01,0,1.0,awgn-5db,3,0.5,0.4,0.3,0.2\n1,2,1e-3,0.1,0.01,0,1.0,awgn-5db-sensor,3,0.4,0.4,0.2,0.1\n",
+                "{}\n0,1,1e-3,0.1,0.01,0,1.0,clean,all,3,0.5,0.4,0.3,0.1\n0,1,1e-3,0.1,0.01,0,1.0,clean,wall,1,0.4,0.3,0.2,0.1\n0,1,1e-3,0.1,0.01,0,1.0,awgn-5db,all,3,0.4,0.3,0.2,0.1\n0,1,1e-3,0.1,0.01,0,1.0,awgn-5db-sensor,all,3,0.3,0.3,0.1,0.05\n1,2,1e-3,0.1,0.01,0,1.0,clean,all,3,0.6,0.5,0.4,0.2\n1,2,1e-3,0.1,0.01,0,1.0,clean,wall,1,0.5,0.4,0.3,0.2\n1,2,1e-3,0.1,0.01,0,1.0,awgn-5db,all,3,0.5,0.4,0.3,0.2\n1,2,1e-3,0.1,0.01,0,1.0,awgn-5db-sensor,all,3,0.4,0.4,0.2,0.1\n",
                 crate::detector::train::EPOCH_HEADER
             ),
         )
@@ -947,6 +1025,30 @@ mod tests {
             f12.contains("awgn-5db-sensor") && !f12.contains("clean"),
             "{f12}"
         );
+        // Every scene here is scattered: the scattered split equals the whole, and no wall
+        // figure is drawn.
+        let f10 = std::fs::read_to_string(dir.join("out/fig10-confusion.csv")).unwrap();
+        let pooled = |layout: &str| {
+            f10.lines()
+                .find(|l| l.starts_with(&format!("pooled,detector,{layout},")))
+                .map(|l| l.splitn(4, ',').nth(3).unwrap().to_string())
+        };
+        assert_eq!(pooled("scattered"), pooled("all"), "{f10}");
+        assert!(pooled("all").is_some() && pooled("wall").is_none(), "{f10}");
+        assert!(dir.join("out/fig10-confusion-scattered.png").exists());
+        assert!(!dir.join("out/fig10-confusion-wall.png").exists());
+        // Figure 11's third panel holds the wall rows, and only those.
+        let f11 = std::fs::read_to_string(dir.join("out/fig11-training.csv")).unwrap();
+        let by_layout: Vec<&str> = f11
+            .lines()
+            .filter(|l| l.starts_with("map_by_layout,"))
+            .collect();
+        assert_eq!(by_layout.len(), 2, "{f11}");
+        assert!(
+            by_layout.iter().all(|l| l.contains("mAP@0.5 wall clean")),
+            "{f11}"
+        );
+        assert!(f11.contains("map,mAP@0.5 clean,1,0.400000"), "{f11}");
         // KEEP_EVAL=1 keeps the files for a look at the figures.
         if std::env::var_os("KEEP_EVAL").is_none() {
             let _ = std::fs::remove_dir_all(&dir);

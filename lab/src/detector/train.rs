@@ -743,7 +743,38 @@ struct TrainState {
 }
 
 /// Header of the per-epoch CSV (one row per epoch and test condition).
-pub const EPOCH_HEADER: &str = "epoch,steps,lr,box_loss,obj_loss,cls_loss,train_s,condition,images,precision,recall,map50,map50_95";
+/// One row per test condition and layout (`all`, `scattered`, `wall`) per epoch; CSVs
+/// written before the layout split have no `layout` column (every row is `all`).
+pub const EPOCH_HEADER: &str = "epoch,steps,lr,box_loss,obj_loss,cls_loss,train_s,condition,layout,images,precision,recall,map50,map50_95";
+
+/// `metrics_of` over the scenes of each layout alone (layouts with no scene left out).
+pub fn metrics_by_layout(
+    condition: &str,
+    scenes: &[Scene],
+    map_dets: &[Vec<Detection>],
+    deployed: &[Vec<Detection>],
+) -> Vec<(&'static str, ConditionMetrics)> {
+    use ipc_types::config::Layout;
+    [Layout::Scattered, Layout::Wall]
+        .into_iter()
+        .filter_map(|layout| {
+            let keep: Vec<usize> = (0..scenes.len())
+                .filter(|&i| scenes[i].layout == layout)
+                .collect();
+            if keep.is_empty() {
+                return None;
+            }
+            let pick = |v: &[Vec<Detection>]| -> Vec<Vec<Detection>> {
+                keep.iter().map(|&i| v[i].clone()).collect()
+            };
+            let sc: Vec<Scene> = keep.iter().map(|&i| scenes[i].clone()).collect();
+            Some((
+                layout.name(),
+                metrics_of(condition, &sc, &pick(map_dets), &pick(deployed)),
+            ))
+        })
+        .collect()
+}
 
 /// What a training run produced.
 #[derive(Debug, Clone)]
@@ -899,16 +930,20 @@ pub fn train(
         let mean = sums.map(|s| s / n.max(1) as f64);
         epoch_losses.push(mean.iter().sum());
         let mut rows = Vec::new();
+        let mut csv_rows = Vec::new();
         for (name, images) in &tests {
             let (map, deployed) = detect_all(&det, images)?;
-            rows.push(metrics_of(name, &test_scenes, &map, &deployed));
+            let all = metrics_of(name, &test_scenes, &map, &deployed);
+            csv_rows.push(("all", all.clone()));
+            csv_rows.extend(metrics_by_layout(name, &test_scenes, &map, &deployed));
+            rows.push(all);
         }
-        for r in &rows {
+        for (layout, r) in &csv_rows {
             append_csv(
                 &csv,
                 EPOCH_HEADER,
                 &format!(
-                    "{epoch},{},{lr:.6e},{:.6},{:.6},{:.6},{train_s:.1},{},{},{:.5},{:.5},{:.5},{:.5}",
+                    "{epoch},{},{lr:.6e},{:.6},{:.6},{:.6},{train_s:.1},{},{layout},{},{:.5},{:.5},{:.5},{:.5}",
                     state.steps,
                     mean[0],
                     mean[1],
@@ -1278,8 +1313,26 @@ mod tests {
         assert_eq!(det.config, DetectorConfig::default());
         assert_eq!(m.training["args"]["train_images"], 4);
         let csv = std::fs::read_to_string(dir.join("results/detector.csv")).unwrap();
-        assert_eq!(csv.lines().count(), 3, "{csv}");
-        assert!(csv.lines().nth(2).unwrap().contains("awgn-m2db-sensor"));
+        // Per condition one `all` row and one per layout present, whose images add up.
+        let rows_of = |csv: &str, epoch: &str| -> Vec<Vec<String>> {
+            csv.lines()
+                .skip(1)
+                .map(|l| l.split(',').map(str::to_string).collect::<Vec<_>>())
+                .filter(|r| r[0] == epoch)
+                .collect()
+        };
+        let rows = rows_of(&csv, "0");
+        for cond in ["clean", "awgn-m2db-sensor"] {
+            let of: Vec<&Vec<String>> = rows.iter().filter(|r| r[7] == cond).collect();
+            let all: Vec<&&Vec<String>> = of.iter().filter(|r| r[8] == "all").collect();
+            assert_eq!(all.len(), 1, "{csv}");
+            let parts: usize = of
+                .iter()
+                .filter(|r| r[8] == "scattered" || r[8] == "wall")
+                .map(|r| r[9].parse::<usize>().unwrap())
+                .sum();
+            assert_eq!(parts, all[0][9].parse::<usize>().unwrap(), "{csv}");
+        }
         // Resume with one more epoch: one more epoch of rows, steps continue.
         let args2 = DetectorTrainArgs { epochs: 2, ..args };
         let out2 = train(&args2, &cfg, &mut recon, "raw", &progress).unwrap();
@@ -1289,8 +1342,9 @@ mod tests {
         assert!(format!("{err:#}").contains("use --fresh"), "{err:#}");
         assert_eq!(out2.epoch_losses.len(), 1);
         let csv = std::fs::read_to_string(dir.join("results/detector.csv")).unwrap();
-        assert_eq!(csv.lines().count(), 5, "{csv}");
-        assert!(csv.lines().nth(3).unwrap().starts_with("1,4,"), "{csv}");
+        let again = rows_of(&csv, "1");
+        assert_eq!(again.len(), rows.len(), "{csv}");
+        assert!(again.iter().all(|r| r[1] == "4"), "{csv}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 
