@@ -74,8 +74,10 @@ pub struct DetectorEvalArgs {
     /// Broadcast scheme of the reconstructions: raw or semantic (default: the training's).
     #[arg(long)]
     pub scheme: Option<String>,
-    /// Share of wall-layout test scenes (default: the training's).
-    #[arg(long)]
+    /// Share of wall-layout test scenes. A quarter by default, whatever the training's
+    /// mix (detectors trained on a quarter and on half wall scenes meet the same 300 test
+    /// scenes); every metric is also reported per layout.
+    #[arg(long, default_value = "0.25")]
     pub wall_fraction: Option<f64>,
     /// Threads for candle and the kernels.
     #[arg(long, default_value_t = 2)]

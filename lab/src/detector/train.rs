@@ -325,8 +325,10 @@ pub struct DetectorTrainArgs {
     #[arg(long, default_value_t = 8)]
     pub max_obstacles: usize,
     /// Share of scenes with the obstacles in a wall (a bar in the image that must be split
-    /// into its discs; 0 in detectors trained before the layout existed).
-    #[arg(long, default_value_t = 0.25)]
+    /// into its discs; 0 in detectors trained before the layout existed). Half: with a
+    /// quarter (the shipped detector before issue 21) walls reached mAP@0.5 0.61-0.67 at AWGN
+    /// 0-10 dB, with half 0.70-0.82, scattered scenes within 0.01 (docs/experiments/detector.md).
+    #[arg(long, default_value_t = 0.5)]
     #[serde(default)]
     pub wall_fraction: f64,
     /// Share of noise-free originals among training samples.
