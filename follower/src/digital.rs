@@ -10,7 +10,7 @@ use crate::channel::Channel;
 use crate::scheme::{DecodeError, Decoded, ReceiveScheme, Received};
 use image_webp::WebPDecoder;
 use ipc_types::config::SwarmConfig;
-use ipc_types::digital::{unpack_bitstream, BudgetKind, DigitalFrame, ObstacleList};
+use ipc_types::digital::{unpack_bitstream, BudgetKind, ChainId, DigitalFrame, ObstacleList};
 use ipc_types::{GrayImage, SchemeId, IMAGE_SIDE};
 use phy::{Budget, FrameCodec, Pair, PhyError};
 use std::io::Cursor;
@@ -68,6 +68,22 @@ pub fn decode_webp(vp8: &[u8], side: usize) -> Result<GrayImage, DecodeError> {
     })
 }
 
+/// The chain `codec` runs, as the wire names it (the leader's `leader::digital` writes the
+/// same; the follower cannot call it, the leader does not depend on the follower).
+pub fn chain_id(codec: &FrameCodec) -> ChainId {
+    let (num, den) = codec.pair().rate.fraction();
+    let (budget_kind, budget) = match codec.budget() {
+        Budget::ChannelUses(u) => (BudgetKind::ChannelUses, u),
+        Budget::PaperCodewords(c) => (BudgetKind::Codewords, c),
+    };
+    ChainId {
+        bits_per_symbol: codec.pair().modulation.bits_per_symbol() as u8,
+        rate: (num as u8, den as u8),
+        budget_kind,
+        budget: budget.min(u16::MAX as usize) as u16,
+    }
+}
+
 /// The receiver of `digital` or `digital-list`.
 #[derive(Debug, Clone)]
 pub struct DigitalReceiver {
@@ -113,17 +129,7 @@ impl DigitalReceiver {
             DigitalFrame::from_bytes(payload).map_err(|e| DecodeError::Malformed(e.to_string()))?;
         let c = &frame.chain;
         let pair = self.codec.pair();
-        let (num, den) = pair.rate.fraction();
-        let budget_matches = match (self.codec.budget(), c.budget_kind) {
-            (Budget::ChannelUses(u), BudgetKind::ChannelUses)
-            | (Budget::PaperCodewords(u), BudgetKind::Codewords) => u == c.budget as usize,
-            _ => false,
-        };
-        if c.bits_per_symbol as usize != pair.modulation.bits_per_symbol()
-            || (c.rate.0 as usize, c.rate.1 as usize) != (num, den)
-            || !budget_matches
-            || frame.coded.len() != self.codec.coded_bits()
-        {
+        if *c != chain_id(&self.codec) || frame.coded.len() != self.codec.coded_bits() {
             return Err(DecodeError::Malformed(format!(
                 "frame of the chain {c:?} with {} coded bits; this follower decodes {} in {} \
                  ({} coded bits)",
@@ -195,17 +201,7 @@ impl ReceiveScheme for DigitalReceiver {
 mod tests {
     use super::*;
     use ipc_types::config::ChannelKind;
-    use ipc_types::digital::{pack_bitstream, ChainId, ListedObstacle};
-
-    fn chain(codec: &FrameCodec) -> ChainId {
-        let (num, den) = codec.pair().rate.fraction();
-        ChainId {
-            bits_per_symbol: codec.pair().modulation.bits_per_symbol() as u8,
-            rate: (num as u8, den as u8),
-            budget_kind: BudgetKind::ChannelUses,
-            budget: 256,
-        }
-    }
+    use ipc_types::digital::{pack_bitstream, ListedObstacle};
 
     #[test]
     fn a_list_decodes_at_high_snr_and_is_dropped_at_very_low_snr() {
@@ -223,7 +219,7 @@ mod tests {
         };
         let bits = list.to_bits(IMAGE_SIDE, rx.codec().payload_bits());
         let frame = DigitalFrame {
-            chain: chain(rx.codec()),
+            chain: chain_id(rx.codec()),
             coded: rx.codec().encode_bits(&bits).unwrap(),
         }
         .to_bytes();
@@ -269,7 +265,7 @@ mod tests {
         let garbage: Vec<u8> = (0..30).map(|i| (i * 91 % 256) as u8).collect();
         let bits = pack_bitstream(&garbage, rx.codec().payload_bits()).unwrap();
         let frame = DigitalFrame {
-            chain: chain(rx.codec()),
+            chain: chain_id(rx.codec()),
             coded: rx.codec().encode_bits(&bits).unwrap(),
         }
         .to_bytes();

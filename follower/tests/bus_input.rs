@@ -14,7 +14,7 @@ use follower::sensor::{observe, SensorError};
 use follower::timing::StageClock;
 use ipc_types::broadcast::{pack_bits, SemanticFrame};
 use ipc_types::config::ChannelKind;
-use ipc_types::digital::{BudgetKind, ChainId, DigitalFrame};
+use ipc_types::digital::DigitalFrame;
 use ipc_types::rejections::RejectionKind;
 use ipc_types::{
     BroadcastHeader, Footprint, SchemeId, SwarmConfig, WorldState, FORMAT_VERSION, IMAGE_SIDE,
@@ -68,18 +68,8 @@ fn config() -> SwarmConfig {
 fn digital_frame(scheme: SchemeId, seed: u64) -> Vec<u8> {
     let rx = follower::digital::DigitalReceiver::from_config(&config(), scheme).unwrap();
     let codec = rx.codec();
-    let (num, den) = codec.pair().rate.fraction();
-    let (budget_kind, budget) = match codec.budget() {
-        phy::Budget::ChannelUses(u) => (BudgetKind::ChannelUses, u as u16),
-        phy::Budget::PaperCodewords(c) => (BudgetKind::Codewords, c as u16),
-    };
     DigitalFrame {
-        chain: ChainId {
-            bits_per_symbol: codec.pair().modulation.bits_per_symbol() as u8,
-            rate: (num as u8, den as u8),
-            budget_kind,
-            budget,
-        },
+        chain: follower::digital::chain_id(codec),
         coded: (0..codec.coded_bits())
             .map(|k| (seed.rotate_left(k as u32 % 64) & 1) as u8)
             .collect(),

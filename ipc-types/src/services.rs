@@ -556,24 +556,25 @@ impl<T: Debug + Copy + ZeroCopySend + 'static> Inbox<T> {
 
     /// Takes every message received so far, oldest first.
     pub fn drain(&self) -> Result<Vec<T>, IpcError> {
-        Ok(self
-            .drain_with_origin()?
-            .into_iter()
-            .map(|(_, v)| v)
-            .collect())
+        self.drain_each(|_, v| v)
     }
 
     /// [`Self::drain`] with the publisher each message came from (iceoryx2's port id in
     /// the sample header, which a sender cannot choose): what binds a follower id to the
     /// process that answers for it.
     pub fn drain_with_origin(&self) -> Result<Vec<(PublisherId, T)>, IpcError> {
+        self.drain_each(|origin, v| (origin, v))
+    }
+
+    /// Every message received so far through `f(origin, message)`, oldest first.
+    fn drain_each<R>(&self, f: impl Fn(PublisherId, T) -> R) -> Result<Vec<R>, IpcError> {
         let mut out = Vec::new();
         while let Some(sample) = self
             .subscriber
             .receive()
             .map_err(|e| err_io("receive", &self.service, e))?
         {
-            out.push((sample.origin(), *sample.payload()));
+            out.push(f(sample.origin(), *sample.payload()));
         }
         Ok(out)
     }

@@ -544,16 +544,9 @@ impl RunReport {
             self.rejected_actions, self.monitor_rejected_states
         );
         if frames > 0 {
-            let by_id: Vec<String> = self
-                .follower_rejected_frames
-                .iter()
-                .enumerate()
-                .filter(|(_, n)| **n > 0)
-                .map(|(id, n)| format!("{id}: {n}"))
-                .collect();
             line += &format!(
                 " (by follower {}; the kinds are in logs/follower-<id>.log)",
-                by_id.join(", ")
+                nonzero_by_id(&self.follower_rejected_frames)
             );
         }
         line + "\n"
@@ -565,17 +558,10 @@ impl RunReport {
         if total == 0 {
             return String::new();
         }
-        let by_id: Vec<String> = self
-            .follower_dropped_frames
-            .iter()
-            .enumerate()
-            .filter(|(_, n)| **n > 0)
-            .map(|(id, n)| format!("{id}: {n}"))
-            .collect();
         format!(
             "  channel: the followers dropped {total} digital frames on a failed CRC (by \
              follower {})\n",
-            by_id.join(", ")
+            nonzero_by_id(&self.follower_dropped_frames)
         )
     }
 
@@ -610,6 +596,17 @@ impl RunReport {
         }
         line + "\n"
     }
+}
+
+/// `id: count` of every follower with a non-zero count, comma-separated.
+fn nonzero_by_id(counts: &[u64]) -> String {
+    counts
+        .iter()
+        .enumerate()
+        .filter(|(_, n)| **n > 0)
+        .map(|(id, n)| format!("{id}: {n}"))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 #[cfg(test)]

@@ -218,8 +218,6 @@ enum Content {
 pub struct DigitalStats {
     /// Side, quality and bytes of the last image sent (`digital`).
     pub last_image: Option<(usize, u8, usize)>,
-    /// Obstacles in the last list and how many of them did not fit (`digital-list`).
-    pub last_list: Option<(usize, usize)>,
     /// Lists that left obstacles out, so far.
     pub truncated_lists: u64,
 }
@@ -299,11 +297,6 @@ impl DigitalScheme {
         &self.stats
     }
 
-    /// Which scheme this is.
-    pub fn id(&self) -> SchemeId {
-        self.id
-    }
-
     /// The information bits of one frame for `image`.
     pub fn payload(&mut self, image: &GrayImage) -> Result<Vec<u8>, DigitalError> {
         let bits = self.codec.payload_bits();
@@ -323,7 +316,6 @@ impl DigitalScheme {
                     .obstacles
                     .len()
                     .saturating_sub(ObstacleList::capacity(bits));
-                self.stats.last_list = Some((list.obstacles.len(), left_out));
                 if left_out > 0 {
                     self.stats.truncated_lists += 1;
                     // Followers will not know of these obstacles from this frame: say so
@@ -345,10 +337,14 @@ impl DigitalScheme {
     /// The frame bytes for `image`.
     pub fn frame(&mut self, image: &GrayImage) -> Result<Vec<u8>, DigitalError> {
         let payload = self.payload(image)?;
-        let coded = self.codec.encode_bits(&payload)?;
+        self.frame_of_payload(&payload)
+    }
+
+    /// The frame bytes carrying the information bits `payload` ([`Self::payload`]'s).
+    pub fn frame_of_payload(&self, payload: &[u8]) -> Result<Vec<u8>, DigitalError> {
         Ok(DigitalFrame {
             chain: self.chain,
-            coded,
+            coded: self.codec.encode_bits(payload)?,
         }
         .to_bytes())
     }

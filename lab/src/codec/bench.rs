@@ -74,21 +74,8 @@ pub fn codec(cfg: &ipc_types::SwarmConfig, codec_dir: &Path, frames: usize) -> R
     ];
     let mut rows: Vec<(String, [f64; 3])> =
         rows.into_iter().map(|(n, r)| (n.to_string(), r)).collect();
-    let mpp = 2.0 * cfg.arena.half_size / ipc_types::IMAGE_SIDE as f64;
-    let mut setups = Vec::new();
-    for budget in [phy::Budget::EQUAL_BANDWIDTH, phy::Budget::PaperCodewords(1)] {
-        for pair in phy::Pair::ALL {
-            setups.push((ipc_types::SchemeId::Digital, pair, budget, None));
-        }
-    }
-    let d = &cfg.broadcast.digital;
-    setups.push((
-        ipc_types::SchemeId::DigitalList,
-        phy::Pair::from_config(d.list_qam, &d.list_rate)?,
-        phy::Budget::ChannelUses(d.list_channel_uses as usize),
-        Some(cfg.scenario.obstacle_radius / mpp),
-    ));
-    for (id, pair, budget, list) in setups {
+    for c in crate::codec::digital_configs(cfg)? {
+        let (id, pair, budget, list) = (c.id, c.pair, c.budget, c.list_radius_px);
         let mut tx = leader::digital::DigitalScheme::new(pair, budget, list)?;
         let mut rx = follower::digital::DigitalReceiver::new(id, pair, budget)?;
         let name = format!("{} {} {}", id.name(), pair.label(), budget.name());

@@ -82,26 +82,11 @@ struct DigitalSetup {
 
 /// Every (modulation, rate) pair in both budgets, and the obstacle list.
 fn digital_setups(cfg: &SwarmConfig, originals: &[GrayImage]) -> Result<Vec<DigitalSetup>> {
-    use ipc_types::SchemeId;
     use leader::digital::DigitalScheme;
-    use phy::{Budget, Pair};
     let semantic_uses = phy::frame::SEMANTIC_CHANNEL_USES as f64;
-    let mut configs: Vec<(SchemeId, Pair, Budget)> = Vec::new();
-    for budget in [Budget::EQUAL_BANDWIDTH, Budget::PaperCodewords(1)] {
-        for pair in Pair::ALL {
-            configs.push((SchemeId::Digital, pair, budget));
-        }
-    }
-    let d = &cfg.broadcast.digital;
-    configs.push((
-        SchemeId::DigitalList,
-        Pair::from_config(d.list_qam, &d.list_rate)?,
-        Budget::ChannelUses(d.list_channel_uses as usize),
-    ));
-    let mpp = 2.0 * cfg.arena.half_size / IMAGE_SIDE as f64;
     let mut out = Vec::new();
-    for (id, pair, budget) in configs {
-        let list = (id == SchemeId::DigitalList).then_some(cfg.scenario.obstacle_radius / mpp);
+    for c in crate::codec::digital_configs(cfg)? {
+        let (id, pair, budget, list) = (c.id, c.pair, c.budget, c.list_radius_px);
         let mut tx = DigitalScheme::new(pair, budget, list)?;
         let rx = follower::digital::DigitalReceiver::new(id, pair, budget)?;
         let uses = tx.codec().channel_uses();
@@ -124,33 +109,33 @@ fn digital_setups(cfg: &SwarmConfig, originals: &[GrayImage]) -> Result<Vec<Digi
         let mut smallest = usize::MAX;
         let mut frames = Vec::with_capacity(originals.len());
         for img in originals {
-            match tx.frame(img) {
-                Ok(f) => {
+            match tx.payload(img) {
+                Ok(payload) => {
                     fitted += 1;
                     // The codec alone: its own reconstruction, no channel.
                     let alone = match list {
-                        Some(_) => follower::scheme::Decoded::List(
-                            ipc_types::digital::ObstacleList {
-                                obstacles: leader::digital::list_obstacles(img, list.unwrap()),
-                            }
-                            .obstacles,
+                        Some(radius) => follower::scheme::Decoded::List(
+                            leader::digital::list_obstacles(img, radius),
                         )
                         .into_image(),
                         None => {
-                            let coded = leader::digital::fit_webp(img, capacity)?;
-                            bytes += coded.bytes.len();
-                            quality += coded.quality as usize;
+                            // What the source coder just sent (no second encoding).
+                            let (side, q, n) =
+                                tx.stats().last_image.expect("an image was just coded");
+                            bytes += n;
+                            quality += q as usize;
                             if let Some(k) = leader::digital::SOURCE_SIDES
                                 .iter()
-                                .position(|s| *s == coded.side)
+                                .position(|s| *s == side)
                             {
                                 sides[k] += 1;
                             }
-                            follower::digital::decode_webp(&coded.bytes, IMAGE_SIDE)?
+                            let vp8 = ipc_types::digital::unpack_bitstream(&payload)?;
+                            follower::digital::decode_webp(&vp8, IMAGE_SIDE)?
                         }
                     };
                     ssim += score(img, &quantise8(&alone))?.0;
-                    frames.push(Some(f));
+                    frames.push(Some(tx.frame_of_payload(&payload)?));
                 }
                 Err(leader::digital::DigitalError::NoImageFits { smallest: b, .. }) => {
                     smallest = smallest.min(b);

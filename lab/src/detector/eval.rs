@@ -19,15 +19,15 @@
 //! - `summary.json`: everything above in one file.
 
 use crate::detector::train::{
-    detect_all, metrics_of, scenes, scheme_reconstruction, test_images, Condition,
-    ConditionMetrics, DetectorTrainArgs, Reconstruct, Scene, SensorNoise,
+    detect_all, layout_indices, metrics_of, pick, scenes, scheme_reconstruction, test_images,
+    Condition, ConditionMetrics, DetectorTrainArgs, Reconstruct, Scene, SensorNoise,
 };
 use crate::plot::{line_chart, register_font, ChartSpec, Curve};
 use anyhow::{Context, Result};
 use follower::detector::metrics::{coco_dets, coco_gt, ConfusionMatrix};
 use follower::detector::{positions, BBox, Detection, Detector};
 use follower::extract::extract_obstacles;
-use ipc_types::config::{ChannelKind, Layout};
+use ipc_types::config::ChannelKind;
 use ipc_types::{Footprint, GrayImage, SwarmConfig};
 use nalgebra::Vector2;
 use plotters::prelude::*;
@@ -242,17 +242,17 @@ fn evaluate_condition(
     for (s, d) in scenes.iter().zip(&deployed) {
         cm.add(&s.boxes, d, f64::NEG_INFINITY, 0.5);
     }
+    let layouts = layout_indices(scenes);
     let confusion_of =
         |dets: &[Vec<Detection>], conf: f64| -> Vec<(&'static str, ConfusionMatrix)> {
-            [Layout::Scattered, Layout::Wall]
-                .into_iter()
-                .filter(|l| scenes.iter().any(|s| s.layout == *l))
-                .map(|l| {
+            layouts
+                .iter()
+                .map(|(layout, keep)| {
                     let mut m = ConfusionMatrix::default();
-                    for (s, d) in scenes.iter().zip(dets).filter(|(s, _)| s.layout == l) {
-                        m.add(&s.boxes, d, conf, 0.5);
+                    for &i in keep {
+                        m.add(&scenes[i].boxes, &dets[i], conf, 0.5);
                     }
-                    (l.name(), m)
+                    (*layout, m)
                 })
                 .collect()
         };
@@ -271,27 +271,17 @@ fn evaluate_condition(
                  est: &[Vec<Vector2<f64>>],
                  ms: f64|
      -> Vec<ComparisonRow> {
-        [(Layout::Scattered, "scattered"), (Layout::Wall, "wall")]
-            .into_iter()
-            .filter_map(|(layout, label)| {
-                let keep: Vec<usize> = (0..scenes.len())
-                    .filter(|&i| scenes[i].layout == layout)
-                    .collect();
-                if keep.is_empty() {
-                    return None;
-                }
-                let pick = |v: &[Vec<Detection>]| -> Vec<Vec<Detection>> {
-                    keep.iter().map(|&i| v[i].clone()).collect()
-                };
-                let sc: Vec<Scene> = keep.iter().map(|&i| scenes[i].clone()).collect();
-                let es: Vec<Vec<Vector2<f64>>> = keep.iter().map(|&i| est[i].clone()).collect();
-                Some(ComparisonRow {
+        layouts
+            .iter()
+            .map(|(layout, keep)| {
+                let sc = pick(scenes, keep);
+                ComparisonRow {
                     method: method.into(),
-                    layout: label.into(),
-                    metrics: metrics_of(&name, &sc, &pick(map_dets), &pick(deployed)),
-                    position: position_stats(method, &name, &sc, &es, radius),
+                    layout: layout.to_string(),
+                    metrics: metrics_of(&name, &sc, &pick(map_dets, keep), &pick(deployed, keep)),
+                    position: position_stats(method, &name, &sc, &pick(est, keep), radius),
                     ms_per_frame: ms,
-                })
+                }
             })
             .collect()
     };

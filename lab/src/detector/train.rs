@@ -749,31 +749,44 @@ struct TrainState {
 /// written before the layout split have no `layout` column (every row is `all`).
 pub const EPOCH_HEADER: &str = "epoch,steps,lr,box_loss,obj_loss,cls_loss,train_s,condition,layout,images,precision,recall,map50,map50_95";
 
-/// `metrics_of` over the scenes of each layout alone (layouts with no scene left out).
+/// The indices of each layout's scenes, scattered then wall, layouts with no scene left out:
+/// what every per-layout metric (training CSV, evaluation rows, confusion) is taken over.
+pub fn layout_indices(scenes: &[Scene]) -> Vec<(&'static str, Vec<usize>)> {
+    use ipc_types::config::Layout;
+    [Layout::Scattered, Layout::Wall]
+        .into_iter()
+        .map(|layout| {
+            let keep: Vec<usize> = (0..scenes.len())
+                .filter(|&i| scenes[i].layout == layout)
+                .collect();
+            (layout.name(), keep)
+        })
+        .filter(|(_, keep)| !keep.is_empty())
+        .collect()
+}
+
+/// `v[i]` for every `i` of `keep`.
+pub fn pick<T: Clone>(v: &[T], keep: &[usize]) -> Vec<T> {
+    keep.iter().map(|&i| v[i].clone()).collect()
+}
+
+/// `metrics_of` over the scenes of each layout alone ([`layout_indices`]).
 pub fn metrics_by_layout(
     condition: &str,
     scenes: &[Scene],
     map_dets: &[Vec<Detection>],
     deployed: &[Vec<Detection>],
 ) -> Vec<(&'static str, ConditionMetrics)> {
-    use ipc_types::config::Layout;
-    [Layout::Scattered, Layout::Wall]
+    layout_indices(scenes)
         .into_iter()
-        .filter_map(|layout| {
-            let keep: Vec<usize> = (0..scenes.len())
-                .filter(|&i| scenes[i].layout == layout)
-                .collect();
-            if keep.is_empty() {
-                return None;
-            }
-            let pick = |v: &[Vec<Detection>]| -> Vec<Vec<Detection>> {
-                keep.iter().map(|&i| v[i].clone()).collect()
-            };
-            let sc: Vec<Scene> = keep.iter().map(|&i| scenes[i].clone()).collect();
-            Some((
-                layout.name(),
-                metrics_of(condition, &sc, &pick(map_dets), &pick(deployed)),
-            ))
+        .map(|(layout, keep)| {
+            let m = metrics_of(
+                condition,
+                &pick(scenes, &keep),
+                &pick(map_dets, &keep),
+                &pick(deployed, &keep),
+            );
+            (layout, m)
         })
         .collect()
 }
