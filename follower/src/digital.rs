@@ -4,7 +4,10 @@
 //!
 //! Failure rule: a frame with a block that fails its syndrome or CRC is dropped
 //! ([`DecodeError::Dropped`]): the follower keeps what it believed, as for a lost frame,
-//! and counts the drop apart from malformed frames.
+//! and counts the drop apart from malformed frames. So is a frame that passed its CRC but
+//! whose content does not parse: its bits came through the channel, and a CRC16 passes
+//! about one wrong block in 65536, which `swarm eval codec`'s 10^5 failing frames do meet.
+//! Only the frame's preamble, which does not cross the channel, can make it malformed.
 
 use crate::channel::Channel;
 use crate::scheme::{DecodeError, Decoded, ReceiveScheme, Received};
@@ -180,19 +183,19 @@ impl ReceiveScheme for DigitalReceiver {
             }
             Err(phy::DecodeError::Input(e)) => return Err(DecodeError::Malformed(e.to_string())),
         };
-        let malformed = |e: ipc_types::digital::DigitalWireError| {
-            DecodeError::Malformed(format!("a frame that passed its CRC: {e}"))
-        };
+        let undetected =
+            |e: String| DecodeError::Dropped(format!("undetected error, passed its CRC but {e}"));
         match self.id {
             SchemeId::DigitalList => Ok(Decoded::List(
                 ObstacleList::from_bits(&bits, IMAGE_SIDE)
-                    .map_err(malformed)?
+                    .map_err(|e| undetected(e.to_string()))?
                     .obstacles,
             )),
-            _ => Ok(Decoded::Image(decode_webp(
-                &unpack_bitstream(&bits).map_err(malformed)?,
-                IMAGE_SIDE,
-            )?)),
+            _ => {
+                let vp8 = unpack_bitstream(&bits).map_err(|e| undetected(e.to_string()))?;
+                let image = decode_webp(&vp8, IMAGE_SIDE).map_err(|e| undetected(e.to_string()))?;
+                Ok(Decoded::Image(image))
+            }
         }
     }
 }
@@ -255,7 +258,7 @@ mod tests {
     }
 
     #[test]
-    fn a_corrupted_bitstream_behind_a_valid_crc_is_refused_not_a_panic() {
+    fn a_corrupted_bitstream_behind_a_valid_crc_is_dropped_not_a_panic() {
         let mut rx = DigitalReceiver::new(
             SchemeId::Digital,
             Pair::from_config(4, "2/3").unwrap(),
@@ -270,9 +273,12 @@ mod tests {
         }
         .to_bytes();
         let mut clean = Channel::new(ChannelKind::Awgn, 30.0, 1);
-        assert!(matches!(
-            rx.decode(&frame, &mut clean),
-            Err(DecodeError::Malformed(_))
-        ));
+        // As an undetected channel error would be: lost, counted as a drop.
+        match rx.decode(&frame, &mut clean) {
+            Err(e @ DecodeError::Dropped(_)) => {
+                assert!(e.to_string().contains("passed its CRC"), "{e}")
+            }
+            other => panic!("{other:?}"),
+        }
     }
 }

@@ -39,7 +39,7 @@ pub const STALL_ITERATIONS: usize = 5;
 pub const MIN_SUM_NORMALISATION: f32 = 0.75;
 
 /// LLR given to filler bits: they are known zeros (TS 38.212 5.3.2, c_k = <NULL> encodes as
-/// 0), far beyond any channel LLR.
+/// 0), beyond any channel LLR (the decoder saturates it at its fixed-point limit).
 pub const FILLER_LLR: f32 = 1.0e4;
 
 /// A 5G NR LDPC base graph.
@@ -387,12 +387,15 @@ pub struct DecodeOutcome {
 }
 
 /// Layered normalised min-sum over the used base rows of a lifted H (Hocevar's layered
-/// schedule: one base row's Z check rows are one layer, updated together).
+/// schedule: one base row's Z check rows are one layer, updated together), in 16-bit fixed
+/// point.
 ///
 /// Each block of a base row is a cyclic shift of Z consecutive variables, so a layer works
 /// on whole Z-long slices (two contiguous runs per block, split at the shift) with no index
-/// lists; the compiler vectorises these loops, which is what keeps a 4608-bit frame within a
-/// millisecond or so.
+/// lists, and the compiler vectorises these loops. Fixed point because 16-bit lanes are
+/// twice as many per vector as `f32` ones and saturating adds are one instruction; with the
+/// AVX2 build of the same loops (chosen at run time) that is what brings a 4608-bit frame
+/// near its threshold under a millisecond (`cargo bench -p phy --bench decode`).
 #[derive(Debug, Clone)]
 pub struct LayeredDecoder {
     z: usize,
@@ -402,18 +405,36 @@ pub struct LayeredDecoder {
     max_row_weight: usize,
 }
 
-const SIGN_BIT: u32 = 0x8000_0000;
+/// Fixed-point units per unit of LLR. Min-sum is invariant to the LLR scale, so the scale
+/// only sets the resolution near 0 (1/16) and where LLRs saturate (+-2048, far beyond
+/// where any frame still needs iterations; filler bits, [`FILLER_LLR`], sit there).
+pub const LLR_SCALE: f32 = 16.0;
 
-/// `out[i] = f(column[(i + shift) % Z], i)` as two contiguous runs.
-#[inline]
-fn for_shifted(column: &[f32], shift: usize, mut f: impl FnMut(usize, f32)) {
-    let z = column.len();
-    for (i, &c) in column[shift..].iter().enumerate() {
-        f(i, c);
-    }
-    for (i, &c) in column[..shift].iter().enumerate() {
-        f(z - shift + i, c);
-    }
+/// Magnitudes start at 2^15 (every i16's magnitude is at most that), so 0.75 of any
+/// magnitude fits an i16.
+const MAGNITUDE_CAP: u16 = 1 << 15;
+
+/// Per-layer scratch of one decoding, sized once per call.
+struct Scratch {
+    extrinsic: Vec<i16>,
+    min1: Vec<u16>,
+    min2: Vec<u16>,
+    argmin: Vec<u16>,
+    sign: Vec<u16>,
+}
+
+/// LLRs in fixed point, saturated at +-(2^15 - 1) so that every magnitude fits 15 bits.
+fn quantise(llrs: &[f32]) -> Vec<i16> {
+    llrs.iter()
+        .map(|&l| (l * LLR_SCALE).round().clamp(-32767.0, 32767.0) as i16)
+        .collect()
+}
+
+/// 0.75 a to the nearest unit (a - round(a / 4)): [`MIN_SUM_NORMALISATION`] without a
+/// multiply that could overflow 16 bits (a <= 2^15, so a + 2 cannot).
+#[inline(always)]
+fn normalise(a: u16) -> u16 {
+    a - ((a + 2) >> 2)
 }
 
 impl LayeredDecoder {
@@ -428,7 +449,8 @@ impl LayeredDecoder {
     }
 
     /// Decodes the channel LLRs of every variable (0 for punctured and untransmitted ones),
-    /// stopping as soon as the syndrome is zero or after `max_iterations`.
+    /// stopping as soon as the syndrome is zero, after `max_iterations`, or once
+    /// [`STALL_ITERATIONS`] iterations brought no new lowest count of unsatisfied checks.
     pub fn decode(
         &self,
         channel_llrs: &[f32],
@@ -447,95 +469,191 @@ impl LayeredDecoder {
                 index,
             });
         }
+        let mut posterior = quantise(channel_llrs);
+        let (syndrome_ok, iterations) = self.run(&mut posterior, max_iterations);
+        Ok(DecodeOutcome {
+            bits: posterior.iter().map(|&l| u8::from(l < 0)).collect(),
+            syndrome_ok,
+            iterations,
+        })
+    }
+
+    /// The iterations, on the best instruction set this CPU has.
+    fn run(&self, posterior: &mut [i16], max_iterations: usize) -> (bool, usize) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU was just found to support AVX2, the only requirement of
+            // `run_avx2`; its body is the portable one, compiled for AVX2.
+            return unsafe { self.run_avx2(posterior, max_iterations) };
+        }
+        self.iterate(posterior, max_iterations)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn run_avx2(&self, posterior: &mut [i16], max_iterations: usize) -> (bool, usize) {
+        self.iterate(posterior, max_iterations)
+    }
+
+    #[inline(always)]
+    fn iterate(&self, posterior: &mut [i16], max_iterations: usize) -> (bool, usize) {
         let z = self.z;
-        let mut posterior = channel_llrs.to_vec();
         let blocks: usize = self.layers.iter().map(Vec::len).sum();
-        let mut check_messages = vec![0f32; blocks * z];
-        let mut extrinsic = vec![0f32; self.max_row_weight * z];
-        let (mut min1, mut min2) = (vec![0f32; z], vec![0f32; z]);
-        let (mut argmin, mut sign) = (vec![0u32; z], vec![0u32; z]);
+        let mut check_messages = vec![0i16; blocks * z];
+        let mut s = Scratch {
+            extrinsic: vec![0; self.max_row_weight * z],
+            min1: vec![0; z],
+            min2: vec![0; z],
+            argmin: vec![0; z],
+            sign: vec![0; z],
+        };
         let mut iterations = 0;
-        let mut unsatisfied = self.unsatisfied_checks(&posterior, &mut sign);
+        let mut unsatisfied = self.unsatisfied_checks(posterior, &mut s.sign);
         let (mut fewest, mut since_fewest) = (unsatisfied, 0);
         while unsatisfied > 0 && iterations < max_iterations && since_fewest < STALL_ITERATIONS {
             let mut offset = 0;
             for layer in &self.layers {
                 let messages = &mut check_messages[offset * z..(offset + layer.len()) * z];
                 offset += layer.len();
-                min1.fill(f32::MAX);
-                min2.fill(f32::MAX);
-                argmin.fill(0);
-                sign.fill(0);
-                // Variable-to-check: each posterior without this layer's last message.
-                for (b, &(k, shift)) in layer.iter().enumerate() {
-                    let t = &mut extrinsic[b * z..(b + 1) * z];
-                    let m = &messages[b * z..(b + 1) * z];
-                    for_shifted(&posterior[k * z..(k + 1) * z], shift, |i, p| {
-                        t[i] = p - m[i]
-                    });
-                    for i in 0..z {
-                        let a = t[i].abs();
-                        let less = a < min1[i];
-                        min2[i] = if less { min1[i] } else { min2[i].min(a) };
-                        min1[i] = if less { a } else { min1[i] };
-                        argmin[i] = if less { b as u32 } else { argmin[i] };
-                        sign[i] ^= t[i].to_bits() & SIGN_BIT;
-                    }
-                }
-                // Check-to-variable: sign of the others, smallest other magnitude, scaled.
-                for (b, &(k, shift)) in layer.iter().enumerate() {
-                    let t = &extrinsic[b * z..(b + 1) * z];
-                    let m = &mut messages[b * z..(b + 1) * z];
-                    for i in 0..z {
-                        let smallest_other = if argmin[i] == b as u32 {
-                            min2[i]
-                        } else {
-                            min1[i]
-                        };
-                        let magnitude = MIN_SUM_NORMALISATION * smallest_other;
-                        let s = sign[i] ^ (t[i].to_bits() & SIGN_BIT);
-                        m[i] = f32::from_bits(magnitude.to_bits() | s);
-                    }
-                    let column = &mut posterior[k * z..(k + 1) * z];
-                    let split = z - shift;
-                    for (i, p) in column[shift..].iter_mut().enumerate() {
-                        *p = t[i] + m[i];
-                    }
-                    for (i, p) in column[..shift].iter_mut().enumerate() {
-                        *p = t[split + i] + m[split + i];
-                    }
-                }
+                update_layer(layer, z, posterior, messages, &mut s);
             }
             iterations += 1;
-            unsatisfied = self.unsatisfied_checks(&posterior, &mut sign);
+            unsatisfied = self.unsatisfied_checks(posterior, &mut s.sign);
             if unsatisfied < fewest {
                 (fewest, since_fewest) = (unsatisfied, 0);
             } else {
                 since_fewest += 1;
             }
         }
-        Ok(DecodeOutcome {
-            bits: posterior.iter().map(|&l| u8::from(l < 0.0)).collect(),
-            syndrome_ok: unsatisfied == 0,
-            iterations,
-        })
+        (unsatisfied == 0, iterations)
     }
 
     /// Used check rows with an odd number of negative LLRs (`parity` is scratch).
-    fn unsatisfied_checks(&self, llrs: &[f32], parity: &mut [u32]) -> usize {
+    #[inline(always)]
+    fn unsatisfied_checks(&self, llrs: &[i16], parity: &mut [u16]) -> usize {
         let z = self.z;
         self.layers
             .iter()
             .map(|layer| {
                 parity.fill(0);
                 for &(k, shift) in layer {
-                    for_shifted(&llrs[k * z..(k + 1) * z], shift, |i, l| {
-                        parity[i] ^= u32::from(l < 0.0);
-                    });
+                    let column = &llrs[k * z..(k + 1) * z];
+                    let (head, tail) = parity.split_at_mut(z - shift);
+                    for (run, column_run) in [(head, &column[shift..]), (tail, &column[..shift])] {
+                        for (p, &l) in run.iter_mut().zip(column_run) {
+                            *p ^= (l as u16) >> 15;
+                        }
+                    }
                 }
-                parity.iter().map(|&p| p as usize).sum::<usize>()
+                parity.iter().map(|&p| usize::from(p)).sum::<usize>()
             })
             .sum()
+    }
+}
+
+/// One layer: variable-to-check messages (each posterior without this layer's last
+/// message), then check-to-variable (the sign of the others times their smallest
+/// magnitude, normalised) and the new posteriors. Adds saturate at the i16 range.
+#[inline(always)]
+fn update_layer(
+    layer: &[(usize, usize)],
+    z: usize,
+    posterior: &mut [i16],
+    messages: &mut [i16],
+    s: &mut Scratch,
+) {
+    s.min1.fill(MAGNITUDE_CAP);
+    s.min2.fill(MAGNITUDE_CAP);
+    s.argmin.fill(0);
+    s.sign.fill(0);
+    for (b, &(k, shift)) in layer.iter().enumerate() {
+        let t = &mut s.extrinsic[b * z..(b + 1) * z];
+        let m = &messages[b * z..(b + 1) * z];
+        let column = &posterior[k * z..(k + 1) * z];
+        let (t_head, t_tail) = t.split_at_mut(z - shift);
+        let (m_head, m_tail) = m.split_at(z - shift);
+        for (runs_t, runs_m, runs_p) in [
+            (t_head, m_head, &column[shift..]),
+            (t_tail, m_tail, &column[..shift]),
+        ] {
+            for ((tv, &mv), &pv) in runs_t.iter_mut().zip(runs_m).zip(runs_p) {
+                *tv = pv.saturating_sub(mv);
+            }
+        }
+        accumulate(
+            t,
+            b as u16,
+            &mut s.min1,
+            &mut s.min2,
+            &mut s.argmin,
+            &mut s.sign,
+        );
+    }
+    for (b, &(k, shift)) in layer.iter().enumerate() {
+        let t = &s.extrinsic[b * z..(b + 1) * z];
+        let m = &mut messages[b * z..(b + 1) * z];
+        check_to_variable(m, t, b as u16, &s.min1, &s.min2, &s.argmin, &s.sign);
+        let column = &mut posterior[k * z..(k + 1) * z];
+        let (column_head, column_tail) = column.split_at_mut(shift);
+        let (t_head, t_tail) = t.split_at(z - shift);
+        let (m_head, m_tail) = m.split_at(z - shift);
+        for (runs_p, runs_t, runs_m) in
+            [(column_tail, t_head, m_head), (column_head, t_tail, m_tail)]
+        {
+            for ((pv, &tv), &mv) in runs_p.iter_mut().zip(runs_t).zip(runs_m) {
+                *pv = tv.saturating_add(mv);
+            }
+        }
+    }
+}
+
+// The per-lane loops take their arrays as separate slice arguments and walk them with
+// zipped iterators: the compiler then knows they do not overlap and are equally long, and
+// vectorises them (fields of one struct reached through a `&mut` it cannot tell apart).
+
+/// Folds block `b`'s variable-to-check messages `t` into the two smallest magnitudes, the
+/// block holding the smallest, and the sign parity of each check row.
+#[inline(always)]
+fn accumulate(
+    t: &[i16],
+    b: u16,
+    min1: &mut [u16],
+    min2: &mut [u16],
+    argmin: &mut [u16],
+    sign: &mut [u16],
+) {
+    let mins = min1.iter_mut().zip(min2.iter_mut());
+    let rest = argmin.iter_mut().zip(sign.iter_mut());
+    for ((&tv, (m1, m2)), (am, sg)) in t.iter().zip(mins).zip(rest) {
+        let (a, old1, old2, old_arg) = (tv.unsigned_abs(), *m1, *m2, *am);
+        // Branch-free (min and max, one select) so that it vectorises.
+        *m2 = old2.min(old1.max(a));
+        *m1 = old1.min(a);
+        *am = if a < old1 { b } else { old_arg };
+        *sg ^= tv as u16;
+    }
+}
+
+/// Block `b`'s check-to-variable messages: the others' sign parity times their smallest
+/// magnitude, normalised.
+#[inline(always)]
+fn check_to_variable(
+    messages: &mut [i16],
+    t: &[i16],
+    b: u16,
+    min1: &[u16],
+    min2: &[u16],
+    argmin: &[u16],
+    sign: &[u16],
+) {
+    let mins = min1.iter().zip(min2);
+    let rest = argmin.iter().zip(sign);
+    for (((mv, &tv), (&m1, &m2)), (&am, &sg)) in messages.iter_mut().zip(t).zip(mins).zip(rest) {
+        let smallest_other = if am == b { m2 } else { m1 };
+        // At most 0.75 * 2^15, so it fits an i16.
+        let magnitude = normalise(smallest_other) as i16;
+        let negative = ((sg ^ tv as u16) >> 15) != 0;
+        *mv = if negative { -magnitude } else { magnitude };
     }
 }
 
@@ -670,6 +788,22 @@ mod tests {
             (STALL_ITERATIONS..MAX_ITERATIONS).contains(&out.iterations),
             "{} iterations",
             out.iterations
+        );
+        // The AVX2 build (when this CPU has it) and the portable one decode alike.
+        let mut noisy = llrs.clone();
+        for l in noisy.iter_mut().skip(2 * params.z).step_by(9) {
+            *l = -*l;
+        }
+        for input in [&noisy, &noise] {
+            let (mut portable, mut best) = (quantise(input), quantise(input));
+            let portable_outcome = decoder.iterate(&mut portable, MAX_ITERATIONS);
+            assert_eq!(decoder.run(&mut best, MAX_ITERATIONS), portable_outcome);
+            assert_eq!(best, portable);
+        }
+        // Huge and infinite LLRs saturate instead of wrapping.
+        assert_eq!(
+            quantise(&[1e9, -1e9, f32::INFINITY, -0.04, 0.04]),
+            [32767, -32767, 32767, -1, 1]
         );
         // Wrong length and NaN are errors.
         assert!(decoder.decode(&llrs[1..], 5).is_err());
