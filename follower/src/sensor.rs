@@ -205,11 +205,24 @@ impl ObstacleMemory {
 /// between a wall's ends, and the SemanticBC followers hit walls in 26-44% of the wall
 /// episodes (`swarm eval formation`, before this filter) while the same policy on
 /// steady estimates did not. Obstacles are static, so a detection is believed once it has
-/// been seen in recent frames (then kept: a wall piece that most frames merge with its
-/// neighbour is still there), and its position is the running mean of its sightings.
+/// been seen in recent frames, and its position is the running mean of its sightings.
 /// Measured (wall layout, N = 6, 5 dB, 20 episodes, the retrained-before-misses policy):
 /// episodes with a contact 35% with the newest frame alone, 25% with a three-frame
 /// confirmation, 10% with two frames and kept tracks.
+///
+/// The fusion rule (issue 21), each part for a failure `swarm eval belief` showed on walls:
+/// - **contradicted tracks are dropped**: a believed track loses weight in every frame that
+///   finds obstacles but none near it, and goes once its weight falls below
+///   [`Self::DROP`] (about ten such frames in a row for an obstacle seen in most frames; a
+///   box that merged two wall pieces in a few frames is not believed for ever). A frame
+///   that finds nothing at all contradicts nothing: it says more about the channel (a deep
+///   fade) than about the scene, so it leaves every weight as it was;
+/// - **duplicates are merged**: two tracks closer than half their radii's sum cannot be
+///   two obstacles (obstacles do not overlap), so they become one, at the mean of their
+///   sightings;
+/// - a moving estimate converges: a track's position is the running mean of its last
+///   [`Self::MEAN_WINDOW`] sightings, so it follows a detection that moves within the
+///   fusion distance.
 #[derive(Debug, Clone, Default)]
 pub struct BroadcastTracks {
     tracks: Vec<Track>,
@@ -218,8 +231,8 @@ pub struct BroadcastTracks {
 #[derive(Debug, Clone)]
 struct Track {
     estimate: ObstacleEstimate,
-    /// Once believed, kept: obstacles do not move, and a piece of a wall that most frames
-    /// merge with its neighbour is still there.
+    /// Believed (weight reached [`BroadcastTracks::CONFIRM`] and has not fallen below
+    /// [`BroadcastTracks::DROP`] since).
     confirmed: bool,
     /// Sightings, each frame's weight decayed by [`BroadcastTracks::DECAY`].
     weight: f64,
@@ -231,18 +244,27 @@ impl BroadcastTracks {
     /// Per-frame decay of a track's weight: an obstacle seen in every frame settles at 5.
     pub const DECAY: f64 = 0.8;
     /// Weight from which a track is believed: two frames in a row (0.8 + 1), or e.g. three
-    /// of five; believed tracks are kept.
+    /// of five.
     pub const CONFIRM: f64 = 1.5;
-    /// Tracks below this weight are dropped.
+    /// A believed track whose weight falls below this is dropped: from the 5 of an
+    /// obstacle seen in every frame that takes 11 contradicting frames in a row, from a
+    /// fresh confirmation (1.8) 6.
+    pub const DROP: f64 = 0.5;
+    /// Unbelieved tracks below this weight are dropped.
     const FORGET: f64 = 0.05;
     /// At most this many tracks (the weakest go first).
     pub const CAPACITY: usize = 64;
     /// The running mean weighs a new sighting at least 1 / this.
-    const MEAN_WINDOW: f64 = 10.0;
+    pub const MEAN_WINDOW: f64 = 10.0;
+    /// Two tracks closer than this share of their radii's sum are one obstacle.
+    pub const MERGE_SHARE: f64 = 0.5;
 
     /// Takes one frame's detections; each joins the nearest unmatched track within
-    /// `fusion_distance` or starts one.
+    /// `fusion_distance` or starts one; then contradicted tracks go and duplicates merge.
     pub fn update(&mut self, detections: &[ObstacleEstimate], fusion_distance: f64) {
+        if detections.is_empty() {
+            return;
+        }
         for t in &mut self.tracks {
             t.weight *= Self::DECAY;
         }
@@ -283,8 +305,15 @@ impl BroadcastTracks {
                 }
             }
         }
-        self.tracks
-            .retain(|t| t.confirmed || t.weight >= Self::FORGET);
+        self.tracks.retain(|t| {
+            let floor = if t.confirmed {
+                Self::DROP
+            } else {
+                Self::FORGET
+            };
+            t.weight >= floor
+        });
+        self.merge_duplicates();
         if self.tracks.len() > Self::CAPACITY {
             self.tracks.sort_by(|a, b| {
                 (b.confirmed, b.weight)
@@ -292,6 +321,35 @@ impl BroadcastTracks {
                     .unwrap_or(std::cmp::Ordering::Equal)
             });
             self.tracks.truncate(Self::CAPACITY);
+        }
+    }
+
+    /// Merges every pair of tracks closer than [`Self::MERGE_SHARE`] of their radii's sum
+    /// into one: position and radius weighted by sightings, weights added, believed if
+    /// either was.
+    fn merge_duplicates(&mut self) {
+        let mut i = 0;
+        while i < self.tracks.len() {
+            let mut j = i + 1;
+            while j < self.tracks.len() {
+                let (a, b) = (&self.tracks[i], &self.tracks[j]);
+                let limit = Self::MERGE_SHARE * (a.estimate.radius + b.estimate.radius);
+                if (a.estimate.center - b.estimate.center).norm() < limit {
+                    let b = self.tracks.swap_remove(j);
+                    let a = &mut self.tracks[i];
+                    let share = b.sightings / (a.sightings + b.sightings);
+                    a.estimate.center += (b.estimate.center - a.estimate.center) * share;
+                    a.estimate.radius += (b.estimate.radius - a.estimate.radius) * share;
+                    a.sightings = (a.sightings + b.sightings).min(Self::MEAN_WINDOW);
+                    a.weight += b.weight;
+                    a.confirmed |= b.confirmed || a.weight >= Self::CONFIRM;
+                    // The merged track may now be near one already passed over.
+                    j = i + 1;
+                } else {
+                    j += 1;
+                }
+            }
+            i += 1;
         }
     }
 
@@ -428,22 +486,117 @@ mod tests {
         );
         // A detection seen in alternate frames only gets there too.
         for k in 0..6 {
-            let seen = if k % 2 == 0 { vec![at(2.0)] } else { vec![] };
+            let seen = if k % 2 == 0 {
+                vec![at(0.0), at(2.0)]
+            } else {
+                vec![at(0.0)]
+            };
             t.update(&seen, 0.3);
         }
         assert_eq!(t.confirmed().len(), 2);
-        // Believed obstacles are kept when the frames stop showing them; ghosts go.
+        for _ in 0..10 {
+            t.update(&[at(0.0), at(2.0)], 0.3);
+        }
+        assert_eq!(t.tracks.len(), 2, "the unconfirmed ghost was forgotten");
+        // Frames that find nothing at all (a deep fade) contradict nothing.
         for _ in 0..30 {
             t.update(&[], 0.3);
         }
         assert_eq!(t.confirmed().len(), 2);
-        assert_eq!(t.tracks.len(), 2, "the unconfirmed ghost was forgotten");
-        // Two detections near one track: the second starts its own.
+        // Two detections near one track, a piece of a wall apart: the second starts its
+        // own, and both stay.
         let mut u = BroadcastTracks::default();
         for _ in 0..3 {
-            u.update(&[at(0.0), at(0.2)], 0.3);
+            u.update(&[at(0.0), at(0.55)], 0.6);
         }
         assert_eq!(u.confirmed().len(), 2);
+    }
+
+    #[test]
+    fn a_contradicted_track_is_dropped() {
+        let at = |x: f64| ObstacleEstimate {
+            center: Vector2::new(x, 0.0),
+            radius: 0.25,
+        };
+        let mut t = BroadcastTracks::default();
+        for _ in 0..5 {
+            t.update(&[at(0.0), at(3.0)], 0.3);
+        }
+        assert_eq!(t.confirmed().len(), 2);
+        // Frames keep finding the obstacle at 3 and nothing at 0. Weight 3.36 after five
+        // sightings, 0.8 per contradicting frame: above 0.5 for 8 frames, below after 9.
+        for _ in 0..8 {
+            t.update(&[at(3.0)], 0.3);
+        }
+        assert_eq!(t.confirmed().len(), 2, "not dropped on a few misses");
+        t.update(&[at(3.0)], 0.3);
+        let left = t.confirmed();
+        assert_eq!(left.len(), 1, "dropped once contradicted for long");
+        assert!((left[0].center.x - 3.0).abs() < 1e-9);
+        // A piece seen in every other frame is kept (its weight stays near 2.5).
+        let mut u = BroadcastTracks::default();
+        for k in 0..40 {
+            let seen = if k % 2 == 0 {
+                vec![at(0.0), at(3.0)]
+            } else {
+                vec![at(3.0)]
+            };
+            u.update(&seen, 0.3);
+        }
+        assert_eq!(u.confirmed().len(), 2);
+    }
+
+    #[test]
+    fn a_moving_estimate_converges() {
+        let at = |x: f64| ObstacleEstimate {
+            center: Vector2::new(x, 0.0),
+            radius: 0.25,
+        };
+        let mut t = BroadcastTracks::default();
+        for _ in 0..10 {
+            t.update(&[at(0.0)], 0.3);
+        }
+        // The detections move 0.2 m (within the fusion distance) and stay there: the
+        // running mean follows, its error shrinking by 0.9 a frame.
+        let mut errors = Vec::new();
+        for _ in 0..30 {
+            t.update(&[at(0.2)], 0.3);
+            let c = t.confirmed();
+            assert_eq!(c.len(), 1);
+            errors.push((c[0].center.x - 0.2).abs());
+        }
+        assert!(errors.windows(2).all(|w| w[1] < w[0]), "{errors:?}");
+        assert!(errors[29] < 0.01, "{errors:?}");
+    }
+
+    #[test]
+    fn a_duplicate_is_merged() {
+        let at = |x: f64| ObstacleEstimate {
+            center: Vector2::new(x, 0.0),
+            radius: 0.25,
+        };
+        // Every frame finds one obstacle twice, 0.2 m apart (closer than half its
+        // diameter): one track, between the two.
+        let mut t = BroadcastTracks::default();
+        for _ in 0..4 {
+            t.update(&[at(0.0), at(0.2)], 0.3);
+        }
+        let c = t.confirmed();
+        assert_eq!(c.len(), 1, "{c:?}");
+        assert!((c[0].center.x - 0.1).abs() < 0.06, "{:?}", c[0].center);
+        assert_eq!(t.tracks.len(), 1);
+        // Two believed tracks that drift together merge too: weights add, still believed.
+        let mut u = BroadcastTracks::default();
+        for _ in 0..3 {
+            u.update(&[at(0.0), at(0.4)], 0.3);
+        }
+        assert_eq!(u.confirmed().len(), 2);
+        for _ in 0..10 {
+            u.update(&[at(0.1), at(0.25)], 0.3);
+        }
+        let c = u.confirmed();
+        assert_eq!(c.len(), 1, "{c:?}");
+        assert!((0.1..0.25).contains(&c[0].center.x), "{:?}", c[0].center);
     }
 
     #[test]
