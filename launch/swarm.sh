@@ -4,6 +4,7 @@
 # config/default.toml, [launch]); the others re-form the pattern for N-1.
 #
 #   launch/swarm.sh [N] [extra `swarm run` options, e.g. --seed 3 --no-kill]
+#   launch/swarm.sh 8 --hosts 3     # over three simulated hosts with zenoh tunnels (root)
 #
 # Leaves runs/<date>-<time>-n<N>/ (UTC, as every `swarm run` names its directory): logs/<process>.log, trajectory.png, trajectory.csv,
 # trajectory.bin (the world's record), images/ (the leader's and follower 0's image logs),
@@ -19,4 +20,10 @@ if ! [[ "$n" =~ ^[0-9]+$ ]]; then
 fi
 command -v cargo >/dev/null || { echo "cargo not found: install Rust (https://rustup.rs)" >&2; exit 2; }
 cargo build --release --workspace --bins --quiet
+for a in "$@"; do
+    if [[ $a == --hosts || $a == --hosts=* ]]; then
+        # Across simulated hosts: the tunnel, a workspace of its own (tunnel/Cargo.toml).
+        cargo build --release --quiet --manifest-path tunnel/Cargo.toml --target-dir target/tunnel
+    fi
+done
 exec target/release/swarm run --followers "$n" "$@"

@@ -78,6 +78,7 @@ pub async fn lockstep(
                 progress: false,
                 // The benchmark times the lockstep, not the recording.
                 record_images: false,
+                hosts: None,
                 ..base.clone()
             };
             eprintln!("bench: {label}, {n} followers, {ticks} ticks ...");

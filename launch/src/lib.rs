@@ -15,6 +15,7 @@
 //! physics or decides an action itself; it holds no training or evaluation code.
 
 pub mod bench;
+pub mod hosts;
 pub mod monitor;
 pub mod recording;
 pub mod report;

@@ -5,7 +5,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use ipc_types::{Instance, SwarmConfig};
 use launch::report::RunReport;
-use launch::supervisor::{self, KillPlan, SwarmSpec};
+use launch::supervisor::{self, HostKillPlan, KillPlan, SwarmSpec};
 use std::path::{Path, PathBuf};
 use world::record::RunRecord;
 
@@ -84,6 +84,8 @@ enum Cmd {
         /// Follower controller, overriding `controller.kind`: classical or policy.
         #[arg(long)]
         controller: Option<String>,
+        #[command(flatten)]
+        hosts: HostArgs,
     },
     /// Pictures of the leader's aerial and semantic image and the raw scheme's reconstructions.
     Render {
@@ -314,6 +316,7 @@ fn base_spec(common: &Common, followers: usize, run_dir: PathBuf) -> Result<Swar
         leader: true,
         progress: true,
         record_images: false,
+        hosts: None,
     })
 }
 
@@ -324,17 +327,106 @@ fn write_figures(rec: &RunRecord, run_dir: &Path) -> Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    // The simulated hosts are made, and this process moved into host 0, before the runtime
+    // starts any thread: only a single-threaded process may change its mount namespace.
+    let hosts = match &cli.cmd {
+        Cmd::Run { hosts, .. } if hosts.hosts.is_some() => match make_hosts(hosts) {
+            Ok(set) => Some(set),
+            Err(e) => return ipc_types::process::exit_status(Err(e)),
+        },
+        _ => None,
+    };
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build();
-    match runtime {
-        Ok(rt) => ipc_types::process::exit_status(rt.block_on(run())),
+    let status = match runtime {
+        Ok(rt) => ipc_types::process::exit_status(rt.block_on(run(cli, hosts.as_ref()))),
         Err(e) => ipc_types::process::exit_status(Err(e)),
-    }
+    };
+    // Dropping the set removes the hosts (also after an error).
+    drop(hosts);
+    status
 }
 
-async fn run() -> Result<()> {
-    match Cli::parse().cmd {
+/// `swarm run --hosts`: the simulated hosts (issue 19, `launch::hosts`).
+#[derive(Debug, Clone, clap::Args)]
+struct HostArgs {
+    /// Run over this many simulated hosts (network + mount namespaces, needs root): world
+    /// and leader on host 0, the followers spread over the others, one zenoh tunnel per
+    /// host. Without it everything shares this machine's shared memory, with no tunnel.
+    #[arg(long)]
+    hosts: Option<usize>,
+    /// Name prefix of the hosts' network namespaces.
+    #[arg(long, default_value = "sbc")]
+    host_prefix: String,
+    /// SIGKILL every process of this host (its tunnel and followers) at --kill-host-at-tick.
+    #[arg(long, requires = "kill_host_at_tick")]
+    kill_host: Option<usize>,
+    #[arg(long, requires = "kill_host")]
+    kill_host_at_tick: Option<u64>,
+    /// SIGKILL this host's tunnel at --kill-tunnel-at-tick; the launcher restarts it.
+    #[arg(long, requires = "kill_tunnel_at_tick")]
+    kill_tunnel: Option<usize>,
+    #[arg(long, requires = "kill_tunnel")]
+    kill_tunnel_at_tick: Option<u64>,
+    /// The tunnels' propagation period (ms).
+    #[arg(long, default_value_t = 1)]
+    tunnel_propagate_ms: u64,
+    /// The tunnels' service discovery period (ms).
+    #[arg(long, default_value_t = 500)]
+    tunnel_discover_ms: u64,
+}
+
+fn make_hosts(args: &HostArgs) -> Result<launch::hosts::HostSet> {
+    let n = args.hosts.unwrap_or(0);
+    let set = launch::hosts::HostSet::create(&args.host_prefix, n)?;
+    set.enter_host0()?;
+    Ok(set)
+}
+
+fn hosts_spec(
+    args: &HostArgs,
+    set: &launch::hosts::HostSet,
+    bin_dir: &Path,
+) -> Result<launch::supervisor::HostsSpec> {
+    let tunnel_bin = launch::hosts::tunnel_binary(bin_dir).with_context(|| {
+        format!(
+            "--hosts needs the tunnel binary swarm-tunnel beside {} or in target/tunnel/release              (cargo build --release --manifest-path tunnel/Cargo.toml --target-dir target/tunnel;              launch/swarm.sh does it)",
+            bin_dir.display()
+        )
+    })?;
+    let plan =
+        |host: Option<usize>, tick: Option<u64>, what: &str| -> Result<Option<HostKillPlan>> {
+            match (host, tick) {
+                (Some(host), Some(tick)) => {
+                    anyhow::ensure!(
+                        (1..set.len()).contains(&host),
+                        "--{what} {host}: a follower host, 1..{}",
+                        set.len() - 1
+                    );
+                    Ok(Some(HostKillPlan { tick, host }))
+                }
+                _ => Ok(None),
+            }
+        };
+    anyhow::ensure!(
+        args.tunnel_propagate_ms >= 1 && args.tunnel_discover_ms >= args.tunnel_propagate_ms,
+        "--tunnel-propagate-ms must be >= 1 and --tunnel-discover-ms >= it"
+    );
+    let cwd = std::env::current_dir().context("the working directory")?;
+    Ok(launch::supervisor::HostsSpec {
+        enter: (0..set.len()).map(|k| set.enter_args(k, &cwd)).collect(),
+        tunnel_bin,
+        propagate_ms: args.tunnel_propagate_ms,
+        discover_ms: args.tunnel_discover_ms,
+        kill_host: plan(args.kill_host, args.kill_host_at_tick, "kill-host")?,
+        kill_tunnel: plan(args.kill_tunnel, args.kill_tunnel_at_tick, "kill-tunnel")?,
+    })
+}
+
+async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> {
+    match cli.cmd {
         Cmd::Run {
             common,
             followers,
@@ -353,6 +445,7 @@ async fn run() -> Result<()> {
             digital_budget,
             extraction,
             controller,
+            hosts,
         } => {
             let run_dir = run_dir.unwrap_or_else(|| {
                 PathBuf::from("runs").join(run_id.unwrap_or_else(|| default_run_id(followers)))
@@ -397,6 +490,15 @@ async fn run() -> Result<()> {
             spec.max_ticks = max_ticks;
             spec.leader = !no_leader;
             spec.record_images = true;
+            if let Some(set) = host_set {
+                let h = hosts_spec(&hosts, set, &spec.bin_dir)?;
+                anyhow::ensure!(
+                    followers >= set.len() - 1,
+                    "--hosts {}: at least one follower per follower host ({followers} followers)",
+                    set.len()
+                );
+                spec.hosts = Some(h);
+            }
             let tick = kill_at_tick.unwrap_or(spec.config.launch.kill_at_tick);
             if !no_kill && tick > 0 {
                 let id = kill_id.unwrap_or(followers / 2);
@@ -458,7 +560,13 @@ async fn run() -> Result<()> {
             }
             match report.exit_code(outcome.interrupted) {
                 0 => Ok(()),
-                code => std::process::exit(code.into()),
+                code => {
+                    // process::exit skips destructors: remove the hosts first.
+                    if let Some(set) = host_set {
+                        set.remove();
+                    }
+                    std::process::exit(code.into())
+                }
             }
         }
         Cmd::Export {

@@ -5,7 +5,7 @@
 //! and how each ended). A death the launcher did not cause is *unexpected*, whatever the
 //! formations did, and [`RunReport::exit_code`] says so.
 
-use crate::supervisor::{KillEvent, LauncherSignal, ProcessEnd, SwarmOutcome};
+use crate::supervisor::{HostKillPlan, KillEvent, LauncherSignal, ProcessEnd, SwarmOutcome};
 use ipc_types::ActionMode;
 use serde::Serialize;
 use std::os::unix::process::ExitStatusExt;
@@ -103,6 +103,12 @@ pub struct RunReport {
     pub ticks_to_formation: Option<u64>,
     /// The launcher's own fault, if it happened.
     pub fault_injection: Option<KillEvent>,
+    /// Across hosts (issue 19): the host whose tunnel and followers the launcher SIGKILLed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub host_lost: Option<HostKillPlan>,
+    /// Across hosts: tunnels that exited and were restarted (host, tick).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub tunnel_restarts: Vec<HostKillPlan>,
     /// Every follower death the world recorded, in order.
     pub deaths: Vec<FollowerDeath>,
     /// Whether the launcher started a leader.
@@ -229,7 +235,9 @@ impl RunReport {
                 let end = outcome.followers.get(d.id).copied().unwrap_or_default();
                 let by_fault = outcome
                     .killed
-                    .is_some_and(|kill| kill.id == d.id && d.tick >= kill.tick);
+                    .is_some_and(|kill| kill.id == d.id && d.tick >= kill.tick)
+                    || (end.signalled == Some(LauncherSignal::FaultInjection)
+                        && outcome.host_killed.is_some_and(|h| d.tick >= h.tick));
                 let cause = if by_fault || end.signalled == Some(LauncherSignal::Interrupt) {
                     DeathCause::Launcher
                 } else {
@@ -344,6 +352,8 @@ impl RunReport {
             channel: format!("{:?} {} dB", c.channel.kind, c.channel.snr_db),
             ticks_to_formation,
             fault_injection: outcome.killed,
+            host_lost: outcome.host_killed,
+            tunnel_restarts: outcome.tunnel_restarts.clone(),
             deaths,
             leader_started: outcome.leader.is_some(),
             leader,
@@ -472,6 +482,18 @@ impl RunReport {
                     k.id, k.tick
                 );
             }
+        }
+        if let Some(h) = self.host_lost {
+            out += &format!(
+                "  tick {}: host {} lost (the launcher SIGKILLed its tunnel and followers)\n",
+                h.tick, h.host
+            );
+        }
+        for t in &self.tunnel_restarts {
+            out += &format!(
+                "  tick {}: host {}'s tunnel exited and was restarted\n",
+                t.tick, t.host
+            );
         }
         out += &self.leader_text();
         out += &format!(
@@ -744,6 +766,8 @@ mod tests {
             interrupted: false,
             record_path: "unused".into(),
             monitor_rejected_states: 0,
+            host_killed: None,
+            tunnel_restarts: Vec::new(),
         }
     }
 

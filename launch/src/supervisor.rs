@@ -57,6 +57,56 @@ pub struct SwarmSpec {
     /// Have the leader and follower 0 write the images they encoded and decoded to
     /// `images/leader.bin` and `images/follower-0.bin` in the run directory.
     pub record_images: bool,
+    /// Simulated hosts (issue 19); `None`: every process on this machine's shared memory,
+    /// no tunnel.
+    pub hosts: Option<HostsSpec>,
+}
+
+/// The swarm over simulated hosts: world and leader on host 0 (where the supervisor itself
+/// runs), follower k on host `1 + k mod (hosts - 1)`, one tunnel per host.
+#[derive(Debug, Clone)]
+pub struct HostsSpec {
+    /// Per host, the `nsenter` arguments that start a program there
+    /// ([`crate::hosts::HostSet::enter_args`]).
+    pub enter: Vec<Vec<String>>,
+    /// The `swarm-tunnel` binary.
+    pub tunnel_bin: PathBuf,
+    /// The tunnels' propagation and discovery periods (ms).
+    pub propagate_ms: u64,
+    pub discover_ms: u64,
+    /// SIGKILL every process of one host at a tick (the host's loss).
+    pub kill_host: Option<HostKillPlan>,
+    /// SIGKILL one host's tunnel at a tick; the supervisor restarts it.
+    pub kill_tunnel: Option<HostKillPlan>,
+}
+
+impl HostsSpec {
+    /// The host follower `k` runs on.
+    pub fn host_of_follower(&self, k: usize) -> usize {
+        1 + k % (self.enter.len() - 1).max(1)
+    }
+
+    /// The zenoh endpoints of host `k`'s tunnel: (listen, connect).
+    pub fn endpoints(&self, k: usize) -> (String, Vec<String>) {
+        use crate::hosts::{HostSet, TUNNEL_PORT};
+        if k == 0 {
+            (format!("tcp/0.0.0.0:{TUNNEL_PORT}"), Vec::new())
+        } else {
+            (
+                format!("tcp/{}:{TUNNEL_PORT}", HostSet::address(k, 0)),
+                vec![format!("tcp/{}:{TUNNEL_PORT}", HostSet::address(0, k))],
+            )
+        }
+    }
+}
+
+/// Something done to one host at a world tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct HostKillPlan {
+    /// World tick.
+    pub tick: u64,
+    /// Host index (>= 1: host 0 holds the world).
+    pub host: usize,
 }
 
 /// A follower the supervisor killed.
@@ -116,6 +166,10 @@ pub struct SwarmOutcome {
     pub record_path: PathBuf,
     /// World states the launcher's monitor refused as malformed.
     pub monitor_rejected_states: u64,
+    /// The host whose processes were all SIGKILLed, and when.
+    pub host_killed: Option<HostKillPlan>,
+    /// Tunnels that exited during the run and were restarted: (host, world tick).
+    pub tunnel_restarts: Vec<HostKillPlan>,
 }
 
 /// Why the run could not be started.
@@ -174,16 +228,18 @@ impl Proc {
     }
 }
 
-fn spawn(
+/// Starts `path` with `args` on host `host` (`None`: here), its stderr appended to
+/// `<logs>/<name>.log`.
+fn spawn_at(
     spec: &SwarmSpec,
     logs: &Path,
     name: &str,
-    binary: &str,
+    path: &Path,
     args: &[String],
+    host: Option<usize>,
 ) -> Result<Proc, SuperviseError> {
-    let path = spec.bin_dir.join(binary);
     if !path.is_file() {
-        return Err(SuperviseError::MissingBinary(path));
+        return Err(SuperviseError::MissingBinary(path.to_path_buf()));
     }
     let log = std::fs::OpenOptions::new()
         .create(true)
@@ -193,7 +249,20 @@ fn spawn(
             path: logs.display().to_string(),
             source,
         })?;
-    let child = Command::new(&path)
+    // Host 0 is where the supervisor runs: no nsenter needed there.
+    let enter = match (&spec.hosts, host) {
+        (Some(h), Some(k)) if k > 0 => Some(&h.enter[k]),
+        _ => None,
+    };
+    let mut command = match enter {
+        Some(e) => {
+            let mut c = Command::new("nsenter");
+            c.args(e).arg(path);
+            c
+        }
+        None => Command::new(path),
+    };
+    let child = command
         .args(args)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
@@ -204,12 +273,58 @@ fn spawn(
             name: name.to_string(),
             source,
         })?;
-    info!(process = name, pid = child.id(), "spawned");
+    info!(process = name, pid = child.id(), host = ?host, "spawned");
     Ok(Proc {
         name: name.to_string(),
         child,
         end: ProcessEnd::default(),
     })
+}
+
+fn spawn(
+    spec: &SwarmSpec,
+    logs: &Path,
+    name: &str,
+    binary: &str,
+    args: &[String],
+    host: Option<usize>,
+) -> Result<Proc, SuperviseError> {
+    spawn_at(spec, logs, name, &spec.bin_dir.join(binary), args, host)
+}
+
+/// Starts host `k`'s tunnel.
+fn spawn_tunnel(
+    spec: &SwarmSpec,
+    hosts: &HostsSpec,
+    logs: &Path,
+    k: usize,
+) -> Result<Proc, SuperviseError> {
+    let (listen, connect) = hosts.endpoints(k);
+    let mut args = vec![
+        "--instance".into(),
+        spec.instance.as_str().to_string(),
+        "--host".into(),
+        format!("host-{k}"),
+        "--listen".into(),
+        listen,
+        "--propagate-ms".into(),
+        hosts.propagate_ms.to_string(),
+        "--discover-ms".into(),
+        hosts.discover_ms.to_string(),
+    ];
+    for c in connect {
+        args.extend(["--connect".into(), c]);
+    }
+    // Its tracing lines and iceoryx2's own (the tunnel has the console logger, see
+    // tunnel/Cargo.toml) both go to stderr: one log file, `tunnel-<k>.log`.
+    spawn_at(
+        spec,
+        logs,
+        &format!("tunnel-{k}"),
+        &hosts.tunnel_bin,
+        &args,
+        Some(k),
+    )
 }
 
 async fn recv(s: &mut Option<tokio::signal::unix::Signal>) {
@@ -270,7 +385,15 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     if let Some(t) = spec.max_ticks {
         world_args.extend(["--max-ticks".into(), t.to_string()]);
     }
-    let mut world = spawn(spec, &logs, "world", "world", &world_args)?;
+    // Tunnels first: a tunnel discovers services every `discover_ms`, and a frame sent
+    // before the far side's tunnel has opened its service is lost.
+    let mut tunnels = Vec::new();
+    if let Some(h) = &spec.hosts {
+        for k in 0..h.enter.len() {
+            tunnels.push(spawn_tunnel(spec, h, &logs, k)?);
+        }
+    }
+    let mut world = spawn(spec, &logs, "world", "world", &world_args, Some(0))?;
     let image_log = |name: &str| -> Vec<String> {
         if spec.record_images {
             vec![
@@ -284,7 +407,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     let mut leader = if spec.leader {
         let mut a = common(&[]);
         a.extend(image_log("leader"));
-        Some(spawn(spec, &logs, "leader", "leader", &a)?)
+        Some(spawn(spec, &logs, "leader", "leader", &a, Some(0))?)
     } else {
         None
     };
@@ -309,12 +432,14 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
             // multiply the disk traffic without showing more.
             a.extend(image_log("follower-0"));
         }
+        let host = spec.hosts.as_ref().map(|h| h.host_of_follower(k));
         followers.push(spawn(
             spec,
             &logs,
             &format!("follower-{k}"),
             "follower",
             &a,
+            host,
         )?);
     }
 
@@ -323,6 +448,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     let mut sigint = signal(SignalKind::interrupt()).ok();
     let mut sigterm = signal(SignalKind::terminate()).ok();
     let mut killed = None;
+    let (mut host_killed, mut tunnel_killed, mut tunnel_restarts) = (None, false, Vec::new());
     let mut interrupted = false;
     let mut last_report = 0u64;
     let mut ticker = tokio::time::interval(Duration::from_millis(20));
@@ -363,6 +489,68 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
                 p.tick, p.formation_size, p.formation_error
             );
         }
+        if let Some(h) = &spec.hosts {
+            if let (Some(plan), None) = (h.kill_host, host_killed) {
+                if p.started && p.tick >= plan.tick {
+                    warn!(
+                        host = plan.host,
+                        tick = p.tick,
+                        "fault injection: SIGKILL to every process of the host"
+                    );
+                    if spec.progress {
+                        println!(
+                            "tick {:>4}: SIGKILL host {} (its tunnel and followers)",
+                            p.tick, plan.host
+                        );
+                    }
+                    if let Some(t) = tunnels.get_mut(plan.host) {
+                        t.signal(Signal::SIGKILL, LauncherSignal::FaultInjection);
+                    }
+                    for (k, f) in followers.iter_mut().enumerate() {
+                        if h.host_of_follower(k) == plan.host {
+                            f.signal(Signal::SIGKILL, LauncherSignal::FaultInjection);
+                        }
+                    }
+                    host_killed = Some(HostKillPlan {
+                        tick: p.tick,
+                        host: plan.host,
+                    });
+                }
+            }
+            if let (Some(plan), false) = (h.kill_tunnel, tunnel_killed) {
+                if p.started && p.tick >= plan.tick {
+                    warn!(
+                        host = plan.host,
+                        tick = p.tick,
+                        "fault injection: SIGKILL to the host's tunnel"
+                    );
+                    if spec.progress {
+                        println!("tick {:>4}: SIGKILL host {}'s tunnel", p.tick, plan.host);
+                    }
+                    if let Some(t) = tunnels.get_mut(plan.host) {
+                        t.signal(Signal::SIGKILL, LauncherSignal::FaultInjection);
+                    }
+                    tunnel_killed = true;
+                }
+            }
+            for (k, t) in tunnels.iter_mut().enumerate() {
+                t.poll(p.tick);
+                let lost_with_host = host_killed.is_some_and(|d| d.host == k);
+                if !t.running() && !lost_with_host {
+                    // Reaped: wait on it so the restart below does not leave a zombie.
+                    let _ = t.child.wait().await;
+                    warn!(host = k, tick = p.tick, status = ?t.end.status, "tunnel exited: restarting it");
+                    if spec.progress {
+                        println!("tick {:>4}: host {k}'s tunnel exited, restarted", p.tick);
+                    }
+                    *t = spawn_tunnel(spec, h, &logs, k)?;
+                    tunnel_restarts.push(HostKillPlan {
+                        tick: p.tick,
+                        host: k,
+                    });
+                }
+            }
+        }
         world.poll(p.tick);
         for f in followers.iter_mut() {
             f.poll(p.tick);
@@ -377,6 +565,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
 
     // Shutdown: SIGTERM to whoever is left (all of them when interrupted), then reap with a
     // grace period, then SIGKILL.
+    // Tunnels last: a follower's final summary still crosses while they run.
     let mut procs: Vec<&mut Proc> = std::iter::once(&mut world)
         .chain(leader.as_mut())
         .chain(followers.iter_mut())
@@ -400,6 +589,11 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
             }
         }
     }
+    for t in tunnels.iter_mut() {
+        t.signal(Signal::SIGTERM, LauncherSignal::Interrupt);
+        let _ = tokio::time::timeout(GRACE, t.child.wait()).await;
+        let _ = t.child.kill().await;
+    }
     stop.store(true, Ordering::Relaxed);
     let monitor_rejected_states = match monitor.await {
         Ok(Ok(n)) => n,
@@ -420,5 +614,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         interrupted,
         record_path,
         monitor_rejected_states,
+        host_killed,
+        tunnel_restarts,
     })
 }

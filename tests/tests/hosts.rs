@@ -1,0 +1,260 @@
+//! End-to-end across simulated hosts (issue 19): `swarm run --hosts 3`, each host its own
+//! network and mount namespace, one zenoh tunnel per host. These need root and a kernel
+//! with network namespaces; where either is missing each test says why and passes without
+//! running (CI runs as root, so there they run).
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+use swarm_tests::*;
+
+/// Why the simulated hosts cannot be made here, if they cannot.
+fn hosts_unavailable() -> Option<String> {
+    if !nix::unistd::geteuid().is_root() {
+        return Some("not root".into());
+    }
+    let probe = format!("sbcprobe{}", std::process::id());
+    let made = Command::new("ip")
+        .args(["netns", "add", &probe])
+        .stderr(Stdio::null())
+        .status();
+    match made {
+        Ok(s) if s.success() => {
+            let _ = Command::new("ip")
+                .args(["netns", "delete", &probe])
+                .status();
+            None
+        }
+        Ok(_) => Some("`ip netns add` failed: no network namespaces here".into()),
+        Err(e) => Some(format!("no `ip` (iproute2): {e}")),
+    }
+}
+
+macro_rules! need_hosts {
+    () => {
+        if let Some(why) = hosts_unavailable() {
+            eprintln!("skipped: simulated hosts unavailable ({why})");
+            return;
+        }
+        if launch_tunnel().is_none() {
+            panic!(
+                "the tunnel binary is missing: cargo build --release --manifest-path \
+                 tunnel/Cargo.toml --target-dir target/tunnel (launch/test.sh does it)"
+            );
+        }
+    };
+}
+
+/// The tunnel binary where `launch/test.sh` builds it.
+fn launch_tunnel() -> Option<std::path::PathBuf> {
+    let p = bin_dir().parent()?.join("tunnel/release/swarm-tunnel");
+    p.is_file().then_some(p)
+}
+
+/// A host-name prefix of this test process's own.
+fn prefix(tag: &str) -> String {
+    format!("{tag}{}", std::process::id() % 100_000)
+}
+
+/// The network namespaces named `<prefix>-<k>` that exist.
+fn namespaces(prefix: &str) -> Vec<String> {
+    let out = Command::new("ip").args(["netns", "list"]).output().unwrap();
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| l.split_whitespace().next())
+        .filter(|n| n.starts_with(&format!("{prefix}-")))
+        .map(str::to_string)
+        .collect()
+}
+
+fn summary(dir: &std::path::Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary.json");
+    serde_json::from_str(&text).unwrap()
+}
+
+fn log(dir: &std::path::Path, name: &str) -> String {
+    std::fs::read_to_string(dir.join("logs").join(format!("{name}.log"))).unwrap_or_default()
+}
+
+#[test]
+fn three_hosts_form_lose_a_host_and_the_rest_reform() {
+    need_hosts!();
+    let _g = serial();
+    let dir = scratch("hosts-kill");
+    let pre = prefix("hk");
+    let (status, out) = run_launcher(&[
+        "--followers",
+        "6",
+        "--hosts",
+        "3",
+        "--host-prefix",
+        &pre,
+        "--kill-host",
+        "2",
+        "--kill-host-at-tick",
+        "150",
+        "--no-kill",
+        "--max-ticks",
+        "350",
+        "--instance",
+        &instance("hk"),
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(status.success(), "{out}");
+    let s = summary(&dir);
+    assert_eq!(s["success"], true, "{out}");
+    assert_eq!(s["unexpected_deaths"], 0, "{out}");
+    assert_eq!(s["host_lost"]["host"], 2, "{out}");
+    // Followers 1, 3, 5 ran on host 2 (follower k on host 1 + k mod 2): each declared dead
+    // by missed deadlines (across hosts the world cannot see a node die), by the launcher.
+    let deaths = s["deaths"].as_array().unwrap();
+    let mut dead: Vec<u64> = deaths.iter().map(|d| d["id"].as_u64().unwrap()).collect();
+    dead.sort_unstable();
+    assert_eq!(dead, [1, 3, 5], "{out}");
+    for d in deaths {
+        assert_eq!(d["cause"], "launcher", "{d}");
+        assert!(d["reason"].as_str().unwrap().contains("missed"), "{d}");
+        assert!(d["ticks_to_reform"].is_u64(), "re-formed: {d}");
+    }
+    assert!(s["ticks_to_formation"].as_u64().unwrap() < 150, "{out}");
+    assert_eq!(s["agent_collisions"], 0);
+    assert_eq!(s["obstacle_collisions"], 0);
+    // One log per process and per tunnel, the host in the tunnel's lines.
+    for k in [0, 1] {
+        let t = log(&dir, &format!("tunnel-{k}"));
+        assert!(t.contains("summary: tunnel stopped"), "tunnel-{k}:\n{t}");
+        assert!(t.contains(&format!("host=host-{k}")), "tunnel-{k}:\n{t}");
+    }
+    for name in ["world", "leader", "follower-0", "follower-2", "follower-4"] {
+        assert!(
+            log(&dir, name).contains("summary"),
+            "{name}.log has no summary"
+        );
+    }
+    assert!(
+        namespaces(&pre).is_empty(),
+        "hosts left behind: {:?}",
+        namespaces(&pre)
+    );
+}
+
+#[test]
+fn a_killed_tunnel_is_restarted_and_its_followers_stay_alive() {
+    need_hosts!();
+    let _g = serial();
+    let dir = scratch("hosts-tunnel");
+    let pre = prefix("ht");
+    let (status, out) = run_launcher(&[
+        "--followers",
+        "4",
+        "--hosts",
+        "3",
+        "--host-prefix",
+        &pre,
+        "--kill-tunnel",
+        "1",
+        "--kill-tunnel-at-tick",
+        "150",
+        "--no-kill",
+        "--max-ticks",
+        "350",
+        "--instance",
+        &instance("ht"),
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(status.success(), "{out}");
+    let s = summary(&dir);
+    assert_eq!(s["success"], true, "{out}");
+    let restarts = s["tunnel_restarts"].as_array().expect("tunnel_restarts");
+    assert_eq!(restarts.len(), 1, "{out}");
+    assert_eq!(restarts[0]["host"], 1);
+    // Back before the death deadline: nobody died.
+    assert!(s["deaths"].as_array().unwrap().is_empty(), "{out}");
+    assert!(namespaces(&pre).is_empty());
+}
+
+#[test]
+fn a_sigkilled_launcher_leaves_hosts_the_next_run_removes() {
+    need_hosts!();
+    let _g = serial();
+    let dir = scratch("hosts-relaunch");
+    let pre = prefix("hr");
+    let name = instance("hr");
+    let mut launcher = Command::new(bin_dir().join("swarm"))
+        .args(["run", "--bin-dir", bin_dir().to_str().unwrap()])
+        .args([
+            "--followers",
+            "2",
+            "--hosts",
+            "3",
+            "--host-prefix",
+            &pre,
+            "--no-kill",
+        ])
+        .args(["--instance", &name, "--run-dir", dir.to_str().unwrap()])
+        .current_dir(workspace_root())
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while !log(&dir, "world").contains("lockstep starts") && t0.elapsed() < Duration::from_secs(60)
+    {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    launcher.kill().unwrap();
+    launcher.wait().unwrap();
+    assert_eq!(
+        namespaces(&pre).len(),
+        3,
+        "a SIGKILLed launcher cannot clean up"
+    );
+    let dir2 = scratch("hosts-relaunch2");
+    let (status, out) = run_launcher(&[
+        "--followers",
+        "2",
+        "--hosts",
+        "3",
+        "--host-prefix",
+        &pre,
+        "--no-kill",
+        "--max-ticks",
+        "250",
+        "--instance",
+        &name,
+        "--run-dir",
+        dir2.to_str().unwrap(),
+    ]);
+    assert!(status.success(), "{out}");
+    assert_eq!(summary(&dir2)["success"], true, "{out}");
+    assert!(namespaces(&pre).is_empty());
+}
+
+#[test]
+fn without_root_hosts_are_refused_naming_what_is_missing() {
+    need_hosts!();
+    let out = Command::new("setpriv")
+        .args(["--reuid=65534", "--regid=65534", "--clear-groups"])
+        .arg(bin_dir().join("swarm"))
+        .args([
+            "run",
+            "--followers",
+            "2",
+            "--hosts",
+            "3",
+            "--host-prefix",
+            "nr",
+        ])
+        .current_dir(workspace_root())
+        .output();
+    let Ok(out) = out else {
+        eprintln!("skipped: no setpriv (util-linux) to drop privileges");
+        return;
+    };
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("needs root"), "{err}");
+    assert!(err.contains("CAP_NET_ADMIN"), "{err}");
+}
