@@ -15,6 +15,7 @@
 
 use crate::channel::Channel;
 use crate::controller::ClassicalController;
+use crate::delivery::Delivery;
 use crate::extract::ObstacleFinder;
 use crate::observation::ObstacleSource;
 use crate::policy::FormationPolicy;
@@ -139,6 +140,12 @@ pub struct FollowerSummary {
     pub safety_correction_max: f64,
     /// Reconstructions appended to the image log.
     pub recorded_images: u64,
+    /// The leader's frames sent while this follower listened (first id seen to last),
+    /// those of them received, and those received `delivery::LATE_TICKS` or more ticks
+    /// after their tick (`crate::delivery`).
+    pub broadcast_sent: u64,
+    pub broadcast_received: u64,
+    pub broadcast_late: u64,
     /// Mean CPU time per answered tick, by stage (`crate::timing`).
     pub cpu_us: StageTimes,
 }
@@ -264,6 +271,7 @@ pub fn run(
     let mut memory = ObstacleMemory::default();
     let mut tracks = BroadcastTracks::default();
     let mut gate = DecodeGate::from_config(cfg, id);
+    let mut delivery = Delivery::default();
     let (mut decode_time, mut act_time) = (Duration::ZERO, Duration::ZERO);
     let mut clock = StageClock::new();
     loop {
@@ -327,6 +335,7 @@ pub fn run(
             |e| {
                 bad_frames.record(&e);
             },
+            |h| delivery.record(h, tick),
         );
         if let Some((header, _)) = newest.as_ref().filter(|_| !gate.wants(tick)) {
             // Settled: this frame would not change the belief, but it proves the broadcast
@@ -477,5 +486,8 @@ pub fn run(
     s.rejected_frame_kinds = bad_frames.by_kind();
     s.rejected_states = bad_states.total();
     s.rejected_state_kinds = bad_states.by_kind();
+    s.broadcast_sent = delivery.sent();
+    s.broadcast_received = delivery.received();
+    s.broadcast_late = delivery.late();
     Ok(s)
 }

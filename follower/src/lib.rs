@@ -24,6 +24,7 @@ pub mod agent;
 pub mod channel;
 pub mod codec;
 pub mod controller;
+pub mod delivery;
 pub mod detector;
 pub mod digital;
 pub mod extract;

@@ -464,7 +464,8 @@ impl FrameReceiver {
 
     /// Of the frames taken off the bus at once, the one to decode: the newest by the world
     /// tick it was rendered from (the later one handed out on a tie) among those that pass
-    /// [`Self::check`]; each frame that fails it goes to `rejected`. Every frame is checked,
+    /// [`Self::check`] (each goes to `accepted`, for the delivery counts); each frame that
+    /// fails it goes to `rejected`. Every frame is checked,
     /// not only the last one handed out: with several publishers the last one is any
     /// publisher's (`ipc_types::services::FrameInbox::drain`), and a malformed frame must
     /// neither hide the leader's nor go uncounted.
@@ -473,12 +474,14 @@ impl FrameReceiver {
         frames: impl IntoIterator<Item = (BroadcastHeader, Vec<u8>)>,
         tick: u64,
         mut rejected: impl FnMut(FrameRejection),
+        mut accepted: impl FnMut(&BroadcastHeader),
     ) -> Option<(BroadcastHeader, Vec<u8>)> {
         let mut newest: Option<(BroadcastHeader, Vec<u8>)> = None;
         for (header, payload) in frames {
             match self.check(&header, &payload, tick) {
                 Err(e) => rejected(e),
                 Ok(_) => {
+                    accepted(&header);
                     if newest.as_ref().is_none_or(|(h, _)| header.tick >= h.tick) {
                         newest = Some((header, payload));
                     }

@@ -269,7 +269,7 @@ proptest! {
             .filter(|(h, b)| rx.check(h, b, tick).is_ok())
             .collect();
         let mut rejected = Vec::new();
-        let picked = rx.pick(frames.clone(), tick, |e| rejected.push(e.kind()));
+        let picked = rx.pick(frames.clone(), tick, |e| rejected.push(e.kind()), |_| {});
         prop_assert_eq!(rejected.len(), frames.len() - good.len());
         let newest = good.iter().map(|(h, _)| h.tick).max();
         let last_of_newest = good.iter().rev().find(|(h, _)| Some(h.tick) == newest);

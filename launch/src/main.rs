@@ -526,6 +526,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             })?;
             write_figures(&rec, &run_dir)?;
             let mut report = RunReport::new(&rec, &outcome);
+            report.broadcast_delivery = launch::report::read_delivery(&run_dir, followers);
             // The recording is a view of the run: its failure is reported, not fatal.
             let recording = launch::recording::export_mcap_of(&run_dir, &rec);
             match &recording {

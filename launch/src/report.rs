@@ -53,6 +53,37 @@ pub enum DeathCause {
     Unexpected,
 }
 
+/// What reached one follower of the leader's broadcast.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct BroadcastDelivery {
+    /// Follower id.
+    pub id: usize,
+    /// Frames the leader sent while it listened (its first frame id seen to its last).
+    pub sent: u64,
+    /// Of those, received (distinct, passing the checks).
+    pub received: u64,
+    /// Received two or more ticks after the tick they were rendered for.
+    pub late: u64,
+}
+
+/// Reads each follower's delivery counts from its exit summary; followers without one
+/// (killed, crashed) are left out.
+pub fn read_delivery(run_dir: &std::path::Path, followers: usize) -> Vec<BroadcastDelivery> {
+    (0..followers)
+        .filter_map(|id| {
+            let path = crate::supervisor::follower_summary_path(run_dir, id);
+            let v: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()?;
+            Some(BroadcastDelivery {
+                id,
+                sent: v["broadcast_sent"].as_u64()?,
+                received: v["broadcast_received"].as_u64()?,
+                late: v["broadcast_late"].as_u64()?,
+            })
+        })
+        .collect()
+}
+
 /// A follower the world declared dead.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct FollowerDeath {
@@ -144,6 +175,10 @@ pub struct RunReport {
     pub follower_ticks: u64,
     /// Follower-ticks in broadcast fallback.
     pub fallback_ticks: u64,
+    /// The leader's broadcast frames each follower received, from its exit summary
+    /// (`followers/follower-<k>.json`; a killed follower leaves none). Across hosts this is
+    /// what the tunnels delivered.
+    pub broadcast_delivery: Vec<BroadcastDelivery>,
     /// Actions the world refused as malformed.
     pub rejected_actions: u64,
     /// World states the launcher's monitor refused as malformed.
@@ -371,6 +406,7 @@ impl RunReport {
             safety_max_correction: correction_max,
             follower_ticks,
             fallback_ticks: s.fallback_ticks,
+            broadcast_delivery: Vec::new(),
             rejected_actions: s.rejected_actions,
             monitor_rejected_states: outcome.monitor_rejected_states,
             follower_rejected_frames: s.follower_rejected_frames.clone(),
@@ -451,6 +487,40 @@ impl RunReport {
     }
 
     /// The human-readable summary.
+    /// The broadcast delivery line: frames received of those sent, over all followers with
+    /// a summary and the lowest follower's share, frames late, followers without a summary.
+    fn delivery_text(&self) -> String {
+        let d = &self.broadcast_delivery;
+        if d.is_empty() {
+            return String::new();
+        }
+        let share = |r: u64, s: u64| 100.0 * r as f64 / s.max(1) as f64;
+        let (sent, received, late) = d.iter().fold((0, 0, 0), |(s, r, l), x| {
+            (s + x.sent, r + x.received, l + x.late)
+        });
+        let worst = d
+            .iter()
+            .min_by(|a, b| share(a.received, a.sent).total_cmp(&share(b.received, b.sent)))
+            .expect("not empty");
+        let missing: Vec<String> = (0..self.followers)
+            .filter(|k| !d.iter().any(|x| x.id == *k))
+            .map(|k| k.to_string())
+            .collect();
+        let mut line = format!(
+            "  broadcast: {received} of {sent} frames delivered ({:.1}%; lowest follower {} {:.1}%), {late} late\n",
+            share(received, sent),
+            worst.id,
+            share(worst.received, worst.sent)
+        );
+        if !missing.is_empty() {
+            line.insert_str(
+                line.len() - 1,
+                &format!("; no summary from followers {}", missing.join(", ")),
+            );
+        }
+        line
+    }
+
     pub fn text(&self) -> String {
         let n = self.followers;
         let ticks = |t: Option<u64>| t.map_or("NOT reached".to_string(), |t| format!("{t} ticks"));
@@ -522,6 +592,7 @@ impl RunReport {
             "  fallbacks: {} follower-ticks without fresh broadcast\n",
             self.fallback_ticks
         );
+        out += &self.delivery_text();
         out += &format!(
             "  lockstep: {} ticks at {:.0} ticks/s, round trip p50 {:.0} us, p99 {:.0} us\n",
             self.ticks, self.ticks_per_s, self.round_trip_us_p50, self.round_trip_us_p99
@@ -1054,6 +1125,57 @@ mod tests {
         let r = RunReport::new(&rec, &clean_outcome(3));
         assert_eq!(r.failures, ["formation for 3 not reached"]);
         assert_eq!(r.exit_code, exit_code::FORMATION_MISSED);
+    }
+
+    #[test]
+    fn broadcast_delivery_is_summed_with_the_lowest_follower_and_the_missing_named() {
+        let mut r = RunReport::new(
+            &run(3, 20, vec![], leader_joined(), 5, None),
+            &clean_outcome(3),
+        );
+        assert!(!r.text().contains("broadcast:"), "no counts, no line");
+        r.broadcast_delivery = vec![
+            BroadcastDelivery {
+                id: 0,
+                sent: 10,
+                received: 10,
+                late: 0,
+            },
+            BroadcastDelivery {
+                id: 1,
+                sent: 10,
+                received: 8,
+                late: 1,
+            },
+        ];
+        let text = r.text();
+        assert!(
+            text.contains(
+                "  broadcast: 18 of 20 frames delivered (90.0%; lowest follower 1 80.0%), 1 late; \
+                 no summary from followers 2\n"
+            ),
+            "{text}"
+        );
+        let json = serde_json::to_value(&r).unwrap();
+        assert_eq!(json["broadcast_delivery"][1]["received"], 8);
+        // Read back from the followers' exit summaries; a missing one is left out.
+        let dir = std::env::temp_dir().join(format!("sbc-delivery-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("followers")).unwrap();
+        std::fs::write(
+            crate::supervisor::follower_summary_path(&dir, 1),
+            r#"{"broadcast_sent": 7, "broadcast_received": 6, "broadcast_late": 2}"#,
+        )
+        .unwrap();
+        assert_eq!(
+            read_delivery(&dir, 3),
+            [BroadcastDelivery {
+                id: 1,
+                sent: 7,
+                received: 6,
+                late: 2
+            }]
+        );
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -171,6 +171,15 @@ fn a_killed_tunnel_is_restarted_and_its_followers_stay_alive() {
     assert_eq!(restarts[0]["host"], 1);
     // Back before the death deadline: nobody died.
     assert!(s["deaths"].as_array().unwrap().is_empty(), "{out}");
+    // Every follower reports what reached it across the tunnels.
+    let delivery = s["broadcast_delivery"].as_array().unwrap();
+    assert_eq!(delivery.len(), 4, "{out}");
+    for d in delivery {
+        let (sent, received) = (d["sent"].as_u64().unwrap(), d["received"].as_u64().unwrap());
+        assert!(sent > 100 && received <= sent, "{d}");
+        assert!(received as f64 >= 0.9 * sent as f64, "{d}");
+    }
+    assert!(out.contains("frames delivered"), "{out}");
     assert!(namespaces(&pre).is_empty());
 }
 
