@@ -290,10 +290,12 @@ pub struct DetectorTrainArgs {
     #[arg(long, default_value = "detector")]
     pub name: String,
     /// Epochs.
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = 40)]
     pub epochs: usize,
-    /// Training scenes.
-    #[arg(long, default_value_t = 4000)]
+    /// Training scenes. 8000 (the shipped detector, 38 min on 2 cores with 40 epochs): with
+    /// 4000 and the same 40 epochs walls reached mAP@0.5 0.81 / 0.88 / 0.90 at AWGN 0 / 5 /
+    /// 10 dB, with 8000 0.90 / 0.97 / 0.98 (docs/experiments/detector.md).
+    #[arg(long, default_value_t = 8000)]
     pub train_images: usize,
     /// Test scenes (each evaluated under every test condition).
     #[arg(long, default_value_t = 300)]
