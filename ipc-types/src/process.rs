@@ -51,7 +51,13 @@ pub fn init_logging(log_dir: Option<&Path>, name: &str) -> Result<Option<PathBuf
             Ok(Some(path))
         }
         None => {
-            let _ = builder.with_writer(std::io::stderr).try_init();
+            // Colours only on a terminal: a launcher's child writes stderr into a log file.
+            use std::io::IsTerminal;
+            let ansi = std::io::stderr().is_terminal();
+            let _ = builder
+                .with_ansi(ansi)
+                .with_writer(std::io::stderr)
+                .try_init();
             Ok(None)
         }
     }

@@ -18,6 +18,7 @@ pub mod bench;
 pub mod hosts;
 pub mod monitor;
 pub mod recording;
+pub mod relay;
 pub mod report;
 pub mod supervisor;
 pub mod trajectory;

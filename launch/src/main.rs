@@ -124,6 +124,25 @@ enum Cmd {
         #[command(subcommand)]
         which: BenchCmd,
     },
+    /// Delay and drop UDP datagrams between two endpoints (the links of `run --hosts`
+    /// with --link-delay-ms / --link-loss).
+    Relay {
+        /// Address to take the client's datagrams on.
+        #[arg(long)]
+        listen: std::net::SocketAddr,
+        /// Address to forward them to.
+        #[arg(long)]
+        to: std::net::SocketAddr,
+        /// One-way delay (ms).
+        #[arg(long, default_value_t = 20)]
+        delay_ms: u64,
+        /// Share of datagrams dropped, each way.
+        #[arg(long, default_value_t = 0.0)]
+        loss: f64,
+        /// Seed of the drops.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// Export a recorded run.
     Export {
         #[command(subcommand)]
@@ -370,6 +389,21 @@ struct HostArgs {
     kill_tunnel: Option<usize>,
     #[arg(long, requires = "kill_tunnel")]
     kill_tunnel_at_tick: Option<u64>,
+    /// Zenoh between the hosts over mutual TLS, with certificates made for the run
+    /// (`<run>/tls/`): a host without a certificate of the run's authority cannot join.
+    #[arg(long)]
+    tls: bool,
+    /// With --tls: give these hosts a certificate of another authority (to see them
+    /// refused).
+    #[arg(long, value_delimiter = ',', requires = "tls")]
+    tls_rogue_host: Vec<usize>,
+    /// Delay (ms, one way) between host 0 and every other host: zenoh over UDP through a
+    /// relay of the project's own on host 0 (this kernel has no netem).
+    #[arg(long, conflicts_with = "tls")]
+    link_delay_ms: Option<u64>,
+    /// Share of datagrams lost on those links, each way (with or without --link-delay-ms).
+    #[arg(long, conflicts_with = "tls")]
+    link_loss: Option<f64>,
     /// The tunnels' propagation period (ms).
     #[arg(long, default_value_t = 1)]
     tunnel_propagate_ms: u64,
@@ -411,6 +445,11 @@ fn hosts_spec(
             }
         };
     anyhow::ensure!(
+        args.tls_rogue_host.iter().all(|&h| h < set.len()),
+        "--tls-rogue-host: hosts are 0..{}",
+        set.len() - 1
+    );
+    anyhow::ensure!(
         args.tunnel_propagate_ms >= 1 && args.tunnel_discover_ms >= args.tunnel_propagate_ms,
         "--tunnel-propagate-ms must be >= 1 and --tunnel-discover-ms >= it"
     );
@@ -422,6 +461,14 @@ fn hosts_spec(
         discover_ms: args.tunnel_discover_ms,
         kill_host: plan(args.kill_host, args.kill_host_at_tick, "kill-host")?,
         kill_tunnel: plan(args.kill_tunnel, args.kill_tunnel_at_tick, "kill-tunnel")?,
+        tls: args.tls.then(|| args.tls_rogue_host.clone()),
+        link: match (args.link_delay_ms, args.link_loss) {
+            (None, None) => None,
+            (d, l) => Some(
+                launch::relay::Impairment::new(d.unwrap_or(0), l.unwrap_or(0.0))
+                    .map_err(|e| anyhow::anyhow!("--link-delay-ms / --link-loss: {e}"))?,
+            ),
+        },
     })
 }
 
@@ -569,6 +616,26 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
                     std::process::exit(code.into())
                 }
             }
+        }
+        Cmd::Relay {
+            listen,
+            to,
+            delay_ms,
+            loss,
+            seed,
+        } => {
+            ipc_types::process::init_logging(None, "relay")?;
+            let imp = launch::relay::Impairment::new(delay_ms, loss).map_err(anyhow::Error::msg)?;
+            let stop = ipc_types::process::termination_flag();
+            let st = launch::relay::run(listen, to, imp, seed, stop).await?;
+            tracing::info!(
+                up_forwarded = st.up_forwarded,
+                up_dropped = st.up_dropped,
+                down_forwarded = st.down_forwarded,
+                down_dropped = st.down_dropped,
+                "relay summary"
+            );
+            Ok(())
         }
         Cmd::Export {
             which: ExportCmd::Mcap { run_dir },

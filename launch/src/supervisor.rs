@@ -78,7 +78,17 @@ pub struct HostsSpec {
     pub kill_host: Option<HostKillPlan>,
     /// SIGKILL one host's tunnel at a tick; the supervisor restarts it.
     pub kill_tunnel: Option<HostKillPlan>,
+    /// Zenoh over mutual TLS: certificates made for the run (`<run>/tls/`, by
+    /// `swarm-tunnel certs`), the hosts listed here signed by another authority (tests:
+    /// they must be refused). `None`: plain TCP.
+    pub tls: Option<Vec<usize>>,
+    /// Delay and loss between host 0 and every other host: zenoh over UDP through a
+    /// relay on host 0 per link (`crate::relay`). `None`: direct.
+    pub link: Option<crate::relay::Impairment>,
 }
+
+/// The UDP port of host k's relay on host 0.
+pub const RELAY_PORT: u16 = 7448;
 
 impl HostsSpec {
     /// The host follower `k` runs on.
@@ -87,15 +97,22 @@ impl HostsSpec {
     }
 
     /// The zenoh endpoints of host `k`'s tunnel: (listen, connect).
-    pub fn endpoints(&self, k: usize) -> (String, Vec<String>) {
+    pub fn endpoints(&self, k: usize) -> (Vec<String>, Vec<String>) {
         use crate::hosts::{HostSet, TUNNEL_PORT};
-        if k == 0 {
-            (format!("tcp/0.0.0.0:{TUNNEL_PORT}"), Vec::new())
-        } else {
-            (
-                format!("tcp/{}:{TUNNEL_PORT}", HostSet::address(k, 0)),
-                vec![format!("tcp/{}:{TUNNEL_PORT}", HostSet::address(0, k))],
-            )
+        let link = if self.tls.is_some() { "tls" } else { "tcp" };
+        match (k, self.link.is_some()) {
+            (0, false) => (vec![format!("{link}/0.0.0.0:{TUNNEL_PORT}")], Vec::new()),
+            // Host 0 takes the relays' datagrams on loopback; the others reach it only
+            // through their relay.
+            (0, true) => (vec![format!("udp/127.0.0.1:{TUNNEL_PORT}")], Vec::new()),
+            (_, false) => (
+                vec![format!("{link}/{}:{TUNNEL_PORT}", HostSet::address(k, 0))],
+                vec![format!("{link}/{}:{TUNNEL_PORT}", HostSet::address(0, k))],
+            ),
+            (_, true) => (
+                Vec::new(),
+                vec![format!("udp/{}:{RELAY_PORT}", HostSet::address(0, k))],
+            ),
         }
     }
 }
@@ -292,6 +309,63 @@ fn spawn(
     spawn_at(spec, logs, name, &spec.bin_dir.join(binary), args, host)
 }
 
+/// Starts the relay of host `k`'s link on host 0 (`swarm relay`).
+fn spawn_relay(
+    spec: &SwarmSpec,
+    logs: &Path,
+    k: usize,
+    imp: crate::relay::Impairment,
+) -> Result<Proc, SuperviseError> {
+    use crate::hosts::{HostSet, TUNNEL_PORT};
+    let args = vec![
+        "relay".into(),
+        "--listen".into(),
+        format!("{}:{RELAY_PORT}", HostSet::address(0, k)),
+        "--to".into(),
+        format!("127.0.0.1:{TUNNEL_PORT}"),
+        "--delay-ms".into(),
+        imp.delay.as_millis().to_string(),
+        "--loss".into(),
+        imp.loss.to_string(),
+        "--seed".into(),
+        (spec.seed.wrapping_mul(31) + k as u64).to_string(),
+    ];
+    spawn(spec, logs, &format!("relay-{k}"), "swarm", &args, Some(0))
+}
+
+/// Where a run keeps its tunnels' certificates.
+fn tls_dir(run_dir: &Path) -> PathBuf {
+    run_dir.join("tls")
+}
+
+/// Makes the run's certificate authority and host certificates (`swarm-tunnel certs`).
+fn make_certs(
+    tunnel: &Path,
+    dir: &Path,
+    hosts: usize,
+    rogue: &[usize],
+) -> Result<(), SuperviseError> {
+    let mut c = std::process::Command::new(tunnel);
+    c.args(["certs", "--out"])
+        .arg(dir)
+        .args(["--hosts", &hosts.to_string()]);
+    if !rogue.is_empty() {
+        let list: Vec<String> = rogue.iter().map(|r| r.to_string()).collect();
+        c.args(["--rogue", &list.join(",")]);
+    }
+    let out = c.output().map_err(|source| SuperviseError::Spawn {
+        name: "swarm-tunnel certs".into(),
+        source,
+    })?;
+    if !out.status.success() {
+        return Err(SuperviseError::Spawn {
+            name: "swarm-tunnel certs".into(),
+            source: std::io::Error::other(String::from_utf8_lossy(&out.stderr).trim().to_string()),
+        });
+    }
+    Ok(())
+}
+
 /// Starts host `k`'s tunnel.
 fn spawn_tunnel(
     spec: &SwarmSpec,
@@ -305,15 +379,22 @@ fn spawn_tunnel(
         spec.instance.as_str().to_string(),
         "--host".into(),
         format!("host-{k}"),
-        "--listen".into(),
-        listen,
         "--propagate-ms".into(),
         hosts.propagate_ms.to_string(),
         "--discover-ms".into(),
         hosts.discover_ms.to_string(),
     ];
+    for l in listen {
+        args.extend(["--listen".into(), l]);
+    }
     for c in connect {
         args.extend(["--connect".into(), c]);
+    }
+    if hosts.tls.is_some() {
+        args.extend([
+            "--tls-dir".into(),
+            tls_dir(&spec.run_dir).display().to_string(),
+        ]);
     }
     // Its tracing lines and iceoryx2's own (the tunnel has the console logger, see
     // tunnel/Cargo.toml) both go to stderr: one log file, `tunnel-<k>.log`.
@@ -388,9 +469,19 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     // Tunnels first: a tunnel discovers services every `discover_ms`, and a frame sent
     // before the far side's tunnel has opened its service is lost.
     let mut tunnels = Vec::new();
+    if let Some(rogue) = spec.hosts.as_ref().and_then(|h| h.tls.as_ref()) {
+        let h = spec.hosts.as_ref().expect("tls implies hosts");
+        make_certs(&h.tunnel_bin, &tls_dir(&spec.run_dir), h.enter.len(), rogue)?;
+    }
+    let mut relays = Vec::new();
     if let Some(h) = &spec.hosts {
         for k in 0..h.enter.len() {
             tunnels.push(spawn_tunnel(spec, h, &logs, k)?);
+        }
+        if let Some(imp) = h.link {
+            for k in 1..h.enter.len() {
+                relays.push(spawn_relay(spec, &logs, k, imp)?);
+            }
         }
     }
     let mut world = spawn(spec, &logs, "world", "world", &world_args, Some(0))?;
@@ -589,7 +680,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
             }
         }
     }
-    for t in tunnels.iter_mut() {
+    for t in tunnels.iter_mut().chain(relays.iter_mut()) {
         t.signal(Signal::SIGTERM, LauncherSignal::Interrupt);
         let _ = tokio::time::timeout(GRACE, t.child.wait()).await;
         let _ = t.child.kill().await;

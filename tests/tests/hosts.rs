@@ -267,3 +267,105 @@ fn without_root_hosts_are_refused_naming_what_is_missing() {
     assert!(err.contains("needs root"), "{err}");
     assert!(err.contains("CAP_NET_ADMIN"), "{err}");
 }
+
+#[test]
+fn tls_between_hosts_forms_and_a_host_without_the_runs_certificate_is_refused() {
+    need_hosts!();
+    let _g = serial();
+    let dir = scratch("hosts-tls");
+    let pre = prefix("hs");
+    let (status, out) = run_launcher(&[
+        "--followers",
+        "4",
+        "--hosts",
+        "3",
+        "--host-prefix",
+        &pre,
+        "--tls",
+        "--no-kill",
+        "--max-ticks",
+        "250",
+        "--instance",
+        &instance("hs"),
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(status.success(), "{out}");
+    assert_eq!(summary(&dir)["success"], true, "{out}");
+    assert!(
+        log(&dir, "tunnel-1").contains("connect=[\"tls/10.77.1.1:7447\"]"),
+        "{}",
+        log(&dir, "tunnel-1")
+    );
+    // Host 2's certificate comes from another authority: host 0 refuses it, so its
+    // followers (1 and 3) never reach the world, which names them when its start-up
+    // timeout (shortened here) runs out.
+    let dir = scratch("hosts-tls-rogue");
+    let cfg = config_with(
+        &dir,
+        &[("startup_timeout_ms = 60000", "startup_timeout_ms = 8000")],
+    );
+    let (status, out) = run_launcher(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "--followers",
+        "4",
+        "--hosts",
+        "3",
+        "--host-prefix",
+        &pre,
+        "--tls",
+        "--tls-rogue-host",
+        "2",
+        "--no-kill",
+        "--max-ticks",
+        "250",
+        "--instance",
+        &instance("hs2"),
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(!status.success(), "{out}");
+    let world = log(&dir, "world");
+    assert!(
+        world.contains("followers [1, 3] did not answer"),
+        "{world}\n{out}"
+    );
+    assert!(namespaces(&pre).is_empty());
+}
+
+#[test]
+fn twenty_ms_between_hosts_the_swarm_still_forms() {
+    need_hosts!();
+    let _g = serial();
+    let dir = scratch("hosts-delay");
+    let pre = prefix("hd");
+    let (status, out) = run_launcher(&[
+        "--followers",
+        "4",
+        "--hosts",
+        "3",
+        "--host-prefix",
+        &pre,
+        "--link-delay-ms",
+        "20",
+        "--no-kill",
+        "--max-ticks",
+        "200",
+        "--instance",
+        &instance("hd"),
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(status.success(), "{out}");
+    let s = summary(&dir);
+    assert_eq!(s["success"], true, "{out}");
+    assert!(s["deaths"].as_array().unwrap().is_empty(), "{out}");
+    // Zenoh over UDP through the relays: each round trip pays 2 x 20 ms at least.
+    assert!(s["round_trip_us_p50"].as_f64().unwrap() > 40_000.0, "{out}");
+    for k in [1, 2] {
+        let relay = log(&dir, &format!("relay-{k}"));
+        assert!(relay.contains("relay summary"), "relay-{k}:\n{relay}");
+    }
+    assert!(namespaces(&pre).is_empty());
+}

@@ -21,8 +21,35 @@ use tracing::{info, info_span, warn};
 #[derive(Debug, Parser)]
 #[command(
     version,
-    about = "One host's iceoryx2-over-zenoh tunnel for the SemanticBC-DecAF swarm"
+    about = "One host's iceoryx2-over-zenoh tunnel for the SemanticBC-DecAF swarm",
+    args_conflicts_with_subcommands = true
 )]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    run: Option<Args>,
+}
+
+#[derive(Debug, clap::Subcommand)]
+enum Command {
+    /// Writes a certificate authority and one certificate per host for the tunnels' mutual
+    /// TLS: `ca.pem`, `host-<k>.pem`, `host-<k>.key` (the CA's key is not kept).
+    Certs {
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Hosts.
+        #[arg(long)]
+        hosts: usize,
+        /// Hosts whose certificate is signed by another authority instead (tests: such a
+        /// host must be refused).
+        #[arg(long, value_delimiter = ',')]
+        rogue: Vec<usize>,
+    },
+}
+
+#[derive(Debug, clap::Args)]
 struct Args {
     /// The swarm instance whose services are tunneled (the `--instance` of its processes).
     #[arg(long)]
@@ -30,15 +57,21 @@ struct Args {
     /// This host's name, in every log line.
     #[arg(long)]
     host: String,
-    /// The zenoh endpoint this host listens on, e.g. `tcp/10.77.0.1:7447`.
+    /// A zenoh endpoint this host listens on, e.g. `tcp/10.77.1.2:7447` (repeat for
+    /// several).
     #[arg(long)]
-    listen: Option<String>,
+    listen: Vec<String>,
     /// Another host's zenoh endpoint (repeat for several).
     #[arg(long)]
     connect: Vec<String>,
     /// A zenoh configuration file (JSON5) instead of `--listen` / `--connect`.
     #[arg(long, conflicts_with_all = ["listen", "connect"])]
     zenoh_config: Option<PathBuf>,
+    /// Mutual TLS: the directory of `swarm-tunnel certs`; this host presents
+    /// `<host>.pem` / `<host>.key` and accepts only peers whose certificate `ca.pem` signed.
+    /// The endpoints must then be `tls/...`.
+    #[arg(long)]
+    tls_dir: Option<PathBuf>,
     /// Period of propagation (ms).
     #[arg(long, default_value_t = 1)]
     propagate_ms: u64,
@@ -77,14 +110,14 @@ fn zenoh_config(args: &Args) -> Result<zenoh::Config> {
         return zenoh::Config::from_file(path)
             .map_err(|e| anyhow::anyhow!("zenoh configuration {}: {e}", path.display()));
     }
-    let Some(listen) = &args.listen else {
-        bail!("give --listen (and --connect for the other hosts) or --zenoh-config");
-    };
+    if args.listen.is_empty() && args.connect.is_empty() {
+        bail!("give --listen and/or --connect (the other hosts), or --zenoh-config");
+    }
     let mut cfg = zenoh::Config::default();
     let endpoints = |list: &[String]| serde_json::to_string(list).expect("strings serialise");
     for (key, value) in [
         ("mode", "\"peer\"".to_string()),
-        ("listen/endpoints", endpoints(std::slice::from_ref(listen))),
+        ("listen/endpoints", endpoints(&args.listen)),
         ("connect/endpoints", endpoints(&args.connect)),
         ("scouting/multicast/enabled", "false".into()),
         ("scouting/gossip/enabled", "false".into()),
@@ -92,7 +125,95 @@ fn zenoh_config(args: &Args) -> Result<zenoh::Config> {
         cfg.insert_json5(key, &value)
             .map_err(|e| anyhow::anyhow!("zenoh configuration {key} = {value}: {e}"))?;
     }
+    if let Some(dir) = &args.tls_dir {
+        let file = |name: String| -> Result<String> {
+            let path = dir.join(&name);
+            anyhow::ensure!(path.is_file(), "--tls-dir: no {}", path.display());
+            Ok(serde_json::to_string(&path.display().to_string()).expect("strings serialise"))
+        };
+        let (ca, cert, key) = (
+            file("ca.pem".into())?,
+            file(format!("{}.pem", args.host))?,
+            file(format!("{}.key", args.host))?,
+        );
+        // The same certificate serves both ways: every host is both a listener and a
+        // client of the others. Names are verified (the certificates carry the hosts' IP
+        // addresses).
+        for (key_name, value) in [
+            ("root_ca_certificate", ca),
+            ("listen_certificate", cert.clone()),
+            ("listen_private_key", key.clone()),
+            ("connect_certificate", cert),
+            ("connect_private_key", key),
+            ("enable_mtls", "true".into()),
+            ("verify_name_on_connect", "true".into()),
+        ] {
+            let full = format!("transport/link/tls/{key_name}");
+            cfg.insert_json5(&full, &value)
+                .map_err(|e| anyhow::anyhow!("zenoh configuration {full}: {e}"))?;
+        }
+    }
     Ok(cfg)
+}
+
+/// The IP addresses host `k` is reached at (the star of `launch::hosts`: host 0 at
+/// `10.77.j.1` for each other host j, host k at `10.77.k.2`), for its certificate.
+fn host_addresses(k: usize, hosts: usize) -> Vec<String> {
+    if k == 0 {
+        (1..hosts).map(|j| format!("10.77.{j}.1")).collect()
+    } else {
+        vec![format!("10.77.{k}.2")]
+    }
+}
+
+fn authority(name: &str) -> Result<(rcgen::CertificateParams, rcgen::KeyPair)> {
+    let key = rcgen::KeyPair::generate().context("generating a key")?;
+    let mut params = rcgen::CertificateParams::new(Vec::<String>::new())?;
+    params.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
+    params
+        .distinguished_name
+        .push(rcgen::DnType::CommonName, name);
+    params.key_usages = vec![
+        rcgen::KeyUsagePurpose::KeyCertSign,
+        rcgen::KeyUsagePurpose::CrlSign,
+    ];
+    Ok((params, key))
+}
+
+fn write_certs(out: &std::path::Path, hosts: usize, rogue: &[usize]) -> Result<()> {
+    if !(1..=16).contains(&hosts) || rogue.iter().any(|&r| r >= hosts) {
+        bail!("--hosts 1..16, --rogue within 0..hosts");
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let write = |name: String, text: String| -> Result<()> {
+        let path = out.join(name);
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))
+    };
+    let (ca_params, ca_key) = authority("SemanticBC-DecAF swarm CA")?;
+    let ca = ca_params.self_signed(&ca_key)?;
+    write("ca.pem".into(), ca.pem())?;
+    let issuer = rcgen::Issuer::new(ca_params, ca_key);
+    let (other_params, other_key) = authority("another CA")?;
+    let other = rcgen::Issuer::new(other_params, other_key);
+    for k in 0..hosts {
+        let key = rcgen::KeyPair::generate()?;
+        let mut params = rcgen::CertificateParams::new(host_addresses(k, hosts))?;
+        params
+            .distinguished_name
+            .push(rcgen::DnType::CommonName, format!("host-{k}"));
+        params.extended_key_usages = vec![
+            rcgen::ExtendedKeyUsagePurpose::ServerAuth,
+            rcgen::ExtendedKeyUsagePurpose::ClientAuth,
+        ];
+        let cert = if rogue.contains(&k) {
+            params.signed_by(&key, &other)?
+        } else {
+            params.signed_by(&key, &issuer)?
+        };
+        write(format!("host-{k}.pem"), cert.pem())?;
+        write(format!("host-{k}.key"), key.serialize_pem())?;
+    }
+    Ok(())
 }
 
 fn init_logging(args: &Args) -> Result<Option<PathBuf>> {
@@ -187,7 +308,23 @@ fn run(args: &Args) -> Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
-    let args = Args::parse();
+    let cli = Cli::parse();
+    let args = match (cli.command, cli.run) {
+        (Some(Command::Certs { out, hosts, rogue }), _) => {
+            return match write_certs(&out, hosts, &rogue) {
+                Ok(()) => std::process::ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("error: {e:#}");
+                    std::process::ExitCode::FAILURE
+                }
+            };
+        }
+        (None, Some(args)) => args,
+        (None, None) => {
+            eprintln!("error: give the tunnel's options (--instance, --host, ...) or a subcommand; see --help");
+            return std::process::ExitCode::from(2);
+        }
+    };
     if let Err(e) = init_logging(&args) {
         eprintln!("error: {e:#}");
         return std::process::ExitCode::FAILURE;
