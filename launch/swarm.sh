@@ -23,7 +23,7 @@ cargo build --release --workspace --bins --quiet
 for a in "$@"; do
     if [[ $a == --hosts || $a == --hosts=* ]]; then
         # Across simulated hosts: the tunnel, a workspace of its own (tunnel/Cargo.toml).
-        cargo build --release --quiet --manifest-path tunnel/Cargo.toml --target-dir target/tunnel
+        cargo build --release --quiet --manifest-path tunnel/Cargo.toml --target-dir "${CARGO_TARGET_DIR:-target}/tunnel"
     fi
 done
 exec target/release/swarm run --followers "$n" "$@"

@@ -14,7 +14,7 @@ cargo clippy --workspace --all-targets -- -D warnings
 # The zenoh tunnel between simulated hosts is a workspace of its own (tunnel/Cargo.toml
 # says why); the cross-host tests (tests/tests/hosts.rs) run it.
 cargo fmt --manifest-path tunnel/Cargo.toml -- --check
-cargo clippy --release --manifest-path tunnel/Cargo.toml --target-dir target/tunnel -- -D warnings
-cargo build --release --manifest-path tunnel/Cargo.toml --target-dir target/tunnel
+cargo clippy --release --manifest-path tunnel/Cargo.toml --target-dir "${CARGO_TARGET_DIR:-target}/tunnel" -- -D warnings
+cargo build --release --manifest-path tunnel/Cargo.toml --target-dir "${CARGO_TARGET_DIR:-target}/tunnel"
 cargo build --workspace --bins
 cargo test --workspace
