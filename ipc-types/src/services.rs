@@ -35,6 +35,12 @@ const MAX_NODES: usize = MAX_FOLLOWERS + FIXED_PROCESSES + 2 * SPARE_PORTS;
 /// Samples a subscriber buffers per publisher. Lockstep keeps at most a few in flight;
 /// the world re-publishes its state while waiting, so a little slack avoids losing actions.
 const SUBSCRIBER_BUFFER: usize = 8;
+/// The same for follower actions: room for a whole tick of them from one publisher. Across
+/// hosts every remote follower's action reaches the world through host 0's one tunnel
+/// publisher, within a millisecond of the others; with 8, 32 followers over 3 hosts lost
+/// actions to the overflow every tick and ran at 6 ticks/s, round trip p99 1 s
+/// (`swarm bench lockstep --hosts 3`).
+const ACTION_BUFFER: usize = MAX_PORTS;
 /// First loan size of the broadcast slice; larger frames grow the segment (power of two).
 const INITIAL_FRAME_BYTES: usize = 1024;
 
@@ -314,6 +320,11 @@ impl SwarmNode {
     ) -> Result<(String, publish_subscribe::PortFactory<Svc, T, ()>), IpcError> {
         let name = self.instance.service_name(topic);
         let sn = ServiceName::new(&name).map_err(|e| err_service(&name, e))?;
+        let buffer = if topic == topic::ACTION {
+            ACTION_BUFFER
+        } else {
+            SUBSCRIBER_BUFFER
+        };
         let f = self
             .node
             .service_builder(&sn)
@@ -321,7 +332,7 @@ impl SwarmNode {
             .max_publishers(MAX_PORTS)
             .max_subscribers(MAX_PORTS)
             .max_nodes(MAX_NODES)
-            .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+            .subscriber_max_buffer_size(buffer)
             .history_size(history)
             .open_or_create()
             .map_err(|e| err_service(&name, e))?;

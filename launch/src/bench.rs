@@ -28,6 +28,24 @@ pub struct BenchRow {
     pub reported: usize,
     /// Frames each of them decoded per tick answered (mean; the decode gate skips the rest).
     pub decoded_per_tick: f64,
+    /// Across hosts: each tunnel's CPU share of one core, host 0 first (from its summary
+    /// line); empty on one host.
+    pub tunnel_cpu: Vec<f64>,
+}
+
+/// The `cpu_share` of `logs/tunnel-<k>.log`'s summary line.
+fn tunnel_cpu(run_dir: &Path, hosts: usize) -> Vec<f64> {
+    (0..hosts)
+        .filter_map(|k| {
+            let log = std::fs::read_to_string(run_dir.join(format!("logs/tunnel-{k}.log"))).ok()?;
+            let line = log
+                .lines()
+                .rev()
+                .find(|l| l.contains("summary: tunnel stopped"))?;
+            let v = line.split("cpu_share=\"").nth(1)?.split('"').next()?;
+            v.parse().ok()
+        })
+        .collect()
 }
 
 /// The mean of the followers' stage times in `run_dir` (those that wrote a summary).
@@ -78,7 +96,6 @@ pub async fn lockstep(
                 progress: false,
                 // The benchmark times the lockstep, not the recording.
                 record_images: false,
-                hosts: None,
                 ..base.clone()
             };
             eprintln!("bench: {label}, {n} followers, {ticks} ticks ...");
@@ -104,6 +121,10 @@ pub async fn lockstep(
                 cpu_us,
                 reported,
                 decoded_per_tick,
+                tunnel_cpu: tunnel_cpu(
+                    &spec.run_dir,
+                    spec.hosts.as_ref().map_or(0, |h| h.enter.len()),
+                ),
             });
         }
     }
@@ -116,7 +137,7 @@ pub async fn lockstep(
         .collect();
     writeln!(
         w,
-        "config,followers,ticks,ticks_per_s,rt_mean_us,rt_p50_us,rt_p99_us,followers_reported,decoded_per_tick,{},cpu_total_us",
+        "config,followers,ticks,ticks_per_s,rt_mean_us,rt_p50_us,rt_p99_us,followers_reported,decoded_per_tick,{},cpu_total_us,tunnel_cpu_share",
         stages.join(",")
     )?;
     for r in &rows {
@@ -128,7 +149,7 @@ pub async fn lockstep(
             .collect();
         writeln!(
             w,
-            "{},{},{},{:.1},{:.1},{:.1},{:.1},{},{:.4},{},{:.1}",
+            "{},{},{},{:.1},{:.1},{:.1},{:.1},{},{:.4},{},{:.1},{}",
             r.config,
             r.followers,
             r.ticks,
@@ -139,7 +160,13 @@ pub async fn lockstep(
             r.reported,
             r.decoded_per_tick,
             cpu.join(","),
-            r.cpu_us.total()
+            r.cpu_us.total(),
+            // One share per host, host 0 first; empty on one host.
+            r.tunnel_cpu
+                .iter()
+                .map(|c| format!("{c:.3}"))
+                .collect::<Vec<_>>()
+                .join("/")
         )?;
     }
     Ok(rows)
@@ -167,6 +194,13 @@ pub fn table(rows: &[BenchRow]) -> String {
             s += &format!(" {v:.0} |");
         }
         s += &format!(" {:.0} | {:.3} |\n", r.cpu_us.total(), r.decoded_per_tick);
+    }
+    if rows.iter().any(|r| !r.tunnel_cpu.is_empty()) {
+        s += "\nTunnels' CPU (share of one core, host 0 first):\n\n| config | followers | tunnels |\n|---|---:|---|\n";
+        for r in rows {
+            let t: Vec<String> = r.tunnel_cpu.iter().map(|c| format!("{c:.3}")).collect();
+            s += &format!("| {} | {} | {} |\n", r.config, r.followers, t.join(" / "));
+        }
     }
     s
 }

@@ -248,6 +248,8 @@ enum EvalCmd {
     },
 }
 
+// Parsed once at start-up: the size of the largest variant costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum BenchCmd {
     /// Semantic encoder and decoder per frame at batch 1 on one thread (shipped weights).
@@ -288,6 +290,9 @@ enum BenchCmd {
         /// Output directory for logs and lockstep.csv.
         #[arg(long, default_value = "runs/bench-lockstep")]
         out: PathBuf,
+        /// Across simulated hosts (as `swarm run --hosts`; root): adds each tunnel's CPU.
+        #[command(flatten)]
+        hosts: HostArgs,
     },
 }
 
@@ -350,7 +355,10 @@ fn main() -> std::process::ExitCode {
     // The simulated hosts are made, and this process moved into host 0, before the runtime
     // starts any thread: only a single-threaded process may change its mount namespace.
     let hosts = match &cli.cmd {
-        Cmd::Run { hosts, .. } if hosts.hosts.is_some() => match make_hosts(hosts) {
+        Cmd::Run { hosts, .. }
+        | Cmd::Bench {
+            which: BenchCmd::Lockstep { hosts, .. },
+        } if hosts.hosts.is_some() => match make_hosts(hosts) {
             Ok(set) => Some(set),
             Err(e) => return ipc_types::process::exit_status(Err(e)),
         },
@@ -791,6 +799,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
                     followers,
                     ticks,
                     out,
+                    hosts,
                 },
         } => {
             ipc_types::process::init_logging(Some(&out), "bench")?;
@@ -809,7 +818,15 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
                     config: path.clone(),
                     bin_dir: bin_dir.clone(),
                 };
-                bases.push((label, base_spec(&common, max, out.clone())?));
+                let mut base = base_spec(&common, max, out.clone())?;
+                if let Some(set) = host_set {
+                    anyhow::ensure!(
+                        hosts.kill_host.is_none() && hosts.kill_tunnel.is_none(),
+                        "bench lockstep injects no faults"
+                    );
+                    base.hosts = Some(hosts_spec(&hosts, set, &base.bin_dir)?);
+                }
+                bases.push((label, base));
             }
             let rows = launch::bench::lockstep(&bases, &followers, ticks, &out).await?;
             println!("{}", launch::bench::table(&rows));

@@ -243,6 +243,18 @@ fn init_logging(args: &Args) -> Result<Option<PathBuf>> {
     }
 }
 
+/// This process's CPU time (user + system) from `/proc/self/stat`, for the summary line
+/// (`swarm bench lockstep --hosts` reports it). Clock ticks of 100 Hz, Linux's USER_HZ on
+/// every architecture the swarm runs on.
+fn own_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name: state is field 3, utime 14, stime 15.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| fields.get(i - 3)?.parse::<f64>().ok();
+    Some((ticks(14)? + ticks(15)?) / 100.0)
+}
+
 fn run(args: &Args) -> Result<()> {
     if args.propagate_ms == 0 || args.discover_ms < args.propagate_ms {
         bail!("--propagate-ms must be >= 1 and --discover-ms >= --propagate-ms");
@@ -300,9 +312,20 @@ fn run(args: &Args) -> Result<()> {
         propagations += 1;
         std::thread::sleep(period.saturating_sub(now.elapsed()));
     }
+    let seconds = started.elapsed().as_secs_f64();
+    let cpu = own_cpu_seconds();
     info!(
-        seconds = format!("{:.1}", started.elapsed().as_secs_f64()),
-        propagations, propagate_errors, discover_errors, services, "summary: tunnel stopped"
+        seconds = format!("{seconds:.1}"),
+        cpu_s = cpu.map_or("unknown".into(), |c| format!("{c:.2}")),
+        cpu_share = cpu.map_or("unknown".into(), |c| format!(
+            "{:.3}",
+            c / seconds.max(1e-9)
+        )),
+        propagations,
+        propagate_errors,
+        discover_errors,
+        services,
+        "summary: tunnel stopped"
     );
     Ok(())
 }
