@@ -13,7 +13,7 @@ use crate::channel::Channel;
 use crate::scheme::{DecodeError, Decoded, ReceiveScheme, Received};
 use image_webp::WebPDecoder;
 use ipc_types::config::SwarmConfig;
-use ipc_types::digital::{unpack_bitstream, BudgetKind, ChainId, DigitalFrame, ObstacleList};
+use ipc_types::digital::{unpack_bitstream, ChainId, DigitalFrame, ObstacleList};
 use ipc_types::{GrayImage, SchemeId, IMAGE_SIDE};
 use phy::{Budget, FrameCodec, Pair, PhyError};
 use std::io::Cursor;
@@ -71,22 +71,6 @@ pub fn decode_webp(vp8: &[u8], side: usize) -> Result<GrayImage, DecodeError> {
     })
 }
 
-/// The chain `codec` runs, as the wire names it (the leader's `leader::digital` writes the
-/// same; the follower cannot call it, the leader does not depend on the follower).
-pub fn chain_id(codec: &FrameCodec) -> ChainId {
-    let (num, den) = codec.pair().rate.fraction();
-    let (budget_kind, budget) = match codec.budget() {
-        Budget::ChannelUses(u) => (BudgetKind::ChannelUses, u),
-        Budget::PaperCodewords(c) => (BudgetKind::Codewords, c),
-    };
-    ChainId {
-        bits_per_symbol: codec.pair().modulation.bits_per_symbol() as u8,
-        rate: (num as u8, den as u8),
-        budget_kind,
-        budget: budget.min(u16::MAX as usize) as u16,
-    }
-}
-
 /// The receiver of `digital` or `digital-list`.
 #[derive(Debug, Clone)]
 pub struct DigitalReceiver {
@@ -132,7 +116,7 @@ impl DigitalReceiver {
             DigitalFrame::from_bytes(payload).map_err(|e| DecodeError::Malformed(e.to_string()))?;
         let c = &frame.chain;
         let pair = self.codec.pair();
-        if *c != chain_id(&self.codec) || frame.coded.len() != self.codec.coded_bits() {
+        if *c != ChainId::of(&self.codec) || frame.coded.len() != self.codec.coded_bits() {
             return Err(DecodeError::Malformed(format!(
                 "frame of the chain {c:?} with {} coded bits; this follower decodes {} in {} \
                  ({} coded bits)",
@@ -222,7 +206,7 @@ mod tests {
         };
         let bits = list.to_bits(IMAGE_SIDE, rx.codec().payload_bits());
         let frame = DigitalFrame {
-            chain: chain_id(rx.codec()),
+            chain: ChainId::of(rx.codec()),
             coded: rx.codec().encode_bits(&bits).unwrap(),
         }
         .to_bytes();
@@ -268,7 +252,7 @@ mod tests {
         let garbage: Vec<u8> = (0..30).map(|i| (i * 91 % 256) as u8).collect();
         let bits = pack_bitstream(&garbage, rx.codec().payload_bits()).unwrap();
         let frame = DigitalFrame {
-            chain: chain_id(rx.codec()),
+            chain: ChainId::of(rx.codec()),
             coded: rx.codec().encode_bits(&bits).unwrap(),
         }
         .to_bytes();

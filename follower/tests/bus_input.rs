@@ -69,7 +69,7 @@ fn digital_frame(scheme: SchemeId, seed: u64) -> Vec<u8> {
     let rx = follower::digital::DigitalReceiver::from_config(&config(), scheme).unwrap();
     let codec = rx.codec();
     DigitalFrame {
-        chain: follower::digital::chain_id(codec),
+        chain: ipc_types::digital::ChainId::of(codec),
         coded: (0..codec.coded_bits())
             .map(|k| (seed.rotate_left(k as u32 % 64) & 1) as u8)
             .collect(),

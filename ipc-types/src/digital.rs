@@ -38,6 +38,24 @@ pub struct ChainId {
     pub budget: u16,
 }
 
+impl ChainId {
+    /// The chain `codec` runs, as the wire names it (the leader writes it into each frame,
+    /// each follower checks it against its own codec).
+    pub fn of(codec: &phy::FrameCodec) -> Self {
+        let (num, den) = codec.pair().rate.fraction();
+        let (budget_kind, budget) = match codec.budget() {
+            phy::Budget::ChannelUses(u) => (BudgetKind::ChannelUses, u),
+            phy::Budget::PaperCodewords(c) => (BudgetKind::Codewords, c),
+        };
+        Self {
+            bits_per_symbol: codec.pair().modulation.bits_per_symbol() as u8,
+            rate: (num as u8, den as u8),
+            budget_kind,
+            budget: budget.min(u16::MAX as usize) as u16,
+        }
+    }
+}
+
 /// Bytes before the coded bits.
 pub const DIGITAL_PREAMBLE_BYTES: usize = 12;
 

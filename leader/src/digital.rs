@@ -19,8 +19,7 @@
 use crate::scheme::EncodeError;
 use image_webp::{ColorType, EncoderParams, WebPEncoder};
 use ipc_types::digital::{
-    bitstream_capacity, pack_bitstream, BudgetKind, ChainId, DigitalFrame, ListedObstacle,
-    ObstacleList,
+    bitstream_capacity, pack_bitstream, ChainId, DigitalFrame, ListedObstacle, ObstacleList,
 };
 use ipc_types::{GrayImage, SchemeId, SwarmConfig};
 use phy::{Budget, FrameCodec, Pair, PhyError};
@@ -231,21 +230,6 @@ pub struct DigitalScheme {
     stats: DigitalStats,
 }
 
-/// The chain a frame codec runs, as the wire names it.
-fn chain_id(codec: &FrameCodec) -> ChainId {
-    let (num, den) = codec.pair().rate.fraction();
-    let (budget_kind, budget) = match codec.budget() {
-        Budget::ChannelUses(u) => (BudgetKind::ChannelUses, u),
-        Budget::PaperCodewords(c) => (BudgetKind::Codewords, c),
-    };
-    ChainId {
-        bits_per_symbol: codec.pair().modulation.bits_per_symbol() as u8,
-        rate: (num as u8, den as u8),
-        budget_kind,
-        budget: budget.min(u16::MAX as usize) as u16,
-    }
-}
-
 impl DigitalScheme {
     /// The transmitter of `pair` within `budget`: an image codec's bitstream (`list` false)
     /// or the obstacle list of objects `disc_radius_px` in radius.
@@ -257,7 +241,7 @@ impl DigitalScheme {
             } else {
                 SchemeId::Digital
             },
-            chain: chain_id(&codec),
+            chain: ChainId::of(&codec),
             codec,
             content: match list {
                 Some(disc_radius_px) => Content::List { disc_radius_px },
@@ -463,7 +447,7 @@ mod tests {
             let bytes = s.frame(&img).unwrap();
             let frame = DigitalFrame::from_bytes(&bytes).unwrap();
             assert_eq!(frame.coded.len(), s.codec().coded_bits());
-            assert_eq!(frame.chain, chain_id(s.codec()));
+            assert_eq!(frame.chain, ChainId::of(s.codec()));
         }
     }
 }

@@ -66,6 +66,36 @@ fn namespaces(prefix: &str) -> Vec<String> {
         .collect()
 }
 
+/// `swarm run` over 3 simulated hosts named `<pre>-k`, `followers` followers, no follower
+/// killed, `max_ticks` ticks, in `dir`; `extra` adds options.
+fn run_hosts(
+    dir: &std::path::Path,
+    pre: &str,
+    name: &str,
+    followers: usize,
+    max_ticks: u64,
+    extra: &[&str],
+) -> (std::process::ExitStatus, String) {
+    let (followers, max_ticks) = (followers.to_string(), max_ticks.to_string());
+    let mut args = vec![
+        "--followers",
+        &followers,
+        "--hosts",
+        "3",
+        "--host-prefix",
+        pre,
+        "--no-kill",
+        "--max-ticks",
+        &max_ticks,
+        "--instance",
+        name,
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    run_launcher(&args)
+}
+
 fn summary(dir: &std::path::Path) -> serde_json::Value {
     let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary.json");
     serde_json::from_str(&text).unwrap()
@@ -81,25 +111,14 @@ fn three_hosts_form_lose_a_host_and_the_rest_reform() {
     let _g = serial();
     let dir = scratch("hosts-kill");
     let pre = prefix("hk");
-    let (status, out) = run_launcher(&[
-        "--followers",
-        "6",
-        "--hosts",
-        "3",
-        "--host-prefix",
+    let (status, out) = run_hosts(
+        &dir,
         &pre,
-        "--kill-host",
-        "2",
-        "--kill-host-at-tick",
-        "150",
-        "--no-kill",
-        "--max-ticks",
-        "350",
-        "--instance",
         &instance("hk"),
-        "--run-dir",
-        dir.to_str().unwrap(),
-    ]);
+        6,
+        350,
+        &["--kill-host", "2", "--kill-host-at-tick", "150"],
+    );
     assert!(status.success(), "{out}");
     let s = summary(&dir);
     assert_eq!(s["success"], true, "{out}");
@@ -144,25 +163,14 @@ fn a_killed_tunnel_is_restarted_and_its_followers_stay_alive() {
     let _g = serial();
     let dir = scratch("hosts-tunnel");
     let pre = prefix("ht");
-    let (status, out) = run_launcher(&[
-        "--followers",
-        "4",
-        "--hosts",
-        "3",
-        "--host-prefix",
+    let (status, out) = run_hosts(
+        &dir,
         &pre,
-        "--kill-tunnel",
-        "1",
-        "--kill-tunnel-at-tick",
-        "150",
-        "--no-kill",
-        "--max-ticks",
-        "350",
-        "--instance",
         &instance("ht"),
-        "--run-dir",
-        dir.to_str().unwrap(),
-    ]);
+        4,
+        350,
+        &["--kill-tunnel", "1", "--kill-tunnel-at-tick", "150"],
+    );
     assert!(status.success(), "{out}");
     let s = summary(&dir);
     assert_eq!(s["success"], true, "{out}");
@@ -221,21 +229,7 @@ fn a_sigkilled_launcher_leaves_hosts_the_next_run_removes() {
         "a SIGKILLed launcher cannot clean up"
     );
     let dir2 = scratch("hosts-relaunch2");
-    let (status, out) = run_launcher(&[
-        "--followers",
-        "2",
-        "--hosts",
-        "3",
-        "--host-prefix",
-        &pre,
-        "--no-kill",
-        "--max-ticks",
-        "250",
-        "--instance",
-        &name,
-        "--run-dir",
-        dir2.to_str().unwrap(),
-    ]);
+    let (status, out) = run_hosts(&dir2, &pre, &name, 2, 250, &[]);
     assert!(status.success(), "{out}");
     assert_eq!(summary(&dir2)["success"], true, "{out}");
     assert!(namespaces(&pre).is_empty());
@@ -274,22 +268,7 @@ fn tls_between_hosts_forms_and_a_host_without_the_runs_certificate_is_refused() 
     let _g = serial();
     let dir = scratch("hosts-tls");
     let pre = prefix("hs");
-    let (status, out) = run_launcher(&[
-        "--followers",
-        "4",
-        "--hosts",
-        "3",
-        "--host-prefix",
-        &pre,
-        "--tls",
-        "--no-kill",
-        "--max-ticks",
-        "250",
-        "--instance",
-        &instance("hs"),
-        "--run-dir",
-        dir.to_str().unwrap(),
-    ]);
+    let (status, out) = run_hosts(&dir, &pre, &instance("hs"), 4, 250, &["--tls"]);
     assert!(status.success(), "{out}");
     assert_eq!(summary(&dir)["success"], true, "{out}");
     assert!(
@@ -305,26 +284,20 @@ fn tls_between_hosts_forms_and_a_host_without_the_runs_certificate_is_refused() 
         &dir,
         &[("startup_timeout_ms = 60000", "startup_timeout_ms = 8000")],
     );
-    let (status, out) = run_launcher(&[
-        "--config",
-        cfg.to_str().unwrap(),
-        "--followers",
-        "4",
-        "--hosts",
-        "3",
-        "--host-prefix",
+    let (status, out) = run_hosts(
+        &dir,
         &pre,
-        "--tls",
-        "--tls-rogue-host",
-        "2",
-        "--no-kill",
-        "--max-ticks",
-        "250",
-        "--instance",
         &instance("hs2"),
-        "--run-dir",
-        dir.to_str().unwrap(),
-    ]);
+        4,
+        250,
+        &[
+            "--config",
+            cfg.to_str().unwrap(),
+            "--tls",
+            "--tls-rogue-host",
+            "2",
+        ],
+    );
     assert!(!status.success(), "{out}");
     let world = log(&dir, "world");
     assert!(
@@ -340,23 +313,14 @@ fn twenty_ms_between_hosts_the_swarm_still_forms() {
     let _g = serial();
     let dir = scratch("hosts-delay");
     let pre = prefix("hd");
-    let (status, out) = run_launcher(&[
-        "--followers",
-        "4",
-        "--hosts",
-        "3",
-        "--host-prefix",
+    let (status, out) = run_hosts(
+        &dir,
         &pre,
-        "--link-delay-ms",
-        "20",
-        "--no-kill",
-        "--max-ticks",
-        "200",
-        "--instance",
         &instance("hd"),
-        "--run-dir",
-        dir.to_str().unwrap(),
-    ]);
+        4,
+        200,
+        &["--link-delay-ms", "20"],
+    );
     assert!(status.success(), "{out}");
     let s = summary(&dir);
     assert_eq!(s["success"], true, "{out}");
