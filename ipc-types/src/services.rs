@@ -161,6 +161,7 @@ pub struct Outbox<T: Debug + Copy + ZeroCopySend + 'static> {
 /// Subscriber plus listener of one fixed-size message type.
 pub struct Inbox<T: Debug + Copy + ZeroCopySend + 'static> {
     service: String,
+    factory: publish_subscribe::PortFactory<Svc, T, ()>,
     subscriber: Subscriber<Svc, T, ()>,
     listener: Listener<Svc>,
     failed_waits: core::cell::Cell<u32>,
@@ -413,6 +414,7 @@ impl SwarmNode {
             .map_err(|e| err_port("listener", &ev, e))?;
         Ok(Inbox {
             service,
+            factory: f,
             subscriber,
             listener,
             failed_waits: core::cell::Cell::new(0),
@@ -575,6 +577,17 @@ impl<T: Debug + Copy + ZeroCopySend + 'static> Inbox<T> {
     /// process that answers for it.
     pub fn drain_with_origin(&self) -> Result<Vec<(PublisherId, T)>, IpcError> {
         self.drain_each(|origin, v| (origin, v))
+    }
+
+    /// The publishers the service lists now (a SIGKILLed one until its dead node is
+    /// cleaned up): whether the publisher a follower is bound to still exists.
+    pub fn publishers(&self) -> Vec<PublisherId> {
+        let mut out = Vec::new();
+        self.factory.dynamic_config().list_publishers(|p| {
+            out.push(p.publisher_id);
+            CallbackProgression::Continue
+        });
+        out
     }
 
     /// Every message received so far through `f(origin, message)`, oldest first.

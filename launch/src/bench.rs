@@ -33,11 +33,12 @@ pub struct BenchRow {
     pub tunnel_cpu: Vec<f64>,
 }
 
-/// The `cpu_share` of `logs/tunnel-<k>.log`'s summary line.
+/// The `cpu_share` of `logs/tunnel-host-<k>.log`'s summary line.
 fn tunnel_cpu(run_dir: &Path, hosts: usize) -> Vec<f64> {
     (0..hosts)
         .filter_map(|k| {
-            let log = std::fs::read_to_string(run_dir.join(format!("logs/tunnel-{k}.log"))).ok()?;
+            let log =
+                std::fs::read_to_string(run_dir.join(format!("logs/tunnel-host-{k}.log"))).ok()?;
             let line = log
                 .lines()
                 .rev()

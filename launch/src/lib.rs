@@ -5,6 +5,9 @@
 //! - [`monitor`]: the launcher's read-only view of the world state over iceoryx2.
 //! - [`report`]: the run summary.
 //! - [`trajectory`]: `trajectory.png` and its CSV.
+//! - [`hosts`]: simulated hosts (network + mount namespaces) for `swarm run --hosts`.
+//! - [`host`]: one real machine's share of a swarm spanning hosts (`swarm host`).
+//! - [`link`]: the delaying and dropping IP link between simulated hosts.
 //! - [`bench`]: the lockstep benchmark (real processes per swarm size).
 //! - [`recording`]: `run.mcap`, the run directory exported for Foxglove.
 //!
@@ -15,10 +18,11 @@
 //! physics or decides an action itself; it holds no training or evaluation code.
 
 pub mod bench;
+pub mod host;
 pub mod hosts;
+pub mod link;
 pub mod monitor;
 pub mod recording;
-pub mod relay;
 pub mod report;
 pub mod supervisor;
 pub mod trajectory;

@@ -87,6 +87,29 @@ enum Cmd {
         #[command(flatten)]
         hosts: HostArgs,
     },
+    /// This machine's share of a swarm spanning real hosts (world and leader, followers, or
+    /// both) and its zenoh tunnel, as a host file says (`config/host-world.toml`,
+    /// `config/host-followers.toml`): one command per computer.
+    #[command(after_help = launch::report::EXIT_CODES_HELP)]
+    Host {
+        /// The host file.
+        #[arg(long)]
+        config: PathBuf,
+        /// Directory with the world, leader and follower binaries (default: next to `swarm`).
+        #[arg(long)]
+        bin_dir: Option<PathBuf>,
+    },
+    /// Make simulated hosts (network + mount namespaces, as `run --hosts`; root) and keep
+    /// them until Ctrl-C: prints per host its address and the `nsenter` prefix that runs a
+    /// command there, e.g. `swarm host` to try a multi-host setup on one machine.
+    SimHosts {
+        /// Hosts (2..16): host 0 linked to each other one.
+        #[arg(long, default_value_t = 2)]
+        hosts: usize,
+        /// Name prefix of the hosts' network namespaces.
+        #[arg(long, default_value = "sbcsim")]
+        host_prefix: String,
+    },
     /// Pictures of the leader's aerial and semantic image and the raw scheme's reconstructions.
     Render {
         #[command(flatten)]
@@ -124,19 +147,20 @@ enum Cmd {
         #[command(subcommand)]
         which: BenchCmd,
     },
-    /// Delay and drop UDP datagrams between two endpoints (the links of `run --hosts`
-    /// with --link-delay-ms / --link-loss).
-    Relay {
-        /// Address to take the client's datagrams on.
+    /// An impaired IP link from this host (host 0 of `run --hosts`) to another simulated
+    /// host: two TUN devices and every packet delayed and dropped between them (the links of
+    /// --link-delay-ms / --link-loss; root).
+    Link {
+        /// The other host's network namespace.
         #[arg(long)]
-        listen: std::net::SocketAddr,
-        /// Address to forward them to.
+        netns: String,
+        /// The other host's index k (the link's addresses are 10.78.k.1 and 10.78.k.2).
         #[arg(long)]
-        to: std::net::SocketAddr,
+        host: usize,
         /// One-way delay (ms).
         #[arg(long, default_value_t = 20)]
         delay_ms: u64,
-        /// Share of datagrams dropped, each way.
+        /// Share of packets dropped, each way.
         #[arg(long, default_value_t = 0.0)]
         loss: f64,
         /// Seed of the drops.
@@ -341,6 +365,7 @@ fn base_spec(common: &Common, followers: usize, run_dir: PathBuf) -> Result<Swar
         progress: true,
         record_images: false,
         hosts: None,
+        part: None,
     })
 }
 
@@ -348,6 +373,67 @@ fn write_figures(rec: &RunRecord, run_dir: &Path) -> Result<()> {
     launch::trajectory::draw_trajectory(rec, &run_dir.join("trajectory.png"))?;
     launch::trajectory::write_csv(rec, &run_dir.join("trajectory.csv"))?;
     Ok(())
+}
+
+/// After the world's exit: figures, the recording, `summary.json`, the summary printed; exits
+/// with the report's code.
+fn finish_run(
+    run_dir: &Path,
+    outcome: &supervisor::SwarmOutcome,
+    followers: usize,
+    host_set: Option<&launch::hosts::HostSet>,
+) -> Result<()> {
+    let rec = RunRecord::load(&outcome.record_path).with_context(|| {
+        format!(
+            "the world left no record; see {}",
+            run_dir.join("logs/world.log").display()
+        )
+    })?;
+    write_figures(&rec, run_dir)?;
+    let mut report = RunReport::new(&rec, outcome);
+    report.broadcast_delivery = launch::report::read_delivery(run_dir, followers);
+    // The recording is a view of the run: its failure is reported, not fatal.
+    let recording = launch::recording::export_mcap_of(run_dir, &rec);
+    match &recording {
+        Ok(export) => tracing::info!("recording written: {}", export.text()),
+        Err(e) => {
+            tracing::error!(error = %e, "run.mcap not written");
+            report.recording_error = Some(e.to_string());
+        }
+    }
+    std::fs::write(
+        run_dir.join("summary.json"),
+        serde_json::to_string_pretty(&report)?,
+    )?;
+    let text = report.text();
+    tracing::info!(success = report.success, "run summary\n{text}");
+    println!("{text}");
+    println!(
+        "  trajectory: {}\n  logs: {}",
+        run_dir.join("trajectory.png").display(),
+        run_dir.join("logs").display()
+    );
+    if let Ok(export) = &recording {
+        println!(
+            "  recording: {} ({} messages, {:.1} MB; open it in Foxglove)",
+            export.path.display(),
+            export.topics.iter().map(|t| t.messages).sum::<u64>(),
+            export.bytes as f64 / 1e6
+        );
+        for n in &export.notes {
+            println!("    note: {n}");
+        }
+    }
+    match report.exit_code(outcome.interrupted) {
+        0 => Ok(()),
+        code => {
+            // process::exit skips destructors: remove the hosts first.
+            if let Some(set) = host_set {
+                set.remove();
+            }
+            std::process::exit(code.into())
+        }
+    }
 }
 
 fn main() -> std::process::ExitCode {
@@ -405,12 +491,13 @@ struct HostArgs {
     /// refused).
     #[arg(long, value_delimiter = ',', requires = "tls")]
     tls_rogue_host: Vec<usize>,
-    /// Delay (ms, one way) between host 0 and every other host: zenoh over UDP through a
-    /// relay of the project's own on host 0 (this kernel has no netem).
-    #[arg(long, conflicts_with = "tls")]
+    /// Delay (ms, one way) between host 0 and every other host: each link an IP link of
+    /// the project's own that delays and drops packets (`swarm link`; this kernel has no
+    /// netem), the tunnels' TCP across it.
+    #[arg(long)]
     link_delay_ms: Option<u64>,
-    /// Share of datagrams lost on those links, each way (with or without --link-delay-ms).
-    #[arg(long, conflicts_with = "tls")]
+    /// Share of IP packets lost on those links, each way (with or without --link-delay-ms).
+    #[arg(long)]
     link_loss: Option<f64>,
     /// The tunnels' propagation period (ms).
     #[arg(long, default_value_t = 1)]
@@ -440,11 +527,13 @@ fn hosts_spec(
     })?;
     let plan =
         |host: Option<usize>, tick: Option<u64>, what: &str| -> Result<Option<HostKillPlan>> {
+            // Host 0 is the world's: it can lose its tunnel, not the whole host.
+            let first = if what == "kill-host" { 1 } else { 0 };
             match (host, tick) {
                 (Some(host), Some(tick)) => {
                     anyhow::ensure!(
-                        (1..set.len()).contains(&host),
-                        "--{what} {host}: a follower host, 1..{}",
+                        (first..set.len()).contains(&host),
+                        "--{what} {host}: a host {first}..{}",
                         set.len() - 1
                     );
                     Ok(Some(HostKillPlan { tick, host }))
@@ -464,6 +553,7 @@ fn hosts_spec(
     let cwd = std::env::current_dir().context("the working directory")?;
     Ok(launch::supervisor::HostsSpec {
         enter: (0..set.len()).map(|k| set.enter_args(k, &cwd)).collect(),
+        netns: (0..set.len()).map(|k| set.netns(k)).collect(),
         tunnel_bin,
         propagate_ms: args.tunnel_propagate_ms,
         discover_ms: args.tunnel_discover_ms,
@@ -473,7 +563,7 @@ fn hosts_spec(
         link: match (args.link_delay_ms, args.link_loss) {
             (None, None) => None,
             (d, l) => Some(
-                launch::relay::Impairment::new(d.unwrap_or(0), l.unwrap_or(0.0))
+                launch::link::Impairment::new(d.unwrap_or(0), l.unwrap_or(0.0))
                     .map_err(|e| anyhow::anyhow!("--link-delay-ms / --link-loss: {e}"))?,
             ),
         },
@@ -573,75 +663,105 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
                 run_dir.join("logs").display()
             );
             let outcome = supervisor::run(&spec).await?;
-            let rec = RunRecord::load(&outcome.record_path).with_context(|| {
-                format!(
-                    "the world left no record; see {}",
-                    run_dir.join("logs/world.log").display()
-                )
-            })?;
-            write_figures(&rec, &run_dir)?;
-            let mut report = RunReport::new(&rec, &outcome);
-            report.broadcast_delivery = launch::report::read_delivery(&run_dir, followers);
-            // The recording is a view of the run: its failure is reported, not fatal.
-            let recording = launch::recording::export_mcap_of(&run_dir, &rec);
-            match &recording {
-                Ok(export) => tracing::info!("recording written: {}", export.text()),
-                Err(e) => {
-                    tracing::error!(error = %e, "run.mcap not written");
-                    report.recording_error = Some(e.to_string());
-                }
-            }
-            std::fs::write(
-                run_dir.join("summary.json"),
-                serde_json::to_string_pretty(&report)?,
-            )?;
-            let text = report.text();
-            tracing::info!(success = report.success, "run summary\n{text}");
-            println!("{text}");
+            finish_run(&run_dir, &outcome, followers, host_set)
+        }
+        Cmd::Host { config, bin_dir } => {
+            let host = launch::host::HostConfig::load(&config)?;
+            let run_dir = host.run_dir();
+            ipc_types::process::init_logging(Some(&run_dir.join("logs")), "swarm")?;
+            let common = Common {
+                config: host.swarm_config.clone(),
+                bin_dir,
+            };
+            let mut spec = base_spec(&common, host.followers, run_dir.clone())?;
+            spec.instance = Instance::new(&host.instance)?;
+            spec.seed = host.seed.unwrap_or(spec.seed);
+            spec.max_ticks = host.max_ticks;
+            spec.leader = host.leader;
+            spec.record_images = true;
+            spec.part = Some(
+                host.part(&spec.bin_dir)
+                    .map_err(|e| anyhow::anyhow!("host file {}: {e}", config.display()))?,
+            );
+            let ids: Vec<String> = host.follower_ids.iter().map(|k| k.to_string()).collect();
             println!(
-                "  trajectory: {}\n  logs: {}",
-                run_dir.join("trajectory.png").display(),
+                "host {}: {}followers [{}] of {} (instance {}, logs in {})",
+                host.name,
+                if host.world { "world, leader, " } else { "" },
+                ids.join(", "),
+                host.followers,
+                spec.instance.as_str(),
                 run_dir.join("logs").display()
             );
-            if let Ok(export) = &recording {
-                println!(
-                    "  recording: {} ({} messages, {:.1} MB; open it in Foxglove)",
-                    export.path.display(),
-                    export.topics.iter().map(|t| t.messages).sum::<u64>(),
-                    export.bytes as f64 / 1e6
-                );
-                for n in &export.notes {
-                    println!("    note: {n}");
-                }
+            let outcome = supervisor::run(&spec).await?;
+            if host.world {
+                return finish_run(&run_dir, &outcome, host.followers, None);
             }
-            match report.exit_code(outcome.interrupted) {
-                0 => Ok(()),
-                code => {
-                    // process::exit skips destructors: remove the hosts first.
-                    if let Some(set) = host_set {
-                        set.remove();
-                    }
-                    std::process::exit(code.into())
+            let summary = launch::host::HostSummary::new(&host.name, &outcome, &run_dir);
+            std::fs::write(
+                run_dir.join("summary.json"),
+                serde_json::to_string_pretty(&summary)?,
+            )?;
+            let text = summary.text();
+            tracing::info!(success = summary.success, "host summary\n{text}");
+            print!("{text}");
+            match (outcome.interrupted, summary.success) {
+                (true, _) => std::process::exit(launch::report::exit_code::INTERRUPTED.into()),
+                (false, true) => Ok(()),
+                (false, false) => {
+                    std::process::exit(launch::report::exit_code::UNEXPECTED_DEATH.into())
                 }
             }
         }
-        Cmd::Relay {
-            listen,
-            to,
+        Cmd::SimHosts { hosts, host_prefix } => {
+            let set = launch::hosts::HostSet::create(&host_prefix, hosts)?;
+            let cwd = std::env::current_dir().context("the working directory")?;
+            for k in 0..set.len() {
+                let addr = match k {
+                    0 => (1..set.len())
+                        .map(|j| {
+                            format!("{} (from host {j})", launch::hosts::HostSet::address(0, j))
+                        })
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                    _ => launch::hosts::HostSet::address(k, 0),
+                };
+                println!(
+                    "host {k}: address {addr}; run there: nsenter {}",
+                    set.enter_args(k, &cwd).join(" ")
+                );
+            }
+            println!("ready: Ctrl-C or SIGTERM removes the hosts and everything in them");
+            use tokio::signal::unix::{signal, SignalKind};
+            let mut term = signal(SignalKind::terminate())?;
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            drop(set);
+            println!("hosts removed");
+            Ok(())
+        }
+        Cmd::Link {
+            netns,
+            host,
             delay_ms,
             loss,
             seed,
         } => {
-            ipc_types::process::init_logging(None, "relay")?;
-            let imp = launch::relay::Impairment::new(delay_ms, loss).map_err(anyhow::Error::msg)?;
+            ipc_types::process::init_logging(None, "link")?;
+            let imp = launch::link::Impairment::new(delay_ms, loss).map_err(anyhow::Error::msg)?;
+            anyhow::ensure!((1..=16).contains(&host), "--host {host}: 1..16");
             let stop = ipc_types::process::termination_flag();
-            let st = launch::relay::run(listen, to, imp, seed, stop).await?;
+            let st = launch::link::run(&netns, host, imp, seed, stop)
+                .await
+                .with_context(|| format!("the link to {netns}"))?;
             tracing::info!(
                 up_forwarded = st.up_forwarded,
                 up_dropped = st.up_dropped,
                 down_forwarded = st.down_forwarded,
                 down_dropped = st.down_dropped,
-                "relay summary"
+                "link summary"
             );
             Ok(())
         }

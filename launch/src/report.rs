@@ -179,6 +179,10 @@ pub struct RunReport {
     /// (`followers/follower-<k>.json`; a killed follower leaves none). Across hosts this is
     /// what the tunnels delivered.
     pub broadcast_delivery: Vec<BroadcastDelivery>,
+    /// Followers that ran on other hosts (`swarm host`): their processes and delivery are
+    /// in those hosts' summaries.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub followers_elsewhere: Vec<usize>,
     /// Actions the world refused as malformed.
     pub rejected_actions: u64,
     /// World states the launcher's monitor refused as malformed.
@@ -214,7 +218,11 @@ pub struct RunReport {
 }
 
 /// How a process ended, in words.
-fn describe_end(end: &ProcessEnd, name: &str) -> String {
+/// How a process ended, in words (`name`: its log file's stem).
+pub(crate) fn describe_end(end: &ProcessEnd, name: &str) -> String {
+    if end.elsewhere {
+        return "ran on another host (see that host's summary)".to_string();
+    }
     let at = end
         .exited_at_tick
         .map_or(String::new(), |t| format!(" at tick {t}"));
@@ -407,6 +415,9 @@ impl RunReport {
             follower_ticks,
             fallback_ticks: s.fallback_ticks,
             broadcast_delivery: Vec::new(),
+            followers_elsewhere: (0..outcome.followers.len())
+                .filter(|&k| outcome.followers[k].elsewhere)
+                .collect(),
             rejected_actions: s.rejected_actions,
             monitor_rejected_states: outcome.monitor_rejected_states,
             follower_rejected_frames: s.follower_rejected_frames.clone(),
@@ -486,7 +497,6 @@ impl RunReport {
         }
     }
 
-    /// The human-readable summary.
     /// The broadcast delivery line: frames received of those sent, over all followers with
     /// a summary and the lowest follower's share, frames late, followers without a summary.
     fn delivery_text(&self) -> String {
@@ -503,7 +513,7 @@ impl RunReport {
             .min_by(|a, b| share(a.received, a.sent).total_cmp(&share(b.received, b.sent)))
             .expect("not empty");
         let missing: Vec<String> = (0..self.followers)
-            .filter(|k| !d.iter().any(|x| x.id == *k))
+            .filter(|k| !d.iter().any(|x| x.id == *k) && !self.followers_elsewhere.contains(k))
             .map(|k| k.to_string())
             .collect();
         let mut line = format!(
@@ -518,9 +528,24 @@ impl RunReport {
                 &format!("; no summary from followers {}", missing.join(", ")),
             );
         }
+        if !self.followers_elsewhere.is_empty() {
+            let ids: Vec<String> = self
+                .followers_elsewhere
+                .iter()
+                .map(|k| k.to_string())
+                .collect();
+            line.insert_str(
+                line.len() - 1,
+                &format!(
+                    "; followers {} ran on other hosts (their hosts' summaries count them)",
+                    ids.join(", ")
+                ),
+            );
+        }
         line
     }
 
+    /// The human-readable summary.
     pub fn text(&self) -> String {
         let n = self.followers;
         let ticks = |t: Option<u64>| t.map_or("NOT reached".to_string(), |t| format!("{t} ticks"));
@@ -828,6 +853,7 @@ mod tests {
             status: exited(0),
             exited_at_tick: None,
             signalled: None,
+            elsewhere: false,
         };
         SwarmOutcome {
             world: ok,
@@ -849,6 +875,7 @@ mod tests {
             status: killed_by(9),
             exited_at_tick: Some(tick),
             signalled: Some(LauncherSignal::FaultInjection),
+            elsewhere: false,
         };
         o
     }
@@ -937,6 +964,7 @@ mod tests {
             status: killed_by(9),
             exited_at_tick: Some(20),
             signalled: None,
+            elsewhere: false,
         };
         let rec = run(4, 40, deaths.clone(), leader_joined(), 5, None);
         let r = RunReport::new(&rec, &outcome);
@@ -1010,11 +1038,13 @@ mod tests {
             status: killed_by(9),
             exited_at_tick: None,
             signalled: Some(LauncherSignal::GraceExpired),
+            elsewhere: false,
         };
         outcome.followers[1] = ProcessEnd {
             status: exited(101),
             exited_at_tick: Some(15),
             signalled: None,
+            elsewhere: false,
         };
         let r = RunReport::new(&run(3, 40, deaths, leader_joined(), 5, None), &outcome);
         assert_eq!(r.unexpected_deaths, 2);
@@ -1047,6 +1077,7 @@ mod tests {
             status: killed_by(9),
             exited_at_tick: Some(12),
             signalled: None,
+            elsewhere: false,
         });
         let r = RunReport::new(&run(3, 40, vec![], events, 5, None), &outcome);
         assert!(r.deaths.is_empty());
@@ -1087,6 +1118,7 @@ mod tests {
             status: exited(1),
             exited_at_tick: Some(0),
             signalled: None,
+            elsewhere: false,
         });
         let r = RunReport::new(&run(2, 20, vec![], vec![], 5, None), &outcome);
         assert_eq!(r.unexpected_deaths, 1);
@@ -1101,6 +1133,7 @@ mod tests {
             status: exited(0),
             exited_at_tick: None,
             signalled: Some(LauncherSignal::Interrupt),
+            elsewhere: false,
         });
         let mut events = leader_joined();
         events.push(LeaderEvent {

@@ -60,6 +60,41 @@ pub struct SwarmSpec {
     /// Simulated hosts (issue 19); `None`: every process on this machine's shared memory,
     /// no tunnel.
     pub hosts: Option<HostsSpec>,
+    /// This machine's share of a swarm that spans real hosts (`swarm host`); `None`: the
+    /// whole swarm is started here.
+    pub part: Option<HostPart>,
+}
+
+/// One real host's share of a swarm (`swarm host --config host.toml`, [`crate::host`]):
+/// which processes start here, and this host's tunnel.
+#[derive(Debug, Clone)]
+pub struct HostPart {
+    /// The world and (with [`SwarmSpec::leader`]) the leader run here.
+    pub world: bool,
+    /// The followers that run here.
+    pub followers: Vec<usize>,
+    /// This host's tunnel.
+    pub tunnel: TunnelLaunch,
+}
+
+/// A tunnel exit this soon after its start counts as a failure to start.
+const TUNNEL_QUICK_EXIT: Duration = Duration::from_secs(2);
+
+/// How to start one host's `swarm-tunnel`.
+#[derive(Debug, Clone)]
+pub struct TunnelLaunch {
+    /// The binary.
+    pub bin: PathBuf,
+    /// The host's name (its log lines, its log file `tunnel-<name>.log`, its certificate).
+    pub host: String,
+    /// Zenoh endpoints to listen on and to connect to.
+    pub listen: Vec<String>,
+    pub connect: Vec<String>,
+    /// Mutual TLS: the certificate directory (`swarm-tunnel certs`).
+    pub tls_dir: Option<PathBuf>,
+    /// Propagation and discovery periods (ms).
+    pub propagate_ms: u64,
+    pub discover_ms: u64,
 }
 
 /// The swarm over simulated hosts: world and leader on host 0 (where the supervisor itself
@@ -82,13 +117,12 @@ pub struct HostsSpec {
     /// `swarm-tunnel certs`), the hosts listed here signed by another authority (tests:
     /// they must be refused). `None`: plain TCP.
     pub tls: Option<Vec<usize>>,
-    /// Delay and loss between host 0 and every other host: zenoh over UDP through a
-    /// relay on host 0 per link (`crate::relay`). `None`: direct.
-    pub link: Option<crate::relay::Impairment>,
+    /// Delay and loss between host 0 and every other host: an impaired IP link per host
+    /// (`crate::link`, `swarm link`), the tunnels' TCP across it. `None`: the plain veth.
+    pub link: Option<crate::link::Impairment>,
+    /// Per host, its network namespace's name.
+    pub netns: Vec<String>,
 }
-
-/// The UDP port of host k's relay on host 0.
-pub const RELAY_PORT: u16 = 7448;
 
 impl HostsSpec {
     /// The host follower `k` runs on.
@@ -99,19 +133,20 @@ impl HostsSpec {
     /// The zenoh endpoints of host `k`'s tunnel: (listen, connect).
     pub fn endpoints(&self, k: usize) -> (Vec<String>, Vec<String>) {
         use crate::hosts::{HostSet, TUNNEL_PORT};
-        let link = if self.tls.is_some() { "tls" } else { "tcp" };
-        match (k, self.link.is_some()) {
-            (0, false) => (vec![format!("{link}/0.0.0.0:{TUNNEL_PORT}")], Vec::new()),
-            // Host 0 takes the relays' datagrams on loopback; the others reach it only
-            // through their relay.
-            (0, true) => (vec![format!("udp/127.0.0.1:{TUNNEL_PORT}")], Vec::new()),
-            (_, false) => (
-                vec![format!("{link}/{}:{TUNNEL_PORT}", HostSet::address(k, 0))],
-                vec![format!("{link}/{}:{TUNNEL_PORT}", HostSet::address(0, k))],
+        let proto = if self.tls.is_some() { "tls" } else { "tcp" };
+        // Impaired: host k reaches host 0 only across its link's addresses.
+        let (near, far) = match self.link {
+            Some(_) => (
+                crate::link::link_address(k, 0),
+                crate::link::link_address(k, 1),
             ),
-            (_, true) => (
-                Vec::new(),
-                vec![format!("udp/{}:{RELAY_PORT}", HostSet::address(0, k))],
+            None => (HostSet::address(0, k), HostSet::address(k, 0)),
+        };
+        match k {
+            0 => (vec![format!("{proto}/0.0.0.0:{TUNNEL_PORT}")], Vec::new()),
+            _ => (
+                vec![format!("{proto}/{far}:{TUNNEL_PORT}")],
+                vec![format!("{proto}/{near}:{TUNNEL_PORT}")],
             ),
         }
     }
@@ -157,6 +192,8 @@ pub struct ProcessEnd {
     pub exited_at_tick: Option<u64>,
     /// The first signal the launcher itself sent it, if any.
     pub signalled: Option<LauncherSignal>,
+    /// It ran on another host (`swarm host`): this launcher knows nothing of its process.
+    pub elsewhere: bool,
 }
 
 impl ProcessEnd {
@@ -207,6 +244,12 @@ pub enum SuperviseError {
         name: String,
         source: std::io::Error,
     },
+    /// A tunnel exited three times in a row right after its start.
+    #[error("{host}'s tunnel exits right after every start (see {log})")]
+    TunnelFails { host: String, log: String },
+    /// An impaired link between simulated hosts did not come up.
+    #[error("the link to host {host} did not come up within {secs} s (see {log})")]
+    LinkNotUp { host: usize, secs: u64, log: String },
 }
 
 struct Proc {
@@ -309,20 +352,20 @@ fn spawn(
     spawn_at(spec, logs, name, &spec.bin_dir.join(binary), args, host)
 }
 
-/// Starts the relay of host `k`'s link on host 0 (`swarm relay`).
-fn spawn_relay(
+/// Starts host `k`'s impaired link on host 0 (`swarm link`).
+fn spawn_link(
     spec: &SwarmSpec,
+    hosts: &HostsSpec,
     logs: &Path,
     k: usize,
-    imp: crate::relay::Impairment,
+    imp: crate::link::Impairment,
 ) -> Result<Proc, SuperviseError> {
-    use crate::hosts::{HostSet, TUNNEL_PORT};
     let args = vec![
-        "relay".into(),
-        "--listen".into(),
-        format!("{}:{RELAY_PORT}", HostSet::address(0, k)),
-        "--to".into(),
-        format!("127.0.0.1:{TUNNEL_PORT}"),
+        "link".into(),
+        "--netns".into(),
+        hosts.netns[k].clone(),
+        "--host".into(),
+        k.to_string(),
         "--delay-ms".into(),
         imp.delay.as_millis().to_string(),
         "--loss".into(),
@@ -330,7 +373,7 @@ fn spawn_relay(
         "--seed".into(),
         (spec.seed.wrapping_mul(31) + k as u64).to_string(),
     ];
-    spawn(spec, logs, &format!("relay-{k}"), "swarm", &args, Some(0))
+    spawn(spec, logs, &format!("link-{k}"), "swarm", &args, Some(0))
 }
 
 /// Where a run keeps its tunnels' certificates.
@@ -366,45 +409,55 @@ fn make_certs(
     Ok(())
 }
 
-/// Starts host `k`'s tunnel.
+/// Simulated host `k`'s tunnel.
+fn simulated_tunnel(spec: &SwarmSpec, hosts: &HostsSpec, k: usize) -> TunnelLaunch {
+    let (listen, connect) = hosts.endpoints(k);
+    TunnelLaunch {
+        bin: hosts.tunnel_bin.clone(),
+        host: format!("host-{k}"),
+        listen,
+        connect,
+        tls_dir: hosts.tls.is_some().then(|| tls_dir(&spec.run_dir)),
+        propagate_ms: hosts.propagate_ms,
+        discover_ms: hosts.discover_ms,
+    }
+}
+
+/// Starts a tunnel on simulated host `host` (`None`: here).
 fn spawn_tunnel(
     spec: &SwarmSpec,
-    hosts: &HostsSpec,
+    t: &TunnelLaunch,
     logs: &Path,
-    k: usize,
+    host: Option<usize>,
 ) -> Result<Proc, SuperviseError> {
-    let (listen, connect) = hosts.endpoints(k);
     let mut args = vec![
         "--instance".into(),
         spec.instance.as_str().to_string(),
         "--host".into(),
-        format!("host-{k}"),
+        t.host.clone(),
         "--propagate-ms".into(),
-        hosts.propagate_ms.to_string(),
+        t.propagate_ms.to_string(),
         "--discover-ms".into(),
-        hosts.discover_ms.to_string(),
+        t.discover_ms.to_string(),
     ];
-    for l in listen {
-        args.extend(["--listen".into(), l]);
+    for l in &t.listen {
+        args.extend(["--listen".into(), l.clone()]);
     }
-    for c in connect {
-        args.extend(["--connect".into(), c]);
+    for c in &t.connect {
+        args.extend(["--connect".into(), c.clone()]);
     }
-    if hosts.tls.is_some() {
-        args.extend([
-            "--tls-dir".into(),
-            tls_dir(&spec.run_dir).display().to_string(),
-        ]);
+    if let Some(dir) = &t.tls_dir {
+        args.extend(["--tls-dir".into(), dir.display().to_string()]);
     }
     // Its tracing lines and iceoryx2's own (the tunnel has the console logger, see
-    // tunnel/Cargo.toml) both go to stderr: one log file, `tunnel-<k>.log`.
+    // tunnel/Cargo.toml) both go to stderr: one log file, `tunnel-<host>.log`.
     spawn_at(
         spec,
         logs,
-        &format!("tunnel-{k}"),
-        &hosts.tunnel_bin,
+        &format!("tunnel-{}", t.host),
+        &t.bin,
         &args,
-        Some(k),
+        host,
     )
 }
 
@@ -473,18 +526,56 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         let h = spec.hosts.as_ref().expect("tls implies hosts");
         make_certs(&h.tunnel_bin, &tls_dir(&spec.run_dir), h.enter.len(), rogue)?;
     }
-    let mut relays = Vec::new();
+    // (launch, simulated host) of every tunnel this launcher runs; the index is the
+    // simulated host's.
+    let tunnel_launches: Vec<(TunnelLaunch, Option<usize>)> = match (&spec.hosts, &spec.part) {
+        (Some(h), _) => (0..h.enter.len())
+            .map(|k| (simulated_tunnel(spec, h, k), Some(k)))
+            .collect(),
+        (None, Some(part)) => vec![(part.tunnel.clone(), None)],
+        (None, None) => Vec::new(),
+    };
+    // The links first: a tunnel that finds no route retries only after a while.
+    let mut links = Vec::new();
     if let Some(h) = &spec.hosts {
-        for k in 0..h.enter.len() {
-            tunnels.push(spawn_tunnel(spec, h, &logs, k)?);
-        }
         if let Some(imp) = h.link {
             for k in 1..h.enter.len() {
-                relays.push(spawn_relay(spec, &logs, k, imp)?);
+                links.push(spawn_link(spec, h, &logs, k, imp)?);
+            }
+            // A tunnel cannot listen on an address its link has not made yet.
+            const LINK_UP: Duration = Duration::from_secs(10);
+            let since = std::time::Instant::now();
+            for (i, l) in links.iter_mut().enumerate() {
+                let k = i + 1;
+                while !crate::link::far_end_is_up(&h.netns[k], k) {
+                    let exited = l.child.try_wait().ok().flatten().is_some();
+                    if exited || since.elapsed() > LINK_UP {
+                        return Err(SuperviseError::LinkNotUp {
+                            host: k,
+                            secs: LINK_UP.as_secs(),
+                            log: logs.join(format!("link-{k}.log")).display().to_string(),
+                        });
+                    }
+                    tokio::time::sleep(Duration::from_millis(20)).await;
+                }
             }
         }
     }
-    let mut world = spawn(spec, &logs, "world", "world", &world_args, Some(0))?;
+    for (t, host) in &tunnel_launches {
+        tunnels.push(spawn_tunnel(spec, t, &logs, *host)?);
+    }
+    let mut tunnel_started = vec![std::time::Instant::now(); tunnels.len()];
+    let mut tunnel_quick_exits = vec![0u32; tunnels.len()];
+    let runs_world = spec.part.as_ref().is_none_or(|p| p.world);
+    let local_ids: Vec<usize> = match &spec.part {
+        Some(p) => p.followers.clone(),
+        None => (0..spec.followers).collect(),
+    };
+    let mut world = if runs_world {
+        Some(spawn(spec, &logs, "world", "world", &world_args, Some(0))?)
+    } else {
+        None
+    };
     let image_log = |name: &str| -> Vec<String> {
         if spec.record_images {
             vec![
@@ -495,7 +586,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
             Vec::new()
         }
     };
-    let mut leader = if spec.leader {
+    let mut leader = if spec.leader && runs_world {
         let mut a = common(&[]);
         a.extend(image_log("leader"));
         Some(spawn(spec, &logs, "leader", "leader", &a, Some(0))?)
@@ -507,8 +598,8 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         path: summaries.display().to_string(),
         source,
     })?;
-    let mut followers = Vec::with_capacity(spec.followers);
-    for k in 0..spec.followers {
+    let mut followers = Vec::with_capacity(local_ids.len());
+    for &k in &local_ids {
         let mut a = common(&[]);
         a.extend([
             "--id".into(),
@@ -556,7 +647,11 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         let p: Progress = *progress.borrow_and_update();
         if let (Some(plan), None) = (spec.kill, killed) {
             if p.started && p.tick >= plan.tick {
-                if let Some(f) = followers.get_mut(plan.id) {
+                if let Some(f) = local_ids
+                    .iter()
+                    .position(|&k| k == plan.id)
+                    .map(|i| &mut followers[i])
+                {
                     f.signal(Signal::SIGKILL, LauncherSignal::FaultInjection);
                     warn!(
                         agent = plan.id,
@@ -597,7 +692,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
                     if let Some(t) = tunnels.get_mut(plan.host) {
                         t.signal(Signal::SIGKILL, LauncherSignal::FaultInjection);
                     }
-                    for (k, f) in followers.iter_mut().enumerate() {
+                    for (&k, f) in local_ids.iter().zip(followers.iter_mut()) {
                         if h.host_of_follower(k) == plan.host {
                             f.signal(Signal::SIGKILL, LauncherSignal::FaultInjection);
                         }
@@ -624,32 +719,61 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
                     tunnel_killed = true;
                 }
             }
-            for (k, t) in tunnels.iter_mut().enumerate() {
-                t.poll(p.tick);
-                let lost_with_host = host_killed.is_some_and(|d| d.host == k);
-                if !t.running() && !lost_with_host {
-                    // Reaped: wait on it so the restart below does not leave a zombie.
-                    let _ = t.child.wait().await;
-                    warn!(host = k, tick = p.tick, status = ?t.end.status, "tunnel exited: restarting it");
-                    if spec.progress {
-                        println!("tick {:>4}: host {k}'s tunnel exited, restarted", p.tick);
-                    }
-                    *t = spawn_tunnel(spec, h, &logs, k)?;
-                    tunnel_restarts.push(HostKillPlan {
-                        tick: p.tick,
-                        host: k,
+        }
+        for (k, (t, (launch, host))) in tunnels.iter_mut().zip(&tunnel_launches).enumerate() {
+            t.poll(p.tick);
+            let lost_with_host = host_killed.is_some_and(|d| d.host == k);
+            if !t.running() && !lost_with_host {
+                // Reaped: wait on it so the restart below does not leave a zombie.
+                let _ = t.child.wait().await;
+                // A tunnel that cannot start (bad endpoint, certificate, configuration)
+                // would be restarted for ever: the third exit in a row within its first
+                // seconds ends the run.
+                if tunnel_started[k].elapsed() < TUNNEL_QUICK_EXIT {
+                    tunnel_quick_exits[k] += 1;
+                } else {
+                    tunnel_quick_exits[k] = 0;
+                }
+                if tunnel_quick_exits[k] >= 3 {
+                    return Err(SuperviseError::TunnelFails {
+                        host: launch.host.clone(),
+                        log: logs
+                            .join(format!("tunnel-{}.log", launch.host))
+                            .display()
+                            .to_string(),
                     });
                 }
+                warn!(host = %launch.host, tick = p.tick, status = ?t.end.status, "tunnel exited: restarting it");
+                if spec.progress {
+                    println!(
+                        "tick {:>4}: {}'s tunnel exited, restarted",
+                        p.tick, launch.host
+                    );
+                }
+                *t = spawn_tunnel(spec, launch, &logs, *host)?;
+                tunnel_started[k] = std::time::Instant::now();
+                tunnel_restarts.push(HostKillPlan {
+                    tick: p.tick,
+                    host: k,
+                });
             }
         }
-        world.poll(p.tick);
+        if let Some(w) = world.as_mut() {
+            w.poll(p.tick);
+        }
         for f in followers.iter_mut() {
             f.poll(p.tick);
         }
         if let Some(l) = leader.as_mut() {
             l.poll(p.tick);
         }
-        if !world.running() {
+        // The episode ends with the world; on a host without it, when the followers here
+        // have all exited (on the world's final state or its silence).
+        let over = match &world {
+            Some(w) => !w.running(),
+            None => followers.iter().all(|f| !f.running()),
+        };
+        if over {
             break;
         }
     }
@@ -657,7 +781,9 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     // Shutdown: SIGTERM to whoever is left (all of them when interrupted), then reap with a
     // grace period, then SIGKILL.
     // Tunnels last: a follower's final summary still crosses while they run.
-    let mut procs: Vec<&mut Proc> = std::iter::once(&mut world)
+    let mut procs: Vec<&mut Proc> = world
+        .as_mut()
+        .into_iter()
         .chain(leader.as_mut())
         .chain(followers.iter_mut())
         .collect();
@@ -680,7 +806,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
             }
         }
     }
-    for t in tunnels.iter_mut().chain(relays.iter_mut()) {
+    for t in tunnels.iter_mut().chain(links.iter_mut()) {
         t.signal(Signal::SIGTERM, LauncherSignal::Interrupt);
         let _ = tokio::time::timeout(GRACE, t.child.wait()).await;
         let _ = t.child.kill().await;
@@ -697,10 +823,18 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
             0
         }
     };
+    let elsewhere = ProcessEnd {
+        elsewhere: true,
+        ..Default::default()
+    };
+    let mut follower_ends = vec![elsewhere; spec.followers];
+    for (&k, f) in local_ids.iter().zip(&followers) {
+        follower_ends[k] = f.end;
+    }
     Ok(SwarmOutcome {
-        world: world.end,
+        world: world.map_or(elsewhere, |w| w.end),
         leader: leader.map(|l| l.end),
-        followers: followers.iter().map(|f| f.end).collect(),
+        followers: follower_ends,
         killed,
         interrupted,
         record_path,

@@ -140,9 +140,15 @@ fn three_hosts_form_lose_a_host_and_the_rest_reform() {
     assert_eq!(s["obstacle_collisions"], 0);
     // One log per process and per tunnel, the host in the tunnel's lines.
     for k in [0, 1] {
-        let t = log(&dir, &format!("tunnel-{k}"));
-        assert!(t.contains("summary: tunnel stopped"), "tunnel-{k}:\n{t}");
-        assert!(t.contains(&format!("host=host-{k}")), "tunnel-{k}:\n{t}");
+        let t = log(&dir, &format!("tunnel-host-{k}"));
+        assert!(
+            t.contains("summary: tunnel stopped"),
+            "tunnel-host-{k}:\n{t}"
+        );
+        assert!(
+            t.contains(&format!("host=host-{k}")),
+            "tunnel-host-{k}:\n{t}"
+        );
     }
     for name in ["world", "leader", "follower-0", "follower-2", "follower-4"] {
         assert!(
@@ -157,38 +163,57 @@ fn three_hosts_form_lose_a_host_and_the_rest_reform() {
     );
 }
 
+/// Host 1's tunnel (its followers' only way to the world) and host 0's (the world's: every
+/// remote follower's actions then come from a new publisher, which the world must rebind).
 #[test]
 fn a_killed_tunnel_is_restarted_and_its_followers_stay_alive() {
     need_hosts!();
     let _g = serial();
-    let dir = scratch("hosts-tunnel");
-    let pre = prefix("ht");
-    let (status, out) = run_hosts(
-        &dir,
-        &pre,
-        &instance("ht"),
-        4,
-        350,
-        &["--kill-tunnel", "1", "--kill-tunnel-at-tick", "150"],
-    );
-    assert!(status.success(), "{out}");
-    let s = summary(&dir);
-    assert_eq!(s["success"], true, "{out}");
-    let restarts = s["tunnel_restarts"].as_array().expect("tunnel_restarts");
-    assert_eq!(restarts.len(), 1, "{out}");
-    assert_eq!(restarts[0]["host"], 1);
-    // Back before the death deadline: nobody died.
-    assert!(s["deaths"].as_array().unwrap().is_empty(), "{out}");
-    // Every follower reports what reached it across the tunnels.
-    let delivery = s["broadcast_delivery"].as_array().unwrap();
-    assert_eq!(delivery.len(), 4, "{out}");
-    for d in delivery {
-        let (sent, received) = (d["sent"].as_u64().unwrap(), d["received"].as_u64().unwrap());
-        assert!(sent > 100 && received <= sent, "{d}");
-        assert!(received as f64 >= 0.9 * sent as f64, "{d}");
+    for host in [1, 0] {
+        let dir = scratch(&format!("hosts-tunnel-{host}"));
+        let pre = prefix("ht");
+        let (status, out) = run_hosts(
+            &dir,
+            &pre,
+            &instance("ht"),
+            4,
+            350,
+            &[
+                "--kill-tunnel",
+                &host.to_string(),
+                "--kill-tunnel-at-tick",
+                "150",
+            ],
+        );
+        assert!(status.success(), "host {host}: {out}");
+        let s = summary(&dir);
+        assert_eq!(s["success"], true, "host {host}: {out}");
+        let restarts = s["tunnel_restarts"].as_array().expect("tunnel_restarts");
+        assert_eq!(restarts.len(), 1, "host {host}: {out}");
+        assert_eq!(restarts[0]["host"], host);
+        // Back before the death deadline: nobody died.
+        assert!(
+            s["deaths"].as_array().unwrap().is_empty(),
+            "host {host}: {out}"
+        );
+        // Every follower reports what reached it across the tunnels.
+        let delivery = s["broadcast_delivery"].as_array().unwrap();
+        assert_eq!(delivery.len(), 4, "{out}");
+        for d in delivery {
+            let (sent, received) = (d["sent"].as_u64().unwrap(), d["received"].as_u64().unwrap());
+            assert!(sent > 100 && received <= sent, "{d}");
+            assert!(received as f64 >= 0.9 * sent as f64, "{d}");
+        }
+        assert!(out.contains("frames delivered"), "{out}");
+        if host == 0 {
+            let world = log(&dir, "world");
+            assert!(
+                world.contains("the publisher bound to this follower is gone"),
+                "no rebinding in the world's log:\n{world}"
+            );
+        }
+        assert!(namespaces(&pre).is_empty());
     }
-    assert!(out.contains("frames delivered"), "{out}");
-    assert!(namespaces(&pre).is_empty());
 }
 
 #[test]
@@ -272,9 +297,9 @@ fn tls_between_hosts_forms_and_a_host_without_the_runs_certificate_is_refused() 
     assert!(status.success(), "{out}");
     assert_eq!(summary(&dir)["success"], true, "{out}");
     assert!(
-        log(&dir, "tunnel-1").contains("connect=[\"tls/10.77.1.1:7447\"]"),
+        log(&dir, "tunnel-host-1").contains("connect=[\"tls/10.77.1.1:7447\"]"),
         "{}",
-        log(&dir, "tunnel-1")
+        log(&dir, "tunnel-host-1")
     );
     // Host 2's certificate comes from another authority: host 0 refuses it, so its
     // followers (1 and 3) never reach the world, which names them when its start-up
@@ -308,10 +333,10 @@ fn tls_between_hosts_forms_and_a_host_without_the_runs_certificate_is_refused() 
 }
 
 #[test]
-fn twenty_ms_between_hosts_the_swarm_still_forms() {
+fn twenty_ms_and_five_percent_loss_between_hosts_the_swarm_still_forms() {
     need_hosts!();
     let _g = serial();
-    let dir = scratch("hosts-delay");
+    let dir = scratch("hosts-lossy");
     let pre = prefix("hd");
     let (status, out) = run_hosts(
         &dir,
@@ -319,17 +344,170 @@ fn twenty_ms_between_hosts_the_swarm_still_forms() {
         &instance("hd"),
         4,
         200,
-        &["--link-delay-ms", "20"],
+        &["--link-delay-ms", "20", "--link-loss", "0.05"],
     );
     assert!(status.success(), "{out}");
     let s = summary(&dir);
     assert_eq!(s["success"], true, "{out}");
     assert!(s["deaths"].as_array().unwrap().is_empty(), "{out}");
-    // Zenoh over UDP through the relays: each round trip pays 2 x 20 ms at least.
+    assert_eq!(s["agent_collisions"], 0, "{out}");
+    assert_eq!(s["obstacle_collisions"], 0, "{out}");
+    // Every round trip crosses a link twice: 2 x 20 ms at least.
     assert!(s["round_trip_us_p50"].as_f64().unwrap() > 40_000.0, "{out}");
     for k in [1, 2] {
-        let relay = log(&dir, &format!("relay-{k}"));
-        assert!(relay.contains("relay summary"), "relay-{k}:\n{relay}");
+        let link = log(&dir, &format!("link-{k}"));
+        assert!(link.contains("link summary"), "link-{k}:\n{link}");
+        // Packets really were lost, both ways.
+        for way in ["up_dropped", "down_dropped"] {
+            let dropped: u64 = link
+                .split(&format!("{way}="))
+                .nth(1)
+                .and_then(|r| r.split_whitespace().next())
+                .and_then(|n| n.parse().ok())
+                .unwrap_or(0);
+            assert!(dropped > 0, "link-{k} {way}:\n{link}");
+        }
     }
     assert!(namespaces(&pre).is_empty());
+}
+
+/// Writes a host file for `swarm host`.
+fn host_file(dir: &std::path::Path, name: &str, body: &str) -> std::path::PathBuf {
+    let path = dir.join(format!("{name}.toml"));
+    std::fs::write(&path, format!("name = \"{name}\"\n{body}")).unwrap();
+    path
+}
+
+#[test]
+fn two_host_files_run_one_swarm_with_swarm_host() {
+    need_hosts!();
+    let _g = serial();
+    let dir = scratch("host-files");
+    let pre = prefix("hf");
+    let name = instance("hf");
+    // Two simulated computers; on each, `swarm host` with its own file, as on real ones.
+    let mut sim = Command::new(bin_dir().join("swarm"))
+        .args(["sim-hosts", "--hosts", "2", "--host-prefix", &pre])
+        .current_dir(workspace_root())
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(sim.stdout.take().unwrap()));
+    let mut enter: Vec<Vec<String>> = Vec::new();
+    for line in lines.by_ref() {
+        let line = line.unwrap();
+        if line.starts_with("ready") {
+            break;
+        }
+        let (_, cmd) = line.split_once("run there: nsenter ").expect(&line);
+        enter.push(cmd.split(' ').map(str::to_string).collect());
+    }
+    assert_eq!(enter.len(), 2);
+    // Mutual TLS, with certificates naming exactly the addresses the files use, as one
+    // would make them for two real computers.
+    let certs = dir.join("certs");
+    let made = Command::new(launch_tunnel().unwrap())
+        .args(["certs", "--hosts", "2", "--out"])
+        .arg(&certs)
+        .args([
+            "--host-addresses",
+            "10.77.1.1",
+            "--host-addresses",
+            "10.77.1.2",
+        ])
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&made.stdout).to_string();
+    assert!(made.status.success(), "{said}");
+    assert_eq!(said, "host-0.pem: 10.77.1.1\nhost-1.pem: 10.77.1.2\n");
+    let common = format!(
+        "instance = \"{name}\"\nfollowers = 4\n[tunnel]\npropagate_ms = 1\ntls_dir = {:?}\n",
+        certs.display().to_string()
+    );
+    let world_host = host_file(
+        &dir,
+        "host-0",
+        &format!(
+            "world = true\nfollower_ids = [0, 1]\nmax_ticks = 250\nrun_dir = {:?}\n{common}listen = [\"tls/10.77.1.1:7447\"]\n",
+            dir.join("h0").display().to_string()
+        ),
+    );
+    let follower_host = host_file(
+        &dir,
+        "host-1",
+        &format!(
+            "follower_ids = [2, 3]\nrun_dir = {:?}\n{common}listen = [\"tls/10.77.1.2:7447\"]\nconnect = [\"tls/10.77.1.1:7447\"]\n",
+            dir.join("h1").display().to_string()
+        ),
+    );
+    let start = |k: usize, file: &std::path::Path| {
+        Command::new("nsenter")
+            .args(&enter[k])
+            .arg(bin_dir().join("swarm"))
+            .args(["host", "--bin-dir", bin_dir().to_str().unwrap(), "--config"])
+            .arg(file)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    // The followers' host first: either order must work.
+    let b = start(1, &follower_host);
+    std::thread::sleep(Duration::from_millis(500));
+    let a = start(0, &world_host);
+    let a = a.wait_with_output().unwrap();
+    let b = b.wait_with_output().unwrap();
+    let _ = nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(sim.id() as i32),
+        nix::sys::signal::Signal::SIGTERM,
+    );
+    let said = |o: &std::process::Output| {
+        String::from_utf8_lossy(&o.stdout).to_string() + &String::from_utf8_lossy(&o.stderr)
+    };
+    let (out_a, out_b) = (said(&a), said(&b));
+    assert!(sim.wait().unwrap().success());
+    assert!(namespaces(&pre).is_empty(), "hosts left behind");
+    assert!(
+        a.status.success(),
+        "world host:\n{out_a}\nfollower host:\n{out_b}"
+    );
+    assert!(
+        b.status.success(),
+        "follower host:\n{out_b}\nworld host:\n{out_a}"
+    );
+    // The world's host reports the whole swarm: formed, nobody dead, no contact; followers
+    // 2 and 3 ran on the other host and are reported as such.
+    let s = summary(&dir.join("h0"));
+    assert_eq!(s["success"], true, "{out_a}");
+    assert!(s["ticks_to_formation"].is_u64(), "{out_a}");
+    assert!(s["deaths"].as_array().unwrap().is_empty(), "{out_a}");
+    assert_eq!(s["agent_collisions"], 0);
+    assert_eq!(s["obstacle_collisions"], 0);
+    assert_eq!(
+        s["followers_elsewhere"],
+        serde_json::json!([2, 3]),
+        "{out_a}"
+    );
+    assert!(out_a.contains("ran on other hosts"), "{out_a}");
+    // The followers' host: its two followers exited 0 on the world's final state, and the
+    // broadcast reached them across the tunnel.
+    let f = summary(&dir.join("h1"));
+    assert_eq!(f["success"], true, "{out_b}");
+    let here = f["followers"].as_array().unwrap();
+    assert_eq!(here.len(), 2, "{out_b}");
+    for entry in here {
+        assert!(entry[1].as_str().unwrap().contains("status 0"), "{entry}");
+        let d = &entry[2];
+        assert!(
+            d["received"].as_u64().unwrap() as f64 >= 0.9 * d["sent"].as_u64().unwrap() as f64
+                && d["sent"].as_u64().unwrap() > 100,
+            "{d}"
+        );
+    }
+    let tunnel = log(&dir.join("h1"), "tunnel-host-1");
+    assert!(tunnel.contains("summary: tunnel stopped"), "{tunnel}");
+    assert!(tunnel.contains("tls/10.77.1.1:7447"), "{tunnel}");
+    assert!(log(&dir.join("h0"), "world").contains("summary"));
 }

@@ -46,6 +46,11 @@ enum Command {
         /// host must be refused).
         #[arg(long, value_delimiter = ',')]
         rogue: Vec<usize>,
+        /// Real machines: host k's addresses (IP or DNS name, comma-separated), once per
+        /// host in order; its certificate names them, and its peers verify them. Default:
+        /// the simulated hosts' addresses (`launch::hosts`, `launch::link`).
+        #[arg(long = "host-addresses")]
+        host_addresses: Vec<String>,
     },
 }
 
@@ -121,6 +126,12 @@ fn zenoh_config(args: &Args) -> Result<zenoh::Config> {
         ("connect/endpoints", endpoints(&args.connect)),
         ("scouting/multicast/enabled", "false".into()),
         ("scouting/gossip/enabled", "false".into()),
+        // A host whose peer's tunnel restarted reconnects within 200 ms: zenoh's default
+        // backoff (1 s, doubling to 4 s) outlasts the followers' 1 s world timeout.
+        (
+            "connect/retry",
+            r#"{"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 2}"#.into(),
+        ),
     ] {
         cfg.insert_json5(key, &value)
             .map_err(|e| anyhow::anyhow!("zenoh configuration {key} = {value}: {e}"))?;
@@ -156,13 +167,17 @@ fn zenoh_config(args: &Args) -> Result<zenoh::Config> {
     Ok(cfg)
 }
 
-/// The IP addresses host `k` is reached at (the star of `launch::hosts`: host 0 at
-/// `10.77.j.1` for each other host j, host k at `10.77.k.2`), for its certificate.
+/// The IP addresses host `k` is reached at, for its certificate: the star of
+/// `launch::hosts` (host 0 at `10.77.j.1` for each other host j, host k at `10.77.k.2`) and
+/// the impaired links of `launch::link` (`10.78.j.1`, `10.78.k.2`).
 fn host_addresses(k: usize, hosts: usize) -> Vec<String> {
+    let nets = ["10.77", "10.78"];
     if k == 0 {
-        (1..hosts).map(|j| format!("10.77.{j}.1")).collect()
+        (1..hosts)
+            .flat_map(|j| nets.map(|n| format!("{n}.{j}.1")))
+            .collect()
     } else {
-        vec![format!("10.77.{k}.2")]
+        nets.map(|n| format!("{n}.{k}.2")).to_vec()
     }
 }
 
@@ -180,10 +195,34 @@ fn authority(name: &str) -> Result<(rcgen::CertificateParams, rcgen::KeyPair)> {
     Ok((params, key))
 }
 
-fn write_certs(out: &std::path::Path, hosts: usize, rogue: &[usize]) -> Result<()> {
+fn write_certs(
+    out: &std::path::Path,
+    hosts: usize,
+    rogue: &[usize],
+    given: &[String],
+) -> Result<()> {
     if !(1..=16).contains(&hosts) || rogue.iter().any(|&r| r >= hosts) {
         bail!("--hosts 1..16, --rogue within 0..hosts");
     }
+    if !given.is_empty() && given.len() != hosts {
+        bail!(
+            "--host-addresses: {} given, one per host needed ({hosts})",
+            given.len()
+        );
+    }
+    let addresses = |k: usize| -> Result<Vec<String>> {
+        if given.is_empty() {
+            return Ok(host_addresses(k, hosts));
+        }
+        let list: Vec<String> = given[k].split(',').map(|a| a.trim().to_string()).collect();
+        if list.iter().any(|a| a.is_empty()) {
+            bail!(
+                "--host-addresses {:?} (host {k}): an empty address",
+                given[k]
+            );
+        }
+        Ok(list)
+    };
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let write = |name: String, text: String| -> Result<()> {
         let path = out.join(name);
@@ -197,7 +236,8 @@ fn write_certs(out: &std::path::Path, hosts: usize, rogue: &[usize]) -> Result<(
     let other = rcgen::Issuer::new(other_params, other_key);
     for k in 0..hosts {
         let key = rcgen::KeyPair::generate()?;
-        let mut params = rcgen::CertificateParams::new(host_addresses(k, hosts))?;
+        let mut params = rcgen::CertificateParams::new(addresses(k)?)
+            .with_context(|| format!("host {k}'s addresses {:?}", addresses(k)))?;
         params
             .distinguished_name
             .push(rcgen::DnType::CommonName, format!("host-{k}"));
@@ -212,6 +252,15 @@ fn write_certs(out: &std::path::Path, hosts: usize, rogue: &[usize]) -> Result<(
         };
         write(format!("host-{k}.pem"), cert.pem())?;
         write(format!("host-{k}.key"), key.serialize_pem())?;
+        println!(
+            "host-{k}.pem: {}{}",
+            addresses(k)?.join(", "),
+            if rogue.contains(&k) {
+                " (signed by another authority)"
+            } else {
+                ""
+            }
+        );
     }
     Ok(())
 }
@@ -333,8 +382,16 @@ fn run(args: &Args) -> Result<()> {
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let args = match (cli.command, cli.run) {
-        (Some(Command::Certs { out, hosts, rogue }), _) => {
-            return match write_certs(&out, hosts, &rogue) {
+        (
+            Some(Command::Certs {
+                out,
+                hosts,
+                rogue,
+                host_addresses,
+            }),
+            _,
+        ) => {
+            return match write_certs(&out, hosts, &rogue, &host_addresses) {
                 Ok(()) => std::process::ExitCode::SUCCESS,
                 Err(e) => {
                     eprintln!("error: {e:#}");

@@ -287,12 +287,20 @@ pub fn run(
                     timeout_ms: cfg.lockstep.startup_timeout_ms,
                 });
             }
-            if dead_nodes
-                .iter()
-                .any(|d| d.starts_with("follower-") || d == "leader")
-            {
+            // Any dead node, also an unnamed one (a SIGKILLed tunnel): its clean-up removes
+            // its publishers.
+            if !dead_nodes.is_empty() {
                 let cleaned = node.cleanup_dead_nodes();
                 debug!(cleaned, "cleaned up dead nodes");
+            }
+            // The ids bound to a publisher that is gone (cleaned up above, or by any node
+            // created since, e.g. the restarted tunnel's) are free for their next speaker.
+            let present = actions.publishers();
+            for id in speakers.release_gone(|o| present.contains(o)) {
+                warn!(
+                    agent = id,
+                    "the publisher bound to this follower is gone: the next to answer binds"
+                );
             }
             if !pending.is_empty() {
                 debug!(waiting_for = ?pending, "deadline missed; re-publishing state");

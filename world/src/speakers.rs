@@ -41,6 +41,21 @@ impl<O: Copy + Eq + Display> Speakers<O> {
         }
     }
 
+    /// Frees the ids bound to a publisher that no longer exists (`exists` says which do):
+    /// the next publisher to answer for them binds them. This is how a restart of host 0's
+    /// tunnel (a new publisher for every remote follower) is survived; an impostor gains
+    /// nothing while the bound publisher lives. Returns the freed ids.
+    pub fn release_gone(&mut self, exists: impl Fn(&O) -> bool) -> Vec<usize> {
+        let mut freed = Vec::new();
+        for (id, b) in self.bound.iter_mut().enumerate() {
+            if b.as_ref().is_some_and(|o| !exists(o)) {
+                *b = None;
+                freed.push(id);
+            }
+        }
+        freed
+    }
+
     /// The publisher bound to `id`, if any.
     pub fn bound(&self, id: usize) -> Option<O> {
         self.bound[id]
@@ -67,5 +82,21 @@ mod tests {
         assert!(s.admit(2, 3, 9).is_ok());
         assert_eq!(s.bound(0), None);
         assert_eq!(s.bound(2), Some(9));
+    }
+
+    #[test]
+    fn a_gone_publishers_ids_are_freed_for_the_next_one_only() {
+        let mut s = Speakers::<u32>::new(4);
+        for id in 0..3 {
+            s.admit(id, 0, if id == 2 { 5 } else { 7 }).unwrap();
+        }
+        // Publisher 7 (say, host 0's tunnel) is gone; 5 still exists.
+        assert_eq!(s.release_gone(|o| *o != 7), vec![0, 1]);
+        assert_eq!(s.bound(2), Some(5));
+        // The new tunnel (8) binds 0 and 1; the bound 5 keeps 2 against it.
+        assert!(s.admit(0, 1, 8).is_ok() && s.admit(1, 1, 8).is_ok());
+        assert!(s.admit(2, 1, 8).is_err());
+        assert!(s.admit(0, 2, 7).is_err(), "the old one does not come back");
+        assert!(s.release_gone(|_| true).is_empty());
     }
 }

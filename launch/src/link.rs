@@ -1,0 +1,321 @@
+//! A delaying and dropping IP link between host 0 and one other simulated host (issue 19):
+//! netem's job, where the kernel has no `netem` qdisc (this machine's answers "Specified
+//! qdisc kind is unknown").
+//!
+//! Two TUN devices, `sbcl<k>` in host 0's network namespace (`10.78.k.1`) and in host k's
+//! (`10.78.k.2`), point to point, and this process between them: every IP packet, either
+//! way, is held `delay` and dropped with probability `loss`, independently (seeded). The
+//! tunnels' zenoh runs over TCP across it, as it would over a lossy radio link: TCP sees the
+//! loss and retransmits, and the swarm sees the stalls. The devices live as long as this
+//! process holds them: its death is a cut cable, and nothing is left to clean up.
+//!
+//! Hand-written because it is one ioctl and a timed queue on tokio; the TUN crates bring
+//! their own async runtimes or address management, and none opens a device in another
+//! network namespace.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::VecDeque;
+use std::os::fd::{AsRawFd, OwnedFd};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::io::unix::AsyncFd;
+use tokio::time::Instant;
+use tracing::{info, warn};
+
+/// What a link did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RelayStats {
+    /// Packets from host 0 to host k forwarded and dropped.
+    pub up_forwarded: u64,
+    pub up_dropped: u64,
+    /// Packets from host k to host 0 forwarded and dropped.
+    pub down_forwarded: u64,
+    pub down_dropped: u64,
+}
+
+/// The impairment of one link.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Impairment {
+    /// Added one-way delay.
+    pub delay: Duration,
+    /// Probability that a packet is dropped.
+    pub loss: f64,
+}
+
+impl Impairment {
+    /// Checks the values.
+    pub fn new(delay_ms: u64, loss: f64) -> Result<Self, String> {
+        if !(0.0..1.0).contains(&loss) {
+            return Err(format!("loss {loss}: a probability in [0, 1)"));
+        }
+        if delay_ms > 10_000 {
+            return Err(format!("delay {delay_ms} ms: at most 10000"));
+        }
+        Ok(Self {
+            delay: Duration::from_millis(delay_ms),
+            loss,
+        })
+    }
+}
+
+/// The address of host k's link on host 0's side (`side = 0`) or on host k's (`side = 1`).
+pub fn link_address(k: usize, side: usize) -> String {
+    format!("10.78.{k}.{}", side + 1)
+}
+
+/// The TUN device name of host k's link (the same in both namespaces).
+pub fn link_device(k: usize) -> String {
+    format!("sbcl{k}")
+}
+
+/// Host k's end of its link is addressed and up (the link process's last step), seen from
+/// host 0 with `ip -n`.
+pub fn far_end_is_up(netns: &str, k: usize) -> bool {
+    let dev = link_device(k);
+    std::process::Command::new("ip")
+        .args(["-n", netns, "-o", "addr", "show", "dev", &dev, "up"])
+        .output()
+        .is_ok_and(|o| {
+            String::from_utf8_lossy(&o.stdout).contains(&format!("inet {}", link_address(k, 1)))
+        })
+}
+
+/// One direction of a link: packets in, each dropped or held until its time.
+#[derive(Debug)]
+pub struct DelayLine {
+    impairment: Impairment,
+    rng: ChaCha8Rng,
+    queue: VecDeque<(Instant, Vec<u8>)>,
+    /// Packets taken and dropped.
+    pub forwarded: u64,
+    pub dropped: u64,
+}
+
+impl DelayLine {
+    /// An empty line.
+    pub fn new(impairment: Impairment, seed: u64) -> Self {
+        Self {
+            impairment,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            queue: VecDeque::new(),
+            forwarded: 0,
+            dropped: 0,
+        }
+    }
+
+    /// Takes a packet that arrived at `now`: dropped, or queued for `now + delay`.
+    pub fn offer(&mut self, now: Instant, packet: &[u8]) {
+        if self.rng.random_bool(self.impairment.loss) {
+            self.dropped += 1;
+        } else {
+            self.forwarded += 1;
+            // One delay for every packet: the queue stays in delivery order.
+            self.queue
+                .push_back((now + self.impairment.delay, packet.to_vec()));
+        }
+    }
+
+    /// When the next packet is due.
+    pub fn next_due(&self) -> Option<Instant> {
+        self.queue.front().map(|(at, _)| *at)
+    }
+
+    /// The next packet if it is due at `now`.
+    pub fn pop_due(&mut self, now: Instant) -> Option<Vec<u8>> {
+        match self.queue.front() {
+            Some((at, _)) if *at <= now => self.queue.pop_front().map(|(_, p)| p),
+            _ => None,
+        }
+    }
+}
+
+// From <linux/if_tun.h>: _IOW('T', 202, int), and the flags.
+const TUNSETIFF: libc::c_ulong = 0x4004_54ca;
+const IFF_TUN: libc::c_short = 0x0001;
+const IFF_NO_PI: libc::c_short = 0x1000;
+
+/// Opens (creates) TUN device `name` in this thread's network namespace, non-blocking.
+fn open_tun(name: &str) -> std::io::Result<OwnedFd> {
+    use std::os::fd::FromRawFd;
+    if name.len() >= libc::IFNAMSIZ {
+        return Err(std::io::Error::other(format!(
+            "device name {name}: too long"
+        )));
+    }
+    let path = c"/dev/net/tun";
+    // SAFETY: a valid NUL-terminated path; the returned descriptor is owned below.
+    let fd = unsafe {
+        libc::open(
+            path.as_ptr(),
+            libc::O_RDWR | libc::O_NONBLOCK | libc::O_CLOEXEC,
+        )
+    };
+    if fd < 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    // SAFETY: `fd` was just opened and is owned by nobody else.
+    let fd = unsafe { OwnedFd::from_raw_fd(fd) };
+    // SAFETY: ifreq is plain data; all-zero is a valid value.
+    let mut req: libc::ifreq = unsafe { std::mem::zeroed() };
+    for (dst, src) in req.ifr_name.iter_mut().zip(name.bytes()) {
+        *dst = src as libc::c_char;
+    }
+    req.ifr_ifru.ifru_flags = IFF_TUN | IFF_NO_PI;
+    // SAFETY: TUNSETIFF reads and writes one ifreq, which `req` is.
+    if unsafe { libc::ioctl(fd.as_raw_fd(), TUNSETIFF as _, &mut req) } < 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(fd)
+}
+
+/// Runs `f` with this thread in the named network namespace (`/run/netns/<netns>`), then
+/// returns to its own.
+fn in_netns<T>(netns: &str, f: impl FnOnce() -> T) -> std::io::Result<T> {
+    use nix::sched::{setns, CloneFlags};
+    let own = std::fs::File::open("/proc/thread-self/ns/net")?;
+    let target = std::fs::File::open(format!("/run/netns/{netns}"))?;
+    setns(&target, CloneFlags::CLONE_NEWNET).map_err(std::io::Error::from)?;
+    let out = f();
+    setns(&own, CloneFlags::CLONE_NEWNET).map_err(std::io::Error::from)?;
+    Ok(out)
+}
+
+fn ip(args: &[&str]) -> std::io::Result<()> {
+    let out = std::process::Command::new("ip").args(args).output()?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(std::io::Error::other(format!(
+            "ip {}: {}",
+            args.join(" "),
+            String::from_utf8_lossy(&out.stderr).trim()
+        )))
+    }
+}
+
+/// Makes host k's link from this (host 0's) network namespace to `netns` and relays until
+/// `stop` is raised; returns the counts.
+pub async fn run(
+    netns: &str,
+    k: usize,
+    impairment: Impairment,
+    seed: u64,
+    stop: Arc<AtomicBool>,
+) -> std::io::Result<RelayStats> {
+    let dev = link_device(k);
+    let near = open_tun(&dev)?;
+    let far = in_netns(netns, || open_tun(&dev))??;
+    let (a, b) = (link_address(k, 0), link_address(k, 1));
+    ip(&["addr", "add", &a, "peer", &b, "dev", &dev])?;
+    ip(&["link", "set", &dev, "up"])?;
+    ip(&["-n", netns, "addr", "add", &b, "peer", &a, "dev", &dev])?;
+    ip(&["-n", netns, "link", "set", &dev, "up"])?;
+    info!(
+        %netns, near = %a, far = %b,
+        delay_ms = impairment.delay.as_millis() as u64,
+        loss = impairment.loss,
+        "link up"
+    );
+    // SAFETY: each OwnedFd is moved into its AsyncFd, which keeps it open (the same
+    // descriptor) until the AsyncFd is dropped.
+    let (near, far) = unsafe { (AsyncFd::register(near)?, AsyncFd::register(far)?) };
+    let mut up = DelayLine::new(impairment, seed);
+    let mut down = DelayLine::new(impairment, seed ^ 0x9e37_79b9_7f4a_7c15);
+    let mut buf = vec![0u8; 65_536];
+    let mut ticker = tokio::time::interval(Duration::from_millis(50));
+    while !stop.load(Ordering::Relaxed) {
+        let due = [up.next_due(), down.next_due()].into_iter().flatten().min();
+        tokio::select! {
+            r = near.readable() => {
+                let mut guard = r?;
+                while let Ok(n) = read(near.get_ref(), &mut buf) {
+                    up.offer(Instant::now(), &buf[..n]);
+                }
+                guard.clear_ready();
+            }
+            r = far.readable() => {
+                let mut guard = r?;
+                while let Ok(n) = read(far.get_ref(), &mut buf) {
+                    down.offer(Instant::now(), &buf[..n]);
+                }
+                guard.clear_ready();
+            }
+            _ = sleep_until(due) => {}
+            _ = ticker.tick() => {}
+        }
+        let now = Instant::now();
+        while let Some(p) = up.pop_due(now) {
+            write(far.get_ref(), &p);
+        }
+        while let Some(p) = down.pop_due(now) {
+            write(near.get_ref(), &p);
+        }
+    }
+    Ok(RelayStats {
+        up_forwarded: up.forwarded,
+        up_dropped: up.dropped,
+        down_forwarded: down.forwarded,
+        down_dropped: down.dropped,
+    })
+}
+
+async fn sleep_until(at: Option<Instant>) {
+    match at {
+        Some(at) => tokio::time::sleep_until(at).await,
+        None => std::future::pending().await,
+    }
+}
+
+/// One packet from a non-blocking TUN descriptor (`WouldBlock` when there is none).
+fn read(fd: &OwnedFd, buf: &mut [u8]) -> std::io::Result<usize> {
+    nix::unistd::read(fd, buf).map_err(std::io::Error::from)
+}
+
+/// One packet into a TUN descriptor: the kernel takes it as received on that device. A
+/// failure loses the packet, which the link may do anyway.
+fn write(fd: &OwnedFd, packet: &[u8]) {
+    if let Err(e) = nix::unistd::write(fd, packet) {
+        warn!(error = %e, "link write failed: packet lost");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_packet_is_held_the_delay_and_the_given_share_dropped() {
+        let imp = Impairment::new(20, 0.05).unwrap();
+        let mut line = DelayLine::new(imp, 7);
+        let t0 = Instant::now();
+        for i in 0..10_000u32 {
+            line.offer(t0 + Duration::from_micros(u64::from(i)), &i.to_le_bytes());
+        }
+        assert_eq!(line.forwarded + line.dropped, 10_000);
+        // 5% of 10000: 500, within about four standard deviations (22).
+        assert!((410..=590).contains(&line.dropped), "{}", line.dropped);
+        // Nothing before its 20 ms; then every kept packet, in order.
+        assert_eq!(line.pop_due(t0 + Duration::from_millis(19)), None);
+        let due = line.next_due().unwrap();
+        assert!(due >= t0 + Duration::from_millis(20) && due < t0 + Duration::from_millis(21));
+        let mut last = None;
+        let mut n = 0;
+        while let Some(p) = line.pop_due(t0 + Duration::from_secs(1)) {
+            let i = u32::from_le_bytes(p[..4].try_into().unwrap());
+            assert!(last.is_none_or(|l| i > l));
+            last = Some(i);
+            n += 1;
+        }
+        assert_eq!(n, line.forwarded);
+        assert!(Impairment::new(10, 1.0).is_err() && Impairment::new(20_000, 0.0).is_err());
+        // Seeded: the same drops again.
+        let (mut a, mut b) = (DelayLine::new(imp, 3), DelayLine::new(imp, 3));
+        for i in 0..1000u32 {
+            a.offer(t0, &i.to_le_bytes());
+            b.offer(t0, &i.to_le_bytes());
+        }
+        assert_eq!(a.dropped, b.dropped);
+    }
+}
