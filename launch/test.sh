@@ -16,5 +16,10 @@ cargo clippy --workspace --all-targets -- -D warnings
 cargo fmt --manifest-path tunnel/Cargo.toml -- --check
 cargo clippy --release --manifest-path tunnel/Cargo.toml --target-dir "${CARGO_TARGET_DIR:-target}/tunnel" -- -D warnings
 cargo build --release --manifest-path tunnel/Cargo.toml --target-dir "${CARGO_TARGET_DIR:-target}/tunnel"
+# .ci/run sets this: the tunnel's intermediate files (1.2 GB) are not needed once its binary
+# is built, and a CI machine's disk is small (the next build rebuilds them).
+if [[ "${SBC_PRUNE_TUNNEL_BUILD:-0}" == 1 ]]; then
+    rm -rf "${CARGO_TARGET_DIR:-target}/tunnel/release/deps" "${CARGO_TARGET_DIR:-target}/tunnel/release/build"
+fi
 cargo build --workspace --bins
 cargo test --workspace
