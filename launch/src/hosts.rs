@@ -102,6 +102,11 @@ impl HostSet {
         self.holders.is_empty()
     }
 
+    /// Host 0's end of the veth to host k (host k's end is `eth0`).
+    pub fn hub_device(k: usize) -> String {
+        format!("sbc{k}")
+    }
+
     /// Host k's address as the other hosts reach it (host 0: as host `from` reaches it).
     pub fn address(k: usize, from: usize) -> String {
         if k == 0 {
@@ -152,7 +157,7 @@ impl HostSet {
         }
         let hub = set.netns(0);
         for k in 1..count {
-            let (ns, link) = (set.netns(k), format!("sbc{k}"));
+            let (ns, link) = (set.netns(k), Self::hub_device(k));
             let what = format!("linking host {k} to host 0");
             run(
                 &what,

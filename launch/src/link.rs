@@ -1,6 +1,7 @@
 //! A delaying and dropping IP link between host 0 and one other simulated host (issue 19):
 //! netem's job, where the kernel has no `netem` qdisc (this machine's answers "Specified
-//! qdisc kind is unknown").
+//! qdisc kind is unknown"). Where it has one, the launcher uses netem on the hosts' veth
+//! pair instead ([`netem_available`], [`apply_netem`]).
 //!
 //! Two TUN devices, `sbcl<k>` in host 0's network namespace (`10.78.k.1`) and in host k's
 //! (`10.78.k.2`), point to point, and this process between them: every IP packet, either
@@ -58,6 +59,70 @@ impl Impairment {
             loss,
         })
     }
+}
+
+/// How the links are impaired: the kernel's netem qdisc on the hosts' veth pair where the
+/// kernel has it, else this module's TUN link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LinkKind {
+    Netem,
+    Tun,
+}
+
+/// Whether netem works here: adds and removes a netem qdisc on network namespace `netns`'s
+/// loopback (a namespace of the run's own, so nothing else is touched).
+pub fn netem_available(netns: &str) -> bool {
+    let tc = |args: &[&str]| {
+        std::process::Command::new("tc")
+            .args(["-n", netns])
+            .args(args)
+            .output()
+            .is_ok_and(|o| o.status.success())
+    };
+    let added = tc(&["qdisc", "add", "dev", "lo", "root", "netem", "delay", "0ms"]);
+    if added {
+        tc(&["qdisc", "del", "dev", "lo", "root"]);
+    }
+    added
+}
+
+/// The `tc` arguments that give device `dev` this impairment on egress (one way; the
+/// other end of the veth gets its own).
+pub fn netem_args(dev: &str, imp: Impairment) -> Vec<String> {
+    let mut a: Vec<String> = ["qdisc", "add", "dev", dev, "root", "netem", "delay"]
+        .map(String::from)
+        .to_vec();
+    a.push(format!("{}ms", imp.delay.as_millis()));
+    if imp.loss > 0.0 {
+        a.extend(["loss".into(), format!("{}%", imp.loss * 100.0)]);
+    }
+    a
+}
+
+/// Impairs the veth between host 0 (`hub`, device `hub_dev`) and host k (`netns`, device
+/// `dev`) with netem, both ways.
+pub fn apply_netem(
+    hub: &str,
+    hub_dev: &str,
+    netns: &str,
+    dev: &str,
+    imp: Impairment,
+) -> std::io::Result<()> {
+    for (ns, d) in [(hub, hub_dev), (netns, dev)] {
+        let args = netem_args(d, imp);
+        let out = std::process::Command::new("tc")
+            .args(["-n", ns])
+            .args(&args)
+            .output()?;
+        if !out.status.success() {
+            return Err(std::io::Error::other(format!(
+                "tc -n {ns} {}: {}",
+                args.join(" "),
+                String::from_utf8_lossy(&out.stderr).trim()
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// The address of host k's link on host 0's side (`side = 0`) or on host k's (`side = 1`).
@@ -212,6 +277,28 @@ pub async fn run(
     ip(&["link", "set", &dev, "up"])?;
     ip(&["-n", netns, "addr", "add", &b, "peer", &a, "dev", &dev])?;
     ip(&["-n", netns, "link", "set", &dev, "up"])?;
+    // TCP over a lossy link, tuned as one would tune it for a lossy radio: Linux's 200 ms
+    // minimum retransmission timeout, doubling per loss of the same segment, made a stall
+    // of over a second now and then (3 losses in a row; at 5% it happened in about one
+    // 200-tick run in 14, and the world declared that host's followers dead). Linear
+    // timeouts for thin streams and a 100 ms floor on the link's routes (2.5 times its
+    // round trip at 20 ms each way; 50 ms retransmitted spuriously and raised the median
+    // round trip from 90 to 112 ms) keep a stall to a few hundred milliseconds.
+    let route = |peer: &str, src: &str| {
+        [
+            "route", "replace", peer, "dev", &dev, "src", src, "rto_min", "100ms",
+        ]
+        .map(String::from)
+    };
+    let r = route(&b, &a);
+    ip(&r.iter().map(String::as_str).collect::<Vec<_>>())?;
+    let r = route(&a, &b);
+    let mut far_route = vec!["-n", netns];
+    far_route.extend(r.iter().map(String::as_str));
+    ip(&far_route)?;
+    let thin = "/proc/sys/net/ipv4/tcp_thin_linear_timeouts";
+    std::fs::write(thin, "1")?;
+    in_netns(netns, || std::fs::write(thin, "1"))??;
     info!(
         %netns, near = %a, far = %b,
         delay_ms = impairment.delay.as_millis() as u64,
@@ -317,5 +404,19 @@ mod tests {
             b.offer(t0, &i.to_le_bytes());
         }
         assert_eq!(a.dropped, b.dropped);
+    }
+
+    #[test]
+    fn netem_is_given_the_same_delay_and_loss() {
+        let imp = Impairment::new(20, 0.05).unwrap();
+        assert_eq!(
+            netem_args("sbc1", imp).join(" "),
+            "qdisc add dev sbc1 root netem delay 20ms loss 5%"
+        );
+        let delay_only = Impairment::new(7, 0.0).unwrap();
+        assert_eq!(
+            netem_args("eth0", delay_only).join(" "),
+            "qdisc add dev eth0 root netem delay 7ms"
+        );
     }
 }

@@ -560,6 +560,13 @@ fn hosts_spec(
         kill_host: plan(args.kill_host, args.kill_host_at_tick, "kill-host")?,
         kill_tunnel: plan(args.kill_tunnel, args.kill_tunnel_at_tick, "kill-tunnel")?,
         tls: args.tls.then(|| args.tls_rogue_host.clone()),
+        link_kind: if (args.link_delay_ms.is_some() || args.link_loss.is_some())
+            && launch::link::netem_available(&set.netns(0))
+        {
+            launch::link::LinkKind::Netem
+        } else {
+            launch::link::LinkKind::Tun
+        },
         link: match (args.link_delay_ms, args.link_loss) {
             (None, None) => None,
             (d, l) => Some(

@@ -120,6 +120,8 @@ pub struct HostsSpec {
     /// Delay and loss between host 0 and every other host: an impaired IP link per host
     /// (`crate::link`, `swarm link`), the tunnels' TCP across it. `None`: the plain veth.
     pub link: Option<crate::link::Impairment>,
+    /// How the links are impaired (netem where the kernel has it).
+    pub link_kind: crate::link::LinkKind,
     /// Per host, its network namespace's name.
     pub netns: Vec<String>,
 }
@@ -135,12 +137,12 @@ impl HostsSpec {
         use crate::hosts::{HostSet, TUNNEL_PORT};
         let proto = if self.tls.is_some() { "tls" } else { "tcp" };
         // Impaired: host k reaches host 0 only across its link's addresses.
-        let (near, far) = match self.link {
-            Some(_) => (
+        let (near, far) = match (self.link, self.link_kind) {
+            (Some(_), crate::link::LinkKind::Tun) => (
                 crate::link::link_address(k, 0),
                 crate::link::link_address(k, 1),
             ),
-            None => (HostSet::address(0, k), HostSet::address(k, 0)),
+            _ => (HostSet::address(0, k), HostSet::address(k, 0)),
         };
         match k {
             0 => (vec![format!("{proto}/0.0.0.0:{TUNNEL_PORT}")], Vec::new()),
@@ -538,7 +540,27 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     // The links first: a tunnel that finds no route retries only after a while.
     let mut links = Vec::new();
     if let Some(h) = &spec.hosts {
-        if let Some(imp) = h.link {
+        if let (Some(imp), crate::link::LinkKind::Netem) = (h.link, h.link_kind) {
+            for k in 1..h.enter.len() {
+                crate::link::apply_netem(
+                    &h.netns[0],
+                    &crate::hosts::HostSet::hub_device(k),
+                    &h.netns[k],
+                    "eth0",
+                    imp,
+                )
+                .map_err(|source| SuperviseError::Spawn {
+                    name: format!("netem on the link to host {k}"),
+                    source,
+                })?;
+            }
+            info!(
+                delay_ms = imp.delay.as_millis() as u64,
+                loss = imp.loss,
+                "links impaired by netem"
+            );
+        }
+        if let (Some(imp), crate::link::LinkKind::Tun) = (h.link, h.link_kind) {
             for k in 1..h.enter.len() {
                 links.push(spawn_link(spec, h, &logs, k, imp)?);
             }
