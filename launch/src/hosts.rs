@@ -57,7 +57,7 @@ pub struct HostSet {
     holders: Vec<u32>,
 }
 
-fn run(what: &str, program: &str, args: &[&str]) -> Result<String, HostError> {
+pub(crate) fn run(what: &str, program: &str, args: &[&str]) -> Result<String, HostError> {
     let out = Command::new(program)
         .args(args)
         .stdin(Stdio::null())

@@ -72,16 +72,16 @@ pub enum LinkKind {
 /// Whether netem works here: adds and removes a netem qdisc on network namespace `netns`'s
 /// loopback (a namespace of the run's own, so nothing else is touched).
 pub fn netem_available(netns: &str) -> bool {
-    let tc = |args: &[&str]| {
-        std::process::Command::new("tc")
-            .args(["-n", netns])
-            .args(args)
-            .output()
-            .is_ok_and(|o| o.status.success())
-    };
-    let added = tc(&["qdisc", "add", "dev", "lo", "root", "netem", "delay", "0ms"]);
+    let probe = [
+        "-n", netns, "qdisc", "add", "dev", "lo", "root", "netem", "delay", "0ms",
+    ];
+    let added = command("netem probe", "tc", &probe).is_ok();
     if added {
-        tc(&["qdisc", "del", "dev", "lo", "root"]);
+        let _ = command(
+            "netem probe",
+            "tc",
+            &["-n", netns, "qdisc", "del", "dev", "lo", "root"],
+        );
     }
     added
 }
@@ -109,18 +109,10 @@ pub fn apply_netem(
     imp: Impairment,
 ) -> std::io::Result<()> {
     for (ns, d) in [(hub, hub_dev), (netns, dev)] {
-        let args = netem_args(d, imp);
-        let out = std::process::Command::new("tc")
-            .args(["-n", ns])
-            .args(&args)
-            .output()?;
-        if !out.status.success() {
-            return Err(std::io::Error::other(format!(
-                "tc -n {ns} {}: {}",
-                args.join(" "),
-                String::from_utf8_lossy(&out.stderr).trim()
-            )));
-        }
+        let mut args = vec!["-n".to_string(), ns.to_string()];
+        args.extend(netem_args(d, imp));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        command("netem on a link", "tc", &args)?;
     }
     Ok(())
 }
@@ -139,12 +131,12 @@ pub fn link_device(k: usize) -> String {
 /// host 0 with `ip -n`.
 pub fn far_end_is_up(netns: &str, k: usize) -> bool {
     let dev = link_device(k);
-    std::process::Command::new("ip")
-        .args(["-n", netns, "-o", "addr", "show", "dev", &dev, "up"])
-        .output()
-        .is_ok_and(|o| {
-            String::from_utf8_lossy(&o.stdout).contains(&format!("inet {}", link_address(k, 1)))
-        })
+    command(
+        "the link's state",
+        "ip",
+        &["-n", netns, "-o", "addr", "show", "dev", &dev, "up"],
+    )
+    .is_ok_and(|out| out.contains(&format!("inet {}", link_address(k, 1))))
 }
 
 /// One direction of a link: packets in, each dropped or held until its time.
@@ -247,17 +239,13 @@ fn in_netns<T>(netns: &str, f: impl FnOnce() -> T) -> std::io::Result<T> {
     Ok(out)
 }
 
+/// One command of the link's set-up ([`crate::hosts`]' runner), its stdout.
+fn command(what: &str, program: &str, args: &[&str]) -> std::io::Result<String> {
+    crate::hosts::run(what, program, args).map_err(std::io::Error::other)
+}
+
 fn ip(args: &[&str]) -> std::io::Result<()> {
-    let out = std::process::Command::new("ip").args(args).output()?;
-    if out.status.success() {
-        Ok(())
-    } else {
-        Err(std::io::Error::other(format!(
-            "ip {}: {}",
-            args.join(" "),
-            String::from_utf8_lossy(&out.stderr).trim()
-        )))
-    }
+    command("making a link", "ip", args).map(drop)
 }
 
 /// Makes host k's link from this (host 0's) network namespace to `netns` and relays until
@@ -284,18 +272,13 @@ pub async fn run(
     // timeouts for thin streams and a 100 ms floor on the link's routes (2.5 times its
     // round trip at 20 ms each way; 50 ms retransmitted spuriously and raised the median
     // round trip from 90 to 112 ms) keep a stall to a few hundred milliseconds.
-    let route = |peer: &str, src: &str| {
-        [
-            "route", "replace", peer, "dev", &dev, "src", src, "rto_min", "100ms",
-        ]
-        .map(String::from)
-    };
-    let r = route(&b, &a);
-    ip(&r.iter().map(String::as_str).collect::<Vec<_>>())?;
-    let r = route(&a, &b);
-    let mut far_route = vec!["-n", netns];
-    far_route.extend(r.iter().map(String::as_str));
-    ip(&far_route)?;
+    const RTO_MIN: &str = "100ms";
+    ip(&[
+        "route", "replace", &b, "dev", &dev, "src", &a, "rto_min", RTO_MIN,
+    ])?;
+    ip(&[
+        "-n", netns, "route", "replace", &a, "dev", &dev, "src", &b, "rto_min", RTO_MIN,
+    ])?;
     let thin = "/proc/sys/net/ipv4/tcp_thin_linear_timeouts";
     std::fs::write(thin, "1")?;
     in_netns(netns, || std::fs::write(thin, "1"))??;

@@ -525,22 +525,23 @@ fn hosts_spec(
             bin_dir.display()
         )
     })?;
-    let plan =
-        |host: Option<usize>, tick: Option<u64>, what: &str| -> Result<Option<HostKillPlan>> {
-            // Host 0 is the world's: it can lose its tunnel, not the whole host.
-            let first = if what == "kill-host" { 1 } else { 0 };
-            match (host, tick) {
-                (Some(host), Some(tick)) => {
-                    anyhow::ensure!(
-                        (first..set.len()).contains(&host),
-                        "--{what} {host}: a host {first}..{}",
-                        set.len() - 1
-                    );
-                    Ok(Some(HostKillPlan { tick, host }))
-                }
-                _ => Ok(None),
+    let plan = |host: Option<usize>,
+                tick: Option<u64>,
+                what: &str,
+                first: usize|
+     -> Result<Option<HostKillPlan>> {
+        match (host, tick) {
+            (Some(host), Some(tick)) => {
+                anyhow::ensure!(
+                    (first..set.len()).contains(&host),
+                    "--{what} {host}: a host {first}..{}",
+                    set.len() - 1
+                );
+                Ok(Some(HostKillPlan { tick, host }))
             }
-        };
+            _ => Ok(None),
+        }
+    };
     anyhow::ensure!(
         args.tls_rogue_host.iter().all(|&h| h < set.len()),
         "--tls-rogue-host: hosts are 0..{}",
@@ -557,8 +558,9 @@ fn hosts_spec(
         tunnel_bin,
         propagate_ms: args.tunnel_propagate_ms,
         discover_ms: args.tunnel_discover_ms,
-        kill_host: plan(args.kill_host, args.kill_host_at_tick, "kill-host")?,
-        kill_tunnel: plan(args.kill_tunnel, args.kill_tunnel_at_tick, "kill-tunnel")?,
+        // Host 0 is the world's: it can lose its tunnel, not the whole host.
+        kill_host: plan(args.kill_host, args.kill_host_at_tick, "kill-host", 1)?,
+        kill_tunnel: plan(args.kill_tunnel, args.kill_tunnel_at_tick, "kill-tunnel", 0)?,
         tls: args.tls.then(|| args.tls_rogue_host.clone()),
         link_kind: if (args.link_delay_ms.is_some() || args.link_loss.is_some())
             && launch::link::netem_available(&set.netns(0))

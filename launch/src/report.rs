@@ -217,7 +217,6 @@ pub struct RunReport {
     pub recording_error: Option<String>,
 }
 
-/// How a process ended, in words.
 /// How a process ended, in words (`name`: its log file's stem).
 pub(crate) fn describe_end(end: &ProcessEnd, name: &str) -> String {
     if end.elsewhere {

@@ -236,8 +236,9 @@ fn write_certs(
     let other = rcgen::Issuer::new(other_params, other_key);
     for k in 0..hosts {
         let key = rcgen::KeyPair::generate()?;
-        let mut params = rcgen::CertificateParams::new(addresses(k)?)
-            .with_context(|| format!("host {k}'s addresses {:?}", addresses(k)))?;
+        let addrs = addresses(k)?;
+        let mut params = rcgen::CertificateParams::new(addrs.clone())
+            .with_context(|| format!("host {k}'s addresses {addrs:?}"))?;
         params
             .distinguished_name
             .push(rcgen::DnType::CommonName, format!("host-{k}"));
@@ -254,7 +255,7 @@ fn write_certs(
         write(format!("host-{k}.key"), key.serialize_pem())?;
         println!(
             "host-{k}.pem: {}{}",
-            addresses(k)?.join(", "),
+            addrs.join(", "),
             if rogue.contains(&k) {
                 " (signed by another authority)"
             } else {
