@@ -18,8 +18,9 @@
 //!
 //! Optimiser: AdamW (beta1 0.937 = YOLOv5's momentum, weight decay on convolution weights
 //! only, as YOLOv5 groups it), linear warm-up, YOLOv5's linear decay to `lrf lr`, gradient
-//! norm clipped at 10. Every epoch writes a checkpoint (weights, optimiser moments, state);
-//! the same command resumes. The best epoch by YOLOv5's fitness (0.1 mAP@0.5 + 0.9
+//! norm clipped at 10; YOLOv5's moving average of the weights ([`Ema`]) is what is evaluated
+//! and shipped. Every epoch writes a checkpoint (weights, their average, optimiser moments,
+//! state); the same command resumes. The best epoch by YOLOv5's fitness (0.1 mAP@0.5 + 0.9
 //! mAP@0.5:0.95, averaged over the test conditions) is shipped as
 //! `<out>/<name>.safetensors` + `.json`.
 
@@ -318,6 +319,12 @@ pub struct DetectorTrainArgs {
     /// Linear warm-up steps.
     #[arg(long, default_value_t = 100)]
     pub warmup_steps: usize,
+    /// Decay of the weights' exponential moving average (YOLOv5's ModelEMA, ramped by
+    /// `1 - exp(-step / 2000)`); the average is what is evaluated and shipped. 0: no average
+    /// (the detectors shipped before it).
+    #[arg(long, default_value_t = 0.9999)]
+    #[serde(default)]
+    pub ema_decay: f64,
     /// Seed of everything (scene seeds, initialisation, conditions, order).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -454,6 +461,11 @@ impl DetectorTrainArgs {
         anyhow::ensure!(
             self.lr.is_finite() && self.lr > 0.0,
             "--lr must be a finite number > 0"
+        );
+        anyhow::ensure!(
+            (0.0..1.0).contains(&self.ema_decay),
+            "--ema-decay must be in [0, 1), got {}",
+            self.ema_decay
         );
         anyhow::ensure!(
             self.sensor_sigma.is_finite() && self.sensor_sigma >= 0.0,
@@ -612,6 +624,84 @@ impl AdamW {
             self.v[k] = get("v")?;
         }
         self.t = steps;
+        Ok(())
+    }
+}
+
+/// YOLOv5's ModelEMA: a copy of the network whose every tensor (BatchNorm running statistics
+/// too) follows the trained one as `a <- d a + (1 - d) w` after each step, with
+/// `d = decay (1 - exp(-updates / 2000))` so the early, fast-changing weights are forgotten
+/// quickly. The average smooths the step-to-step jitter of the last epochs, which is what
+/// sub-pixel box centres are sensitive to.
+pub struct Ema {
+    /// The averaged network (evaluated and shipped).
+    pub det: Detector,
+    /// (trained, averaged) tensors, by name.
+    pairs: Vec<(Var, Var)>,
+    decay: f64,
+    updates: usize,
+}
+
+impl Ema {
+    /// The average of `live` after `updates` steps (0 for a fresh run), starting as a copy of
+    /// `avg` (the live network for a fresh run, the saved average when resuming).
+    pub fn new(live: &Detector, avg: Detector, decay: f64, updates: usize) -> Result<Self> {
+        let pairs = {
+            let l = live.varmap.data().lock().expect("var map lock");
+            let a = avg.varmap.data().lock().expect("var map lock");
+            let mut names: Vec<&String> = l.keys().collect();
+            names.sort();
+            names
+                .into_iter()
+                .map(|k| {
+                    let av = a
+                        .get(k)
+                        .with_context(|| format!("the averaged network has no {k}"))?;
+                    anyhow::ensure!(
+                        av.dims() == l[k].dims(),
+                        "averaged {k} has shape {:?}, expected {:?}",
+                        av.dims(),
+                        l[k].dims()
+                    );
+                    Ok((l[k].clone(), av.clone()))
+                })
+                .collect::<Result<Vec<_>>>()?
+        };
+        Ok(Self {
+            det: avg,
+            pairs,
+            decay,
+            updates,
+        })
+    }
+
+    /// A fresh average: a copy of `live`.
+    pub fn copy_of(live: &Detector, decay: f64) -> Result<Self> {
+        let avg = Detector::new(live.config.clone(), 0)?;
+        {
+            let l = live.varmap.data().lock().expect("var map lock");
+            let a = avg.varmap.data().lock().expect("var map lock");
+            for (k, v) in l.iter() {
+                a.get(k)
+                    .with_context(|| format!("the averaged network has no {k}"))?
+                    .set(v.as_tensor())?;
+            }
+        }
+        Self::new(live, avg, decay, 0)
+    }
+
+    /// The decay of the next update.
+    pub fn current_decay(&self) -> f64 {
+        self.decay * (1.0 - (-((self.updates + 1) as f64) / 2000.0).exp())
+    }
+
+    /// One step of the average, after an optimiser step.
+    pub fn update(&mut self) -> Result<()> {
+        let d = self.current_decay();
+        self.updates += 1;
+        for (live, avg) in &self.pairs {
+            avg.set(&((avg.as_tensor() * d)? + (live.as_tensor() * (1.0 - d))?)?)?;
+        }
         Ok(())
     }
 }
@@ -852,6 +942,7 @@ pub fn train(
     let work = args.work.join(&args.name);
     std::fs::create_dir_all(&work).with_context(|| format!("creating {}", work.display()))?;
     let last = work.join("last");
+    let last_ema = work.join("last-ema");
     let best_stem = work.join("best");
     let opt_path = work.join("last-optimizer.safetensors");
     let state_path = work.join("state.json");
@@ -893,6 +984,14 @@ pub fn train(
             .0;
         opt = AdamW::new(&det, args.weight_decay)?;
         opt.load(&opt_path, st.steps)?;
+        if st.args.ema_decay != args.ema_decay {
+            bail!(
+                "{}: the checkpoint was trained with --ema-decay {}, this run asks {}; use --fresh",
+                state_path.display(),
+                st.args.ema_decay,
+                args.ema_decay
+            );
+        }
         progress.println(&format!(
             "detector {}: resumed after epoch {} ({} steps)",
             args.name, st.epochs_done, st.steps
@@ -905,6 +1004,17 @@ pub fn train(
     } else if csv.exists() {
         std::fs::remove_file(&csv).with_context(|| format!("removing {}", csv.display()))?;
     }
+    // The evaluated and shipped network: the moving average, or the trained one itself.
+    let mut ema = match args.ema_decay > 0.0 {
+        false => None,
+        true if state.steps > 0 => {
+            let avg = Detector::load(&last_ema)
+                .with_context(|| format!("resuming {}", last_ema.display()))?
+                .0;
+            Some(Ema::new(&det, avg, args.ema_decay, state.steps)?)
+        }
+        true => Some(Ema::copy_of(&det, args.ema_decay)?),
+    };
     let lc = LossConfig::yolov5(&config);
     let full_steps = args.train_images.div_ceil(args.batch);
     let steps_per_epoch = args.steps_per_epoch.unwrap_or(full_steps).min(full_steps);
@@ -933,6 +1043,9 @@ pub fn train(
             let warm = ((state.steps + 1) as f64 / args.warmup_steps.max(1) as f64).min(1.0);
             lr = args.lr * lf * warm;
             let l = train_step(&det, &mut opt, &lc, &refs, &boxes, lr)?;
+            if let Some(e) = ema.as_mut() {
+                e.update()?;
+            }
             state.steps += 1;
             sums[0] += l.box_loss;
             sums[1] += l.obj_loss;
@@ -948,8 +1061,9 @@ pub fn train(
         epoch_losses.push(mean.iter().sum());
         let mut rows = Vec::new();
         let mut csv_rows = Vec::new();
+        let evaluated = ema.as_ref().map_or(&det, |e| &e.det);
         for (name, images) in &tests {
-            let (map, deployed) = detect_all(&det, images)?;
+            let (map, deployed) = detect_all(evaluated, images)?;
             let all = metrics_of(name, &test_scenes, &map, &deployed);
             csv_rows.push(("all", all.clone()));
             csv_rows.extend(metrics_by_layout(name, &test_scenes, &map, &deployed));
@@ -989,9 +1103,13 @@ pub fn train(
             state.best_fitness = fitness;
             state.best_epoch = Some(epoch);
             state.best_metrics = rows.clone();
-            det.save(&best_stem, &manifest(args, &state, train_first, test_first))?;
+            evaluated.save(&best_stem, &manifest(args, &state, train_first, test_first))?;
         }
         det.save(&last, &manifest(args, &state, train_first, test_first))?;
+        if let Some(e) = &ema {
+            e.det
+                .save(&last_ema, &manifest(args, &state, train_first, test_first))?;
+        }
         opt.save(&opt_path)?;
         std::fs::write(&state_path, serde_json::to_string_pretty(&state)?)
             .with_context(|| format!("writing {}", state_path.display()))?;
@@ -1305,6 +1423,54 @@ mod tests {
         assert_eq!(opt.steps(), 40);
     }
 
+    /// Every tensor of `det` by name.
+    fn tensors(det: &Detector) -> Vec<(String, Vec<f32>)> {
+        let data = det.varmap.data().lock().unwrap();
+        let mut v: Vec<(String, Vec<f32>)> = data
+            .iter()
+            .map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap()))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    #[test]
+    fn the_moving_average_follows_the_trained_weights_with_a_ramped_decay() {
+        let live = Detector::new(DetectorConfig::default(), 3).unwrap();
+        let mut ema = Ema::copy_of(&live, 0.9999).unwrap();
+        assert_eq!(tensors(&ema.det), tensors(&live), "starts as a copy");
+        // The ramp: tiny decay at first (the average follows closely), YOLOv5's at the end.
+        assert!((ema.current_decay() - 0.9999 * (1.0 - (-1.0f64 / 2000.0).exp())).abs() < 1e-12);
+        let before = tensors(&live);
+        // Move every trained tensor by +1; each update pulls the average by (1 - d).
+        {
+            let data = live.varmap.data().lock().unwrap();
+            for v in data.values() {
+                v.set(&(v.as_tensor() + 1.0).unwrap()).unwrap();
+            }
+        }
+        let d = ema.current_decay();
+        ema.update().unwrap();
+        for ((k, b), (_, a)) in before.iter().zip(tensors(&ema.det)) {
+            for (x, y) in b.iter().zip(&a) {
+                let want = d * *x as f64 + (1.0 - d) * (*x as f64 + 1.0);
+                assert!((*y as f64 - want).abs() < 1e-4, "{k}: {y} vs {want}");
+            }
+        }
+        // Many updates later the average sits on the (now constant) trained weights.
+        ema.updates += 20_000;
+        assert!(ema.current_decay() > 0.9998);
+        let mut far = Ema::new(&live, ema.det, 0.5, 0).unwrap();
+        for _ in 0..60 {
+            far.update().unwrap();
+        }
+        for ((k, l), (_, a)) in tensors(&live).iter().zip(tensors(&far.det)) {
+            for (x, y) in l.iter().zip(&a) {
+                assert!((x - y).abs() < 1e-4, "{k}: {y} vs {x}");
+            }
+        }
+    }
+
     #[test]
     fn a_tiny_run_writes_checkpoint_csv_model_and_resumes() {
         let cfg = SwarmConfig::default_config();
@@ -1326,6 +1492,17 @@ mod tests {
         let out = train(&args, &cfg, &mut recon, "raw", &progress).unwrap();
         assert_eq!(out.epoch_losses.len(), 1);
         assert_eq!(out.best.len(), 2);
+        // One epoch, so the best is the last: what is shipped is the checkpointed average, not
+        // the trained weights.
+        let work = dir.join("work/detector");
+        let shipped = tensors(&Detector::load(&out.stem).unwrap().0);
+        let trained = tensors(&Detector::load(&work.join("last")).unwrap().0);
+        let averaged = tensors(&Detector::load(&work.join("last-ema")).unwrap().0);
+        assert_eq!(shipped, averaged);
+        assert_ne!(
+            shipped, trained,
+            "the average must differ from the trained weights"
+        );
         let (det, m) = Detector::load(&out.stem).unwrap();
         assert_eq!(det.config, DetectorConfig::default());
         assert_eq!(m.training["args"]["train_images"], 4);
@@ -1357,6 +1534,14 @@ mod tests {
         let err = train(&args2, &cfg, &mut recon, "semantic:0123", &progress)
             .expect_err("another codec's checkpoint must not resume");
         assert!(format!("{err:#}").contains("use --fresh"), "{err:#}");
+        // So is one with another moving average.
+        let no_ema = DetectorTrainArgs {
+            ema_decay: 0.0,
+            ..args2.clone()
+        };
+        let err = train(&no_ema, &cfg, &mut recon, "raw", &progress)
+            .expect_err("another average's checkpoint must not resume");
+        assert!(format!("{err:#}").contains("--ema-decay"), "{err:#}");
         assert_eq!(out2.epoch_losses.len(), 1);
         let csv = std::fs::read_to_string(dir.join("results/detector.csv")).unwrap();
         let again = rows_of(&csv, "1");
