@@ -220,6 +220,14 @@ impl ObstacleMemory {
 /// - **duplicates are merged**: two tracks closer than half their radii's sum cannot be
 ///   two obstacles (obstacles do not overlap), so they become one, at the mean of their
 ///   sightings;
+/// - **a believed track too close to another to be a second obstacle goes**: two
+///   non-overlapping obstacles are at least their radii's sum apart, and a detection's
+///   centre is off by 0.09 m at p95, so two believed tracks closer than
+///   [`Self::EXCLUSION_SHARE`] of that sum (0.375 m for two 0.25 m obstacles) are one
+///   obstacle and a misplaced second box; the track with less weight (seen less often) is
+///   dropped. On walls the detector puts such a second box 0.31-0.40 m from a real piece in
+///   two or three frames of five (after 5 frames at AWGN 0 dB: precision 0.987 -> 0.995,
+///   `swarm eval belief`, docs/experiments/detector.md);
 /// - a moving estimate converges: a track's position is the running mean of its last
 ///   [`Self::MEAN_WINDOW`] sightings, so it follows a detection that moves within the
 ///   fusion distance.
@@ -258,6 +266,11 @@ impl BroadcastTracks {
     pub const MEAN_WINDOW: f64 = 10.0;
     /// Two tracks closer than this share of their radii's sum are one obstacle.
     pub const MERGE_SHARE: f64 = 0.5;
+    /// Two believed tracks closer than this share of their radii's sum cannot both be
+    /// obstacles: the one with less weight is dropped. Above [`Self::MERGE_SHARE`] (those
+    /// are one obstacle seen twice, averaged) and below 1 less two p95 centre errors of a
+    /// wall piece's neighbours (0.4 m of the 0.5 m sum measured between real neighbours).
+    pub const EXCLUSION_SHARE: f64 = 0.75;
 
     /// Takes one frame's detections; each joins the nearest unmatched track within
     /// `fusion_distance` or starts one; then contradicted tracks go and duplicates merge.
@@ -314,6 +327,7 @@ impl BroadcastTracks {
             t.weight >= floor
         });
         self.merge_duplicates();
+        self.drop_excluded();
         if self.tracks.len() > Self::CAPACITY {
             self.tracks.sort_by(|a, b| {
                 (b.confirmed, b.weight)
@@ -351,6 +365,29 @@ impl BroadcastTracks {
             }
             i += 1;
         }
+    }
+
+    /// Of every two believed tracks closer than [`Self::EXCLUSION_SHARE`] of their radii's
+    /// sum, drops the one with less weight (on a tie the later one).
+    fn drop_excluded(&mut self) {
+        let mut gone = vec![false; self.tracks.len()];
+        for i in 0..self.tracks.len() {
+            for j in i + 1..self.tracks.len() {
+                let (a, b) = (&self.tracks[i], &self.tracks[j]);
+                if gone[i] || gone[j] || !(a.confirmed && b.confirmed) {
+                    continue;
+                }
+                let limit = Self::EXCLUSION_SHARE * (a.estimate.radius + b.estimate.radius);
+                if (a.estimate.center - b.estimate.center).norm() < limit {
+                    gone[if a.weight >= b.weight { j } else { i }] = true;
+                }
+            }
+        }
+        let mut k = 0;
+        self.tracks.retain(|_| {
+            k += 1;
+            !gone[k - 1]
+        });
     }
 
     /// The believed obstacles.
@@ -466,12 +503,16 @@ impl DecodeGate {
 mod tests {
     use super::*;
 
-    #[test]
-    fn tracks_confirm_steady_detections_and_ignore_flicker() {
-        let at = |x: f64| ObstacleEstimate {
+    /// An obstacle of radius 0.25 m at (x, 0).
+    fn at(x: f64) -> ObstacleEstimate {
+        ObstacleEstimate {
             center: Vector2::new(x, 0.0),
             radius: 0.25,
-        };
+        }
+    }
+
+    #[test]
+    fn tracks_confirm_steady_detections_and_ignore_flicker() {
         let mut t = BroadcastTracks::default();
         // A steady obstacle at 0 seen with +-0.05 m jitter, a one-frame ghost at 5.
         t.update(&[at(0.05), at(5.0)], 0.3);
@@ -514,10 +555,6 @@ mod tests {
 
     #[test]
     fn a_contradicted_track_is_dropped() {
-        let at = |x: f64| ObstacleEstimate {
-            center: Vector2::new(x, 0.0),
-            radius: 0.25,
-        };
         let mut t = BroadcastTracks::default();
         for _ in 0..5 {
             t.update(&[at(0.0), at(3.0)], 0.3);
@@ -547,11 +584,37 @@ mod tests {
     }
 
     #[test]
+    fn a_believed_track_too_close_to_another_to_be_an_obstacle_is_dropped() {
+        // Two boxes 0.33 m apart (farther than the merge distance, 0.25 m, closer than two
+        // obstacles can be) in the same two frames: equal weight, the earlier track is kept.
+        let mut t = BroadcastTracks::default();
+        t.update(&[at(0.0), at(0.33)], 0.3);
+        t.update(&[at(0.0), at(0.33)], 0.3);
+        let c = t.confirmed();
+        assert_eq!(c.len(), 1, "{c:?}");
+        assert!(c[0].center.x.abs() < 1e-9, "{c:?}");
+        // A wall piece seen from the first frame, the misplaced box from the second: the
+        // piece has more weight and stays where it was seen.
+        let mut u = BroadcastTracks::default();
+        u.update(&[at(0.0)], 0.3);
+        u.update(&[at(0.0), at(0.33)], 0.3);
+        u.update(&[at(0.0), at(0.33)], 0.3);
+        let c = u.confirmed();
+        assert_eq!(c.len(), 1, "{c:?}");
+        assert!(
+            c[0].center.x.abs() < 1e-9,
+            "the better-seen track stays: {c:?}"
+        );
+        // Real neighbours of a wall, 0.55 m apart, measured as close as 0.4 m: both stay.
+        let mut w = BroadcastTracks::default();
+        for _ in 0..5 {
+            w.update(&[at(0.0), at(0.4), at(0.95)], 0.3);
+        }
+        assert_eq!(w.confirmed().len(), 3);
+    }
+
+    #[test]
     fn a_moving_estimate_converges() {
-        let at = |x: f64| ObstacleEstimate {
-            center: Vector2::new(x, 0.0),
-            radius: 0.25,
-        };
         let mut t = BroadcastTracks::default();
         for _ in 0..10 {
             t.update(&[at(0.0)], 0.3);
@@ -571,10 +634,6 @@ mod tests {
 
     #[test]
     fn a_duplicate_is_merged() {
-        let at = |x: f64| ObstacleEstimate {
-            center: Vector2::new(x, 0.0),
-            radius: 0.25,
-        };
         // Every frame finds one obstacle twice, 0.2 m apart (closer than half its
         // diameter): one track, between the two.
         let mut t = BroadcastTracks::default();
@@ -601,10 +660,6 @@ mod tests {
 
     #[test]
     fn the_gate_skips_frames_only_while_the_belief_is_settled() {
-        let at = |x: f64| ObstacleEstimate {
-            center: Vector2::new(x, 0.0),
-            radius: 0.25,
-        };
         let mut g = DecodeGate::new(3, 0.02, 10, 0);
         // Unsettled: every frame. The first decoded belief differs from the empty start.
         for tick in 0..4 {
