@@ -258,6 +258,9 @@ pub(crate) fn describe_end(end: &ProcessEnd, name: &str) -> String {
     }
 }
 
+/// Ticks within which a formation size replaced by the next death is not required to form.
+const SUPERSEDED_WITHIN_TICKS: u64 = 3;
+
 /// The phase a death at `tick` started (deaths of one tick share it).
 fn phase_after(phases: &[Phase], tick: u64) -> Option<&Phase> {
     phases.iter().find(|p| p.start_tick == tick)
@@ -318,7 +321,18 @@ impl RunReport {
         if outcome.interrupted {
             failures.push("interrupted".to_string());
         }
-        for p in phases.iter().filter(|p| p.formed_tick.is_none()) {
+        // A size that lasted under SUPERSEDED_WITHIN_TICKS before the next death had no time
+        // to form (a lost host's followers reach their missed-deadline count a tick apart):
+        // the size after the last of those deaths is the one that must form.
+        let superseded = |i: usize, p: &Phase| {
+            i + 1 < phases.len()
+                && p.end_tick.saturating_sub(p.start_tick) < SUPERSEDED_WITHIN_TICKS
+        };
+        for (_, p) in phases
+            .iter()
+            .enumerate()
+            .filter(|(i, p)| p.formed_tick.is_none() && !superseded(*i, p))
+        {
             failures.push(match p.size {
                 0 => format!("no follower left from tick {}", p.start_tick),
                 k => format!("formation for {k} not reached"),
@@ -952,6 +966,20 @@ mod tests {
         let json = serde_json::to_value(&r).unwrap();
         assert_eq!(json["deaths"][0]["cause"], "launcher");
         assert_eq!(json["exit_code"], 0);
+    }
+
+    #[test]
+    fn a_size_replaced_by_the_next_death_a_tick_later_need_not_form() {
+        // A lost host's followers reach their missed-deadline count a tick apart (10, 11):
+        // the size in between cannot form in one tick; the size after the last must.
+        let deaths = vec![death(1, 10), death(3, 11)];
+        let rec = run(4, 40, deaths.clone(), leader_joined(), 5, None);
+        let r = RunReport::new(&rec, &clean_outcome(4));
+        assert_eq!(r.deaths[0].ticks_to_reform, None);
+        assert!(r.failures.is_empty(), "{:?}", r.failures);
+        let rec = run(4, 40, deaths, leader_joined(), 5, Some(11));
+        let r = RunReport::new(&rec, &clean_outcome(4));
+        assert_eq!(r.failures, ["formation for 2 not reached"]);
     }
 
     #[test]
