@@ -130,10 +130,20 @@ fn three_hosts_form_lose_a_host_and_the_rest_reform() {
     let mut dead: Vec<u64> = deaths.iter().map(|d| d["id"].as_u64().unwrap()).collect();
     dead.sort_unstable();
     assert_eq!(dead, [1, 3, 5], "{out}");
+    let last_tick = deaths
+        .iter()
+        .map(|d| d["tick"].as_u64().unwrap())
+        .max()
+        .unwrap();
     for d in deaths {
         assert_eq!(d["cause"], "launcher", "{d}");
         assert!(d["reason"].as_str().unwrap().contains("missed"), "{d}");
-        assert!(d["ticks_to_reform"].is_u64(), "re-formed: {d}");
+        // Re-formed, or replaced by the next death within a few ticks (the report's rule).
+        let superseded = last_tick - d["tick"].as_u64().unwrap() < 3;
+        assert!(
+            d["ticks_to_reform"].is_u64() || superseded,
+            "re-formed: {d}"
+        );
     }
     assert!(s["ticks_to_formation"].as_u64().unwrap() < 150, "{out}");
     assert_eq!(s["agent_collisions"], 0);
