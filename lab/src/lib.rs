@@ -31,3 +31,15 @@ pub mod ppo;
 pub mod progress;
 pub mod render;
 pub mod stats;
+
+/// Every tensor of `vm` by name, flattened, sorted by name: what the tests compare weights by.
+#[cfg(test)]
+pub(crate) fn varmap_values(vm: &candle_nn::VarMap) -> Vec<(String, Vec<f32>)> {
+    let data = vm.data().lock().unwrap();
+    let mut v: Vec<(String, Vec<f32>)> = data
+        .iter()
+        .map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap()))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}

@@ -324,15 +324,12 @@ impl RunReport {
         // A size that lasted under SUPERSEDED_WITHIN_TICKS before the next death had no time
         // to form (a lost host's followers reach their missed-deadline count a tick apart):
         // the size after the last of those deaths is the one that must form.
-        let superseded = |i: usize, p: &Phase| {
-            i + 1 < phases.len()
-                && p.end_tick.saturating_sub(p.start_tick) < SUPERSEDED_WITHIN_TICKS
-        };
-        for (_, p) in phases
-            .iter()
-            .enumerate()
-            .filter(|(i, p)| p.formed_tick.is_none() && !superseded(*i, p))
-        {
+        let last = phases.len().saturating_sub(1);
+        for (_, p) in phases.iter().enumerate().filter(|&(i, p)| {
+            let superseded =
+                i < last && p.end_tick.saturating_sub(p.start_tick) < SUPERSEDED_WITHIN_TICKS;
+            p.formed_tick.is_none() && !superseded
+        }) {
             failures.push(match p.size {
                 0 => format!("no follower left from tick {}", p.start_tick),
                 k => format!("formation for {k} not reached"),

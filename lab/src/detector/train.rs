@@ -677,17 +677,11 @@ impl Ema {
 
     /// A fresh average: a copy of `live`.
     pub fn copy_of(live: &Detector, decay: f64) -> Result<Self> {
-        let avg = Detector::new(live.config.clone(), 0)?;
-        {
-            let l = live.varmap.data().lock().expect("var map lock");
-            let a = avg.varmap.data().lock().expect("var map lock");
-            for (k, v) in l.iter() {
-                a.get(k)
-                    .with_context(|| format!("the averaged network has no {k}"))?
-                    .set(v.as_tensor())?;
-            }
+        let ema = Self::new(live, Detector::new(live.config.clone(), 0)?, decay, 0)?;
+        for (l, a) in &ema.pairs {
+            a.set(l.as_tensor())?;
         }
-        Self::new(live, avg, decay, 0)
+        Ok(ema)
     }
 
     /// The decay of the next update.
@@ -979,11 +973,6 @@ pub fn train(
                 st.reconstruction.as_deref().unwrap_or("an unrecorded scheme")
             );
         }
-        det = Detector::load(&last)
-            .with_context(|| format!("resuming {}", last.display()))?
-            .0;
-        opt = AdamW::new(&det, args.weight_decay)?;
-        opt.load(&opt_path, st.steps)?;
         if st.args.ema_decay != args.ema_decay {
             bail!(
                 "{}: the checkpoint was trained with --ema-decay {}, this run asks {}; use --fresh",
@@ -992,6 +981,11 @@ pub fn train(
                 args.ema_decay
             );
         }
+        det = Detector::load(&last)
+            .with_context(|| format!("resuming {}", last.display()))?
+            .0;
+        opt = AdamW::new(&det, args.weight_decay)?;
+        opt.load(&opt_path, st.steps)?;
         progress.println(&format!(
             "detector {}: resumed after epoch {} ({} steps)",
             args.name, st.epochs_done, st.steps
@@ -1425,13 +1419,7 @@ mod tests {
 
     /// Every tensor of `det` by name.
     fn tensors(det: &Detector) -> Vec<(String, Vec<f32>)> {
-        let data = det.varmap.data().lock().unwrap();
-        let mut v: Vec<(String, Vec<f32>)> = data
-            .iter()
-            .map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap()))
-            .collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
+        crate::varmap_values(&det.varmap)
     }
 
     #[test]

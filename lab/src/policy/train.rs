@@ -708,13 +708,7 @@ mod tests {
 
     /// The actor's parameters by name.
     fn actor_weights(l: &Learner) -> Vec<(String, Vec<f32>)> {
-        let d = l.actor_vm.data().lock().unwrap();
-        let mut v: Vec<(String, Vec<f32>)> = d
-            .iter()
-            .map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap()))
-            .collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
+        crate::varmap_values(&l.actor_vm)
     }
 
     fn tiny() -> (SwarmConfig, PolicyTrainConfig) {
