@@ -33,7 +33,14 @@ fn main() -> anyhow::Result<()> {
     nn::set_threads(1)?;
     let det = match std::env::var("DETECTOR_STEM") {
         Ok(stem) => Detector::load(std::path::Path::new(&stem))?.0,
-        Err(_) => Detector::new(DetectorConfig::default(), 1)?,
+        Err(_) => {
+            let mut c = DetectorConfig::default();
+            if std::env::var("DETECTOR_FINE").is_ok() {
+                c.strides = [2, 4];
+                c.anchors = [[[3.0, 3.0], [4.0, 4.0], [5.0, 5.0]]; 2];
+            }
+            Detector::new(c, 1)?
+        }
     };
     let stem = std::env::temp_dir().join(format!("detector-bench-{}", std::process::id()));
     det.save(

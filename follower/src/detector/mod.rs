@@ -14,6 +14,8 @@
 //! adds context and a second vote, and the PAN neck feeds both from a stride-16 SPPF level.
 //! YOLOv5's strides 8/16/32 would put several obstacles in one cell and see 4 px objects
 //! only after the receptive field has blurred them.
+//! Strides 2 and 4 (`strides = [2, 4]`, trained with `swarm train detector --strides 2,4`)
+//! trade the stride-8 vote for a 32x32 grid, for the pieces of a wall 4.4 px apart.
 //!
 //! Layout: [`model`] (blocks and network), [`loss`] (YOLOv5 loss, target assignment, CIoU),
 //! [`metrics`] (IoU, COCO mAP, precision/recall, confusion matrix, COCO JSON), [`ops`]
@@ -50,7 +52,8 @@ pub struct DetectorConfig {
     pub depths: [usize; 3],
     /// Bottlenecks in each neck C3 block.
     pub neck_depth: usize,
-    /// Output strides (fixed by the neck's topology: 4 and 8).
+    /// Output strides: [4, 8] (the shipped detector) or [2, 4] (a stride-2 head beside the
+    /// stem; see [`model`]).
     pub strides: [usize; 2],
     /// Anchors (w, h) in pixels, three per output stride.
     pub anchors: [[[f64; 2]; 3]; 2],
@@ -105,8 +108,11 @@ impl DetectorConfig {
 
     /// A description of what is wrong, if anything.
     pub fn validate(&self) -> Result<(), String> {
-        if self.strides != [4, 8] {
-            return Err(format!("strides {:?} (the neck has 4 and 8)", self.strides));
+        if self.strides != [4, 8] && self.strides != [2, 4] {
+            return Err(format!(
+                "strides {:?} (the neck has [4, 8] or [2, 4])",
+                self.strides
+            ));
         }
         if self.image_side == 0 || self.image_side % 16 != 0 {
             return Err(format!(
@@ -729,6 +735,32 @@ mod tests {
         assert!((b.width() - (2.0 * s).powi(2) * 4.0).abs() < 1e-9);
         assert!((b.height() - 4.0).abs() < 1e-9);
         assert!((d[0][0].score - 1.0 / (1.0 + (-3.0f64).exp())).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_stride_2_network_outputs_grids_of_32_and_16_and_folds_exactly() {
+        let mut cfg = DetectorConfig {
+            strides: [2, 4],
+            ..Default::default()
+        };
+        cfg.anchors[1] = cfg.anchors[0];
+        cfg.validate().unwrap();
+        let mut det = Detector::new(cfg.clone(), 5).unwrap();
+        let img = GrayImage::filled(64, 1.0);
+        let x = det.input(&[&img, &img]).unwrap();
+        let plain = det.net.forward_t(&x, false).unwrap();
+        let dims: Vec<Vec<usize>> = plain.iter().map(|t| t.dims().to_vec()).collect();
+        assert_eq!(dims, vec![vec![2, 15, 32, 32], vec![2, 15, 16, 16]]);
+        det.net.fold_batch_norm().unwrap();
+        let folded = det.net.forward_t(&x, false).unwrap();
+        for (a, b) in plain.iter().zip(&folded) {
+            let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+            let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+            assert!(a
+                .iter()
+                .zip(&b)
+                .all(|(p, q)| (p - q).abs() <= 1e-4 * (1.0 + p.abs())));
+        }
     }
 
     #[test]

@@ -1,5 +1,5 @@
 //! The network: YOLOv5's blocks (v6.0 layout) scaled down for 64x64 grayscale images, with
-//! detection outputs at strides 4 and 8.
+//! detection outputs at strides 4 and 8 (or, with `strides = [2, 4]`, at 2 and 4).
 //!
 //! Blocks (B = batch; every `Conv` is conv (no bias) + BatchNorm + SiLU, padding `k / 2`):
 //! - [`Conv`] (c1 -> c2, k, s): (B, c1, H, W) -> (B, c2, H / s, W / s).
@@ -22,6 +22,11 @@
 //! | lat2, out4 | Conv 1x1 to w1, up x2, cat P2, C3(2 w1 -> w1) | (B, w1, 16, 16) | 4: output |
 //! | down4, out8 | Conv(w1, w1, 3, 2), cat lat2, C3(2 w1 -> w2) | (B, w2, 8, 8) | 8: output |
 //! | head.0, head.1 | 1x1 conv with bias to na (5 + nc') | (B, na (5 + nc'), H, W) | |
+//!
+//! With `strides = [2, 4]` down4/out8 are replaced by lat3, out2: Conv 1x1 out4 to w0, up x2,
+//! cat the stem's output, C3(2 w0 -> w0), (B, w0, 32, 32), stride 2: output; head.0 reads
+//! out2 and head.1 out4. A finer grid for pieces of a wall 4.4 px apart, at about the same
+//! cost (the stride-8 path it replaces costs about as much as the stride-2 one adds).
 //!
 //! `nc'` = 0 for one class (the score is the objectness), nc otherwise. Per anchor the head's
 //! channels are (x, y, w, h, objectness, classes...) as logits.
@@ -213,8 +218,12 @@ pub struct YoloNet {
     td1: C3,
     lat2: Conv,
     out4: C3,
-    down4: Conv,
-    out8: C3,
+    /// Strides 4 and 8: stride-4 output down to the stride-8 head.
+    down4: Option<Conv>,
+    out8: Option<C3>,
+    /// Strides 2 and 4: stride-4 output up to the stride-2 head (beside the stem's output).
+    lat3: Option<Conv>,
+    out2: Option<C3>,
     head: Vec<nn::Conv2d>,
 }
 
@@ -226,6 +235,7 @@ impl YoloNet {
         let [n0, n1, n2] = cfg.depths;
         let nd = cfg.neck_depth;
         let out = cfg.anchors_per_level() * cfg.outputs_per_anchor();
+        let fine = cfg.strides == [2, 4];
         let head_cfg = nn::Conv2dConfig::default();
         Ok(Self {
             stem: Conv::with_padding(1, w0, 6, 2, 2, vb.pp("stem"))?,
@@ -240,12 +250,29 @@ impl YoloNet {
             td1: C3::new(2 * w2, w2, nd, false, vb.pp("td1"))?,
             lat2: Conv::new(w2, w1, 1, 1, vb.pp("lat2"))?,
             out4: C3::new(2 * w1, w1, nd, false, vb.pp("out4"))?,
-            down4: Conv::new(w1, w1, 3, 2, vb.pp("down4"))?,
-            out8: C3::new(2 * w1, w2, nd, false, vb.pp("out8"))?,
-            head: vec![
-                nn::conv2d(w1, out, 1, head_cfg, vb.pp("head.0"))?,
-                nn::conv2d(w2, out, 1, head_cfg, vb.pp("head.1"))?,
-            ],
+            down4: (!fine)
+                .then(|| Conv::new(w1, w1, 3, 2, vb.pp("down4")))
+                .transpose()?,
+            out8: (!fine)
+                .then(|| C3::new(2 * w1, w2, nd, false, vb.pp("out8")))
+                .transpose()?,
+            lat3: fine
+                .then(|| Conv::new(w1, w0, 1, 1, vb.pp("lat3")))
+                .transpose()?,
+            out2: fine
+                .then(|| C3::new(2 * w0, w0, nd, false, vb.pp("out2")))
+                .transpose()?,
+            head: if fine {
+                vec![
+                    nn::conv2d(w0, out, 1, head_cfg, vb.pp("head.0"))?,
+                    nn::conv2d(w1, out, 1, head_cfg, vb.pp("head.1"))?,
+                ]
+            } else {
+                vec![
+                    nn::conv2d(w1, out, 1, head_cfg, vb.pp("head.0"))?,
+                    nn::conv2d(w2, out, 1, head_cfg, vb.pp("head.1"))?,
+                ]
+            },
         })
     }
 
@@ -260,9 +287,20 @@ impl YoloNet {
             &mut self.down3,
             &mut self.lat1,
             &mut self.lat2,
-            &mut self.down4,
         ] {
             c.fold_batch_norm()?;
+        }
+        for c in [self.down4.as_mut(), self.lat3.as_mut()]
+            .into_iter()
+            .flatten()
+        {
+            c.fold_batch_norm()?;
+        }
+        for c3 in [self.out8.as_mut(), self.out2.as_mut()]
+            .into_iter()
+            .flatten()
+        {
+            c3.fold_batch_norm()?;
         }
         for c3 in [
             &mut self.c3_1,
@@ -270,7 +308,6 @@ impl YoloNet {
             &mut self.c3_3,
             &mut self.td1,
             &mut self.out4,
-            &mut self.out8,
         ] {
             c3.fold_batch_norm()?;
         }
@@ -299,8 +336,14 @@ impl YoloNet {
         let o4 = self
             .out4
             .forward_t(&Tensor::cat(&[&upsample2(&l2)?, &p2], 1)?, train)?;
-        let d4 = self.down4.forward_t(&o4, train)?;
-        let o8 = self.out8.forward_t(&Tensor::cat(&[&d4, &l2], 1)?, train)?;
+        if let (Some(lat3), Some(out2)) = (&self.lat3, &self.out2) {
+            let l3 = lat3.forward_t(&o4, train)?;
+            let o2 = out2.forward_t(&Tensor::cat(&[&upsample2(&l3)?, &x], 1)?, train)?;
+            return Ok(vec![self.head[0].forward(&o2)?, self.head[1].forward(&o4)?]);
+        }
+        let (down4, out8) = (self.down4.as_ref().unwrap(), self.out8.as_ref().unwrap());
+        let d4 = down4.forward_t(&o4, train)?;
+        let o8 = out8.forward_t(&Tensor::cat(&[&d4, &l2], 1)?, train)?;
         Ok(vec![self.head[0].forward(&o4)?, self.head[1].forward(&o8)?])
     }
 }

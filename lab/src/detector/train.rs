@@ -369,6 +369,10 @@ pub struct DetectorTrainArgs {
     /// Channel widths at strides 2, 4, 8, 16.
     #[arg(long, value_delimiter = ',', default_value = "16,32,64,128")]
     pub widths: Vec<usize>,
+    /// Output strides: 4,8 (the shipped network) or 2,4 (a stride-2 head beside the stem).
+    #[arg(long, value_delimiter = ',', default_value = "4,8")]
+    #[serde(default = "default_strides")]
+    pub strides: Vec<usize>,
     /// Broadcast scheme whose reconstructions are trained on: `raw` or `semantic` (the codec
     /// in `broadcast.codec` of the config).
     #[arg(long, default_value = "raw")]
@@ -388,6 +392,10 @@ pub struct DetectorTrainArgs {
     /// Per-epoch CSV (`<results>/<name>.csv`).
     #[arg(long, default_value = "results/detector/training")]
     pub results: PathBuf,
+}
+
+fn default_strides() -> Vec<usize> {
+    vec![4, 8]
 }
 
 impl DetectorTrainArgs {
@@ -418,11 +426,22 @@ impl DetectorTrainArgs {
             .clone()
             .try_into()
             .map_err(|w| anyhow::anyhow!("--widths takes 4 values, got {w:?}"))?;
-        let c = DetectorConfig {
+        let strides: [usize; 2] = self
+            .strides
+            .clone()
+            .try_into()
+            .map_err(|s| anyhow::anyhow!("--strides takes 2 values, got {s:?}"))?;
+        let mut c = DetectorConfig {
             widths: w,
+            strides,
             ..Default::default()
         };
-        c.validate().map_err(|e| anyhow::anyhow!("--widths: {e}"))?;
+        if strides == [2, 4] {
+            // Both levels see the 4 px obstacles: the stride-4 level's anchors too.
+            c.anchors[1] = c.anchors[0];
+        }
+        c.validate()
+            .map_err(|e| anyhow::anyhow!("--widths / --strides: {e}"))?;
         Ok(c)
     }
 
@@ -961,7 +980,7 @@ pub fn train(
         .with_context(|| format!("parsing {}", state_path.display()))?;
         if st.args.detector_config()? != config {
             bail!(
-                "{}: the checkpoint is of another network (--widths); use --fresh",
+                "{}: the checkpoint is of another network (--widths, --strides); use --fresh",
                 state_path.display()
             );
         }
@@ -1299,6 +1318,21 @@ pub fn run(args: &DetectorTrainArgs, cfg: &SwarmConfig) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn strides_select_the_network_and_bad_ones_are_named() {
+        let mut args = DetectorTrainArgs::defaults();
+        assert_eq!(args.detector_config().unwrap(), DetectorConfig::default());
+        args.strides = vec![2, 4];
+        let c = args.detector_config().unwrap();
+        assert_eq!(c.strides, [2, 4]);
+        assert_eq!(c.anchors[1], c.anchors[0]);
+        for bad in [vec![3, 6], vec![4]] {
+            args.strides = bad;
+            let err = args.check().unwrap_err().to_string();
+            assert!(err.contains("--strides"), "{err}");
+        }
+    }
 
     #[test]
     fn condition_names_round_trip() {
