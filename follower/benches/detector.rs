@@ -6,6 +6,7 @@
 //!
 //! Set `DETECTOR_STEM=models/detector/<name>` to time a trained detector instead of a fresh
 //! one (the forward cost is the same; NMS sees realistic candidate counts).
+//! Set `DETECTOR_FINE=1` to time a fresh network with heads at strides 2 and 4.
 
 use follower::detector::{Detector, DetectorConfig};
 use ipc_types::GrayImage;
@@ -33,14 +34,11 @@ fn main() -> anyhow::Result<()> {
     nn::set_threads(1)?;
     let det = match std::env::var("DETECTOR_STEM") {
         Ok(stem) => Detector::load(std::path::Path::new(&stem))?.0,
-        Err(_) => {
-            let mut c = DetectorConfig::default();
-            if std::env::var("DETECTOR_FINE").is_ok() {
-                c.strides = [2, 4];
-                c.anchors = [[[3.0, 3.0], [4.0, 4.0], [5.0, 5.0]]; 2];
-            }
-            Detector::new(c, 1)?
-        }
+        // DETECTOR_FINE: a fresh network with heads at strides 2 and 4.
+        Err(_) => match std::env::var("DETECTOR_FINE") {
+            Ok(_) => Detector::new(DetectorConfig::with_strides([2, 4]), 1)?,
+            Err(_) => Detector::new(DetectorConfig::default(), 1)?,
+        },
     };
     let stem = std::env::temp_dir().join(format!("detector-bench-{}", std::process::id()));
     det.save(

@@ -81,6 +81,20 @@ impl Default for DetectorConfig {
 }
 
 impl DetectorConfig {
+    /// The default network with output `strides` ([4, 8] or [2, 4]; [`Self::validate`]
+    /// says which are built). At [2, 4] both levels take the stride-4 anchors around the 4 px
+    /// obstacles.
+    pub fn with_strides(strides: [usize; 2]) -> Self {
+        let mut c = Self {
+            strides,
+            ..Default::default()
+        };
+        if strides == [2, 4] {
+            c.anchors[1] = c.anchors[0];
+        }
+        c
+    }
+
     /// Anchors per output stride.
     pub fn anchors_per_level(&self) -> usize {
         3
@@ -739,11 +753,7 @@ mod tests {
 
     #[test]
     fn a_stride_2_network_outputs_grids_of_32_and_16_and_folds_exactly() {
-        let mut cfg = DetectorConfig {
-            strides: [2, 4],
-            ..Default::default()
-        };
-        cfg.anchors[1] = cfg.anchors[0];
+        let cfg = DetectorConfig::with_strides([2, 4]);
         cfg.validate().unwrap();
         let mut det = Detector::new(cfg.clone(), 5).unwrap();
         let img = GrayImage::filled(64, 1.0);

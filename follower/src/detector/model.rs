@@ -218,13 +218,17 @@ pub struct YoloNet {
     td1: C3,
     lat2: Conv,
     out4: C3,
-    /// Strides 4 and 8: stride-4 output down to the stride-8 head.
-    down4: Option<Conv>,
-    out8: Option<C3>,
-    /// Strides 2 and 4: stride-4 output up to the stride-2 head (beside the stem's output).
-    lat3: Option<Conv>,
-    out2: Option<C3>,
+    second: SecondLevel,
     head: Vec<nn::Conv2d>,
+}
+
+/// The neck's path from the stride-4 output to the other output level.
+#[derive(Debug, Clone)]
+enum SecondLevel {
+    /// Strides 4 and 8: down to the stride-8 output.
+    Coarse { down4: Conv, out8: C3 },
+    /// Strides 2 and 4: up to the stride-2 output, beside the stem's.
+    Fine { lat3: Conv, out2: C3 },
 }
 
 impl YoloNet {
@@ -250,18 +254,17 @@ impl YoloNet {
             td1: C3::new(2 * w2, w2, nd, false, vb.pp("td1"))?,
             lat2: Conv::new(w2, w1, 1, 1, vb.pp("lat2"))?,
             out4: C3::new(2 * w1, w1, nd, false, vb.pp("out4"))?,
-            down4: (!fine)
-                .then(|| Conv::new(w1, w1, 3, 2, vb.pp("down4")))
-                .transpose()?,
-            out8: (!fine)
-                .then(|| C3::new(2 * w1, w2, nd, false, vb.pp("out8")))
-                .transpose()?,
-            lat3: fine
-                .then(|| Conv::new(w1, w0, 1, 1, vb.pp("lat3")))
-                .transpose()?,
-            out2: fine
-                .then(|| C3::new(2 * w0, w0, nd, false, vb.pp("out2")))
-                .transpose()?,
+            second: if fine {
+                SecondLevel::Fine {
+                    lat3: Conv::new(w1, w0, 1, 1, vb.pp("lat3"))?,
+                    out2: C3::new(2 * w0, w0, nd, false, vb.pp("out2"))?,
+                }
+            } else {
+                SecondLevel::Coarse {
+                    down4: Conv::new(w1, w1, 3, 2, vb.pp("down4"))?,
+                    out8: C3::new(2 * w1, w2, nd, false, vb.pp("out8"))?,
+                }
+            },
             head: if fine {
                 vec![
                     nn::conv2d(w0, out, 1, head_cfg, vb.pp("head.0"))?,
@@ -290,18 +293,12 @@ impl YoloNet {
         ] {
             c.fold_batch_norm()?;
         }
-        for c in [self.down4.as_mut(), self.lat3.as_mut()]
-            .into_iter()
-            .flatten()
-        {
-            c.fold_batch_norm()?;
-        }
-        for c3 in [self.out8.as_mut(), self.out2.as_mut()]
-            .into_iter()
-            .flatten()
-        {
-            c3.fold_batch_norm()?;
-        }
+        let (conv, c3) = match &mut self.second {
+            SecondLevel::Coarse { down4, out8 } => (down4, out8),
+            SecondLevel::Fine { lat3, out2 } => (lat3, out2),
+        };
+        conv.fold_batch_norm()?;
+        c3.fold_batch_norm()?;
         for c3 in [
             &mut self.c3_1,
             &mut self.c3_2,
@@ -336,14 +333,17 @@ impl YoloNet {
         let o4 = self
             .out4
             .forward_t(&Tensor::cat(&[&upsample2(&l2)?, &p2], 1)?, train)?;
-        if let (Some(lat3), Some(out2)) = (&self.lat3, &self.out2) {
-            let l3 = lat3.forward_t(&o4, train)?;
-            let o2 = out2.forward_t(&Tensor::cat(&[&upsample2(&l3)?, &x], 1)?, train)?;
-            return Ok(vec![self.head[0].forward(&o2)?, self.head[1].forward(&o4)?]);
+        match &self.second {
+            SecondLevel::Coarse { down4, out8 } => {
+                let d4 = down4.forward_t(&o4, train)?;
+                let o8 = out8.forward_t(&Tensor::cat(&[&d4, &l2], 1)?, train)?;
+                Ok(vec![self.head[0].forward(&o4)?, self.head[1].forward(&o8)?])
+            }
+            SecondLevel::Fine { lat3, out2 } => {
+                let l3 = lat3.forward_t(&o4, train)?;
+                let o2 = out2.forward_t(&Tensor::cat(&[&upsample2(&l3)?, &x], 1)?, train)?;
+                Ok(vec![self.head[0].forward(&o2)?, self.head[1].forward(&o4)?])
+            }
         }
-        let (down4, out8) = (self.down4.as_ref().unwrap(), self.out8.as_ref().unwrap());
-        let d4 = down4.forward_t(&o4, train)?;
-        let o8 = out8.forward_t(&Tensor::cat(&[&d4, &l2], 1)?, train)?;
-        Ok(vec![self.head[0].forward(&o4)?, self.head[1].forward(&o8)?])
     }
 }

@@ -431,15 +431,10 @@ impl DetectorTrainArgs {
             .clone()
             .try_into()
             .map_err(|s| anyhow::anyhow!("--strides takes 2 values, got {s:?}"))?;
-        let mut c = DetectorConfig {
+        let c = DetectorConfig {
             widths: w,
-            strides,
-            ..Default::default()
+            ..DetectorConfig::with_strides(strides)
         };
-        if strides == [2, 4] {
-            // Both levels see the 4 px obstacles: the stride-4 level's anchors too.
-            c.anchors[1] = c.anchors[0];
-        }
         c.validate()
             .map_err(|e| anyhow::anyhow!("--widths / --strides: {e}"))?;
         Ok(c)
