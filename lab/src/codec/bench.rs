@@ -18,7 +18,10 @@ pub fn codec(cfg: &ipc_types::SwarmConfig, codec_dir: &Path, frames: usize) -> R
     use std::time::Instant;
     anyhow::ensure!(frames >= 1, "--frames must be >= 1");
     let images: Vec<ipc_types::GrayImage> = (0..16)
-        .map(|s| crate::codec::train::dataset_image(cfg, 900_000 + s))
+        .map(|s| {
+            let walls = crate::codec::train::CodecTrainConfig::default().wall_fraction;
+            crate::codec::train::dataset_image(cfg, 900_000 + s, walls)
+        })
         .collect::<Result<_>>()?;
     let mut enc = leader::codec::SemanticScheme::load(codec_dir)?;
     let mut dec = follower::scheme::SemanticReceiver::load(codec_dir, 0)?;

@@ -341,7 +341,11 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
             test_end - test_first
         );
     }
-    let test = ImageSet::render(cfg, test_first, args.images)?;
+    // The test images have the training's share of walls (none in older manifests).
+    let wall_fraction = sm.training["config"]["wall_fraction"]
+        .as_f64()
+        .unwrap_or(0.0);
+    let test = ImageSet::render(cfg, test_first, args.images, wall_fraction)?;
     let originals: Vec<GrayImage> = (0..test.len()).map(|i| test.image(i)).collect();
     let idx: Vec<usize> = (0..test.len()).collect();
     let x = test.batch(&idx)?;

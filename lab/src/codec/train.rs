@@ -24,7 +24,7 @@ use candle_core::{DType, Device, Tensor, Var, D};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use follower::channel::Channel;
 use follower::codec::{Decoder, DecoderLoss, DecoderManifest, DECODER_CHANNELS};
-use ipc_types::config::ChannelKind;
+use ipc_types::config::{ChannelKind, Layout};
 use ipc_types::{GrayImage, SwarmConfig, IMAGE_SIDE};
 use leader::codec::{power_normalise, quantise_ste, Encoder, EncoderManifest, ENCODER_CHANNELS};
 use leader::preprocess::semantic_image;
@@ -121,6 +121,12 @@ pub struct CodecTrainConfig {
     pub snr_range_db: [f64; 2],
     /// Probability that an image goes over Rayleigh fading instead of AWGN.
     pub rayleigh_fraction: f64,
+    /// Share of dataset images whose obstacles form a wall (the layout `swarm eval
+    /// formation` and the demo fly) instead of the scattered layout. 0 in manifests from
+    /// before the option: those codecs never saw a wall, and at 0 dB their reconstructions
+    /// blurred a wall's 4.4 px-spaced pieces into a bar the detector then split wrongly.
+    #[serde(default)]
+    pub wall_fraction: f64,
     /// Gradient norm clip.
     pub max_grad_norm: f64,
     /// Test SNRs (AWGN) evaluated after every epoch.
@@ -166,6 +172,7 @@ impl Default for CodecTrainConfig {
             advantage_groups: 1,
             snr_range_db: [-8.0, 16.0],
             rayleigh_fraction: 0.5,
+            wall_fraction: 0.0,
             max_grad_norm: 10.0,
             eval_snrs_db: vec![-2.0, 4.0, 10.0],
             eval_images: 200,
@@ -178,7 +185,7 @@ impl CodecTrainConfig {
     pub fn validate(&self) -> Result<()> {
         leader::codec::check_spec(Path::new("--symbols/--bits"), self.symbols, self.bits)?;
         let l = &self.loss;
-        let checks: [(&str, bool); 10] = [
+        let checks: [(&str, bool); 11] = [
             ("receivers", self.receivers >= 1),
             (
                 "loss weights (--w-obstacle, --bce-weight, --bce-w-obstacle)",
@@ -204,6 +211,7 @@ impl CodecTrainConfig {
                 "rayleigh_fraction",
                 (0.0..=1.0).contains(&self.rayleigh_fraction),
             ),
+            ("wall_fraction", (0.0..=1.0).contains(&self.wall_fraction)),
             (
                 "lr",
                 self.lr_encoder > 0.0 && self.lr_decoder > 0.0 && self.decoder_steps >= 1,
@@ -224,13 +232,28 @@ impl CodecTrainConfig {
 }
 
 /// The semantic image of scenario `seed` (obstacles and the followers' start positions, as
-/// the leader's camera would see them at tick 0).
-pub fn dataset_image(cfg: &SwarmConfig, seed: u64) -> Result<GrayImage> {
+/// the leader's camera would see them at tick 0). With probability `wall_fraction`, drawn
+/// from the seed, the obstacles form a wall (at most the config's obstacle count, as in
+/// the detector's scenes); otherwise the config's layout, so a fraction of 0 gives the
+/// images of codecs trained before walls were part of the dataset.
+pub fn dataset_image(cfg: &SwarmConfig, seed: u64, wall_fraction: f64) -> Result<GrayImage> {
     let n = 3 + (seed % 6) as usize;
-    let sc = Scenario::generate(cfg, seed, n)?;
+    let sc = match dataset_layout(seed, wall_fraction) {
+        Some(layout) => {
+            Scenario::generate_layout(cfg, seed, n, n.min(cfg.scenario.n_obstacles), layout)?
+        }
+        None => Scenario::generate(cfg, seed, n)?,
+    };
     let cam = leader::broadcaster::camera(cfg);
     let (obstacles, followers) = crate::render::scenario_discs(cfg, &sc);
     Ok(semantic_image(&cam.render(&obstacles, &followers)))
+}
+
+/// `Some(Layout::Wall)` for the share `wall_fraction` of seeds drawn as walls, `None`
+/// (the config's layout) for the others.
+fn dataset_layout(seed: u64, wall_fraction: f64) -> Option<Layout> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xC0DE_3A11);
+    (wall_fraction > 0.0 && rng.random::<f64>() < wall_fraction).then_some(Layout::Wall)
 }
 
 /// Images of consecutive scenario seeds, stored 1 byte per pixel (the semantic image is
@@ -243,11 +266,17 @@ pub struct ImageSet {
 }
 
 impl ImageSet {
-    /// Renders `count` images from seed `first_seed` on.
-    pub fn render(cfg: &SwarmConfig, first_seed: u64, count: usize) -> Result<Self> {
+    /// Renders `count` images from seed `first_seed` on, a share `wall_fraction` of them
+    /// walls (see [`dataset_image`]).
+    pub fn render(
+        cfg: &SwarmConfig,
+        first_seed: u64,
+        count: usize,
+        wall_fraction: f64,
+    ) -> Result<Self> {
         let mut pixels = Vec::with_capacity(count * PIXELS);
         for k in 0..count as u64 {
-            let img = dataset_image(cfg, first_seed + k)?;
+            let img = dataset_image(cfg, first_seed + k, wall_fraction)?;
             pixels.extend(img.pixels.iter().map(|p| (*p >= 0.5) as u8));
         }
         Ok(Self {
@@ -976,8 +1005,13 @@ pub fn train(cfg: &SwarmConfig, tc: &CodecTrainConfig, paths: &RunPaths) -> Resu
     std::fs::create_dir_all(&paths.work)
         .with_context(|| format!("creating {}", paths.work.display()))?;
     let t_data = Instant::now();
-    let train_set = ImageSet::render(cfg, tc.data_seed, tc.train_images)?;
-    let test_set = ImageSet::render(cfg, tc.data_seed + tc.train_images as u64, tc.test_images)?;
+    let train_set = ImageSet::render(cfg, tc.data_seed, tc.train_images, tc.wall_fraction)?;
+    let test_set = ImageSet::render(
+        cfg,
+        tc.data_seed + tc.train_images as u64,
+        tc.test_images,
+        tc.wall_fraction,
+    )?;
     tracing::info!(
         train = train_set.len(),
         test = test_set.len(),
@@ -1117,6 +1151,9 @@ pub struct CodecTrainArgs {
     /// SNR groups the advantages are normalised in (see `CodecTrainConfig::advantage_groups`).
     #[arg(long)]
     pub advantage_groups: Option<usize>,
+    /// Share of dataset images laid out as a wall (default 0: the shipped codec's dataset).
+    #[arg(long)]
+    pub wall_fraction: Option<f64>,
     /// Seed of initialisation, batches, channels and sampling.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -1163,6 +1200,7 @@ impl CodecTrainArgs {
             aux_weight: self.aux_weight.unwrap_or(d.aux_weight),
             antithetic: !self.no_antithetic,
             advantage_groups: self.advantage_groups.unwrap_or(d.advantage_groups),
+            wall_fraction: self.wall_fraction.unwrap_or(d.wall_fraction),
             loss: DecoderLoss {
                 w_obstacle: self.w_obstacle.unwrap_or(d.loss.w_obstacle),
                 bce_weight: self.bce_weight.unwrap_or(d.loss.bce_weight),
@@ -1318,9 +1356,43 @@ mod tests {
     }
 
     #[test]
+    fn the_wall_fraction_draws_that_share_of_walls_and_zero_keeps_the_old_images() {
+        let cfg = SwarmConfig::default_config();
+        let walls = |f: f64| {
+            (0..4000)
+                .filter(|s| dataset_layout(*s, f).is_some())
+                .count()
+        };
+        assert_eq!(walls(0.0), 0);
+        assert_eq!(walls(1.0), 4000);
+        let quarter = walls(0.25);
+        assert!((900..1100).contains(&quarter), "{quarter} walls in 4000");
+        // A fraction of 0 renders what the codecs shipped before the option saw.
+        let sc = Scenario::generate(&cfg, 7, 3 + 7 % 6).unwrap();
+        let cam = leader::broadcaster::camera(&cfg);
+        let (obstacles, followers) = crate::render::scenario_discs(&cfg, &sc);
+        let old = semantic_image(&cam.render(&obstacles, &followers));
+        assert_eq!(dataset_image(&cfg, 7, 0.0).unwrap(), old);
+        // A wall seed renders its wall: another image than the scattered one.
+        let seed = (0..100)
+            .find(|s| dataset_layout(*s, 0.25).is_some())
+            .unwrap();
+        assert_ne!(
+            dataset_image(&cfg, seed, 0.25).unwrap(),
+            dataset_image(&cfg, seed, 0.0).unwrap()
+        );
+        let tc = CodecTrainConfig {
+            wall_fraction: 1.5,
+            ..Default::default()
+        };
+        let err = tc.validate().unwrap_err().to_string();
+        assert!(err.contains("wall_fraction"), "{err}");
+    }
+
+    #[test]
     fn a_tiny_training_lowers_the_loss() {
         let cfg = SwarmConfig::default_config();
-        let train = ImageSet::render(&cfg, 3, 8).unwrap();
+        let train = ImageSet::render(&cfg, 3, 8, 0.25).unwrap();
         for (method, antithetic) in [
             (Method::Ppo, false),
             (Method::Ppo, true),
@@ -1382,7 +1454,7 @@ mod tests {
         // The shipped files drive the process-side scheme objects.
         let mut rx = follower::scheme::SemanticReceiver::load(&paths.out, 1).unwrap();
         let tx = leader::codec::SemanticScheme::load(&paths.out).unwrap();
-        let img = dataset_image(&cfg, 3).unwrap();
+        let img = dataset_image(&cfg, 3, 0.0).unwrap();
         let frame = tx.frame(&img).unwrap().to_bytes();
         let mut ch = Channel::new(ChannelKind::Awgn, 5.0, 1);
         use follower::scheme::ReceiveScheme;
