@@ -160,9 +160,9 @@ pub struct DetectParams {
     /// uses 0.001).
     pub conf: f64,
     /// NMS suppresses a box overlapping a kept one by more than this IoU. YOLOv5 uses 0.45;
-    /// here 0.2: obstacles are 4 px wide and their centres at least 6.4 px apart, so the
-    /// boxes of two real obstacles never overlap, while a duplicate shifted by 1.5 px still
-    /// has IoU 0.45 with the kept box and would survive YOLOv5's threshold.
+    /// here 0.2: obstacles are 4 px wide and their centres at least 4.4 px apart (a wall's
+    /// pieces), so the boxes of two real obstacles never overlap, while a duplicate shifted
+    /// by 1.5 px still has IoU 0.45 with the kept box and would survive YOLOv5's threshold.
     pub iou: f64,
     /// At most this many detections per image.
     pub max_det: usize,

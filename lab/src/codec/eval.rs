@@ -309,6 +309,21 @@ fn score(a: &GrayImage, b: &GrayImage) -> Result<(f64, f64)> {
     ))
 }
 
+/// The share of walls both codecs were trained on (0 in manifests from before the option),
+/// which the test images then get. A baseline trained on another mix would be compared on
+/// images it was not trained for, so different shares are an error.
+fn shared_wall_fraction(semantic: &serde_json::Value, mse: &serde_json::Value) -> Result<f64> {
+    let walls_of = |m: &serde_json::Value| m["config"]["wall_fraction"].as_f64().unwrap_or(0.0);
+    let (s, m) = (walls_of(semantic), walls_of(mse));
+    if s != m {
+        bail!(
+            "the PPO codec was trained with wall_fraction {s}, the MSE baseline with {m}: \
+             train both on the same dataset (swarm train codec --wall-fraction)"
+        );
+    }
+    Ok(s)
+}
+
 /// Runs the evaluation; returns the files written.
 pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
     if args.snr_sweep.len() != 3
@@ -341,10 +356,7 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
             test_end - test_first
         );
     }
-    // The test images have the training's share of walls (none in older manifests).
-    let wall_fraction = sm.training["config"]["wall_fraction"]
-        .as_f64()
-        .unwrap_or(0.0);
+    let wall_fraction = shared_wall_fraction(&sm.training, &mm.training)?;
     let test = ImageSet::render(cfg, test_first, args.images, wall_fraction)?;
     let originals: Vec<GrayImage> = (0..test.len()).map(|i| test.image(i)).collect();
     let idx: Vec<usize> = (0..test.len()).collect();
@@ -914,6 +926,24 @@ mod tests {
         unpaired.pop();
         let err = paired_differences(&unpaired, "semantic", "mse", &[-8.0]).unwrap_err();
         assert!(err.to_string().contains("same images"), "{err}");
+    }
+
+    #[test]
+    fn codecs_trained_on_different_wall_shares_are_refused() {
+        let with = |f: f64| serde_json::json!({"config": {"wall_fraction": f}});
+        let before = serde_json::json!({"config": {}});
+        assert_eq!(
+            shared_wall_fraction(&with(0.25), &with(0.25)).unwrap(),
+            0.25
+        );
+        assert_eq!(shared_wall_fraction(&before, &with(0.0)).unwrap(), 0.0);
+        let err = shared_wall_fraction(&with(0.25), &before)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("wall_fraction 0.25") && err.contains("with 0"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -124,7 +124,8 @@ pub struct CodecTrainConfig {
     /// Share of dataset images whose obstacles form a wall (the layout `swarm eval
     /// formation` and the demo fly) instead of the scattered layout. 0 in manifests from
     /// before the option: those codecs never saw a wall, and at 0 dB their reconstructions
-    /// blurred a wall's 4.4 px-spaced pieces into a bar the detector then split wrongly.
+    /// blurred a wall's 4.4 px-spaced pieces into a bar the detector then split wrongly
+    /// (walls at AWGN 0 dB: detector mAP@0.5 0.924 with such a codec, 0.987 with 0.25).
     #[serde(default)]
     pub wall_fraction: f64,
     /// Gradient norm clip.
@@ -172,7 +173,7 @@ impl Default for CodecTrainConfig {
             advantage_groups: 1,
             snr_range_db: [-8.0, 16.0],
             rayleigh_fraction: 0.5,
-            wall_fraction: 0.0,
+            wall_fraction: 0.25,
             max_grad_norm: 10.0,
             eval_snrs_db: vec![-2.0, 4.0, 10.0],
             eval_images: 200,
@@ -1151,7 +1152,7 @@ pub struct CodecTrainArgs {
     /// SNR groups the advantages are normalised in (see `CodecTrainConfig::advantage_groups`).
     #[arg(long)]
     pub advantage_groups: Option<usize>,
-    /// Share of dataset images laid out as a wall (default 0: the shipped codec's dataset).
+    /// Share of dataset images laid out as a wall (default 0.25).
     #[arg(long)]
     pub wall_fraction: Option<f64>,
     /// Seed of initialisation, batches, channels and sampling.
