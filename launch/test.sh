@@ -22,4 +22,20 @@ if [[ "${SBC_PRUNE_TUNNEL_BUILD:-0}" == 1 ]]; then
     rm -rf "${CARGO_TARGET_DIR:-target}/tunnel/release/deps" "${CARGO_TARGET_DIR:-target}/tunnel/release/build"
 fi
 cargo build --workspace --bins
+# Tests that cannot run on this machine (no root, no network namespaces) say so here; under
+# CI (CI=true) they fail instead (tests/src/lib.rs, skip_unless_ci). Tests run in their
+# crate's directory, so the list's path is absolute.
+target_dir="${CARGO_TARGET_DIR:-target}"
+[[ "$target_dir" == /* ]] || target_dir="$PWD/$target_dir"
+export SBC_SKIP_LOG="$target_dir/skipped-tests.txt"
+rm -f "$SBC_SKIP_LOG"
+report_skips() {
+    if [[ -s "$SBC_SKIP_LOG" ]]; then
+        echo "test.sh: $(wc -l <"$SBC_SKIP_LOG") tests skipped (they did not run):"
+        sed 's/^/  /' "$SBC_SKIP_LOG"
+    else
+        echo "test.sh: no test skipped"
+    fi
+}
+trap report_skips EXIT
 cargo test --workspace

@@ -55,6 +55,10 @@ pub struct FollowerArgs {
     pub channel_seed: u64,
     /// Image log to append each decoded reconstruction to (none: no recording).
     pub record_images: Option<PathBuf>,
+    /// Fault injection (`follower --fault-panic-at-tick`): panic on the first state of this
+    /// tick or later instead of answering it, a real crash for the tests of how the
+    /// launcher reports one.
+    pub panic_at_tick: Option<u64>,
 }
 
 impl FollowerArgs {
@@ -67,6 +71,7 @@ impl FollowerArgs {
             snr_db: cfg.channel.snr_db,
             channel_seed: cfg.channel.seed + id as u64,
             record_images: None,
+            panic_at_tick: None,
         }
     }
 }
@@ -101,6 +106,48 @@ pub enum FollowerError {
     /// The image log asked for cannot be created.
     #[error(transparent)]
     ImageLog(#[from] ImageLogError),
+}
+
+impl FollowerError {
+    /// The configuration key naming the model file behind a load error (`None`: not a model
+    /// file's error).
+    pub fn model_key(&self) -> Option<&'static str> {
+        match self {
+            Self::Scheme {
+                source: crate::scheme::ReceiverError::Store(_),
+                ..
+            } => Some("broadcast.codec"),
+            Self::Detector(_) => Some("extraction.detector"),
+            Self::Policy(_) => Some("controller.policy"),
+            _ => None,
+        }
+    }
+}
+
+/// What a follower loads before it joins the swarm: its scheme's receiver, its controller
+/// and its obstacle finder. The launcher loads the same before it starts any process
+/// (`launch::preflight`), so a bad weight file is one error naming it, before the run.
+pub struct Models {
+    receiver: FrameReceiver,
+    controller: Controller,
+    finder: ObstacleFinder,
+}
+
+impl Models {
+    /// The models follower `id` uses under `cfg` (decoder `id mod K` of the codec).
+    pub fn load(cfg: &SwarmConfig, id: usize) -> Result<Self, FollowerError> {
+        let configured = SchemeId::from_name(&cfg.broadcast.scheme).unwrap_or(SchemeId::Raw);
+        let receiver = FrameReceiver::new(configured, Path::new(&cfg.broadcast.codec), id, cfg)
+            .map_err(|source| FollowerError::Scheme {
+                scheme: configured.name(),
+                source,
+            })?;
+        Ok(Self {
+            receiver,
+            controller: Controller::from_config(cfg)?,
+            finder: ObstacleFinder::from_config(cfg)?,
+        })
+    }
 }
 
 /// What the follower did.
@@ -234,6 +281,12 @@ pub fn run(
     stop: &AtomicBool,
 ) -> Result<FollowerSummary, FollowerError> {
     let id = args.id;
+    // Loaded before joining the swarm: a bad weight file fails fast and alone.
+    let Models {
+        mut receiver,
+        controller,
+        finder,
+    } = Models::load(cfg, id)?;
     let mut image_log = args
         .record_images
         .as_deref()
@@ -248,16 +301,8 @@ pub fn run(
     let frames = node.frame_inbox()?;
     let actions = node.action_outbox()?;
     let mut channel = Channel::new(args.channel, args.snr_db, args.channel_seed);
-    let configured = SchemeId::from_name(&cfg.broadcast.scheme).unwrap_or(SchemeId::Raw);
-    let mut receiver = FrameReceiver::new(configured, Path::new(&cfg.broadcast.codec), id, cfg)
-        .map_err(|source| FollowerError::Scheme {
-            scheme: configured.name(),
-            source,
-        })?;
     let footprint = Footprint::new(Vector2::zeros(), cfg.arena.half_size);
-    let controller = Controller::from_config(cfg)?;
     let safety = SafetyLayer::from_config(cfg);
-    let finder = ObstacleFinder::from_config(cfg)?;
     info!(finder = finder.name(), "obstacle finder ready");
     info!(agent = id, instance = args.instance.as_str(), channel = ?args.channel, snr_db = args.snr_db, "follower up");
 
@@ -301,6 +346,9 @@ pub fn run(
             });
         }
         let tick = state.tick;
+        if args.panic_at_tick.is_some_and(|t| tick >= t) {
+            panic!("fault injection: follower {id} panics at tick {tick} (--fault-panic-at-tick)");
+        }
         if let Some((t, action)) = last {
             if t == tick {
                 // Heartbeat re-publish of a state we already answered: answer again in case

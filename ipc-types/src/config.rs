@@ -1,12 +1,18 @@
 //! The swarm configuration: `config/default.toml` as typed structs, every default the paper
-//! leaves open in one file. Unknown keys are errors (a typo must not silently fall back to a
-//! default), and [`SwarmConfig::validate`] names the offending key.
+//! leaves open in one file. A configuration is built in layers over those defaults
+//! ([`layers`]: files, then `--set key=value`), so a file holds only what it changes.
+//! Unknown keys are errors (a typo must not silently fall back to a default), and every
+//! error names the key and the layer its value came from ([`SwarmConfig::validate`] names
+//! the key; [`layers`] adds where it was set).
+
+pub mod layers;
 
 use crate::limits::{MAX_FOLLOWERS, MAX_OBSTACLES};
+pub use layers::{ConfigArgs, LayeredConfig, Layers, Origin};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-/// A configuration that cannot be used; the message names the key.
+/// A configuration that cannot be used; the message names the key and where it was set.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// The file could not be read.
@@ -15,12 +21,46 @@ pub enum ConfigError {
         path: String,
         source: std::io::Error,
     },
-    /// The file is not valid TOML for this schema (the message names key and line).
-    #[error("config {path} is malformed: {message}")]
+    /// The file is not valid TOML (the message names the line).
+    #[error("config {path}: {message}")]
     Parse { path: String, message: String },
-    /// A value is out of its range.
-    #[error("config key `{key}`: {message}")]
-    Invalid { key: &'static str, message: String },
+    /// A key the configuration does not have (`known`: the keys beside it).
+    #[error("config key `{key}`{}: unknown key; known here: {known}", .origin.note())]
+    UnknownKey {
+        key: String,
+        origin: Origin,
+        known: String,
+    },
+    /// A value of the wrong type (or a table where a value belongs, or the reverse).
+    #[error("config key `{key}`{}: {message}", .origin.note())]
+    BadValue {
+        key: String,
+        origin: Origin,
+        message: String,
+    },
+    /// A `--set` argument that is not `key=value`.
+    #[error("--set {arg}: {message}")]
+    BadSet { arg: String, message: String },
+    /// A value is out of its range. `origin`: where it was set (when it was layered);
+    /// `related`: the other layered keys the message names, with theirs.
+    #[error("config key `{key}`{}: {message}{}", origin_note(.origin), related_note(.related))]
+    Invalid {
+        key: &'static str,
+        message: String,
+        origin: Option<Origin>,
+        related: Vec<(String, Origin)>,
+    },
+}
+
+fn origin_note(origin: &Option<Origin>) -> String {
+    origin.as_ref().map_or(String::new(), Origin::note)
+}
+
+fn related_note(related: &[(String, Origin)]) -> String {
+    related
+        .iter()
+        .map(|(key, origin)| format!("; {key} is from {origin}"))
+        .collect()
 }
 
 /// Arena and the leader's view of it.
@@ -389,6 +429,8 @@ fn invalid(key: &'static str, message: impl Into<String>) -> ConfigError {
     ConfigError::Invalid {
         key,
         message: message.into(),
+        origin: None,
+        related: Vec::new(),
     }
 }
 
@@ -426,27 +468,25 @@ fn non_negative(key: &'static str, v: f64) -> Result<(), ConfigError> {
 impl SwarmConfig {
     /// The shipped defaults.
     pub fn default_config() -> Self {
-        Self::from_toml_str(DEFAULT_TOML, "<built-in config/default.toml>")
+        Layers::new()
+            .finish()
             .expect("the shipped config/default.toml is valid (tested)")
+            .config()
+            .clone()
     }
 
-    /// Parses and validates TOML text; `origin` names it in errors.
+    /// TOML text merged over the defaults, validated; `origin` names it in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        let cfg: SwarmConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
-            path: origin.to_string(),
-            message: e.to_string(),
-        })?;
-        cfg.validate()?;
-        Ok(cfg)
+        let mut layers = Layers::new();
+        layers.text(text, Origin::File(origin.into()))?;
+        Ok(layers.finish()?.config().clone())
     }
 
-    /// Reads, parses and validates a file.
+    /// A file merged over the defaults, validated.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.display().to_string(),
-            source,
-        })?;
-        Self::from_toml_str(&text, &path.display().to_string())
+        Ok(LayeredConfig::load(&[path.to_path_buf()], &[])?
+            .config()
+            .clone())
     }
 
     /// Checks every range; the error names the first bad key.
@@ -736,17 +776,28 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_raw_classical_config_differs_from_the_default_in_three_values_only() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/raw-classical.toml");
-        let mut c = SwarmConfig::load(&path).unwrap();
+    fn the_raw_classical_config_changes_three_keys_and_equals_the_old_full_file() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let path = root.join("config/raw-classical.toml");
+        let c = LayeredConfig::load(std::slice::from_ref(&path), &[]).unwrap();
+        let changed: Vec<&str> = c.changed().map(|(k, _)| k).collect();
+        assert_eq!(
+            changed,
+            ["broadcast.scheme", "controller.kind", "extraction.method"]
+        );
+        assert!(c.changed().all(|(_, o)| *o == Origin::File(path.clone())));
         assert_eq!(c.broadcast.scheme, "raw");
-        assert_eq!(c.extraction.method, "components");
-        assert_eq!(c.controller.kind, "classical");
-        let d = SwarmConfig::default_config();
-        c.broadcast.scheme = d.broadcast.scheme.clone();
-        c.extraction.method = d.extraction.method.clone();
-        c.controller.kind = d.controller.kind.clone();
-        assert_eq!(c, d);
+        // The file as it was before layering, every key spelled out (a fixture).
+        let old = root.join("ipc-types/tests/fixtures/raw-classical.full.toml");
+        let old: SwarmConfig = toml::from_str(&std::fs::read_to_string(old).unwrap()).unwrap();
+        assert_eq!(*c, old);
+    }
+
+    #[test]
+    fn the_shipped_default_file_is_the_built_in_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/default.toml");
+        let c = LayeredConfig::load(&[path], &[]).unwrap();
+        assert_eq!(*c, SwarmConfig::default_config());
     }
 
     #[test]
@@ -838,18 +889,18 @@ mod tests {
     }
 
     #[test]
-    fn unknown_and_missing_keys_are_errors() {
+    fn unknown_keys_are_errors_and_missing_keys_take_the_default() {
         let err = with(|t| set(t, "physics", "dtt", toml::Value::Float(0.1))).unwrap_err();
-        assert!(err.to_string().contains("dtt"), "{err}");
-        let err = with(|t| {
+        assert!(err.to_string().contains("physics.dtt"), "{err}");
+        let c = with(|t| {
             t.get_mut("physics")
                 .unwrap()
                 .as_table_mut()
                 .unwrap()
                 .remove("dt");
         })
-        .unwrap_err();
-        assert!(err.to_string().contains("dt"), "{err}");
+        .unwrap();
+        assert_eq!(c, SwarmConfig::default_config());
         let err = with(|t| {
             set(
                 t,
@@ -860,8 +911,22 @@ mod tests {
         })
         .unwrap_err();
         assert!(
-            err.to_string().contains("integration") || err.to_string().contains("euler"),
+            err.to_string().contains("physics.integration") && err.to_string().contains("euler"),
             "{err}"
+        );
+    }
+
+    #[test]
+    fn the_issue_35_partial_files_load() {
+        // Refused before layering: "missing field `damping`", then "missing field `arena`".
+        let c = SwarmConfig::from_toml_str("[physics]\ndt = 0.05\n", "partial.toml").unwrap();
+        assert_eq!(c.physics.dt, 0.05);
+        let e = SwarmConfig::from_toml_str("[physics]\ndt = -1.0\n", "partial.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("`physics.dt` (in partial.toml)") && e.contains("> 0"),
+            "{e}"
         );
     }
 

@@ -74,6 +74,28 @@ pub fn termination_flag() -> Arc<AtomicBool> {
     flag
 }
 
+/// Ends a panic's report on stderr with one `error: panicked at <file>:<line>: <message>`
+/// line (after the usual message) and logs it. A failed process's last `error:` line is
+/// what the launcher's summary quotes for it ([`exit_status`] writes one for an error).
+pub fn report_panics() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        default(info);
+        let payload = info.payload();
+        let message = payload
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "(no message)".to_string());
+        let at = info
+            .location()
+            .map_or(String::new(), |l| format!(" at {}:{}", l.file(), l.line()));
+        let line = format!("panicked{at}: {}", message.replace('\n', " "));
+        tracing::error!(error = %line, "panic");
+        eprintln!("error: {line}");
+    }));
+}
+
 /// Turns a binary's result into its exit status, printing the error chain on one line.
 /// Printing `Debug` (what `main() -> Result` does) would also symbolise a backtrace when
 /// `RUST_BACKTRACE` is set, which can take a second: too slow for "exit within 2 s".
@@ -90,9 +112,10 @@ pub fn exit_status<E: std::fmt::Display>(result: Result<(), E>) -> std::process:
 /// The arguments every swarm process takes (flatten into a binary's clap parser).
 #[derive(Debug, Clone, clap::Args)]
 pub struct ProcessArgs {
-    /// Configuration file.
-    #[arg(long, default_value = "config/default.toml")]
-    pub config: PathBuf,
+    /// The configuration: `--config FILE` (repeatable) and `--set KEY=VALUE` over the
+    /// built-in defaults.
+    #[command(flatten)]
+    pub config: crate::config::ConfigArgs,
     /// Swarm instance name (separates swarms on one machine).
     #[arg(long, default_value = "default")]
     pub instance: String,
@@ -116,10 +139,12 @@ pub enum StartError {
 }
 
 impl ProcessArgs {
-    /// Starts logging to `<log-dir>/<name>.log`, then loads the config and the instance.
+    /// Starts logging to `<log-dir>/<name>.log` (a panic included, [`report_panics`]), then
+    /// loads the config and the instance.
     pub fn start(&self, name: &str) -> Result<(crate::SwarmConfig, crate::Instance), StartError> {
         init_logging(self.log_dir.as_deref(), name)?;
-        let cfg = crate::SwarmConfig::load(&self.config)?;
+        report_panics();
+        let cfg = self.config.load()?.config().clone();
         let instance = crate::Instance::new(&self.instance)?;
         Ok((cfg, instance))
     }

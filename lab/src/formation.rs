@@ -161,15 +161,7 @@ pub fn run_episode(
     } else {
         Vec::new()
     };
-    let mut channels: Vec<Channel> = (0..n)
-        .map(|k| {
-            Channel::new(
-                ChannelKind::Awgn,
-                method.snr().unwrap_or(99.0),
-                seed.wrapping_mul(1009).wrapping_add(k as u64),
-            )
-        })
-        .collect();
+    let mut channels = follower_channels(cfg, method, n, seed);
     // Each follower decodes with its own receiver (decoder id mod K of the codec).
     let mut decoders: Vec<Box<dyn ReceiveScheme>> = if decodes {
         (0..n)
@@ -329,6 +321,20 @@ pub fn run_episode(
         },
         rewards,
     ))
+}
+
+/// Each follower's broadcast channel in an episode of `seed`: the configured kind
+/// (`channel.kind`) at the method's SNR (none: a channel that is never used).
+pub fn follower_channels(cfg: &SwarmConfig, method: Method, n: usize, seed: u64) -> Vec<Channel> {
+    (0..n)
+        .map(|k| {
+            Channel::new(
+                cfg.channel.kind,
+                method.snr().unwrap_or(99.0),
+                seed.wrapping_mul(1009).wrapping_add(k as u64),
+            )
+        })
+        .collect()
 }
 
 /// The evaluation's settings.
@@ -533,13 +539,20 @@ pub fn evaluate_layout(
             curves.push((n0, label, acc));
         }
     }
-    let mut f14 = std::fs::File::create(out.join("fig14-reward.csv"))?;
-    writeln!(f14, "n0,curve,tick,total_formation_reward")?;
+    // The csv crate quotes the curve labels, which hold commas ("..., noise 0.1 m").
+    let mut f14 = csv::Writer::from_path(out.join("fig14-reward.csv"))?;
+    f14.write_record(["n0", "curve", "tick", "total_formation_reward"])?;
     for (n0, label, c) in &curves {
         for (t, v) in c.iter().enumerate() {
-            writeln!(f14, "{n0},{label},{t},{v:.4}")?;
+            f14.write_record([
+                n0.to_string(),
+                label.clone(),
+                t.to_string(),
+                format!("{v:.4}"),
+            ])?;
         }
     }
+    f14.flush()?;
     plot_rewards(&curves, e.removal_every, &out.join("fig14-reward.png"))?;
     Ok(lines)
 }
@@ -726,6 +739,15 @@ pub struct FormationEvalArgs {
     /// `--out/<layout>` (Figure 13 and the tables only).
     #[arg(long, value_delimiter = ',', default_value = "wall,scattered")]
     pub layouts: Vec<String>,
+    /// Broadcast channels (awgn, rayleigh; default: the configuration's `channel.kind`):
+    /// the first writes into each layout's directory, each other into `<that>/<channel>`
+    /// (Figure 13 and the tables; Figure 14 under the first channel only).
+    #[arg(long, value_delimiter = ',')]
+    pub channels: Vec<String>,
+    /// Which seeded episodes: `test` (the shipped figures and tables; no choice was made on
+    /// them) or `development` (for trials of a recipe; docs/experiments).
+    #[arg(long = "seed-set", value_enum, default_value_t = SeedSet::Test)]
+    pub seed_set: SeedSet,
     /// Output directory.
     #[arg(long, default_value = "results/formation")]
     pub out: PathBuf,
@@ -861,8 +883,9 @@ pub fn evaluate_schemes(
         &root,
         &crate::plot::ChartSpec {
             title: &format!(
-                "Ticks to formation vs broadcast SNR ({} obstacles, AWGN)",
-                cfg.scenario.layout.name()
+                "Ticks to formation vs broadcast SNR ({} obstacles, {})",
+                cfg.scenario.layout.name(),
+                channel_label(cfg.channel.kind)
             ),
             x_desc: "SNR (dB)",
             y_desc: "ticks to formation (mean, 95% CI)",
@@ -901,53 +924,112 @@ pub fn run(cfg: &SwarmConfig, args: &FormationEvalArgs) -> Result<()> {
         })
         .collect::<Result<_>>()?;
     anyhow::ensure!(!layouts.is_empty(), "--layouts needs at least one layout");
+    let channels: Vec<ChannelKind> = if args.channels.is_empty() {
+        vec![cfg.channel.kind]
+    } else {
+        args.channels
+            .iter()
+            .map(|c| parse_channel(c))
+            .collect::<Result<_>>()?
+    };
     let progress = Progress::new(0);
     for (k, &layout) in layouts.iter().enumerate() {
-        let mut cfg = cfg.clone();
-        cfg.scenario.layout = layout;
-        let e = FormationEval {
-            sizes: args.sizes.clone(),
-            snrs: args.snr_db.clone(),
-            episodes: args.episodes,
-            seed: 2_000_000_000,
-            removal_sizes: if k == 0 {
-                args.removal_sizes.clone()
+        for (c, &channel) in channels.iter().enumerate() {
+            let mut cfg = cfg.clone();
+            cfg.scenario.layout = layout;
+            cfg.channel.kind = channel;
+            let e = FormationEval {
+                sizes: args.sizes.clone(),
+                snrs: args.snr_db.clone(),
+                episodes: args.episodes,
+                seed: args.seed_set.formation_first(),
+                removal_sizes: if k == 0 && c == 0 {
+                    args.removal_sizes.clone()
+                } else {
+                    Vec::new()
+                },
+                removal_every: 80,
+                removal_episodes: args.removal_episodes,
+                removal_noise_m: args.removal_noise,
+                hold_ticks: args.hold_ticks,
+            };
+            let mut dir = if k == 0 {
+                args.out.clone()
             } else {
-                Vec::new()
-            },
-            removal_every: 80,
-            removal_episodes: args.removal_episodes,
-            removal_noise_m: args.removal_noise,
-            hold_ticks: args.hold_ticks,
-        };
-        let dir = if k == 0 {
-            args.out.clone()
-        } else {
-            args.out.join(layout.name())
-        };
-        if !args.schemes.is_empty() {
-            let lines = evaluate_schemes(&cfg, &d, &args.schemes, &e, &dir, &progress)?;
-            progress.println(&format!(
-                "{} obstacles, by broadcast scheme:",
-                layout.name()
-            ));
-            println!("| scheme | SNR | N | success | ticks to formation (mean ± 95% CI) | follower-follower contacts | follower-obstacle contacts | min separation (m) | frames lost |\n|---|---|---:|---:|---:|---:|---:|---:|---:|");
+                args.out.join(layout.name())
+            };
+            if c > 0 {
+                dir = dir.join(channel_label(channel).to_lowercase());
+            }
+            let what = format!("{} obstacles, {}", layout.name(), channel_label(channel));
+            if !args.schemes.is_empty() {
+                let lines = evaluate_schemes(&cfg, &d, &args.schemes, &e, &dir, &progress)?;
+                progress.println(&format!("{what}, by broadcast scheme:"));
+                println!("| scheme | SNR | N | success | ticks to formation (mean ± 95% CI) | follower-follower contacts | follower-obstacle contacts | min separation (m) | frames lost |\n|---|---|---:|---:|---:|---:|---:|---:|---:|");
+                for l in lines {
+                    println!("{l}");
+                }
+                println!("files: {}", dir.display());
+                continue;
+            }
+            let lines = evaluate_layout(&cfg, &d, &e, &dir, &progress)?;
+            progress.println(&format!("{what}:"));
+            println!("| method | SNR | N | success | ticks to formation (mean ± 95% CI) | follower-follower contacts | follower-obstacle contacts | min separation (m) | hover speed (m/s) | actions changed by the safety layer |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|");
             for l in lines {
                 println!("{l}");
             }
             println!("files: {}", dir.display());
-            continue;
         }
-        let lines = evaluate_layout(&cfg, &d, &e, &dir, &progress)?;
-        progress.println(&format!("{} obstacles:", layout.name()));
-        println!("| method | SNR | N | success | ticks to formation (mean ± 95% CI) | follower-follower contacts | follower-obstacle contacts | min separation (m) | hover speed (m/s) | actions changed by the safety layer |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|");
-        for l in lines {
-            println!("{l}");
-        }
-        println!("files: {}", dir.display());
     }
     progress.finish();
     Ok(())
+}
+
+/// Which seeded episodes an evaluation flies. Until issue 37 every recipe trial of the
+/// policies and the safety layer (docs/experiments/formation.md) compared on the same seeds
+/// the shipped figures then reported; now trials use the development seeds and the shipped
+/// numbers the test seeds, which nothing was chosen on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SeedSet {
+    /// The seeds of every trial, before and after issue 37.
+    Development,
+    /// Seeds no choice was made on: the shipped figures and tables.
+    Test,
+}
+
+impl SeedSet {
+    /// First episode seed of `swarm eval formation` (Figure 14's removal runs add 10 000).
+    pub fn formation_first(self) -> u64 {
+        match self {
+            SeedSet::Development => 2_000_000_000,
+            SeedSet::Test => 2_200_000_000,
+        }
+    }
+
+    /// First episode seed of `swarm eval stress`.
+    pub fn stress_first(self) -> u64 {
+        match self {
+            SeedSet::Development => 3_000_000_000,
+            SeedSet::Test => 3_200_000_000,
+        }
+    }
+}
+
+/// A channel of `--channels`.
+fn parse_channel(name: &str) -> Result<ChannelKind> {
+    match name {
+        "awgn" => Ok(ChannelKind::Awgn),
+        "rayleigh" => Ok(ChannelKind::Rayleigh),
+        _ => anyhow::bail!("--channels: unknown channel {name:?} (awgn, rayleigh)"),
+    }
+}
+
+/// A channel's name in directories and titles.
+pub fn channel_label(kind: ChannelKind) -> &'static str {
+    match kind {
+        ChannelKind::Awgn => "AWGN",
+        ChannelKind::Rayleigh => "Rayleigh",
+    }
 }
 
 /// The command line of `swarm eval stress`: swarms beyond the paper's sizes.
@@ -975,6 +1057,9 @@ pub struct StressEvalArgs {
     /// Episodes run in parallel (one thread each).
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
+    /// Which seeded episodes: `test` (the shipped table) or `development` (trials).
+    #[arg(long = "seed-set", value_enum, default_value_t = SeedSet::Test)]
+    pub seed_set: SeedSet,
 }
 
 /// `swarm eval stress`: every size of `--sizes` from the default start box to the target
@@ -1019,7 +1104,7 @@ pub fn run_stress(cfg: &SwarmConfig, args: &StressEvalArgs) -> Result<()> {
             let eps: Vec<Episode> = (0..args.seeds)
                 .into_par_iter()
                 .map(|k| {
-                    let seed = 3_000_000_000 + k as u64;
+                    let seed = args.seed_set.stress_first() + k as u64;
                     Ok(run_episode(
                         cfg,
                         &d,
@@ -1038,7 +1123,7 @@ pub fn run_stress(cfg: &SwarmConfig, args: &StressEvalArgs) -> Result<()> {
                 writeln!(
                     ep_csv,
                     "{label},{n},{},{},{},{},{},{:.5},{},{},{:.5},{}",
-                    3_000_000_000 + k as u64,
+                    args.seed_set.stress_first() + k as u64,
                     ep.formed_at.is_some() as u8,
                     ep.formed_at.unwrap_or(args.max_ticks),
                     ep.agent_contacts,
@@ -1097,6 +1182,42 @@ mod tests {
     use super::*;
     use candle_core::DType;
     use candle_nn::{VarBuilder, VarMap};
+
+    #[test]
+    fn episodes_fly_the_configured_channel_and_channels_are_named() {
+        let mut cfg = SwarmConfig::default_config();
+        for kind in [ChannelKind::Awgn, ChannelKind::Rayleigh] {
+            cfg.channel.kind = kind;
+            let chans = follower_channels(&cfg, Method::SemanticBc(5.0), 3, 7);
+            assert_eq!(chans.len(), 3);
+            assert!(chans.iter().all(|c| c.kind() == kind && c.snr_db() == 5.0));
+        }
+        assert_eq!(parse_channel("rayleigh").unwrap(), ChannelKind::Rayleigh);
+        let err = parse_channel("fading").unwrap_err().to_string();
+        assert!(
+            err.contains("--channels") && err.contains("fading"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn test_seeds_are_not_the_development_seeds() {
+        // Every episode of a test run (50 per point, Figure 14's at +10 000) lies outside
+        // the development range and its removal runs, and the same for the stress runs.
+        let span = 1_000_000;
+        for (dev, test) in [
+            (
+                SeedSet::Development.formation_first(),
+                SeedSet::Test.formation_first(),
+            ),
+            (
+                SeedSet::Development.stress_first(),
+                SeedSet::Test.stress_first(),
+            ),
+        ] {
+            assert!(dev + span <= test || test + span <= dev, "{dev} vs {test}");
+        }
+    }
 
     #[test]
     fn episodes_run_through_the_pipeline_and_removals_shrink_the_swarm() {

@@ -15,6 +15,8 @@
 //!   (Figures 13 and 14).
 //! - [`render`]: pictures of what the leader sees and the followers reconstruct.
 //! - [`ppo`]: what the codec's and the policy's PPO share (surrogate, gradient clipping).
+//! - [`manifest`]: what shipped manifests record of paths (repository-relative only).
+//! - [`readme`]: the README's result tables, drawn from the results files (`swarm readme`).
 //! - [`plot`], [`stats`], [`csv`], [`progress`]: figures with the shipped font, mean and
 //!   confidence interval, appended CSVs, progress lines for long jobs.
 //!
@@ -25,10 +27,12 @@ pub mod codec;
 pub mod csv;
 pub mod detector;
 pub mod formation;
+pub mod manifest;
 pub mod plot;
 pub mod policy;
 pub mod ppo;
 pub mod progress;
+pub mod readme;
 pub mod render;
 pub mod stats;
 

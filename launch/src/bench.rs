@@ -101,6 +101,12 @@ pub async fn lockstep(
             };
             eprintln!("bench: {label}, {n} followers, {ticks} ticks ...");
             let outcome = supervisor::run(&spec).await?;
+            let failed = crate::report::failure_lines(&outcome.failures);
+            anyhow::ensure!(
+                failed.is_empty(),
+                "{n} followers ({label}): {}",
+                failed.join("; ")
+            );
             anyhow::ensure!(
                 outcome.world.success(),
                 "the world failed with {n} followers ({label}): see {}",

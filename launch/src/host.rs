@@ -1,16 +1,18 @@
 //! One real machine of a swarm that spans hosts (issue 19): `swarm host --config host.toml`
 //! starts this machine's share of the processes (the world and the leader, some followers,
 //! or both) and its zenoh tunnel with the endpoints the file names. Every host runs the same
-//! binaries with the same swarm configuration and instance; only this file differs.
-//! `config/host-world.toml` and `config/host-followers.toml` are a commented pair.
+//! binaries with the same swarm configuration and instance; only this file differs. The
+//! swarm configuration is layered like every binary's: the file's `swarm_config` files over
+//! the built-in defaults, then `swarm host --set`. `config/host-world.toml` and
+//! `config/host-followers.toml` are a commented pair.
 
 use crate::supervisor::{HostPart, TunnelLaunch};
 use ipc_types::MAX_FOLLOWERS;
-use serde::Deserialize;
+use serde::{Deserialize, Deserializer};
 use std::path::{Path, PathBuf};
 
 /// A host file.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct HostConfig {
     /// This host's name: its log lines and run directory; with TLS, its certificate is
@@ -19,9 +21,10 @@ pub struct HostConfig {
     /// The swarm instance; the same on every host.
     #[serde(default = "default_instance")]
     pub instance: String,
-    /// The swarm configuration file; the same content on every host.
-    #[serde(default = "default_swarm_config")]
-    pub swarm_config: PathBuf,
+    /// The swarm configuration files, merged in order over the built-in defaults (one
+    /// path or a list; none: the defaults); the same content on every host.
+    #[serde(default, deserialize_with = "one_or_more_paths")]
+    pub swarm_config: Vec<PathBuf>,
     /// Followers in the whole swarm (every host together), ids `0..followers`.
     pub followers: usize,
     /// The world and the leader run on this host (exactly one host of the swarm).
@@ -44,7 +47,7 @@ pub struct HostConfig {
 }
 
 /// The `[tunnel]` table of a host file.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct HostTunnel {
     /// Zenoh endpoints this host listens on (`tcp/<own address>:7447`).
@@ -69,8 +72,18 @@ pub struct HostTunnel {
 fn default_instance() -> String {
     "swarm".into()
 }
-fn default_swarm_config() -> PathBuf {
-    "config/default.toml".into()
+/// `swarm_config = "a.toml"` (as host files had it before layering) or a list of files.
+fn one_or_more_paths<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<PathBuf>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Paths {
+        One(PathBuf),
+        More(Vec<PathBuf>),
+    }
+    Ok(match Paths::deserialize(d)? {
+        Paths::One(p) => vec![p],
+        Paths::More(v) => v,
+    })
 }
 fn yes() -> bool {
     true
@@ -91,7 +104,7 @@ pub struct HostConfigError {
 }
 
 impl HostConfig {
-    /// Reads and checks a host file against the swarm configuration it names.
+    /// Reads and checks a host file (the swarm configuration it names is loaded apart).
     pub fn load(path: &Path) -> Result<Self, HostConfigError> {
         let err = |what: String| HostConfigError {
             path: path.display().to_string(),
@@ -237,6 +250,9 @@ pub struct HostSummary {
     pub followers: Vec<(usize, String, Option<crate::report::BroadcastDelivery>)>,
     /// Times this host's tunnel exited and was restarted, at the world tick seen then.
     pub tunnel_restarts: Vec<u64>,
+    /// The processes here that failed, one line per group with the error (the first is the
+    /// likeliest cause).
+    pub failures: Vec<String>,
     /// Every follower here exited with status 0.
     pub success: bool,
 }
@@ -262,6 +278,7 @@ impl HostSummary {
                 })
                 .collect(),
             tunnel_restarts: outcome.tunnel_restarts.iter().map(|r| r.tick).collect(),
+            failures: crate::report::failure_lines(&outcome.failures),
             success: here.iter().all(|&k| outcome.followers[k].success()),
         }
     }
@@ -269,6 +286,9 @@ impl HostSummary {
     /// The lines printed at exit.
     pub fn text(&self) -> String {
         let mut out = format!("host {}: {} followers\n", self.host, self.followers.len());
+        for line in &self.failures {
+            out += &format!("  {line}\n");
+        }
         for (k, end, d) in &self.followers {
             let got = d.map_or("no exit summary".to_string(), |d| {
                 format!(

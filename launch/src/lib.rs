@@ -1,7 +1,9 @@
 //! The launcher: runs a swarm as real processes and reports what happened.
 //!
 //! Layout:
-//! - [`supervisor`]: spawn, watch, fault-inject, stop and reap world, leader, followers.
+//! - [`preflight`]: every model the run's processes will load, loaded before any starts.
+//! - [`supervisor`]: spawn, watch, fault-inject, stop and reap world, leader, followers;
+//!   the effective configuration written once for all of them; who failed and why.
 //! - [`monitor`]: the launcher's read-only view of the world state over iceoryx2.
 //! - [`report`]: the run summary.
 //! - [`trajectory`]: `trajectory.png` and its CSV.
@@ -22,6 +24,7 @@ pub mod host;
 pub mod hosts;
 pub mod link;
 pub mod monitor;
+pub mod preflight;
 pub mod recording;
 pub mod report;
 pub mod supervisor;

@@ -3,7 +3,8 @@
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use ipc_types::{Instance, SwarmConfig};
+use ipc_types::config::{ConfigArgs, LayeredConfig, Origin};
+use ipc_types::Instance;
 use launch::report::RunReport;
 use launch::supervisor::{self, HostKillPlan, KillPlan, SwarmSpec};
 use std::path::{Path, PathBuf};
@@ -18,9 +19,10 @@ struct Cli {
 
 #[derive(clap::Args, Clone)]
 struct Common {
-    /// Configuration file passed to every process.
-    #[arg(long, default_value = "config/default.toml")]
-    config: PathBuf,
+    /// The configuration: `--config FILE` (repeatable, later files win) and `--set
+    /// KEY=VALUE` (repeatable) over the built-in defaults; `swarm config show` prints it.
+    #[command(flatten)]
+    config: ConfigArgs,
     /// Directory with the world, leader and follower binaries (default: next to `swarm`).
     #[arg(long)]
     bin_dir: Option<PathBuf>,
@@ -84,6 +86,14 @@ enum Cmd {
         /// Follower controller, overriding `controller.kind`: classical or policy.
         #[arg(long)]
         controller: Option<String>,
+        /// Fault injection (tests): this follower panics on the state of --panic-at-tick, a
+        /// crash the launcher does not count as its own (an unexpected death, exit 4; at
+        /// tick 0, a failure at start-up, exit 6).
+        #[arg(long, requires = "panic_at_tick")]
+        panic_follower: Option<usize>,
+        /// The world tick of --panic-follower's panic.
+        #[arg(long, requires = "panic_follower")]
+        panic_at_tick: Option<u64>,
         #[command(flatten)]
         hosts: HostArgs,
     },
@@ -92,9 +102,14 @@ enum Cmd {
     /// `config/host-followers.toml`): one command per computer.
     #[command(after_help = launch::report::EXIT_CODES_HELP)]
     Host {
-        /// The host file.
+        /// The host file. Its `swarm_config` lists the swarm configuration files merged over
+        /// the built-in defaults (none: the defaults).
         #[arg(long)]
         config: PathBuf,
+        /// One swarm configuration key over the host file's `swarm_config` files, e.g.
+        /// `--set lockstep.max_ticks=1000` (repeatable; give every host the same).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
         /// Directory with the world, leader and follower binaries (default: next to `swarm`).
         #[arg(long)]
         bin_dir: Option<PathBuf>,
@@ -110,6 +125,8 @@ enum Cmd {
         #[arg(long, default_value = "sbcsim")]
         host_prefix: String,
     },
+    /// Rewrite README.md's result tables from the results files (`--check`: only compare).
+    Readme(lab::readme::ReadmeArgs),
     /// Pictures of the leader's aerial and semantic image and the raw scheme's reconstructions.
     Render {
         #[command(flatten)]
@@ -171,6 +188,22 @@ enum Cmd {
     Export {
         #[command(subcommand)]
         which: ExportCmd,
+    },
+    /// The swarm configuration.
+    Config {
+        #[command(subcommand)]
+        which: ConfigCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum ConfigCmd {
+    /// Print the effective configuration (the defaults, each --config file over them, then
+    /// each --set), every key with where its value came from: default, a file, or --set.
+    /// The output is TOML that gives the same configuration read back.
+    Show {
+        #[command(flatten)]
+        config: ConfigArgs,
     },
 }
 
@@ -298,10 +331,16 @@ enum BenchCmd {
     },
     /// Lockstep ticks per second and state->action round trip per swarm size.
     Lockstep {
-        /// Configuration files, each benchmarked in turn and labelled by its file stem
-        /// (repeat or comma-separate: `--config config/default.toml,config/raw-classical.toml`).
-        #[arg(long, value_delimiter = ',', default_value = "config/default.toml")]
+        /// Configuration files, each merged over the built-in defaults and benchmarked in
+        /// turn, labelled by its file stem (repeat or comma-separate:
+        /// `--config config/default.toml,config/raw-classical.toml`); none: the defaults,
+        /// labelled `default`.
+        #[arg(long, value_delimiter = ',')]
         config: Vec<PathBuf>,
+        /// One key over every file's configuration, e.g. `--set channel.snr_db=0`
+        /// (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
         /// Directory with the world, leader and follower binaries (default: next to `swarm`).
         #[arg(long)]
         bin_dir: Option<PathBuf>,
@@ -348,18 +387,23 @@ fn default_run_id(followers: usize) -> String {
         .unwrap_or(base)
 }
 
-fn base_spec(common: &Common, followers: usize, run_dir: PathBuf) -> Result<SwarmSpec> {
-    let config = SwarmConfig::load(&common.config)?;
+fn base_spec(
+    config: LayeredConfig,
+    bin_dir: PathBuf,
+    followers: usize,
+    run_dir: PathBuf,
+) -> Result<SwarmSpec> {
     config.check_followers(followers)?;
     Ok(SwarmSpec {
-        bin_dir: bin_dir(common)?,
-        config_path: common.config.clone(),
+        bin_dir,
         seed: config.launch.seed,
         config,
         instance: Instance::new("swarm")?,
         followers,
         run_dir,
         kill: None,
+        panic: None,
+        announce: None,
         max_ticks: None,
         leader: true,
         progress: true,
@@ -378,11 +422,24 @@ fn write_figures(rec: &RunRecord, run_dir: &Path) -> Result<()> {
 /// After the world's exit: figures, the recording, `summary.json`, the summary printed; exits
 /// with the report's code.
 fn finish_run(
-    run_dir: &Path,
+    spec: &SwarmSpec,
     outcome: &supervisor::SwarmOutcome,
-    followers: usize,
     host_set: Option<&launch::hosts::HostSet>,
 ) -> Result<()> {
+    let (run_dir, followers) = (spec.run_dir.as_path(), spec.followers);
+    // Nothing flew: what failed is the whole story (the record, if any, holds no frame).
+    if !outcome.lockstep_started && !outcome.failures.is_empty() {
+        let report =
+            launch::report::StartupReport::new(&spec.config, followers, spec.seed, outcome);
+        std::fs::write(
+            run_dir.join("summary.json"),
+            serde_json::to_string_pretty(&report)?,
+        )?;
+        let text = report.text();
+        tracing::info!(success = false, "run summary\n{text}");
+        println!("{text}\n  logs: {}", run_dir.join("logs").display());
+        return exit_with(report.exit_code, host_set);
+    }
     let rec = RunRecord::load(&outcome.record_path).with_context(|| {
         format!(
             "the world left no record; see {}",
@@ -424,16 +481,19 @@ fn finish_run(
             println!("    note: {n}");
         }
     }
-    match report.exit_code(outcome.interrupted) {
-        0 => Ok(()),
-        code => {
-            // process::exit skips destructors: remove the hosts first.
-            if let Some(set) = host_set {
-                set.remove();
-            }
-            std::process::exit(code.into())
-        }
+    exit_with(report.exit_code(outcome.interrupted), host_set)
+}
+
+/// Ends `swarm run` with `code` (0: returns).
+fn exit_with(code: u8, host_set: Option<&launch::hosts::HostSet>) -> Result<()> {
+    if code == 0 {
+        return Ok(());
     }
+    // process::exit skips destructors: remove the hosts first.
+    if let Some(set) = host_set {
+        set.remove();
+    }
+    std::process::exit(code.into())
 }
 
 fn main() -> std::process::ExitCode {
@@ -599,45 +659,47 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             digital_budget,
             extraction,
             controller,
+            panic_follower,
+            panic_at_tick,
             hosts,
         } => {
             let run_dir = run_dir.unwrap_or_else(|| {
                 PathBuf::from("runs").join(run_id.unwrap_or_else(|| default_run_id(followers)))
             });
-            let mut spec = base_spec(&common, followers, run_dir.clone())?;
-            let digital_set =
-                digital_qam.is_some() || digital_rate.is_some() || digital_budget.is_some();
-            if scheme.is_some() || extraction.is_some() || controller.is_some() || digital_set {
-                // Every process reads one file: write the overridden configuration into the
-                // run directory and hand that to them.
-                let mut cfg = spec.config.clone();
-                if let Some(s) = scheme {
-                    cfg.broadcast.scheme = s;
+            // This command's own options are the last layer: each stands for one key.
+            let mut layers = common.config.layers()?;
+            let string = |v: Option<String>| v.map(toml::Value::String);
+            for (option, key, value) in [
+                ("--scheme", "broadcast.scheme", string(scheme)),
+                (
+                    "--digital-qam",
+                    "broadcast.digital.qam",
+                    digital_qam.map(|q| toml::Value::Integer(q.into())),
+                ),
+                (
+                    "--digital-rate",
+                    "broadcast.digital.rate",
+                    string(digital_rate),
+                ),
+                (
+                    "--digital-budget",
+                    "broadcast.digital.budget",
+                    string(digital_budget),
+                ),
+                ("--extraction", "extraction.method", string(extraction)),
+                ("--controller", "controller.kind", string(controller)),
+            ] {
+                if let Some(v) = value {
+                    let shown = v.as_str().map_or(v.to_string(), str::to_string);
+                    layers.value(key, v, Origin::Option(format!("{option} {shown}")))?;
                 }
-                if let Some(q) = digital_qam {
-                    cfg.broadcast.digital.qam = q;
-                }
-                if let Some(r) = digital_rate {
-                    cfg.broadcast.digital.rate = r;
-                }
-                if let Some(b) = digital_budget {
-                    cfg.broadcast.digital.budget = b;
-                }
-                if let Some(e) = extraction {
-                    cfg.extraction.method = e;
-                }
-                if let Some(c) = controller {
-                    cfg.controller.kind = c;
-                }
-                cfg.validate()?;
-                std::fs::create_dir_all(&run_dir)
-                    .with_context(|| format!("creating {}", run_dir.display()))?;
-                let path = run_dir.join("config.toml");
-                std::fs::write(&path, toml::to_string(&cfg)?)
-                    .with_context(|| format!("writing {}", path.display()))?;
-                spec.config = cfg;
-                spec.config_path = path;
             }
+            let mut spec = base_spec(
+                layers.finish()?,
+                bin_dir(&common)?,
+                followers,
+                run_dir.clone(),
+            )?;
             ipc_types::process::init_logging(Some(&run_dir.join("logs")), "swarm")?;
             spec.instance = Instance::new(&instance)?;
             spec.seed = seed.unwrap_or(spec.seed);
@@ -666,23 +728,42 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
                 );
                 spec.kill = Some(KillPlan { tick, id });
             }
-            println!(
+            if let (Some(id), Some(tick)) = (panic_follower, panic_at_tick) {
+                anyhow::ensure!(
+                    id < followers,
+                    "--panic-follower {id} is not a follower (0..{followers})"
+                );
+                spec.panic = Some(KillPlan { tick, id });
+            }
+            spec.announce = Some(format!(
                 "starting world, leader and {followers} followers (instance {}, logs in {})",
                 spec.instance.as_str(),
                 run_dir.join("logs").display()
-            );
+            ));
             let outcome = supervisor::run(&spec).await?;
-            finish_run(&run_dir, &outcome, followers, host_set)
+            finish_run(&spec, &outcome, host_set)
         }
-        Cmd::Host { config, bin_dir } => {
+        Cmd::Host {
+            config,
+            sets,
+            bin_dir: bin,
+        } => {
             let host = launch::host::HostConfig::load(&config)?;
             let run_dir = host.run_dir();
             ipc_types::process::init_logging(Some(&run_dir.join("logs")), "swarm")?;
             let common = Common {
-                config: host.swarm_config.clone(),
-                bin_dir,
+                config: ConfigArgs {
+                    files: host.swarm_config.clone(),
+                    sets,
+                },
+                bin_dir: bin,
             };
-            let mut spec = base_spec(&common, host.followers, run_dir.clone())?;
+            let mut spec = base_spec(
+                common.config.load()?,
+                bin_dir(&common)?,
+                host.followers,
+                run_dir.clone(),
+            )?;
             spec.instance = Instance::new(&host.instance)?;
             spec.seed = host.seed.unwrap_or(spec.seed);
             spec.max_ticks = host.max_ticks;
@@ -693,7 +774,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
                     .map_err(|e| anyhow::anyhow!("host file {}: {e}", config.display()))?,
             );
             let ids: Vec<String> = host.follower_ids.iter().map(|k| k.to_string()).collect();
-            println!(
+            spec.announce = Some(format!(
                 "host {}: {}followers [{}] of {} (instance {}, logs in {})",
                 host.name,
                 if host.world { "world, leader, " } else { "" },
@@ -701,10 +782,10 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
                 host.followers,
                 spec.instance.as_str(),
                 run_dir.join("logs").display()
-            );
+            ));
             let outcome = supervisor::run(&spec).await?;
             if host.world {
-                return finish_run(&run_dir, &outcome, host.followers, None);
+                return finish_run(&spec, &outcome, None);
             }
             let summary = launch::host::HostSummary::new(&host.name, &outcome, &run_dir);
             std::fs::write(
@@ -714,13 +795,16 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             let text = summary.text();
             tracing::info!(success = summary.success, "host summary\n{text}");
             print!("{text}");
-            match (outcome.interrupted, summary.success) {
-                (true, _) => std::process::exit(launch::report::exit_code::INTERRUPTED.into()),
-                (false, true) => Ok(()),
-                (false, false) => {
-                    std::process::exit(launch::report::exit_code::UNEXPECTED_DEATH.into())
+            use launch::report::exit_code;
+            let code = match (outcome.interrupted, summary.success) {
+                (true, _) => exit_code::INTERRUPTED,
+                (false, true) => exit_code::OK,
+                _ if !outcome.lockstep_started && !outcome.failures.is_empty() => {
+                    exit_code::STARTUP_FAILED
                 }
-            }
+                (false, false) => exit_code::UNEXPECTED_DEATH,
+            };
+            exit_with(code, None)
         }
         Cmd::SimHosts { hosts, host_prefix } => {
             let set = launch::hosts::HostSet::create(&host_prefix, hosts)?;
@@ -774,6 +858,12 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             );
             Ok(())
         }
+        Cmd::Config {
+            which: ConfigCmd::Show { config },
+        } => {
+            print!("{}", config.load()?.show());
+            Ok(())
+        }
         Cmd::Export {
             which: ExportCmd::Mcap { run_dir },
         } => {
@@ -781,6 +871,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             println!("{}", export.text());
             Ok(())
         }
+        Cmd::Readme(args) => lab::readme::run(&args),
         Cmd::Render {
             common,
             seed,
@@ -788,7 +879,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             snr_db,
             out,
         } => {
-            let cfg = SwarmConfig::load(&common.config)?;
+            let cfg = common.config.load()?;
             cfg.check_followers(followers)?;
             anyhow::ensure!(
                 snr_db.iter().all(|s| s.is_finite()),
@@ -803,14 +894,14 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             which: TrainCmd::Detector { common, args },
         } => {
             ipc_types::process::init_logging(Some(&args.work), "train-detector")?;
-            let cfg = SwarmConfig::load(&common.config)?;
+            let cfg = common.config.load()?;
             lab::detector::train::run(&args, &cfg)
         }
         Cmd::Eval {
             which: EvalCmd::Detector { common, args },
         } => {
             ipc_types::process::init_logging(Some(&args.out), "eval-detector")?;
-            let cfg = SwarmConfig::load(&common.config)?;
+            let cfg = common.config.load()?;
             lab::detector::eval::run(&args, &cfg)
         }
         Cmd::Eval {
@@ -823,7 +914,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
         } => {
             nn::set_threads(threads)?;
             ipc_types::process::init_logging(Some(&args.out), "eval-belief")?;
-            let cfg = SwarmConfig::load(&common.config)?;
+            let cfg = common.config.load()?;
             lab::detector::belief::run(&cfg, &args)
         }
         Cmd::Train {
@@ -836,7 +927,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
         } => {
             nn::set_threads(threads)?;
             ipc_types::process::init_logging(Some(&args.work), "train-codec")?;
-            let cfg = SwarmConfig::load(&common.config)?;
+            let cfg = common.config.load()?;
             nn::install(|| lab::codec::train::run(&cfg, &args))
         }
         Cmd::Train {
@@ -844,7 +935,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
         } => {
             nn::set_threads(args.threads)?;
             ipc_types::process::init_logging(Some(&args.work), "train-policy")?;
-            let cfg = SwarmConfig::load(&common.config)?;
+            let cfg = common.config.load()?;
             lab::policy::train::run(&cfg, &args)
         }
         Cmd::Eval {
@@ -857,7 +948,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
         } => {
             nn::set_threads(threads)?;
             ipc_types::process::init_logging(Some(&args.out), "eval-codec")?;
-            let cfg = SwarmConfig::load(&common.config)?;
+            let cfg = common.config.load()?;
             for f in nn::install(|| lab::codec::eval::run(&cfg, &args))? {
                 println!("{}", f.display());
             }
@@ -879,7 +970,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             // (nested rayon calls run on the calling worker).
             nn::set_threads(args.threads)?;
             ipc_types::process::init_logging(Some(&args.out), "eval-formation")?;
-            let cfg = SwarmConfig::load(&common.config)?;
+            let cfg = common.config.load()?;
             lab::formation::run(&cfg, &args)
         }
         Cmd::Eval {
@@ -887,14 +978,14 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
         } => {
             nn::set_threads(args.threads)?;
             ipc_types::process::init_logging(Some(&args.out), "eval-stress")?;
-            let cfg = SwarmConfig::load(&common.config)?;
+            let cfg = common.config.load()?;
             lab::formation::run_stress(&cfg, &args)
         }
         Cmd::Eval {
             which: EvalCmd::Policy { common, args },
         } => {
             nn::set_threads(2)?;
-            let cfg = SwarmConfig::load(&common.config)?;
+            let cfg = common.config.load()?;
             lab::policy::eval::run(&cfg, &args)
         }
         Cmd::Bench {
@@ -906,7 +997,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
                 },
         } => {
             nn::set_threads(threads)?;
-            let cfg = SwarmConfig::load(&common.config)?;
+            let cfg = common.config.load()?;
             let tc = lab::policy::train::PolicyTrainConfig::default();
             println!("{}", lab::policy::bench::policy(&cfg, &tc, iterations)?);
             Ok(())
@@ -915,7 +1006,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             which: BenchCmd::Codec { common, frames },
         } => {
             nn::set_threads(1)?;
-            let cfg = SwarmConfig::load(&common.config)?;
+            let cfg = common.config.load()?;
             let codec_dir = PathBuf::from(&cfg.broadcast.codec);
             println!("{}", lab::codec::bench::codec(&cfg, &codec_dir, frames)?);
             Ok(())
@@ -924,6 +1015,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             which:
                 BenchCmd::Lockstep {
                     config,
+                    sets,
                     bin_dir,
                     followers,
                     ticks,
@@ -934,20 +1026,41 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             ipc_types::process::init_logging(Some(&out), "bench")?;
             let max = followers.iter().copied().max().unwrap_or(1);
             let mut bases = Vec::new();
-            for path in &config {
-                let label = path
-                    .file_stem()
-                    .map(|s| s.to_string_lossy().into_owned())
-                    .with_context(|| format!("--config {}: no file name", path.display()))?;
+            // One run per file, each over the defaults alone (not over the file before it).
+            let runs: Vec<(String, Vec<PathBuf>)> = if config.is_empty() {
+                vec![("default".into(), Vec::new())]
+            } else {
+                config
+                    .iter()
+                    .map(|path| {
+                        let label = path
+                            .file_stem()
+                            .map(|s| s.to_string_lossy().into_owned())
+                            .with_context(|| {
+                                format!("--config {}: no file name", path.display())
+                            })?;
+                        Ok((label, vec![path.clone()]))
+                    })
+                    .collect::<Result<_>>()?
+            };
+            for (label, files) in runs {
                 anyhow::ensure!(
                     bases.iter().all(|(l, _)| l != &label),
                     "--config: two files named {label}"
                 );
                 let common = Common {
-                    config: path.clone(),
+                    config: ConfigArgs {
+                        files,
+                        sets: sets.clone(),
+                    },
                     bin_dir: bin_dir.clone(),
                 };
-                let mut base = base_spec(&common, max, out.clone())?;
+                let mut base = base_spec(
+                    common.config.load()?,
+                    crate::bin_dir(&common)?,
+                    max,
+                    out.clone(),
+                )?;
                 if let Some(set) = host_set {
                     anyhow::ensure!(
                         hosts.kill_host.is_none() && hosts.kill_tunnel.is_none(),

@@ -3,9 +3,14 @@
 //! Every death comes from the world's record (the one place that knows when a follower
 //! stopped counting); who caused it comes from the launcher (which processes it signalled,
 //! and how each ended). A death the launcher did not cause is *unexpected*, whatever the
-//! formations did, and [`RunReport::exit_code`] says so.
+//! formations did, and [`RunReport::exit_code`] says so. A process that failed (exited
+//! with an error or crashed) is listed first, with its error line, and the result names
+//! the first such failure as the cause; a run that never started flying gets the short
+//! [`StartupReport`] instead.
 
-use crate::supervisor::{HostKillPlan, KillEvent, LauncherSignal, ProcessEnd, SwarmOutcome};
+use crate::supervisor::{
+    HostKillPlan, KillEvent, LauncherSignal, ProcessEnd, ProcessFailure, Role, SwarmOutcome,
+};
 use ipc_types::ActionMode;
 use serde::Serialize;
 use std::os::unix::process::ExitStatusExt;
@@ -28,6 +33,9 @@ pub mod exit_code {
     pub const UNEXPECTED_DEATH: u8 = 4;
     /// Both: a formation was missed and someone died unexpectedly.
     pub const FORMATION_MISSED_AND_UNEXPECTED_DEATH: u8 = 5;
+    /// A process failed during start-up (before the world's first step): the summary names
+    /// it and its error; the launcher stopped the others.
+    pub const STARTUP_FAILED: u8 = 6;
     /// Ctrl-C or SIGTERM stopped the run (the shell's convention, 128 + SIGINT).
     pub const INTERRUPTED: u8 = 130;
 }
@@ -41,7 +49,13 @@ pub const EXIT_CODES_HELP: &str = "Exit codes:
   4    every formation was reached, but a follower or the leader died unexpectedly
        (killed from outside the launcher, crashed, or hung)
   5    a formation was not reached, and someone died unexpectedly
-  130  interrupted (Ctrl-C or SIGTERM)";
+  6    a process failed at start-up (the summary names it and its error line);
+       the launcher stopped the rest before the swarm flew
+  130  interrupted (Ctrl-C or SIGTERM)
+A process that fails (exits with an error or crashes) is listed first in the summary with
+the last `error:` line of its log, and the result line names the first failure as the
+cause. A model file the configuration names that does not load stops the launch before
+anything starts (exit 1, naming the file and the configuration key).";
 
 /// Who caused a death.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -148,6 +162,9 @@ pub struct RunReport {
     pub leader: Vec<LeaderReport>,
     /// Deaths of followers and losses of the leader the launcher did not cause.
     pub unexpected_deaths: usize,
+    /// Every process that failed (exited with an error or crashed), in the order the
+    /// launcher noticed, each with its error line.
+    pub process_failures: Vec<ProcessFailure>,
     /// Follower-follower contact onsets.
     pub agent_collisions: u64,
     /// Follower-obstacle contact onsets.
@@ -234,6 +251,9 @@ pub(crate) fn describe_end(end: &ProcessEnd, name: &str) -> String {
             return "still running after the episode (hung?): SIGKILLed by the launcher's shutdown"
                 .to_string()
         }
+        Some(LauncherSignal::StartupFailure) => {
+            " after the launcher stopped the run (another process failed at start-up)"
+        }
         None => "",
     };
     match end.status {
@@ -311,8 +331,17 @@ impl RunReport {
             .filter(|c| *c == DeathCause::Unexpected)
             .count();
 
-        let mut failures = Vec::new();
-        if !outcome.world.success() {
+        // A failed world, or any process failed at start-up, fails the run, first: the
+        // likeliest cause of everything after. A follower or the leader that failed mid-run
+        // is an unexpected death (the swarm may re-form without it); the result names it.
+        let fatal: Vec<ProcessFailure> = outcome
+            .failures
+            .iter()
+            .filter(|f| f.role == Role::World || f.at_startup)
+            .cloned()
+            .collect();
+        let mut failures = failure_lines(&fatal);
+        if !outcome.world.success() && !fatal.iter().any(|f| f.role == Role::World) {
             failures.push(format!(
                 "the world {}",
                 describe_end(&outcome.world, "world")
@@ -348,6 +377,7 @@ impl RunReport {
         }
         let success = failures.is_empty();
         let code = match (success, unexpected_deaths > 0) {
+            _ if outcome.interrupted => exit_code::INTERRUPTED,
             (true, false) => exit_code::OK,
             (false, false) => exit_code::FORMATION_MISSED,
             (true, true) => exit_code::UNEXPECTED_DEATH,
@@ -411,6 +441,7 @@ impl RunReport {
             leader_started: outcome.leader.is_some(),
             leader,
             unexpected_deaths,
+            process_failures: outcome.failures.clone(),
             agent_collisions: s.stats.agent_collisions,
             obstacle_collisions: s.stats.obstacle_collisions,
             min_separation: s.stats.min_separation,
@@ -560,12 +591,13 @@ impl RunReport {
         let n = self.followers;
         let ticks = |t: Option<u64>| t.map_or("NOT reached".to_string(), |t| format!("{t} ticks"));
         let mut out = format!(
-            "swarm: {n} followers, seed {}, scheme {}, channel {}\n  formation for {n}: {}\n",
-            self.seed,
-            self.scheme,
-            self.channel,
-            ticks(self.ticks_to_formation)
+            "swarm: {n} followers, seed {}, scheme {}, channel {}\n",
+            self.seed, self.scheme, self.channel
         );
+        for line in failure_lines(&self.process_failures) {
+            out += &format!("  {line}\n");
+        }
+        out += &format!("  formation for {n}: {}\n", ticks(self.ticks_to_formation));
         for d in &self.deaths {
             let cause = match d.cause {
                 DeathCause::Launcher => "by the launcher",
@@ -637,26 +669,38 @@ impl RunReport {
         }
         out += &self.bus_text();
         out += &self.dropped_text();
-        let unexpected = match self.unexpected_deaths {
-            0 => String::new(),
-            1 => "1 unexpected death".to_string(),
-            k => format!("{k} unexpected deaths"),
-        };
-        out += &match (self.success, unexpected.is_empty()) {
-            (true, true) => "  result: OK".to_string(),
-            (true, false) => format!(
-                "  result: UNEXPECTED DEATH: {unexpected}, every formation reached (exit {})",
+        out += &self.result_line();
+        out
+    }
+
+    /// `result: ...`: OK, or what went wrong, the processes that failed first.
+    fn result_line(&self) -> String {
+        let mut why = failure_lines(&self.process_failures);
+        for f in &self.failures {
+            if !why.contains(f) {
+                why.push(f.clone());
+            }
+        }
+        // A crash is named by its failure line; the count only when no process said why.
+        let crashed = self
+            .process_failures
+            .iter()
+            .any(|f| f.role != Role::World && !f.at_startup);
+        match self.unexpected_deaths {
+            _ if crashed => {}
+            0 => {}
+            1 => why.push("1 unexpected death".to_string()),
+            k => why.push(format!("{k} unexpected deaths")),
+        }
+        let why = why.join("; ");
+        match self.exit_code {
+            exit_code::OK => "  result: OK".to_string(),
+            exit_code::UNEXPECTED_DEATH => format!(
+                "  result: UNEXPECTED DEATH: {why}, every formation reached (exit {})",
                 self.exit_code
             ),
-            (false, _) => {
-                let mut why = self.failures.join("; ");
-                if !unexpected.is_empty() {
-                    why += &format!("; {unexpected}");
-                }
-                format!("  result: FAILED: {why} (exit {})", self.exit_code)
-            }
-        };
-        out
+            code => format!("  result: FAILED: {why} (exit {code})"),
+        }
     }
 
     /// The line on malformed input (none when nothing was refused): what the world, the
@@ -724,6 +768,161 @@ impl RunReport {
         }
         line + "\n"
     }
+}
+
+/// The summary of a run that stopped before the swarm flew, because a process failed at
+/// start-up: what failed and why; there is no flight to report.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct StartupReport {
+    /// Followers asked for.
+    pub followers: usize,
+    /// Scenario seed.
+    pub seed: u64,
+    /// Broadcast scheme.
+    pub scheme: String,
+    /// Channel model and SNR.
+    pub channel: String,
+    /// Every process that failed, in the order the launcher noticed.
+    pub process_failures: Vec<ProcessFailure>,
+    /// The launcher stopped the other processes when the first failed.
+    pub stopped_by_launcher: bool,
+    /// Always false: the swarm never flew.
+    pub success: bool,
+    /// Why, one line per group of failed processes (the first is the cause).
+    pub failures: Vec<String>,
+    /// [`exit_code::STARTUP_FAILED`], or [`exit_code::INTERRUPTED`] after a Ctrl-C.
+    pub exit_code: u8,
+}
+
+impl StartupReport {
+    /// From the configuration the run used and the supervisor's outcome.
+    pub fn new(
+        cfg: &ipc_types::SwarmConfig,
+        followers: usize,
+        seed: u64,
+        outcome: &SwarmOutcome,
+    ) -> Self {
+        Self {
+            followers,
+            seed,
+            scheme: cfg.broadcast.scheme.clone(),
+            channel: format!("{:?} {} dB", cfg.channel.kind, cfg.channel.snr_db),
+            process_failures: outcome.failures.clone(),
+            stopped_by_launcher: outcome.stopped_at_startup,
+            success: false,
+            failures: failure_lines(&outcome.failures),
+            exit_code: if outcome.interrupted {
+                exit_code::INTERRUPTED
+            } else {
+                exit_code::STARTUP_FAILED
+            },
+        }
+    }
+
+    /// The human-readable summary.
+    pub fn text(&self) -> String {
+        let mut out = format!(
+            "swarm: {} followers, seed {}, scheme {}, channel {}\n",
+            self.followers, self.seed, self.scheme, self.channel
+        );
+        for line in &self.failures {
+            out += &format!("  {line}\n");
+        }
+        if self.stopped_by_launcher {
+            out += "  stopped at start-up: the launcher stopped the other processes; the swarm never flew\n";
+        }
+        out += &format!(
+            "  result: FAILED: {} (exit {})",
+            self.failures.join("; "),
+            self.exit_code
+        );
+        out
+    }
+}
+
+/// `follower 3`, `followers 0-2, 5`: ids as ranges.
+pub fn followers_named(ids: &[usize]) -> String {
+    let mut ids = ids.to_vec();
+    ids.sort_unstable();
+    ids.dedup();
+    let mut ranges: Vec<(usize, usize)> = Vec::new();
+    for id in ids.iter().copied() {
+        match ranges.last_mut() {
+            Some((_, end)) if *end + 1 == id => *end = id,
+            _ => ranges.push((id, id)),
+        }
+    }
+    let text: Vec<String> = ranges
+        .iter()
+        .map(|&(a, b)| {
+            if a == b {
+                a.to_string()
+            } else {
+                format!("{a}-{b}")
+            }
+        })
+        .collect();
+    let noun = if ids.len() == 1 {
+        "follower"
+    } else {
+        "followers"
+    };
+    format!("{noun} {}", text.join(", "))
+}
+
+/// One line per group of failed processes: the same kind of process, failed at the same
+/// stage with the same error (`followers 0-2 failed at start-up: detector weights ...`), in
+/// the order the first of each group failed.
+pub fn failure_lines(failures: &[ProcessFailure]) -> Vec<String> {
+    /// The failures of one kind of process at one stage with one error.
+    struct Group<'a> {
+        kind: &'static str,
+        at_startup: bool,
+        error: &'a str,
+        follower_ids: Vec<usize>,
+        ticks: Vec<u64>,
+    }
+    let mut groups: Vec<Group> = Vec::new();
+    for f in failures {
+        let (kind, id) = match f.role {
+            Role::World => ("the world", None),
+            Role::Leader => ("the leader", None),
+            Role::Follower(k) => ("follower", Some(k)),
+        };
+        let same = |g: &Group| g.kind == kind && g.at_startup == f.at_startup && g.error == f.error;
+        let at = match groups.iter().position(same) {
+            Some(at) => at,
+            None => {
+                groups.push(Group {
+                    kind,
+                    at_startup: f.at_startup,
+                    error: &f.error,
+                    follower_ids: Vec::new(),
+                    ticks: Vec::new(),
+                });
+                groups.len() - 1
+            }
+        };
+        let group = &mut groups[at];
+        group.follower_ids.extend(id);
+        group.ticks.extend(f.tick);
+    }
+    groups
+        .into_iter()
+        .map(|g| {
+            let who = match g.kind {
+                "follower" => followers_named(&g.follower_ids),
+                other => other.to_string(),
+            };
+            let when = match (g.ticks.iter().min(), g.ticks.iter().max()) {
+                _ if g.at_startup => "at start-up".to_string(),
+                (Some(a), Some(b)) if a == b => format!("at tick {a}"),
+                (Some(a), Some(b)) => format!("at ticks {a}-{b}"),
+                _ => "after the episode".to_string(),
+            };
+            format!("{who} failed {when}: {}", g.error)
+        })
+        .collect()
 }
 
 /// `id: count` of every follower with a non-zero count, comma-separated.
@@ -866,6 +1065,9 @@ mod tests {
             elsewhere: false,
         };
         SwarmOutcome {
+            failures: Vec::new(),
+            lockstep_started: true,
+            stopped_at_startup: false,
             world: ok,
             leader: Some(ok),
             followers: vec![ok; n],
@@ -1265,5 +1467,147 @@ mod tests {
             json["follower_rejected_frames"],
             serde_json::json!([4, 0, 6])
         );
+    }
+
+    fn failure(role: Role, at_startup: bool, tick: Option<u64>, error: &str) -> ProcessFailure {
+        ProcessFailure {
+            role,
+            at_startup,
+            tick,
+            status: "exited with status 1".into(),
+            error: error.into(),
+        }
+    }
+
+    #[test]
+    fn followers_are_named_by_ranges() {
+        assert_eq!(followers_named(&[3]), "follower 3");
+        assert_eq!(followers_named(&[2, 0, 1, 5, 7, 6]), "followers 0-2, 5-7");
+    }
+
+    #[test]
+    fn identical_failures_are_grouped_in_the_order_they_came() {
+        let weights = "detector weights m/d.safetensors: invalid header length";
+        let lines = failure_lines(&[
+            failure(Role::Follower(1), true, Some(0), weights),
+            failure(
+                Role::Leader,
+                true,
+                Some(0),
+                "broadcast scheme semantic: gone",
+            ),
+            failure(Role::Follower(0), true, Some(0), weights),
+            failure(Role::Follower(2), true, None, weights),
+            failure(Role::Follower(3), false, Some(40), "the world is gone"),
+            failure(Role::Follower(4), false, Some(42), "the world is gone"),
+            failure(Role::World, false, None, "cannot write the record"),
+        ]);
+        assert_eq!(
+            lines,
+            [
+                format!("followers 0-2 failed at start-up: {weights}"),
+                "the leader failed at start-up: broadcast scheme semantic: gone".to_string(),
+                "followers 3-4 failed at ticks 40-42: the world is gone".to_string(),
+                "the world failed after the episode: cannot write the record".to_string(),
+            ]
+        );
+    }
+
+    #[test]
+    fn a_follower_that_crashed_mid_run_is_listed_first_and_named_as_the_cause() {
+        let mut outcome = clean_outcome(3);
+        outcome.followers[1] = ProcessEnd {
+            status: exited(101),
+            exited_at_tick: Some(15),
+            signalled: None,
+            elsewhere: false,
+        };
+        let panic = "panicked at follower/src/agent.rs:9: boom";
+        outcome.failures = vec![failure(Role::Follower(1), false, Some(15), panic)];
+        let rec = run(3, 40, vec![death(1, 15)], leader_joined(), 5, None);
+        let r = RunReport::new(&rec, &outcome);
+        // The swarm re-formed without it: not a failed run, but an unexpected death.
+        assert!(r.success, "{:?}", r.failures);
+        assert_eq!(r.exit_code, exit_code::UNEXPECTED_DEATH);
+        let text = r.text();
+        let line = format!("  follower 1 failed at tick 15: {panic}\n");
+        let at = text
+            .find(&line)
+            .unwrap_or_else(|| panic!("{line:?} not in\n{text}"));
+        assert!(at < text.find("formation for 3").unwrap(), "{text}");
+        assert!(
+            text.ends_with(&format!(
+                "result: UNEXPECTED DEATH: follower 1 failed at tick 15: {panic}, every \
+                 formation reached (exit 4)"
+            )),
+            "{text}"
+        );
+        // Had the survivors not re-formed, the crash would still come first.
+        let rec = run(3, 40, vec![death(1, 15)], leader_joined(), 5, Some(15));
+        let r = RunReport::new(&rec, &outcome);
+        assert_eq!(
+            r.exit_code,
+            exit_code::FORMATION_MISSED_AND_UNEXPECTED_DEATH
+        );
+        assert!(
+            r.text().ends_with(&format!(
+                "result: FAILED: follower 1 failed at tick 15: {panic}; formation for 2 not \
+                 reached (exit 5)"
+            )),
+            "{}",
+            r.text()
+        );
+    }
+
+    #[test]
+    fn a_failed_world_is_named_once_with_its_error() {
+        let mut outcome = clean_outcome(2);
+        outcome.world = ProcessEnd {
+            status: exited(1),
+            exited_at_tick: Some(3),
+            signalled: None,
+            elsewhere: false,
+        };
+        outcome.failures = vec![failure(Role::World, false, Some(3), "iceoryx2: no memory")];
+        let r = RunReport::new(&record(), &outcome);
+        assert_eq!(
+            r.failures,
+            ["the world failed at tick 3: iceoryx2: no memory"]
+        );
+        assert_eq!(r.exit_code, exit_code::FORMATION_MISSED);
+    }
+
+    #[test]
+    fn an_interrupted_run_says_exit_130_in_its_result() {
+        let mut outcome = clean_outcome(2);
+        outcome.interrupted = true;
+        let r = RunReport::new(&record(), &outcome);
+        assert_eq!(r.exit_code, exit_code::INTERRUPTED);
+        assert!(r.text().ends_with("interrupted (exit 130)"), "{}", r.text());
+    }
+
+    #[test]
+    fn a_run_stopped_at_start_up_reports_only_what_failed() {
+        let mut outcome = clean_outcome(3);
+        outcome.lockstep_started = false;
+        outcome.stopped_at_startup = true;
+        let weights = "detector weights m/d.safetensors: invalid header length";
+        outcome.failures = (0..3)
+            .map(|k| failure(Role::Follower(k), true, Some(0), weights))
+            .collect();
+        let r = StartupReport::new(&SwarmConfig::default_config(), 3, 1, &outcome);
+        assert_eq!(r.exit_code, exit_code::STARTUP_FAILED);
+        assert_eq!(
+            r.text(),
+            format!(
+                "swarm: 3 followers, seed 1, scheme semantic, channel Awgn 5 dB\n  \
+                 followers 0-2 failed at start-up: {weights}\n  stopped at start-up: the \
+                 launcher stopped the other processes; the swarm never flew\n  result: FAILED: \
+                 followers 0-2 failed at start-up: {weights} (exit 6)"
+            )
+        );
+        let json = serde_json::to_value(&r).unwrap();
+        assert_eq!(json["process_failures"][2]["role"]["follower"], 2);
+        assert_eq!(json["success"], false);
     }
 }

@@ -1,12 +1,18 @@
 //! Spawns, watches and reaps the processes of one swarm: world, leader, followers.
 //!
-//! Children get the run's log directory and instance; their stderr is appended to their own
-//! log file so that even a panic is kept. The supervisor SIGKILLs one follower at the planned
-//! tick (fault injection), forwards Ctrl-C/SIGTERM as SIGTERM, SIGKILLs whatever is still
-//! running a grace period later, and reaps every child so no process is left behind.
+//! Before it spawns anything it loads every model the processes will load
+//! ([`crate::preflight`]) and writes the effective configuration to `<run>/config.toml`,
+//! the one file every process reads. Children get the run's log directory and instance;
+//! their stderr is appended to their own log file so that even a panic is kept. The
+//! supervisor SIGKILLs one follower at the planned tick (fault injection), forwards
+//! Ctrl-C/SIGTERM as SIGTERM, stops the run when a process fails during start-up (the world
+//! would wait for it until its start-up timeout), SIGKILLs whatever is still running a
+//! grace period later, and reaps every child so no process is left behind. Every process
+//! that failed is reported with the last `error:` line of its log.
 
 use crate::monitor::{self, Progress};
-use ipc_types::{Instance, SwarmConfig};
+use ipc_types::config::LayeredConfig;
+use ipc_types::Instance;
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 use std::path::{Path, PathBuf};
@@ -20,10 +26,11 @@ use tracing::{info, warn};
 /// Grace period between SIGTERM and SIGKILL, and after the world's exit for the others.
 const GRACE: Duration = Duration::from_secs(3);
 
-/// Kill one follower when the world reaches a tick.
+/// A fault for one follower when the world reaches a tick (a SIGKILL for
+/// [`SwarmSpec::kill`], a panic for [`SwarmSpec::panic`]).
 #[derive(Debug, Clone, Copy)]
 pub struct KillPlan {
-    /// World tick at which to kill.
+    /// World tick of the fault.
     pub tick: u64,
     /// Follower id.
     pub id: usize,
@@ -34,10 +41,9 @@ pub struct KillPlan {
 pub struct SwarmSpec {
     /// Directory holding the `world`, `leader` and `follower` binaries.
     pub bin_dir: PathBuf,
-    /// The configuration file passed to every process.
-    pub config_path: PathBuf,
-    /// The parsed configuration.
-    pub config: SwarmConfig,
+    /// The effective configuration, with where each key came from; written to
+    /// `<run_dir>/config.toml` ([`config_path`]) and passed to every process as that file.
+    pub config: LayeredConfig,
     /// Swarm instance.
     pub instance: Instance,
     /// Followers.
@@ -46,14 +52,19 @@ pub struct SwarmSpec {
     pub seed: u64,
     /// Run directory: `logs/`, `trajectory.bin`, figures.
     pub run_dir: PathBuf,
-    /// Fault injection.
+    /// Fault injection: SIGKILL one follower.
     pub kill: Option<KillPlan>,
+    /// Fault injection: one follower panics on the state of a tick (its
+    /// `--fault-panic-at-tick`), a crash the launcher did not cause.
+    pub panic: Option<KillPlan>,
     /// Episode cap override.
     pub max_ticks: Option<u64>,
     /// Whether to start the leader.
     pub leader: bool,
     /// Print progress lines to stdout.
     pub progress: bool,
+    /// Printed to stdout once every model has loaded, before the first process starts.
+    pub announce: Option<String>,
     /// Have the leader and follower 0 write the images they encoded and decoded to
     /// `images/leader.bin` and `images/follower-0.bin` in the run directory.
     pub record_images: bool,
@@ -182,6 +193,63 @@ pub enum LauncherSignal {
     Interrupt,
     /// Still running a grace period after the world's exit (or the SIGTERM): SIGKILL.
     GraceExpired,
+    /// Another process failed during start-up: SIGTERM to the rest.
+    StartupFailure,
+}
+
+/// Which of the swarm's processes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    World,
+    Leader,
+    Follower(usize),
+}
+
+/// A process that ended with an error: a non-zero exit status, or a crash signal (the
+/// launcher sent it none).
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct ProcessFailure {
+    /// Which process.
+    pub role: Role,
+    /// It ended before the lockstep's first step (while the world waited for every
+    /// follower's first action).
+    pub at_startup: bool,
+    /// The world tick the launcher had seen when it noticed the exit (`None`: it was reaped
+    /// after the episode).
+    pub tick: Option<u64>,
+    /// How it ended (`exited with status 101`, `killed by SIGSEGV`).
+    pub status: String,
+    /// What it said: the last `error: ...` line of its log (the binaries print their
+    /// error, and a panic, as one; see `ipc_types::process`); else how it ended.
+    pub error: String,
+}
+
+/// The signals that mean the process crashed (rather than was stopped).
+const CRASH_SIGNALS: [Signal; 7] = [
+    Signal::SIGSEGV,
+    Signal::SIGBUS,
+    Signal::SIGILL,
+    Signal::SIGFPE,
+    Signal::SIGABRT,
+    Signal::SIGSYS,
+    Signal::SIGTRAP,
+];
+
+/// The last `error: ` line of a log (read from its last 64 KiB), without the prefix.
+pub fn last_error_line(log: &Path) -> Option<String> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut f = std::fs::File::open(log).ok()?;
+    let len = f.metadata().ok()?.len();
+    f.seek(SeekFrom::Start(len.saturating_sub(64 * 1024)))
+        .ok()?;
+    let mut bytes = Vec::new();
+    f.read_to_end(&mut bytes).ok()?;
+    String::from_utf8_lossy(&bytes)
+        .lines()
+        .rev()
+        .find_map(|l| l.strip_prefix("error: "))
+        .map(|l| l.trim().to_string())
 }
 
 /// How one process ended, as the launcher saw it.
@@ -208,6 +276,13 @@ impl ProcessEnd {
 /// How the run went, process by process.
 #[derive(Debug)]
 pub struct SwarmOutcome {
+    /// Every process that failed, in the order the launcher noticed (the first is the
+    /// likeliest cause of the rest).
+    pub failures: Vec<ProcessFailure>,
+    /// The world stepped at least once (the monitor saw tick 1).
+    pub lockstep_started: bool,
+    /// The launcher stopped the run because a process failed during start-up.
+    pub stopped_at_startup: bool,
     /// How the world ended.
     pub world: ProcessEnd,
     /// How the leader ended (None if not started).
@@ -234,6 +309,9 @@ pub enum SuperviseError {
     /// A binary is missing.
     #[error("binary {0} not found: build the workspace first (cargo build --release)")]
     MissingBinary(PathBuf),
+    /// A model the configuration names does not load; nothing was started.
+    #[error(transparent)]
+    Models(#[from] crate::preflight::PreflightError),
     /// The run directory could not be created.
     #[error("cannot prepare the run directory {path}: {source}")]
     RunDir {
@@ -258,6 +336,8 @@ struct Proc {
     name: String,
     child: Child,
     end: ProcessEnd,
+    /// Its log file (stderr appended).
+    log: PathBuf,
 }
 
 impl Proc {
@@ -276,6 +356,34 @@ impl Proc {
                 self.end.signalled.get_or_insert(why);
             }
         }
+    }
+
+    /// The failure its end shows, if it failed on its own (not after a signal of the
+    /// launcher's); `lockstep_started`: whether the world had stepped by then.
+    fn failure(&self, role: Role, lockstep_started: bool) -> Option<ProcessFailure> {
+        use std::os::unix::process::ExitStatusExt;
+        let status = self.end.status?;
+        if self.end.signalled.is_some() {
+            return None;
+        }
+        let how = match (status.code(), status.signal()) {
+            (Some(0), _) => return None,
+            (Some(c), _) => format!("exited with status {c}"),
+            (None, Some(sig)) => match Signal::try_from(sig) {
+                Ok(s) if CRASH_SIGNALS.contains(&s) => format!("killed by {}", s.as_str()),
+                // SIGKILL or SIGTERM from outside: a death the report already names.
+                _ => return None,
+            },
+            (None, None) => return None,
+        };
+        Some(ProcessFailure {
+            role,
+            at_startup: !lockstep_started || self.end.exited_at_tick == Some(0),
+            tick: self.end.exited_at_tick,
+            error: last_error_line(&self.log)
+                .unwrap_or_else(|| format!("{how}, no error line in {}", self.log.display())),
+            status: how,
+        })
     }
 
     /// Notes an exit that happened while the world was at `tick`.
@@ -340,6 +448,7 @@ fn spawn_at(
         name: name.to_string(),
         child,
         end: ProcessEnd::default(),
+        log: logs.join(format!("{name}.log")),
     })
 }
 
@@ -482,11 +591,35 @@ pub fn image_log_path(run_dir: &Path, name: &str) -> PathBuf {
     run_dir.join("images").join(format!("{name}.bin"))
 }
 
+/// Where a run's effective configuration is written: the one file its processes read.
+pub fn config_path(run_dir: &Path) -> PathBuf {
+    run_dir.join("config.toml")
+}
+
 /// Runs the swarm to the end of its episode.
 pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
+    let runs_world = spec.part.as_ref().is_none_or(|p| p.world);
+    let local_ids: Vec<usize> = match &spec.part {
+        Some(p) => p.followers.clone(),
+        None => (0..spec.followers).collect(),
+    };
+    crate::preflight::check(&spec.config, spec.leader && runs_world, &local_ids)?;
+    if let Some(line) = &spec.announce {
+        println!("{line}");
+    }
     let logs = spec.run_dir.join("logs");
     std::fs::create_dir_all(&logs).map_err(|source| SuperviseError::RunDir {
         path: logs.display().to_string(),
+        source,
+    })?;
+    // Every process reads this one file, so none can see another configuration.
+    let config_file = config_path(&spec.run_dir);
+    let config_text = format!(
+        "# Written by the launcher; every process of this run read this file.\n{}",
+        spec.config.show()
+    );
+    std::fs::write(&config_file, config_text).map_err(|source| SuperviseError::RunDir {
+        path: config_file.display().to_string(),
         source,
     })?;
     let record_path = spec.run_dir.join("trajectory.bin");
@@ -494,7 +627,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         let mut v: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
         v.extend([
             "--config".into(),
-            spec.config_path.display().to_string(),
+            config_file.display().to_string(),
             "--instance".into(),
             spec.instance.as_str().into(),
             "--log-dir".into(),
@@ -588,11 +721,6 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     }
     let mut tunnel_started = vec![std::time::Instant::now(); tunnels.len()];
     let mut tunnel_quick_exits = vec![0u32; tunnels.len()];
-    let runs_world = spec.part.as_ref().is_none_or(|p| p.world);
-    let local_ids: Vec<usize> = match &spec.part {
-        Some(p) => p.followers.clone(),
-        None => (0..spec.followers).collect(),
-    };
     let mut world = if runs_world {
         Some(spawn(spec, &logs, "world", "world", &world_args, Some(0))?)
     } else {
@@ -636,6 +764,9 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
             // multiply the disk traffic without showing more.
             a.extend(image_log("follower-0"));
         }
+        if let Some(p) = spec.panic.filter(|p| p.id == k) {
+            a.extend(["--fault-panic-at-tick".into(), p.tick.to_string()]);
+        }
         let host = spec.hosts.as_ref().map(|h| h.host_of_follower(k));
         followers.push(spawn(
             spec,
@@ -654,6 +785,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     let mut killed = None;
     let (mut host_killed, mut tunnel_killed, mut tunnel_restarts) = (None, false, Vec::new());
     let mut interrupted = false;
+    let (mut failures, mut lockstep_started, mut stopped_at_startup) = (Vec::new(), false, false);
     let mut last_report = 0u64;
     let mut ticker = tokio::time::interval(Duration::from_millis(20));
     loop {
@@ -667,6 +799,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
             break;
         }
         let p: Progress = *progress.borrow_and_update();
+        lockstep_started |= p.started && p.tick >= 1;
         if let (Some(plan), None) = (spec.kill, killed) {
             if p.started && p.tick >= plan.tick {
                 if let Some(f) = local_ids
@@ -789,6 +922,22 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         if let Some(l) = leader.as_mut() {
             l.poll(p.tick);
         }
+        note_failures(
+            world.as_ref(),
+            leader.as_ref(),
+            &local_ids,
+            &followers,
+            lockstep_started,
+            &mut failures,
+        );
+        // The world waits for every follower's first action until its start-up timeout
+        // (60 s by default): a process that failed before then ends the run now.
+        if !lockstep_started && !failures.is_empty() {
+            let first: &ProcessFailure = &failures[0];
+            warn!(process = ?first.role, error = %first.error, "a process failed during start-up: stopping the run");
+            stopped_at_startup = true;
+            break;
+        }
         // The episode ends with the world; on a host without it, when the followers here
         // have all exited (on the world's final state or its silence).
         let over = match &world {
@@ -814,6 +963,11 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
             p.signal(Signal::SIGTERM, LauncherSignal::Interrupt);
         }
     }
+    if stopped_at_startup {
+        for p in procs.iter_mut() {
+            p.signal(Signal::SIGTERM, LauncherSignal::StartupFailure);
+        }
+    }
     let deadline = tokio::time::Instant::now() + GRACE;
     for p in procs.iter_mut() {
         if p.running() {
@@ -828,6 +982,15 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
             }
         }
     }
+    // Those that failed after the episode, in the order reaped.
+    note_failures(
+        world.as_ref(),
+        leader.as_ref(),
+        &local_ids,
+        &followers,
+        lockstep_started,
+        &mut failures,
+    );
     for t in tunnels.iter_mut().chain(links.iter_mut()) {
         t.signal(Signal::SIGTERM, LauncherSignal::Interrupt);
         let _ = tokio::time::timeout(GRACE, t.child.wait()).await;
@@ -854,6 +1017,9 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         follower_ends[k] = f.end;
     }
     Ok(SwarmOutcome {
+        failures,
+        lockstep_started,
+        stopped_at_startup,
         world: world.map_or(elsewhere, |w| w.end),
         leader: leader.map(|l| l.end),
         followers: follower_ends,
@@ -864,4 +1030,63 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         host_killed,
         tunnel_restarts,
     })
+}
+
+/// Appends the failure of every process that has ended and is not yet listed.
+fn note_failures(
+    world: Option<&Proc>,
+    leader: Option<&Proc>,
+    follower_ids: &[usize],
+    followers: &[Proc],
+    lockstep_started: bool,
+    failures: &mut Vec<ProcessFailure>,
+) {
+    let procs = world
+        .map(|w| (Role::World, w))
+        .into_iter()
+        .chain(leader.map(|l| (Role::Leader, l)))
+        .chain(
+            follower_ids
+                .iter()
+                .zip(followers)
+                .map(|(&k, f)| (Role::Follower(k), f)),
+        );
+    for (role, proc) in procs {
+        if failures.iter().any(|f| f.role == role) {
+            continue;
+        }
+        if let Some(f) = proc.failure(role, lockstep_started) {
+            failures.push(f);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_last_error_line_of_a_log_is_its_final_word() {
+        let dir = std::env::temp_dir().join(format!("supervisor-log-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let log = dir.join("follower-0.log");
+        std::fs::write(
+            &log,
+            "2026-01-01T00:00:00Z ERROR follower failed error=first\n\
+             error: an earlier error\n\
+             thread 'main' panicked at follower/src/agent.rs:9:5:\n\
+             boom\n\
+             error: panicked at follower/src/agent.rs:9: boom\n\
+             note: run with `RUST_BACKTRACE=1`\n",
+        )
+        .unwrap();
+        assert_eq!(
+            last_error_line(&log).as_deref(),
+            Some("panicked at follower/src/agent.rs:9: boom")
+        );
+        std::fs::write(&log, "2026-01-01T00:00:00Z INFO up\n").unwrap();
+        assert_eq!(last_error_line(&log), None);
+        assert_eq!(last_error_line(&dir.join("absent.log")), None);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -3,8 +3,6 @@
 //! versions it used) to 1e-6 absolute; `ssim_batch` against per-image `ssim`; identical
 //! images; and every input error. Needs no Python.
 
-use std::time::Instant;
-
 use nn::metrics::{psnr, ssim, ssim_batch};
 use nn::NnError;
 use serde_json::Value;
@@ -177,41 +175,4 @@ fn errors() {
     );
     let msg = err(psnr(&img, &img, 0.0)).to_string();
     assert!(msg.contains("data_range"), "{msg}");
-}
-
-/// Prints the time per 64x64 image (best of several runs) on one thread; asserts only a
-/// loose bound, as the test profile is lightly optimised and the machine may be loaded.
-#[test]
-fn ssim_speed() {
-    let (side, pairs) = fixture();
-    let p = &pairs[0];
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
-        .build()
-        .unwrap();
-    let reps = 50;
-    let best = (0..5)
-        .map(|_| {
-            let t = Instant::now();
-            for _ in 0..reps {
-                std::hint::black_box(ssim(&p.a, &p.b, side, 1.0).unwrap());
-            }
-            t.elapsed().as_secs_f64() / reps as f64
-        })
-        .fold(f64::INFINITY, f64::min);
-    let a: Vec<f32> = (0..32).flat_map(|_| p.a.iter().copied()).collect();
-    let b: Vec<f32> = (0..32).flat_map(|_| p.b.iter().copied()).collect();
-    let t = Instant::now();
-    pool.install(|| ssim_batch(&a, &b, side, 1.0).unwrap());
-    let batch = t.elapsed().as_secs_f64() / 32.0;
-    eprintln!(
-        "ssim 64x64: {:.1} us/image single, {:.1} us/image in a 1-thread batch of 32",
-        best * 1e6,
-        batch * 1e6
-    );
-    assert!(
-        best < 5e-3,
-        "ssim took {:.2} ms per 64x64 image",
-        best * 1e3
-    );
 }

@@ -333,3 +333,31 @@ pub fn processes_with_arg(needle: &str) -> Vec<u32> {
     }
     pids
 }
+
+/// Skips the calling test because `why` (what the machine lacks), or fails it under CI.
+///
+/// On a developer's machine the test returns without running and says so; with
+/// `SBC_SKIP_LOG` set (`launch/test.sh` sets it) the skip is also appended there, one line
+/// per test, so the run's summary lists every test that did not run. Under CI (`CI=true`,
+/// which `.ci/run` sets) a skip panics instead: there every test is meant to run, and a
+/// test that passes without testing would hide exactly what it guards.
+pub fn skip_unless_ci(why: &str) {
+    let test = std::thread::current()
+        .name()
+        .unwrap_or("<unnamed test>")
+        .to_string();
+    if std::env::var("CI").is_ok_and(|v| v == "true" || v == "1") {
+        panic!("{test}: cannot run under CI: {why}");
+    }
+    eprintln!("skipped: {test}: {why}");
+    if let Some(log) = std::env::var_os("SBC_SKIP_LOG") {
+        use std::io::Write;
+        if let Ok(mut f) = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log)
+        {
+            let _ = writeln!(f, "{test}: {why}");
+        }
+    }
+}

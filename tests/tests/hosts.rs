@@ -1,30 +1,38 @@
 //! End-to-end across simulated hosts (issue 19): `swarm run --hosts 3`, each host its own
 //! network and mount namespace, one zenoh tunnel per host. These need root and a kernel
-//! with network namespaces; where either is missing each test says why and passes without
-//! running (CI runs as root, so there they run).
+//! with network namespaces; where either is missing each test says why and returns without
+//! running, except under CI (`CI=true`), where that is a failure ([`skip_unless_ci`]).
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 use swarm_tests::*;
 
-/// Why the simulated hosts cannot be made here, if they cannot.
+/// Why the simulated hosts cannot be made here, if they cannot. Probed once per test
+/// process: the tests' threads probing at once under one name made `ip netns add` fail for
+/// all but one of them ("File exists"), which read as "no network namespaces" and skipped
+/// tests that could have run.
 fn hosts_unavailable() -> Option<String> {
+    static PROBED: std::sync::OnceLock<Option<String>> = std::sync::OnceLock::new();
+    PROBED.get_or_init(probe_hosts).clone()
+}
+
+fn probe_hosts() -> Option<String> {
     if !nix::unistd::geteuid().is_root() {
         return Some("not root".into());
     }
     let probe = format!("sbcprobe{}", std::process::id());
-    let made = Command::new("ip")
-        .args(["netns", "add", &probe])
-        .stderr(Stdio::null())
-        .status();
+    let made = Command::new("ip").args(["netns", "add", &probe]).output();
     match made {
-        Ok(s) if s.success() => {
+        Ok(o) if o.status.success() => {
             let _ = Command::new("ip")
                 .args(["netns", "delete", &probe])
                 .status();
             None
         }
-        Ok(_) => Some("`ip netns add` failed: no network namespaces here".into()),
+        Ok(o) => Some(format!(
+            "`ip netns add` failed ({}): no network namespaces here",
+            String::from_utf8_lossy(&o.stderr).trim()
+        )),
         Err(e) => Some(format!("no `ip` (iproute2): {e}")),
     }
 }
@@ -32,7 +40,7 @@ fn hosts_unavailable() -> Option<String> {
 macro_rules! need_hosts {
     () => {
         if let Some(why) = hosts_unavailable() {
-            eprintln!("skipped: simulated hosts unavailable ({why})");
+            skip_unless_ci(&format!("simulated hosts unavailable ({why})"));
             return;
         }
         if launch_tunnel().is_none() {
@@ -288,7 +296,7 @@ fn without_root_hosts_are_refused_naming_what_is_missing() {
         .current_dir(workspace_root())
         .output();
     let Ok(out) = out else {
-        eprintln!("skipped: no setpriv (util-linux) to drop privileges");
+        skip_unless_ci("no setpriv (util-linux) to drop privileges");
         return;
     };
     let err = String::from_utf8_lossy(&out.stderr);
@@ -312,8 +320,10 @@ fn tls_between_hosts_forms_and_a_host_without_the_runs_certificate_is_refused() 
         log(&dir, "tunnel-host-1")
     );
     // Host 2's certificate comes from another authority: host 0 refuses it, so its
-    // followers (1 and 3) never reach the world, which names them when its start-up
-    // timeout (shortened here) runs out.
+    // followers (1 and 3) never reach the world. Whichever start-up timeout (shortened
+    // here) runs out first names them: the world's ("did not answer"), or a refused
+    // follower's own (it never heard the world), which makes the launcher stop the run as
+    // failed at start-up. Host 1's followers (0 and 2) are never the ones named.
     let dir = scratch("hosts-tls-rogue");
     let cfg = config_with(
         &dir,
@@ -335,10 +345,20 @@ fn tls_between_hosts_forms_and_a_host_without_the_runs_certificate_is_refused() 
     );
     assert!(!status.success(), "{out}");
     let world = log(&dir, "world");
-    assert!(
-        world.contains("followers [1, 3] did not answer"),
-        "{world}\n{out}"
-    );
+    let by_world = world.contains("followers [1, 3] did not answer");
+    let by_follower = [
+        "follower 1 failed at start-up",
+        "follower 3 failed at start-up",
+    ]
+    .iter()
+    .any(|l| out.contains(l));
+    assert!(by_world || by_follower, "{world}\n{out}");
+    for id in [0, 2] {
+        assert!(
+            !out.contains(&format!("follower {id} failed")),
+            "follower {id} is on the accepted host:\n{out}"
+        );
+    }
     assert!(namespaces(&pre).is_empty());
 }
 

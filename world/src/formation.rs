@@ -228,8 +228,16 @@ mod tests {
         let mut p = pattern(7, t, PAPER);
         p.reverse();
         assert!(formation_error(&p, t, PAPER) < 1e-12);
+        // One follower 0.2 m off its slot: the sides are 2 R sin(pi/7) = 0.43 m, so the
+        // nearest slot to it and the nearest follower to its empty slot are both 0.2 m away.
+        let q = p.clone();
         p[2] += Vector2::new(0.2, 0.0);
-        assert!((formation_error(&p, t, PAPER) - 0.2).abs() < 0.2);
-        assert!(formation_error(&p, t, PAPER) > 0.05);
+        assert!((formation_error(&p, t, PAPER) - 0.2).abs() < 1e-12);
+        // The same follower on its neighbour's slot: nobody is off a slot, but its own slot
+        // is empty, a side away from the nearest follower.
+        let mut on_neighbour = q.clone();
+        on_neighbour[2] = q[3];
+        let side = 2.0 * PAPER.radius * (std::f64::consts::PI / 7.0).sin();
+        assert!((formation_error(&on_neighbour, t, PAPER) - side).abs() < 1e-12);
     }
 }

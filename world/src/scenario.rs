@@ -202,43 +202,107 @@ mod tests {
         assert_ne!(a.start, c.start);
     }
 
+    /// Every rule the generator enforces, checked on its output (both layouts, 200 seeds,
+    /// 1 to 64 followers, walls up to 8): starts in their box and apart, no start inside an obstacle, the
+    /// target from the set, obstacles in their square, `radius + clearance` from the start
+    /// box, `pattern radius + agent radius + radius + clearance` from the target, and
+    /// `2 radius + clearance` from each other (a wall's neighbours exactly `2 radius + gap`).
     #[test]
     fn scenarios_are_valid() {
         let cfg = SwarmConfig::default_config();
         let s = &cfg.scenario;
-        for seed in 0..200 {
-            for n in [1, 3, 8, 64] {
-                let sc = Scenario::generate(&cfg, seed, n).unwrap();
-                assert_eq!(sc.start.len(), n);
-                assert_eq!(sc.obstacles.len(), s.n_obstacles);
-                assert!(s.targets.contains(&sc.target));
-                for (i, p) in sc.start.iter().enumerate() {
-                    assert!(p[0].abs() <= s.start_half_size && p[1].abs() <= s.start_half_size);
-                    for q in &sc.start[i + 1..] {
-                        let d = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt();
-                        assert!(d >= s.min_start_separation);
+        let r_agent = cfg.physics.agent_radius;
+        for layout in [Layout::Scattered, Layout::Wall] {
+            let start_half = match layout {
+                Layout::Scattered => s.start_half_size,
+                Layout::Wall => s.wall.start_half_size,
+            };
+            // A wall cannot keep clear of a 64-follower ring pattern (the generator says
+            // so): walls are the paper's sizes' layout.
+            let sizes: &[usize] = match layout {
+                Layout::Scattered => &[1, 3, 8, 64],
+                Layout::Wall => &[1, 3, 8],
+            };
+            for seed in 0..200 {
+                for &n in sizes {
+                    let sc =
+                        Scenario::generate_layout(&cfg, seed, n, s.n_obstacles, layout).unwrap();
+                    let at = format!("{layout:?} seed {seed} n {n}");
+                    assert_eq!(sc.start.len(), n);
+                    assert_eq!(sc.obstacles.len(), s.n_obstacles);
+                    assert!(s.targets.contains(&sc.target));
+                    for (i, p) in sc.start.iter().enumerate() {
+                        assert!(p[0].abs() <= start_half && p[1].abs() <= start_half, "{at}");
+                        for q in &sc.start[i + 1..] {
+                            let d = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt();
+                            assert!(d >= s.min_start_separation, "{at}");
+                        }
+                        for o in &sc.obstacles {
+                            let d = (Vector2::new(p[0], p[1]) - o.center()).norm();
+                            assert!(d > o.radius + r_agent, "{at}: start inside obstacle");
+                        }
                     }
-                    for o in &sc.obstacles {
-                        let d = ((p[0] - o.pos[0]).powi(2) + (p[1] - o.pos[1]).powi(2)).sqrt();
+                    let pattern_radius =
+                        crate::formation::outer_radius(n, Shape::of(&cfg.formation))
+                            .max(cfg.formation.radius);
+                    for (i, o) in sc.obstacles.iter().enumerate() {
+                        let c = o.center();
+                        let clear = o.radius + s.obstacle_clearance;
                         assert!(
-                            d > o.radius + cfg.physics.agent_radius,
-                            "start inside obstacle"
+                            c.x.abs() <= s.obstacle_half_size && c.y.abs() <= s.obstacle_half_size,
+                            "{at}: obstacle {i} outside its square"
                         );
-                    }
-                }
-                let slots = pattern(n, sc.target(), Shape::of(&cfg.formation));
-                for (i, o) in sc.obstacles.iter().enumerate() {
-                    assert!(o.pos[0].abs() + o.radius <= cfg.arena.half_size);
-                    assert!(distance_to_square(o.center(), s.start_half_size) >= o.radius);
-                    for q in &slots {
-                        assert!((q - o.center()).norm() > o.radius + cfg.physics.agent_radius);
-                    }
-                    for p in &sc.obstacles[i + 1..] {
-                        assert!((p.center() - o.center()).norm() >= 2.0 * o.radius);
+                        let to_start = distance_to_square(c, start_half);
+                        assert!(
+                            to_start >= clear - 1e-12,
+                            "{at}: obstacle {i} {to_start} m from the start box"
+                        );
+                        let to_target = (c - sc.target()).norm();
+                        assert!(
+                            to_target >= pattern_radius + r_agent + clear - 1e-12,
+                            "{at}: obstacle {i} {to_target} m from the target"
+                        );
+                        for p in &sc.obstacles[i + 1..] {
+                            let d = (p.center() - c).norm();
+                            match layout {
+                                Layout::Scattered => assert!(
+                                    d >= 2.0 * o.radius + s.obstacle_clearance - 1e-12,
+                                    "{at}: obstacles {d} m apart"
+                                ),
+                                Layout::Wall => assert!(
+                                    d >= 2.0 * o.radius + s.wall.gap - 1e-9,
+                                    "{at}: wall pieces {d} m apart"
+                                ),
+                            }
+                        }
                     }
                 }
             }
         }
+    }
+
+    /// The clearance check above is not vacuous: a scenario with two obstacles closer than
+    /// `2 radius + clearance` is one it would reject.
+    #[test]
+    fn obstacle_clearance_is_what_the_generator_keeps() {
+        let cfg = SwarmConfig::default_config();
+        let s = &cfg.scenario;
+        let mut closest = f64::INFINITY;
+        for seed in 0..200 {
+            let sc = Scenario::generate(&cfg, seed, 8).unwrap();
+            for (i, o) in sc.obstacles.iter().enumerate() {
+                for p in &sc.obstacles[i + 1..] {
+                    closest = closest.min((p.center() - o.center()).norm());
+                }
+            }
+        }
+        let bound = 2.0 * s.obstacle_radius + s.obstacle_clearance;
+        // Rejection sampling packs obstacles up to the bound: the closest pair of 200 seeds
+        // is within 10% of it, so a generator that ignored the clearance would be caught.
+        assert!(
+            closest >= bound - 1e-12 && closest < bound * 1.1,
+            "{closest} vs {bound}"
+        );
     }
 
     #[test]

@@ -33,6 +33,10 @@ struct Cli {
     /// Write the exit summary (counts and CPU per tick by stage) to this JSON file.
     #[arg(long)]
     summary_json: Option<PathBuf>,
+    /// Fault injection for tests: panic on the state of this tick (0: at start-up, before
+    /// the first answer) instead of answering it. `swarm run --panic-follower` passes it.
+    #[arg(long, value_name = "TICK")]
+    fault_panic_at_tick: Option<u64>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -57,6 +61,7 @@ fn run() -> Result<()> {
         args.snr_db = snr;
     }
     args.record_images = cli.record_images;
+    args.panic_at_tick = cli.fault_panic_at_tick;
     let stop = ipc_types::process::termination_flag();
     // The whole loop runs on the pool's one thread: the models' parallel kernels then run
     // inline instead of being handed to that thread op by op, which left it spinning for

@@ -112,10 +112,12 @@ fn digital_setups(cfg: &SwarmConfig, originals: &[GrayImage]) -> Result<Vec<Digi
             match tx.payload(img) {
                 Ok(payload) => {
                     fitted += 1;
-                    // The codec alone: its own reconstruction, no channel.
+                    // The codec alone: what the follower makes of exactly the bits sent
+                    // (the list quantised and cut to fit the frame), no channel.
                     let alone = match list {
-                        Some(radius) => follower::scheme::Decoded::List(
-                            leader::digital::list_obstacles(img, radius),
+                        Some(_) => follower::scheme::Decoded::List(
+                            ipc_types::digital::ObstacleList::from_bits(&payload, IMAGE_SIDE)?
+                                .obstacles,
                         )
                         .into_image(),
                         None => {
@@ -896,6 +898,55 @@ fn grid(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The obstacle list's "no channel" SSIM is that of exactly the bits sent (quantised and
+    /// cut to fit the frame): the same as its decoded frames at an SNR far above its cliff.
+    #[test]
+    fn the_obstacle_list_is_scored_as_sent() {
+        let cfg = SwarmConfig::default_config();
+        let set = ImageSet::render(&cfg, 5_021_000, 6, 0.0).unwrap();
+        let originals: Vec<GrayImage> = (0..set.len()).map(|i| set.image(i)).collect();
+        let setups = digital_setups(&cfg, &originals).unwrap();
+        let list = setups
+            .iter()
+            .find(|d| d.name.starts_with("digital-list"))
+            .unwrap();
+        // `ssim_codec_alone`, the 15th column of its source.csv row.
+        let alone: f64 = list.source.split(',').nth(14).unwrap().parse().unwrap();
+        let (received, drops) = digital_images(list, ChannelKind::Awgn, 30.0).unwrap();
+        assert_eq!(drops, 0);
+        let sent = originals
+            .iter()
+            .zip(&received)
+            .map(|(o, r)| score(o, &quantise8(r)).unwrap().0)
+            .sum::<f64>()
+            / originals.len() as f64;
+        assert!(
+            (alone - sent).abs() < 1e-6,
+            "alone {alone} vs as sent {sent}"
+        );
+        // And that is below the unquantised list's: what the old figure scored.
+        let unquantised = originals
+            .iter()
+            .map(|o| {
+                let img = follower::scheme::Decoded::List(leader::digital::list_obstacles(
+                    o,
+                    crate::codec::digital_configs(&cfg)
+                        .unwrap()
+                        .iter()
+                        .find_map(|c| c.list_radius_px)
+                        .unwrap(),
+                ))
+                .into_image();
+                score(o, &quantise8(&img)).unwrap().0
+            })
+            .sum::<f64>()
+            / originals.len() as f64;
+        assert!(
+            sent < unquantised,
+            "as sent {sent} vs unquantised {unquantised}"
+        );
+    }
 
     #[test]
     fn paired_differences_match_images_and_refuse_unpaired_sets() {

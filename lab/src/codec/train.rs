@@ -78,7 +78,9 @@ pub struct CodecTrainConfig {
     pub batches_per_epoch: usize,
     /// Training images (scenario seeds `data_seed ..`).
     pub train_images: usize,
-    /// Held-out test images (the seeds right after the training ones).
+    /// Images in each held-out block: validation (the seeds right after the training ones;
+    /// the per-epoch SSIM reads its first `eval_images`, and recipe trials compared on it)
+    /// and test (the block after it; only `swarm eval codec` scores it).
     pub test_images: usize,
     /// First scenario seed of the dataset.
     pub data_seed: u64,
@@ -130,9 +132,9 @@ pub struct CodecTrainConfig {
     pub wall_fraction: f64,
     /// Gradient norm clip.
     pub max_grad_norm: f64,
-    /// Test SNRs (AWGN) evaluated after every epoch.
+    /// SNRs (AWGN) of the per-epoch validation SSIM.
     pub eval_snrs_db: Vec<f64>,
-    /// Test images used by the per-epoch evaluation.
+    /// Validation images of the per-epoch evaluation.
     pub eval_images: usize,
 }
 
@@ -557,8 +559,8 @@ pub struct EpochRow {
     pub policy_std: f64,
     /// Wall time of the epoch (s).
     pub seconds: f64,
-    /// Test SSIM (mean over decoders) at each `eval_snrs_db` over AWGN, ';'-separated.
-    pub test_ssim: String,
+    /// Validation SSIM (mean over decoders) at each `eval_snrs_db` over AWGN, ';'-separated.
+    pub val_ssim: String,
 }
 
 /// Files of a training run.
@@ -585,6 +587,12 @@ struct CheckpointState {
     epochs_done: usize,
 }
 
+/// What every codec manifest says of how its weights were chosen (`training.selection`).
+pub const CODEC_SELECTION: &str = "no checkpoint choice: the last epoch is shipped; the \
+     recipe (docs/experiments/codec.md) was chosen on validation_seeds (the per-epoch \
+     validation SSIM and the evaluations of earlier trials); only `swarm eval codec` scores \
+     test_seeds";
+
 /// Writes the codec as `<dir>/encoder` and `<dir>/decoder-<k>` with manifests.
 pub fn save(
     codec: &Codec,
@@ -592,12 +600,17 @@ pub fn save(
     dir: &Path,
     metrics: &serde_json::Value,
 ) -> Result<()> {
+    let held_out = (
+        tc.data_seed + tc.train_images as u64,
+        tc.data_seed + (tc.train_images + tc.test_images) as u64,
+    );
     let training = serde_json::json!({
         "config": tc,
         "cbr": tc.cbr(),
         "train_seeds": [tc.data_seed, tc.data_seed + tc.train_images as u64],
-        "test_seeds": [tc.data_seed + tc.train_images as u64,
-                       tc.data_seed + (tc.train_images + tc.test_images) as u64],
+        "validation_seeds": [held_out.0, held_out.1],
+        "test_seeds": [held_out.1, held_out.1 + tc.test_images as u64],
+        "selection": CODEC_SELECTION,
         "command": "swarm train codec",
     });
     nn::store::save(
@@ -660,15 +673,16 @@ pub fn reconstruct(
     Ok(out)
 }
 
-/// Mean test SSIM over the decoders at each SNR (AWGN) on the first `n` test images.
-fn test_ssim(codec: &Codec, tc: &CodecTrainConfig, test: &ImageSet) -> Result<Vec<f64>> {
-    let idx: Vec<usize> = (0..tc.eval_images.min(test.len())).collect();
+/// Mean validation SSIM over the decoders at each SNR (AWGN) on the first `eval_images`
+/// validation images.
+fn val_ssim(codec: &Codec, tc: &CodecTrainConfig, val: &ImageSet) -> Result<Vec<f64>> {
+    let idx: Vec<usize> = (0..tc.eval_images.min(val.len())).collect();
     let mut out = Vec::new();
     for &snr in &tc.eval_snrs_db {
         let mut sum = 0.0;
         let mut count = 0usize;
         for chunk in idx.chunks(100) {
-            let x = test.batch(chunk)?;
+            let x = val.batch(chunk)?;
             for rec in reconstruct(codec, tc.bits, &x, ChannelKind::Awgn, snr, 77)? {
                 let s = batch_ssim(&rec, &x)?;
                 sum += s.iter().sum::<f64>();
@@ -974,12 +988,12 @@ impl Trainer {
             value_loss: acc.value_loss,
             policy_std: std.iter().map(|v| *v as f64).sum::<f64>() / std.len() as f64,
             seconds: t0.elapsed().as_secs_f64(),
-            test_ssim: String::new(),
+            val_ssim: String::new(),
         })
     }
 }
 
-const CSV_HEADER: &str = "epoch,batches,reward,reward_awgn,reward_rayleigh,decoder_loss,policy_loss,value_loss,policy_std,seconds,test_ssim";
+const CSV_HEADER: &str = "epoch,batches,reward,reward_awgn,reward_rayleigh,decoder_loss,policy_loss,value_loss,policy_std,seconds,val_ssim";
 
 fn csv_line(r: &EpochRow) -> String {
     format!(
@@ -994,7 +1008,7 @@ fn csv_line(r: &EpochRow) -> String {
         r.value_loss,
         r.policy_std,
         r.seconds,
-        r.test_ssim
+        r.val_ssim
     )
 }
 
@@ -1007,7 +1021,8 @@ pub fn train(cfg: &SwarmConfig, tc: &CodecTrainConfig, paths: &RunPaths) -> Resu
         .with_context(|| format!("creating {}", paths.work.display()))?;
     let t_data = Instant::now();
     let train_set = ImageSet::render(cfg, tc.data_seed, tc.train_images, tc.wall_fraction)?;
-    let test_set = ImageSet::render(
+    // The validation block only: the test block after it is `swarm eval codec`'s.
+    let val_set = ImageSet::render(
         cfg,
         tc.data_seed + tc.train_images as u64,
         tc.test_images,
@@ -1015,7 +1030,7 @@ pub fn train(cfg: &SwarmConfig, tc: &CodecTrainConfig, paths: &RunPaths) -> Resu
     )?;
     tracing::info!(
         train = train_set.len(),
-        test = test_set.len(),
+        validation = val_set.len(),
         secs = t_data.elapsed().as_secs_f64(),
         "dataset rendered"
     );
@@ -1055,8 +1070,8 @@ pub fn train(cfg: &SwarmConfig, tc: &CodecTrainConfig, paths: &RunPaths) -> Resu
         // One generator per epoch: a resumed run draws what an uninterrupted one would.
         let mut rng = ChaCha8Rng::seed_from_u64(tc.seed.wrapping_mul(1_000_003) ^ epoch as u64);
         let mut row = trainer.epoch(&train_set, &mut rng, &progress, epoch)?;
-        let ssim = test_ssim(&trainer.codec, tc, &test_set)?;
-        row.test_ssim = ssim
+        let ssim = val_ssim(&trainer.codec, tc, &val_set)?;
+        row.val_ssim = ssim
             .iter()
             .map(|s| format!("{s:.4}"))
             .collect::<Vec<_>>()
@@ -1085,15 +1100,15 @@ pub fn train(cfg: &SwarmConfig, tc: &CodecTrainConfig, paths: &RunPaths) -> Resu
             row.decoder_loss,
             row.policy_std,
             tc.eval_snrs_db,
-            row.test_ssim,
+            row.val_ssim,
             row.seconds
         ));
         rows.push(row);
     }
     progress.finish();
-    let ssim = test_ssim(&trainer.codec, tc, &test_set)?;
+    let ssim = val_ssim(&trainer.codec, tc, &val_set)?;
     let metrics = serde_json::json!({
-        "test_ssim_awgn": tc.eval_snrs_db.iter().zip(&ssim)
+        "val_ssim_awgn": tc.eval_snrs_db.iter().zip(&ssim)
             .map(|(s, v)| serde_json::json!({"snr_db": s, "ssim": v})).collect::<Vec<_>>(),
         "epochs": tc.epochs,
     });
@@ -1246,9 +1261,9 @@ pub fn run(cfg: &SwarmConfig, args: &CodecTrainArgs) -> Result<()> {
         let rows = train(cfg, &tc, &paths)?;
         std::fs::copy(paths.csv(), args.results.join(format!("{name}.csv")))
             .with_context(|| format!("copying {}", paths.csv().display()))?;
-        let last = rows.last().map(|r| r.test_ssim.clone()).unwrap_or_default();
+        let last = rows.last().map(|r| r.val_ssim.clone()).unwrap_or_default();
         let msg = format!(
-            "{name}: {} epochs in {:.0} s; test SSIM (AWGN {:?} dB) {last}; model {}",
+            "{name}: {} epochs in {:.0} s; validation SSIM (AWGN {:?} dB) {last}; model {}",
             rows.len(),
             t0.elapsed().as_secs_f64(),
             tc.eval_snrs_db,
@@ -1462,5 +1477,44 @@ mod tests {
         let out = rx.decode_image(&frame, &mut ch).unwrap();
         assert_eq!(out.pixels.len(), PIXELS);
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Every shipped codec manifest says which seeds trained, chose and scored, as `save`
+    /// writes it for its configuration; the test block follows the validation block.
+    #[test]
+    fn shipped_manifests_say_which_seeds_chose_and_which_scored() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/codec");
+        let mut seen = 0;
+        for codec in ["semantic", "mse"] {
+            for file in ["encoder", "decoder-0", "decoder-1", "decoder-2"] {
+                let path = root.join(codec).join(format!("{file}.json"));
+                let m: serde_json::Value =
+                    serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+                let t = &m["training"];
+                let c = &t["config"];
+                let at = |k: &str| c[k].as_u64().unwrap();
+                let val_first = at("data_seed") + at("train_images");
+                let test_first = val_first + at("test_images");
+                let seeds = |k: &str| serde_json::from_value::<[u64; 2]>(t[k].clone()).unwrap();
+                assert_eq!(
+                    seeds("train_seeds"),
+                    [at("data_seed"), val_first],
+                    "{path:?}"
+                );
+                assert_eq!(
+                    seeds("validation_seeds"),
+                    [val_first, test_first],
+                    "{path:?}"
+                );
+                assert_eq!(
+                    seeds("test_seeds"),
+                    [test_first, test_first + at("test_images")],
+                    "{path:?}"
+                );
+                assert_eq!(t["selection"], CODEC_SELECTION, "{path:?}");
+                seen += 1;
+            }
+        }
+        assert_eq!(seen, 8);
     }
 }

@@ -111,11 +111,11 @@ pub fn evaluate(cfg: &SwarmConfig, args: &BeliefEvalArgs) -> Result<Vec<BeliefRo
     // The follower's own finder (the detector folded for inference, as deployed).
     let finder = ObstacleFinder::from_config(cfg)?;
     let footprint = Footprint::new(Vector2::zeros(), cfg.arena.half_size);
-    // The held-out scenes of the shipped detector's own training run.
+    // The test scenes of the shipped detector's own training run (it chose on others).
     let manifest = DetectorManifest::read(Path::new(&cfg.extraction.detector))?;
     let targs: DetectorTrainArgs = serde_json::from_value(manifest.training["args"].clone())
         .unwrap_or_else(|_| DetectorTrainArgs::defaults());
-    let (_, test_first) = targs.seed_ranges();
+    let test_first = targs.scene_seeds().test;
     let fd = cfg.extraction.fusion_distance;
     let mut rows = Vec::new();
     for (layout, wall_fraction) in [("scattered", 0.0), ("walls", 1.0)] {

@@ -3,7 +3,8 @@
 //!
 //! Data: each scenario seed gives a scene (the leader's semantic image, noise-free, and the
 //! obstacles' boxes from the world's scenario: the circle's bounding square). Train and test
-//! seeds are disjoint ranges recorded in the manifest. A training sample is a scene under a
+//! seeds, validation seeds and test seeds are disjoint ranges ([`SceneSeeds`]) recorded in
+//! the manifest. A training sample is a scene under a
 //! condition drawn afresh every epoch (so the channel noise never repeats): the noise-free
 //! original with probability `clean_fraction`, otherwise the reconstruction after one
 //! channel use (AWGN or Rayleigh, SNR uniform in `[snr_min, snr_max]`), and with probability
@@ -12,16 +13,19 @@
 //! or the semantic codec's). No geometric augmentation: the generator draws unlimited fresh
 //! scenes from the deployment distribution, so flips or mosaics would add nothing it cannot.
 //!
-//! Test: every condition of `test_conditions` on the same test scenes, noise fixed by seed,
-//! evaluated after every epoch: precision and recall at the deployment score threshold
-//! (IoU 0.5), COCO mAP@0.5 and mAP@0.5:0.95 ([`follower::detector::metrics`]).
+//! Validation: every condition of `val_conditions` on the same validation scenes, noise
+//! fixed by seed, evaluated after every epoch: precision and recall at the deployment score
+//! threshold (IoU 0.5), COCO mAP@0.5 and mAP@0.5:0.95 ([`follower::detector::metrics`]).
+//! The validation scenes choose the shipped epoch and the deployment score threshold; the
+//! test scenes are never generated here: only `swarm eval detector` and `swarm eval belief`
+//! score them, once the choice is made.
 //!
 //! Optimiser: AdamW (beta1 0.937 = YOLOv5's momentum, weight decay on convolution weights
 //! only, as YOLOv5 groups it), linear warm-up, YOLOv5's linear decay to `lrf lr`, gradient
 //! norm clipped at 10; YOLOv5's moving average of the weights ([`Ema`]) is what is evaluated
 //! and shipped. Every epoch writes a checkpoint (weights, their average, optimiser moments,
 //! state); the same command resumes. The best epoch by YOLOv5's fitness (0.1 mAP@0.5 + 0.9
-//! mAP@0.5:0.95, averaged over the test conditions) is shipped as
+//! mAP@0.5:0.95, averaged over the validation conditions) is shipped as
 //! `<out>/<name>.safetensors` + `.json`.
 
 use crate::csv::append_csv;
@@ -284,6 +288,21 @@ pub fn observe(
     Ok(img)
 }
 
+/// The first scenario seeds of a training run's three disjoint scene sets, each as long as
+/// its count (`train_images`, `val_images`; the test set: `swarm eval detector
+/// --test-images`). The ranges are 2.5 million seeds apart, far more than any set.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SceneSeeds {
+    /// What the network learns from.
+    pub train: u64,
+    /// What chooses: the shipped epoch (fitness after every epoch) and the deployment score
+    /// threshold.
+    pub validation: u64,
+    /// What scores, after the choice: `swarm eval detector` and `swarm eval belief`. The
+    /// training never generates these scenes.
+    pub test: u64,
+}
+
 /// Every setting of `swarm train detector`; recorded in the manifest.
 #[derive(clap::Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DetectorTrainArgs {
@@ -298,9 +317,11 @@ pub struct DetectorTrainArgs {
     /// 10 dB, with 8000 0.90 / 0.97 / 0.98 (docs/experiments/detector.md).
     #[arg(long, default_value_t = 8000)]
     pub train_images: usize,
-    /// Test scenes (each evaluated under every test condition).
+    /// Validation scenes (each evaluated under every validation condition after every
+    /// epoch; they choose the epoch and the score threshold).
     #[arg(long, default_value_t = 300)]
-    pub test_images: usize,
+    #[serde(alias = "test_images")]
+    pub val_images: usize,
     /// Batch size.
     #[arg(long, default_value_t = 32)]
     pub batch: usize,
@@ -359,13 +380,14 @@ pub struct DetectorTrainArgs {
     pub sensor_sigma: f64,
     #[arg(long, default_value_t = 6)]
     pub sensor_specks: usize,
-    /// Test conditions (see `Condition::parse`).
+    /// Validation conditions (see `Condition::parse`).
     #[arg(
         long,
         value_delimiter = ',',
         default_value = "clean,awgn-0db,awgn-5db,awgn-10db,rayleigh-5db,clean-sensor,awgn-5db-sensor"
     )]
-    pub test_conditions: Vec<String>,
+    #[serde(alias = "test_conditions")]
+    pub val_conditions: Vec<String>,
     /// Channel widths at strides 2, 4, 8, 16.
     #[arg(long, value_delimiter = ',', default_value = "16,32,64,128")]
     pub widths: Vec<usize>,
@@ -410,13 +432,17 @@ impl DetectorTrainArgs {
         Wrap::parse_from(["detector"]).a
     }
 
-    /// First train and test scene seeds.
-    pub fn seed_ranges(&self) -> (u64, u64) {
+    /// The first seeds of the three scene sets.
+    pub fn scene_seeds(&self) -> SceneSeeds {
         let base = self
             .seed
             .wrapping_mul(10_000_000)
             .wrapping_add(1_000_000_000);
-        (base, base + 5_000_000)
+        SceneSeeds {
+            train: base,
+            validation: base + 7_500_000,
+            test: base + 5_000_000,
+        }
     }
 
     /// The network of these arguments.
@@ -451,7 +477,7 @@ impl DetectorTrainArgs {
         anyhow::ensure!(self.epochs > 0, "--epochs must be >= 1");
         anyhow::ensure!(self.batch > 0, "--batch must be >= 1");
         anyhow::ensure!(self.train_images > 0, "--train-images must be >= 1");
-        anyhow::ensure!(self.test_images > 0, "--test-images must be >= 1");
+        anyhow::ensure!(self.val_images > 0, "--val-images must be >= 1");
         anyhow::ensure!(
             (0.0..=1.0).contains(&self.wall_fraction),
             "--wall-fraction must be in [0, 1], got {}",
@@ -485,8 +511,8 @@ impl DetectorTrainArgs {
             self.sensor_sigma.is_finite() && self.sensor_sigma >= 0.0,
             "--sensor-sigma must be >= 0"
         );
-        for c in &self.test_conditions {
-            Condition::parse(c).with_context(|| "--test-conditions".to_string())?;
+        for c in &self.val_conditions {
+            Condition::parse(c).with_context(|| "--val-conditions".to_string())?;
         }
         self.detector_config()?;
         Ok(())
@@ -746,8 +772,8 @@ pub fn train_step(
     Ok(loss)
 }
 
-/// Test images of one condition, noise fixed by the scene seed.
-pub fn test_images(
+/// The images of `scenes` under one condition, noise fixed by the scene seed.
+pub fn images_under(
     scenes: &[Scene],
     cond: &Condition,
     recon: &mut Reconstruct,
@@ -842,6 +868,10 @@ struct TrainState {
     /// of another codec must not be resumed as if it were this one's.
     #[serde(default)]
     reconstruction: Option<String>,
+    /// Which scenes chose the best epoch ([`SELECTED_ON`]); none in checkpoints written
+    /// before the validation split.
+    #[serde(default)]
+    selected_on: Option<String>,
 }
 
 /// Header of the per-epoch CSV (one row per epoch and test condition).
@@ -896,7 +926,7 @@ pub fn metrics_by_layout(
 pub struct TrainOutcome {
     /// The shipped stem (`<out>/<name>`).
     pub stem: PathBuf,
-    /// Best epoch's metrics per test condition.
+    /// Best epoch's metrics per validation condition.
     pub best: Vec<ConditionMetrics>,
     /// Mean training loss (box + obj + cls) of each epoch run in this call.
     pub epoch_losses: Vec<f64>,
@@ -913,37 +943,37 @@ pub fn train(
     args.check()?;
     let config = args.detector_config()?;
     let noise = args.sensor_noise();
-    let (train_first, test_first) = args.seed_ranges();
+    let seeds = args.scene_seeds();
     let t_data = Instant::now();
     let train_scenes = scenes(
         cfg,
-        train_first,
+        seeds.train,
         args.train_images,
         (args.min_obstacles, args.max_obstacles),
         args.wall_fraction,
     )?;
-    let test_scenes = scenes(
+    let val_scenes = scenes(
         cfg,
-        test_first,
-        args.test_images,
+        seeds.validation,
+        args.val_images,
         (args.min_obstacles, args.max_obstacles),
         args.wall_fraction,
     )?;
     let conditions: Vec<Condition> = args
-        .test_conditions
+        .val_conditions
         .iter()
         .map(|c| Condition::parse(c))
         .collect::<Result<_>>()?;
-    let tests: Vec<(String, Vec<GrayImage>)> = conditions
+    let validation: Vec<(String, Vec<GrayImage>)> = conditions
         .iter()
-        .map(|c| Ok((c.name(), test_images(&test_scenes, c, recon, &noise)?)))
+        .map(|c| Ok((c.name(), images_under(&val_scenes, c, recon, &noise)?)))
         .collect::<Result<_>>()?;
     progress.println(&format!(
-        "detector {}: {} train / {} test scenes, {} test conditions, data in {:.1} s",
+        "detector {}: {} train / {} validation scenes, {} validation conditions, data in {:.1} s",
         args.name,
         train_scenes.len(),
-        test_scenes.len(),
-        tests.len(),
+        val_scenes.len(),
+        validation.len(),
         t_data.elapsed().as_secs_f64()
     ));
 
@@ -966,6 +996,7 @@ pub fn train(
         best_metrics: Vec::new(),
         args: args.clone(),
         reconstruction: Some(recon_id.to_string()),
+        selected_on: Some(SELECTED_ON.to_string()),
     };
     if !args.fresh && state_path.exists() {
         let st: TrainState = serde_json::from_str(
@@ -976,6 +1007,13 @@ pub fn train(
         if st.args.detector_config()? != config {
             bail!(
                 "{}: the checkpoint is of another network (--widths, --strides); use --fresh",
+                state_path.display()
+            );
+        }
+        if st.selected_on.as_deref() != Some(SELECTED_ON) {
+            bail!(
+                "{}: the checkpoint chose its best epoch on the test scenes (trained before \
+                 the validation split); use --fresh",
                 state_path.display()
             );
         }
@@ -1007,6 +1045,7 @@ pub fn train(
         state = TrainState {
             args: args.clone(),
             reconstruction: Some(recon_id.to_string()),
+            selected_on: Some(SELECTED_ON.to_string()),
             ..st
         };
     } else if csv.exists() {
@@ -1070,11 +1109,11 @@ pub fn train(
         let mut rows = Vec::new();
         let mut csv_rows = Vec::new();
         let evaluated = ema.as_ref().map_or(&det, |e| &e.det);
-        for (name, images) in &tests {
+        for (name, images) in &validation {
             let (map, deployed) = detect_all(evaluated, images)?;
-            let all = metrics_of(name, &test_scenes, &map, &deployed);
+            let all = metrics_of(name, &val_scenes, &map, &deployed);
             csv_rows.push(("all", all.clone()));
-            csv_rows.extend(metrics_by_layout(name, &test_scenes, &map, &deployed));
+            csv_rows.extend(metrics_by_layout(name, &val_scenes, &map, &deployed));
             rows.push(all);
         }
         for (layout, r) in &csv_rows {
@@ -1111,12 +1150,11 @@ pub fn train(
             state.best_fitness = fitness;
             state.best_epoch = Some(epoch);
             state.best_metrics = rows.clone();
-            evaluated.save(&best_stem, &manifest(args, &state, train_first, test_first))?;
+            evaluated.save(&best_stem, &manifest(args, &state))?;
         }
-        det.save(&last, &manifest(args, &state, train_first, test_first))?;
+        det.save(&last, &manifest(args, &state))?;
         if let Some(e) = &ema {
-            e.det
-                .save(&last_ema, &manifest(args, &state, train_first, test_first))?;
+            e.det.save(&last_ema, &manifest(args, &state))?;
         }
         opt.save(&opt_path)?;
         std::fs::write(&state_path, serde_json::to_string_pretty(&state)?)
@@ -1125,21 +1163,12 @@ pub fn train(
     let (mut best, _) =
         Detector::load(&best_stem).with_context(|| format!("{}", best_stem.display()))?;
     // The deployment threshold: the score of maximal F1 (YOLOv5 reports P and R there) on
-    // validation scenes of their own seed range, under the test conditions pooled.
-    let val_first = test_first + 2_500_000;
-    let val_scenes = scenes(
-        cfg,
-        val_first,
-        args.test_images,
-        (args.min_obstacles, args.max_obstacles),
-        args.wall_fraction,
-    )?;
+    // the validation scenes, under the validation conditions pooled.
     let mut val = Vec::new();
-    for c in &conditions {
-        let images = test_images(&val_scenes, c, recon, &noise)?;
+    for (_, images) in &validation {
         let mut params = best.params;
         params.conf = 0.001;
-        for (s, img) in val_scenes.iter().zip(&images) {
+        for (s, img) in val_scenes.iter().zip(images) {
             val.push(EvalImage {
                 gt: s.boxes.clone(),
                 dets: best.detect_batch_with(&[img], &params)?.remove(0),
@@ -1156,15 +1185,15 @@ pub fn train(
         counts.recall()
     ));
     let stem = args.out.join(&args.name);
-    let mut m = manifest(args, &state, train_first, test_first);
+    let mut m = manifest(args, &state);
     m.metrics["deployment"] = serde_json::json!({
         "conf": conf,
         "iou": best.params.iou,
         "f1": f1(&counts),
         "precision": counts.precision(),
         "recall": counts.recall(),
-        "validation_scene_seeds": [val_first, val_first + args.test_images as u64],
-        "conditions": args.test_conditions,
+        "chosen_on": "validation_scene_seeds",
+        "conditions": args.val_conditions,
     });
     best.save(&stem, &m)?;
     Ok(TrainOutcome {
@@ -1200,17 +1229,28 @@ pub fn best_f1_conf(images: &[EvalImage]) -> (f64, Counts) {
     best
 }
 
-fn manifest(
-    args: &DetectorTrainArgs,
-    state: &TrainState,
-    train_first: u64,
-    test_first: u64,
-) -> DetectorManifest {
+/// What `TrainState::selected_on` says of a run that chooses on validation scenes; older
+/// checkpoints (no such field) chose on the test scenes and are not resumed.
+const SELECTED_ON: &str = "validation";
+
+fn manifest(args: &DetectorTrainArgs, state: &TrainState) -> DetectorManifest {
+    let seeds = args.scene_seeds();
     let mut m = DetectorManifest::new(args.detector_config().unwrap_or_default());
+    let mut recorded = serde_json::to_value(args).unwrap_or_default();
+    for key in ["out", "work", "results"] {
+        if let Some(v) = recorded.get_mut(key) {
+            *v = crate::manifest::repo_relative_json(v);
+        }
+    }
     m.training = serde_json::json!({
-        "args": args,
-        "train_scene_seeds": [train_first, train_first + args.train_images as u64],
-        "test_scene_seeds": [test_first, test_first + args.test_images as u64],
+        "args": recorded,
+        "train_scene_seeds": [seeds.train, seeds.train + args.train_images as u64],
+        "validation_scene_seeds": [seeds.validation, seeds.validation + args.val_images as u64],
+        "test_scene_seeds_first": seeds.test,
+        "selection": "the epoch of best YOLOv5 fitness and the deployment score threshold, both on \
+                      validation_scene_seeds; the test scenes (from test_scene_seeds_first, \
+                      as many as `swarm eval detector --test-images`) are scored only by \
+                      `swarm eval detector` and `swarm eval belief`",
         "loss": LossConfig::yolov5(&m.config),
         "reconstruction": state.reconstruction.as_deref().unwrap_or(&args.scheme),
     });
@@ -1219,7 +1259,7 @@ fn manifest(
         "epochs_done": state.epochs_done,
         "steps": state.steps,
         "fitness": state.best_fitness,
-        "test": state.best_metrics,
+        "validation": state.best_metrics,
     });
     m
 }
@@ -1496,9 +1536,9 @@ mod tests {
         let args = DetectorTrainArgs {
             epochs: 1,
             train_images: 4,
-            test_images: 2,
+            val_images: 2,
             batch: 2,
-            test_conditions: vec!["clean".into(), "awgn-m2db-sensor".into()],
+            val_conditions: vec!["clean".into(), "awgn-m2db-sensor".into()],
             out: dir.join("models"),
             work: dir.join("work"),
             results: dir.join("results"),
@@ -1567,54 +1607,61 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
-    /// A short real training and its evaluation (about 1.5 minutes on 2 cores): `cargo test
-    /// -p launch --lib smoke_training -- --ignored --nocapture` prints the step time, the
-    /// test metrics and the comparison table (`SMOKE_STEPS` per epoch, default 100;
-    /// `SMOKE_KEEP=1` keeps the files).
+    /// A short real training learns: on the raw scheme's images (no codec: the test is
+    /// about the trainer), four epochs of 40 steps lower the loss and lift clean validation
+    /// mAP@0.5 from nothing (the initial network finds no obstacle) to a useful level; the
+    /// evaluation of the result then runs on test scenes the training never generated.
+    /// `cargo test -p lab --lib a_short_training_learns -- --nocapture` prints the numbers.
     #[test]
-    #[ignore]
-    fn smoke_training() {
+    fn a_short_training_learns_to_find_obstacles() {
         nn::set_threads(2).unwrap();
         let cfg = SwarmConfig::default_config();
-        let dir = std::env::temp_dir().join(format!("smoke-detector-{}", std::process::id()));
+        let dir = std::env::temp_dir().join(format!("short-detector-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        let steps: usize = std::env::var("SMOKE_STEPS")
-            .ok()
-            .and_then(|s| s.parse().ok())
-            .unwrap_or(100);
         let args = DetectorTrainArgs {
-            epochs: 2,
-            train_images: 3200,
-            test_images: 100,
-            steps_per_epoch: Some(steps),
-            warmup_steps: 20,
-            test_conditions: vec!["clean".into(), "awgn-5db".into(), "awgn-5db-sensor".into()],
+            epochs: 4,
+            train_images: 640,
+            val_images: 40,
+            batch: 16,
+            warmup_steps: 10,
+            lr: 3e-3,
+            val_conditions: vec!["clean".into()],
             out: dir.join("models"),
             work: dir.join("work"),
             results: dir.join("results"),
             ..DetectorTrainArgs::defaults()
         };
         let progress = Progress::new(0);
-        let t0 = Instant::now();
-        let out = nn::install(|| train(&args, &cfg, &mut raw_reconstruction(), "raw", &progress))
-            .unwrap();
+        let mut recon = raw_reconstruction();
+        let untrained = {
+            let det = Detector::new(args.detector_config().unwrap(), args.seed).unwrap();
+            let seeds = args.scene_seeds();
+            let val = scenes(&cfg, seeds.validation, 40, (0, 8), 0.5).unwrap();
+            let imgs =
+                images_under(&val, &Condition::CLEAN, &mut recon, &args.sensor_noise()).unwrap();
+            let (map, dep) = detect_all(&det, &imgs).unwrap();
+            metrics_of("clean", &val, &map, &dep).map50
+        };
+        let out = nn::install(|| train(&args, &cfg, &mut recon, "raw", &progress)).unwrap();
         println!(
-            "{} steps of batch {} in {:.1} s; losses {:?}",
-            2 * steps,
-            args.batch,
-            t0.elapsed().as_secs_f64(),
+            "losses {:?}; untrained mAP@0.5 {untrained:.3}; trained {:?}",
+            out.epoch_losses, out.best
+        );
+        assert!(
+            out.epoch_losses[3] < out.epoch_losses[0],
+            "{:?}",
             out.epoch_losses
         );
-        for r in &out.best {
-            println!("{r:?}");
-        }
-        // The evaluation of the result: comparison table and position errors.
+        let trained = out.best[0].map50;
+        assert!(untrained < 0.05, "untrained mAP@0.5 {untrained}");
+        assert!(trained > SHORT_TRAINING_MAP50, "trained mAP@0.5 {trained}");
         let eval = crate::detector::eval::DetectorEvalArgs {
             detector: out.stem.clone(),
-            training_csv: dir.join("results/detector.csv"),
-            test_images: 100,
-            conditions: vec!["clean".into(), "awgn-0db".into(), "awgn-5db".into()],
-            snr_db: vec![-2.0, 0.0, 5.0, 10.0],
+            // Figures 11 and 12 need the full validation conditions: not drawn here.
+            training_csv: dir.join("no-such-training.csv"),
+            test_images: 20,
+            conditions: vec!["clean".into()],
+            snr_db: vec![10.0],
             match_radius: 0.5,
             conf: None,
             scheme: None,
@@ -1622,21 +1669,64 @@ mod tests {
             threads: 2,
             out: dir.join("eval"),
         };
-        let (summary, table) =
+        let (summary, _) =
             nn::install(|| crate::detector::eval::evaluate(&eval, &cfg, &mut raw_reconstruction()))
                 .unwrap();
-        for l in table {
-            println!("{l}");
+        assert_eq!(summary.test_scene_seeds[0], args.scene_seeds().test);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// What four short epochs must reach on clean validation scenes (measured 0.891; the
+    /// seeds fix the data, the margin is for arithmetic that differs between machines).
+    const SHORT_TRAINING_MAP50: f64 = 0.6;
+
+    /// The state of a run that has trained nothing yet.
+    fn fresh_state(args: &DetectorTrainArgs) -> TrainState {
+        TrainState {
+            epochs_done: 0,
+            steps: 0,
+            best_fitness: 0.0,
+            best_epoch: None,
+            best_metrics: Vec::new(),
+            args: args.clone(),
+            reconstruction: None,
+            selected_on: Some(SELECTED_ON.into()),
         }
-        for p in &summary.positions {
-            println!(
-                "{} {}: matched {}/{}, false {}, mean {:.3} m, p95 {:.3} m",
-                p.method, p.condition, p.matched, p.obstacles, p.false_estimates, p.mean_m, p.p95_m
-            );
+    }
+
+    #[test]
+    fn the_three_scene_sets_are_disjoint() {
+        let args = DetectorTrainArgs::defaults();
+        let s = args.scene_seeds();
+        let sets = [
+            (s.train, args.train_images as u64),
+            (s.validation, args.val_images as u64),
+            (s.test, 1_000_000),
+        ];
+        for (i, a) in sets.iter().enumerate() {
+            for b in &sets[i + 1..] {
+                assert!(a.0 + a.1 <= b.0 || b.0 + b.1 <= a.0, "{a:?} overlaps {b:?}");
+            }
         }
-        println!("files in {}", dir.display());
-        if std::env::var_os("SMOKE_KEEP").is_none() {
-            let _ = std::fs::remove_dir_all(&dir);
-        }
+        // The manifest records them, and chooses on validation only.
+        let m = manifest(&args, &fresh_state(&args));
+        assert_eq!(m.training["validation_scene_seeds"][0], s.validation);
+        assert_eq!(m.training["test_scene_seeds_first"], s.test);
+        assert!(m.metrics.get("test").is_none());
+    }
+
+    #[test]
+    fn recorded_paths_are_repository_relative() {
+        let cwd = std::env::current_dir().unwrap();
+        let args = DetectorTrainArgs {
+            out: cwd.join("models/detector"),
+            work: PathBuf::from("/somewhere/else/work"),
+            ..DetectorTrainArgs::defaults()
+        };
+        let m = manifest(&args, &fresh_state(&args));
+        assert_eq!(m.training["args"]["out"], "models/detector");
+        assert_eq!(m.training["args"]["work"], serde_json::Value::Null);
+        assert_eq!(m.training["args"]["results"], "results/detector/training");
+        assert!(crate::manifest::absolute_paths(&serde_json::to_value(&m).unwrap()).is_empty());
     }
 }

@@ -455,11 +455,32 @@ pub fn save_policy(
         hidden: follower::policy::HIDDEN,
         accel_scale,
         actor: follower::policy::ACTOR_VERSION.into(),
-        training: serde_json::to_value(tc)?,
+        training: training_record(tc)?,
         metrics,
     };
     policy::save(vm, &manifest, stem)?;
     Ok(())
+}
+
+/// What a policy manifest records of its training: the configuration and which scenario
+/// seeds trained, chose and scored (`seeds`).
+pub fn training_record(tc: &PolicyTrainConfig) -> Result<serde_json::Value> {
+    let mut t = serde_json::to_value(tc)?;
+    t["seeds"] = serde_json::json!({
+        "trained_on": "rollout scenarios from (seed * 1000 + N) * 7919 + k * 1000003 upwards \
+                       (teacher size N, stage k) and distillation's from seed * 31 + N + 500 \
+                       upwards, all below 100000000",
+        "chosen_on": "no checkpoint choice: each stage's last iteration and the last \
+                      distillation epoch are shipped; the recipe (docs/experiments/formation.md) \
+                      was chosen with `swarm eval formation --seed-set development` (episode \
+                      seeds from 2000000000) and `swarm eval stress --seed-set development` \
+                      (from 3000000000)",
+        "reported": "metrics.evaluation_20_episodes: 20 episodes per size from seed + 90000 + N \
+                     (nothing is chosen on them)",
+        "scored_on": "`swarm eval formation` (--seed-set test: episode seeds from 2200000000) \
+                      and `swarm eval stress` (--seed-set test: from 3200000000)",
+    });
+    Ok(t)
 }
 
 /// Trains every teacher and the hybrid for `source`; writes them under `out/<source>/`.
@@ -920,5 +941,32 @@ mod tests {
                 .count(),
             lines
         );
+    }
+
+    /// Every shipped policy manifest says which seeds trained, chose and scored, as
+    /// `save_policy` writes it.
+    #[test]
+    fn shipped_manifests_say_which_seeds_chose_and_which_scored() {
+        let want = training_record(&PolicyTrainConfig::default()).unwrap()["seeds"].clone();
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/policy");
+        let mut seen = 0;
+        for source in ["semantic", "decaf"] {
+            for kind in [
+                "hybrid",
+                "teacher-3",
+                "teacher-4",
+                "teacher-5",
+                "teacher-6",
+                "teacher-7",
+                "teacher-8",
+            ] {
+                let path = root.join(source).join(format!("{kind}.json"));
+                let m: serde_json::Value =
+                    serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+                assert_eq!(m["training"]["seeds"], want, "{path:?}");
+                seen += 1;
+            }
+        }
+        assert_eq!(seen, 14);
     }
 }

@@ -2,7 +2,6 @@
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use ipc_types::SwarmConfig;
 use std::path::PathBuf;
 use tracing::info;
 
@@ -34,9 +33,10 @@ enum Cmd {
     },
     /// Replay a JSON-lines action log and write JSON-lines states.
     Replay {
-        /// Configuration file.
-        #[arg(long, default_value = "config/default.toml")]
-        config: PathBuf,
+        /// The configuration: `--config FILE` (repeatable) and `--set KEY=VALUE` over the
+        /// built-in defaults.
+        #[command(flatten)]
+        config: ipc_types::config::ConfigArgs,
         /// Scenario seed.
         #[arg(long)]
         seed: u64,
@@ -122,7 +122,7 @@ fn run() -> Result<()> {
             actions,
             out,
         } => {
-            let cfg = SwarmConfig::load(&config)?;
+            let cfg = config.load()?;
             let input = std::fs::File::open(&actions)
                 .with_context(|| format!("opening the action log {}", actions.display()))?;
             let output = std::fs::File::create(&out)
