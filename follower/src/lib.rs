@@ -13,12 +13,14 @@
 //! - [`controller`]: the classical formation + obstacle-avoidance controller.
 //! - [`observation`]: the formation policy's input vector.
 //! - [`policy`]: the learned formation policy (MAPPO actor) and its weight files.
+//! - [`masia`]: the MASIA (MAPPO port) baseline: peer messages, attention aggregator, actor.
 //! - [`route`]: the shortest way to the slot around the known obstacles (navigation input).
 //! - [`safety`]: the safety layer every action passes before it is published.
 //! - [`agent`]: the follower's loop over iceoryx2.
 //!
 //! Invariant: a follower never reads another follower's state except through the sensor
-//! model's observation radius; the world's ground truth enters only through [`sensor`].
+//! model's observation radius or, under MASIA, the messages the others chose to send; the
+//! world's ground truth enters only through [`sensor`].
 
 pub mod agent;
 pub mod channel;
@@ -28,6 +30,7 @@ pub mod delivery;
 pub mod detector;
 pub mod digital;
 pub mod extract;
+pub mod masia;
 pub mod observation;
 pub mod policy;
 pub mod route;

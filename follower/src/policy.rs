@@ -119,7 +119,7 @@ impl Part {
 /// it. Measured before this clip (teacher 6, 200 episodes): at every contact the formation
 /// part's mean had norm 1.8-2.4 pointing at the obstacle, so a sideways correction of 0.7
 /// turned the executed action by less than 20 degrees.
-fn clip_unit_norm(v: &Tensor) -> candle_core::Result<Tensor> {
+pub(crate) fn clip_unit_norm(v: &Tensor) -> candle_core::Result<Tensor> {
     let norm = (v.sqr()?.sum_keepdim(1)? + 1e-12)?.sqrt()?;
     v.broadcast_div(&norm.maximum(1.0)?)
 }
@@ -315,15 +315,7 @@ pub fn save(varmap: &VarMap, manifest: &PolicyManifest, stem: &Path) -> Result<(
 /// Loads a policy saved by [`save`], checking the manifest against this build.
 pub fn load(stem: &Path) -> Result<(FormationPolicy, PolicyManifest, VarMap), PolicyError> {
     let (w, m) = policy_paths(stem);
-    let text = std::fs::read_to_string(&m).map_err(|e| PolicyError::Manifest {
-        path: m.display().to_string(),
-        detail: e.to_string(),
-    })?;
-    let manifest: PolicyManifest =
-        serde_json::from_str(&text).map_err(|e| PolicyError::Manifest {
-            path: m.display().to_string(),
-            detail: e.to_string(),
-        })?;
+    let manifest = read_manifest(&m)?;
     if manifest.actor != ACTOR_VERSION {
         return Err(PolicyError::Incompatible {
             path: m.display().to_string(),
@@ -338,13 +330,7 @@ pub fn load(stem: &Path) -> Result<(FormationPolicy, PolicyManifest, VarMap), Po
             expected: format!("obs_dim {OBS_DIM} hidden {HIDDEN}"),
         });
     }
-    if !(manifest.accel_scale.is_finite() && manifest.accel_scale > 0.0) {
-        return Err(PolicyError::Incompatible {
-            path: m.display().to_string(),
-            what: format!("accel_scale {}", manifest.accel_scale),
-            expected: "a finite accel_scale > 0".into(),
-        });
-    }
+    check_accel_scale(&manifest, &m)?;
     let mut varmap = VarMap::new();
     let policy = FormationPolicy::new(
         VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu),
@@ -355,6 +341,31 @@ pub fn load(stem: &Path) -> Result<(FormationPolicy, PolicyManifest, VarMap), Po
         detail: e.to_string(),
     })?;
     Ok((policy, manifest, varmap))
+}
+
+/// Reads and parses a policy manifest.
+pub(crate) fn read_manifest(m: &Path) -> Result<PolicyManifest, PolicyError> {
+    let text = std::fs::read_to_string(m).map_err(|e| PolicyError::Manifest {
+        path: m.display().to_string(),
+        detail: e.to_string(),
+    })?;
+    serde_json::from_str(&text).map_err(|e| PolicyError::Manifest {
+        path: m.display().to_string(),
+        detail: e.to_string(),
+    })
+}
+
+/// A manifest's action scale must be a finite positive number.
+pub(crate) fn check_accel_scale(manifest: &PolicyManifest, m: &Path) -> Result<(), PolicyError> {
+    if manifest.accel_scale.is_finite() && manifest.accel_scale > 0.0 {
+        Ok(())
+    } else {
+        Err(PolicyError::Incompatible {
+            path: m.display().to_string(),
+            what: format!("accel_scale {}", manifest.accel_scale),
+            expected: "a finite accel_scale > 0".into(),
+        })
+    }
 }
 
 #[cfg(test)]

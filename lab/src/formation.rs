@@ -16,6 +16,7 @@ use candle_core::{Device, Tensor};
 use follower::channel::Channel;
 use follower::controller::ClassicalController;
 use follower::extract::ObstacleFinder;
+use follower::masia::{self, MasiaMemory, MasiaPolicy, MAX_SLOTS, MESSAGE_DIM};
 use follower::observation::{self, OBS_DIM};
 use follower::policy::FormationPolicy;
 use follower::safety::SafetyLayer;
@@ -54,7 +55,46 @@ pub enum Method {
     /// The classical controller with local obstacles only (the stress runs beyond the
     /// paper's sizes, where decoding for every follower would dominate the cost).
     ClassicalLocal,
+    /// MASIA (MAPPO port): local obstacles, peer messages over this radio.
+    Masia(Radio),
 }
+
+/// The peer-message link MASIA flies with in an evaluation: the training's (and the
+/// official code's) is [`Radio::IDEAL`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Radio {
+    /// Probability that one message does not reach one receiver (independent per sender,
+    /// receiver and tick).
+    pub loss: f64,
+    /// Largest sender-receiver distance (m) a message crosses; infinity: unlimited.
+    pub range_m: f64,
+}
+
+impl Radio {
+    /// Every message arrives.
+    pub const IDEAL: Radio = Radio {
+        loss: 0.0,
+        range_m: f64::INFINITY,
+    };
+
+    /// "loss 10%, range 2 m" (empty for the ideal link).
+    pub fn label(self) -> String {
+        let mut parts = Vec::new();
+        if self.loss > 0.0 {
+            parts.push(format!("loss {:.0}%", 100.0 * self.loss));
+        }
+        if self.range_m.is_finite() {
+            parts.push(format!("range {} m", self.range_m));
+        }
+        parts.join(", ")
+    }
+}
+
+/// Where `swarm train policy --method masia` writes the MASIA policy.
+pub const DEFAULT_MASIA: &str = "models/policy/masia/masia";
+
+/// MASIA's name in every table and figure.
+pub const MASIA_NAME: &str = "MASIA (MAPPO port)";
 
 impl Method {
     /// Name in CSVs and legends.
@@ -64,20 +104,22 @@ impl Method {
             Method::SemanticBc(_) => "SemanticBC-DecAF".into(),
             Method::Classical(_) => "classical".into(),
             Method::ClassicalLocal => "classical (local)".into(),
+            Method::Masia(radio) if radio == Radio::IDEAL => MASIA_NAME.into(),
+            Method::Masia(radio) => format!("{MASIA_NAME}, {}", radio.label()),
         }
     }
 
     /// SNR of the broadcast, if used.
     pub fn snr(self) -> Option<f64> {
         match self {
-            Method::DecAf | Method::ClassicalLocal => None,
+            Method::DecAf | Method::ClassicalLocal | Method::Masia(_) => None,
             Method::SemanticBc(s) | Method::Classical(s) => Some(s),
         }
     }
 }
 
 /// One episode's outcome: everything that happened, contacts of both kinds included.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Episode {
     /// First tick in formation.
     pub formed_at: Option<u64>,
@@ -106,6 +148,14 @@ pub struct Episode {
     pub dropped_frames: u64,
     /// Frames the followers decoded.
     pub decoded_frames: u64,
+    /// With removals: per removal, the ticks until the smaller swarm was in formation again
+    /// (`None`: not before the next removal or the end).
+    pub reform_ticks: Vec<Option<u64>>,
+    /// MASIA: peer messages sent (one per live follower and tick) and received (over every
+    /// receiver; a receiver's own message not counted).
+    pub messages_sent: u64,
+    /// See `messages_sent`.
+    pub messages_received: u64,
 }
 /// The deciders, shared across episodes.
 pub struct Deciders<'a> {
@@ -115,6 +165,8 @@ pub struct Deciders<'a> {
     pub semantic: &'a FormationPolicy,
     /// The classical baseline.
     pub classical: ClassicalController,
+    /// MASIA (MAPPO port), when evaluated.
+    pub masia: Option<&'a MasiaPolicy>,
 }
 
 /// Runs one episode. `removal_every` > 0 removes a random live follower every so many ticks
@@ -138,7 +190,10 @@ pub fn run_episode(
 ) -> Result<(Episode, Vec<f64>)> {
     let sc = Scenario::generate(cfg, seed, n)?;
     let mut sim = Sim::new(cfg, sc);
+    // Removals draw from `rng`, the estimate noise from its own generator: the removal
+    // sequence of a seed is then the same for every method, so the re-form ticks pair.
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xE7A1);
+    let mut noise_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0015_E000);
     let noise = Normal::new(0.0, estimate_noise_m.max(1e-12))?;
     // The leader's frame: obstacles are static, so one rendering per episode is what every
     // tick would show (the follower markers are removed by the mask extraction anyway).
@@ -181,10 +236,20 @@ pub fn run_episode(
     let (mut changed, mut correction_sum, mut infeasible) = (0u64, 0.0, 0u64);
     let (mut dropped_frames, mut decoded_frames) = (0u64, 0u64);
     let (mut hover_speed_sum, mut hover_error_sum, mut held) = (0.0, 0.0, 0u64);
+    let mut masia = MasiaSquad::new(d, method, n, seed)?;
+    let (mut reform_ticks, mut removed_at) = (Vec::new(), None::<u64>);
     for tick in 0..max_ticks {
         if removal_every > 0 && tick > 0 && tick % removal_every == 0 && sim.formation_size() > 2 {
             let ids = sim.alive_ids();
-            sim.kill(ids[rng.random_range(0..ids.len())]);
+            let victim = ids[rng.random_range(0..ids.len())];
+            sim.kill(victim);
+            if removed_at.is_some() {
+                reform_ticks.push(None);
+            }
+            removed_at = Some(tick);
+            if let Some(m) = masia.as_mut() {
+                m.remove(victim);
+            }
         }
         let state = wire_state(&sim, 0);
         let ids = sim.alive_ids();
@@ -196,7 +261,10 @@ pub fn run_episode(
             let mut perturb = |est: &mut Vec<ObstacleEstimate>| {
                 if estimate_noise_m > 0.0 {
                     for e in est {
-                        e.center += Vector2::new(noise.sample(&mut rng), noise.sample(&mut rng));
+                        e.center += Vector2::new(
+                            noise.sample(&mut noise_rng),
+                            noise.sample(&mut noise_rng),
+                        );
                     }
                 }
             };
@@ -246,7 +314,13 @@ pub fn run_episode(
             }
             seen.push(o);
         }
-        let learned = !matches!(method, Method::Classical(_) | Method::ClassicalLocal);
+        if let Some(m) = masia.as_mut() {
+            m.act(&ids, &obs_rows, &sim, &mut accel)?;
+        }
+        let learned = !matches!(
+            method,
+            Method::Classical(_) | Method::ClassicalLocal | Method::Masia(_)
+        );
         if learned && !ids.is_empty() {
             let policy = if method == Method::DecAf {
                 d.decaf
@@ -278,6 +352,10 @@ pub fn run_episode(
             follower_ticks += 1;
         }
         sim.step(&accel);
+        if let (Some(t_r), true) = (removed_at, sim.formed()) {
+            reform_ticks.push(Some(sim.tick - t_r));
+            removed_at = None;
+        }
         if formed_at.is_some() {
             let live = sim.alive_ids();
             hover_speed_sum += live.iter().map(|&i| sim.bodies[i].vel.norm()).sum::<f64>()
@@ -301,6 +379,10 @@ pub fn run_episode(
             }
         }
     }
+    if removed_at.is_some() {
+        reform_ticks.push(None);
+    }
+    let (messages_sent, messages_received) = masia.map_or((0, 0), |m| (m.sent, m.received));
     let s = sim.stats;
     let per_held = |sum: f64| (held > 0).then(|| sum / held as f64);
     Ok((
@@ -318,9 +400,92 @@ pub fn run_episode(
             safety_infeasible: infeasible,
             dropped_frames,
             decoded_frames,
+            reform_ticks,
+            messages_sent,
+            messages_received,
         },
         rewards,
     ))
+}
+
+/// The MASIA followers of one episode: their recurrent states and the messages of the
+/// previous tick, delivered over the evaluation's [`Radio`]. The aggregator of tick t reads
+/// the messages of tick t - 1, as in training and in the processes.
+struct MasiaSquad<'a> {
+    policy: &'a MasiaPolicy,
+    radio: Radio,
+    memories: Vec<MasiaMemory>,
+    /// Per sender id: its message of the last tick and where it was when it sent it.
+    last: Vec<Option<([f32; MESSAGE_DIM], Vector2<f64>)>>,
+    /// Its own generator, so message losses leave the removal draws (and with them the
+    /// pairing across methods) unchanged.
+    rng: ChaCha8Rng,
+    sent: u64,
+    received: u64,
+}
+
+impl<'a> MasiaSquad<'a> {
+    fn new(d: &Deciders<'a>, method: Method, n: usize, seed: u64) -> Result<Option<Self>> {
+        let Method::Masia(radio) = method else {
+            return Ok(None);
+        };
+        let policy = d
+            .masia
+            .context("MASIA is evaluated without its policy (--masia-policy)")?;
+        anyhow::ensure!(
+            n <= MAX_SLOTS,
+            "MASIA has {MAX_SLOTS} message slots; {n} followers do not fit"
+        );
+        Ok(Some(Self {
+            policy,
+            radio,
+            memories: (0..n)
+                .map(|_| MasiaMemory::new())
+                .collect::<Result<_, _>>()?,
+            last: vec![None; n],
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x7AD1_0000),
+            sent: 0,
+            received: 0,
+        }))
+    }
+
+    /// A removed follower sends nothing more, and what it sent last is void.
+    fn remove(&mut self, id: usize) {
+        self.last[id] = None;
+    }
+
+    /// Actions of the live followers `ids` (their observations `obs`, in that order).
+    fn act(
+        &mut self,
+        ids: &[usize],
+        obs: &[[f32; follower::observation::OBS_DIM]],
+        sim: &Sim,
+        accel: &mut [Vector2<f64>],
+    ) -> Result<()> {
+        let mut sent = vec![None; self.last.len()];
+        for (k, &id) in ids.iter().enumerate() {
+            let own = masia::message(&obs[k], id);
+            let here = sim.bodies[id].pos;
+            let mut inbox = [None; MAX_SLOTS];
+            for (s, msg) in self.last.iter().enumerate() {
+                let Some((m, at)) = msg else { continue };
+                if s != id {
+                    if (at - here).norm() > self.radio.range_m
+                        || (self.radio.loss > 0.0 && self.rng.random::<f64>() < self.radio.loss)
+                    {
+                        continue;
+                    }
+                    self.received += 1;
+                }
+                inbox[s] = Some(*m);
+            }
+            accel[id] = self.policy.act(&mut self.memories[id], &own, &inbox)?;
+            sent[id] = Some((own, here));
+        }
+        self.sent += ids.len() as u64;
+        self.last = sent;
+        Ok(())
+    }
 }
 
 /// Each follower's broadcast channel in an episode of `seed`: the configured kind
@@ -358,6 +523,8 @@ pub struct FormationEval {
     pub removal_noise_m: f64,
     /// Ticks each episode goes on after the formation is first reached (hover statistics).
     pub hold_ticks: u64,
+    /// MASIA's radios for the `masia-radio.csv` table (empty: no table).
+    pub masia_radios: Vec<Radio>,
 }
 
 /// Runs everything on `cfg`'s obstacle layout and writes `out/episodes.csv`,
@@ -376,6 +543,9 @@ pub fn evaluate_layout(
     methods.push(Method::Classical(
         e.snrs.iter().copied().fold(f64::NAN, f64::max),
     ));
+    if d.masia.is_some() {
+        methods.push(Method::Masia(Radio::IDEAL));
+    }
     let mut ep_csv = std::fs::File::create(out.join("episodes.csv"))?;
     writeln!(
         ep_csv,
@@ -495,6 +665,12 @@ pub fn evaluate_layout(
             }
         }
     }
+    if let Some(mi) = methods.iter().position(|m| matches!(m, Method::Masia(_))) {
+        write_masia_paired(&methods, mi, &e.sizes, &steps, e.episodes, cap, out)?;
+        if !e.masia_radios.is_empty() {
+            masia_radio_table(cfg, d, e, out, progress)?;
+        }
+    }
     plot_steps(
         cfg,
         &methods,
@@ -508,27 +684,35 @@ pub fn evaluate_layout(
 
     // Figure 14.
     let mut curves: Vec<(usize, String, Vec<f64>)> = Vec::new();
+    let mut reforms: Vec<ReformCurve> = Vec::new();
     let snr = e.snrs.iter().copied().find(|s| *s >= 5.0).unwrap_or(5.0);
     for &n0 in &e.removal_sizes {
-        for (m, noise) in [
+        let mut runs_of = vec![
             (Method::DecAf, 0.0),
             (Method::DecAf, e.removal_noise_m),
             (Method::SemanticBc(snr), 0.0),
             (Method::SemanticBc(snr), e.removal_noise_m),
             (Method::Classical(snr), 0.0),
-        ] {
+        ];
+        if d.masia.is_some() {
+            runs_of.push((Method::Masia(Radio::IDEAL), 0.0));
+            runs_of.push((Method::Masia(Radio::IDEAL), e.removal_noise_m));
+        }
+        for (m, noise) in runs_of {
             let mut acc = vec![0.0; cap as usize];
-            let runs: Vec<Vec<f64>> = (0..e.removal_episodes)
+            let runs: Vec<(Episode, Vec<f64>)> = (0..e.removal_episodes)
                 .into_par_iter()
                 .map(|k| {
                     let seed = e.seed + 10_000 + k as u64;
-                    Ok(run_episode(cfg, d, m, n0, seed, cap, e.removal_every, noise, 0)?.1)
+                    run_episode(cfg, d, m, n0, seed, cap, e.removal_every, noise, 0)
                 })
                 .collect::<Result<_>>()?;
-            for r in runs {
+            let mut reform = Vec::with_capacity(runs.len());
+            for (ep, r) in runs {
                 for (a, v) in acc.iter_mut().zip(r) {
                     *a += v / e.removal_episodes as f64;
                 }
+                reform.push(ep);
             }
             let label = if noise > 0.0 {
                 format!("{}, noise {noise} m", m.name())
@@ -536,9 +720,17 @@ pub fn evaluate_layout(
                 m.name()
             };
             progress.tick(&format!("figure 14: N0 = {n0}, {label}"));
+            reforms.push(ReformCurve {
+                n0,
+                method: m,
+                noise,
+                label: label.clone(),
+                episodes: reform,
+            });
             curves.push((n0, label, acc));
         }
     }
+    write_reforms(&reforms, e.seed + 10_000, out)?;
     // The csv crate quotes the curve labels, which hold commas ("..., noise 0.1 m").
     let mut f14 = csv::Writer::from_path(out.join("fig14-reward.csv"))?;
     f14.write_record(["n0", "curve", "tick", "total_formation_reward"])?;
@@ -555,6 +747,272 @@ pub fn evaluate_layout(
     f14.flush()?;
     plot_rewards(&curves, e.removal_every, &out.join("fig14-reward.png"))?;
     Ok(lines)
+}
+
+/// Figure 14's episodes of one curve, for the re-form statistics.
+struct ReformCurve {
+    n0: usize,
+    method: Method,
+    noise: f64,
+    label: String,
+    episodes: Vec<Episode>,
+}
+
+/// Re-form ticks of episode `ep` after removal `k`, censored at the removal interval when the
+/// swarm did not re-form before the next removal.
+fn reform_or_censored(ep: &Episode, k: usize, censor: u64) -> Option<f64> {
+    ep.reform_ticks.get(k).map(|r| r.unwrap_or(censor) as f64)
+}
+
+/// `fig14-reform.csv` (per curve and removal: how many re-formed, mean ticks ± 95% CI over
+/// those) and `fig14-reform-paired.csv` (MASIA minus SemanticBC-DecAF and minus DecAF at the
+/// same noise, paired by seed, every removal and all removals pooled; a swarm that did not
+/// re-form counts the whole removal interval).
+fn write_reforms(curves: &[ReformCurve], first_seed: u64, out: &Path) -> Result<()> {
+    let _ = first_seed;
+    let censor = 80;
+    let mut w = csv::Writer::from_path(out.join("fig14-reform.csv"))?;
+    w.write_record([
+        "n0",
+        "curve",
+        "removal",
+        "size_after",
+        "episodes",
+        "reformed",
+        "mean_ticks",
+        "ci95_ticks",
+    ])?;
+    for c in curves {
+        let removals = c
+            .episodes
+            .iter()
+            .map(|e| e.reform_ticks.len())
+            .max()
+            .unwrap_or(0);
+        for k in 0..removals {
+            let done: Vec<f64> = c
+                .episodes
+                .iter()
+                .filter_map(|e| e.reform_ticks.get(k).copied().flatten())
+                .map(|t| t as f64)
+                .collect();
+            let with = c
+                .episodes
+                .iter()
+                .filter(|e| e.reform_ticks.len() > k)
+                .count();
+            let (m, ci) = mean_ci(&done);
+            w.write_record([
+                c.n0.to_string(),
+                c.label.clone(),
+                (k + 1).to_string(),
+                (c.n0 - k - 1).to_string(),
+                with.to_string(),
+                done.len().to_string(),
+                format!("{m:.2}"),
+                format!("{ci:.2}"),
+            ])?;
+        }
+    }
+    w.flush()?;
+    let mut p = csv::Writer::from_path(out.join("fig14-reform-paired.csv"))?;
+    p.write_record([
+        "n0",
+        "noise_m",
+        "versus",
+        "removal",
+        "pairs",
+        "mean_diff_ticks",
+        "ci95",
+    ])?;
+    for m in curves
+        .iter()
+        .filter(|c| matches!(c.method, Method::Masia(_)))
+    {
+        for other in curves.iter().filter(|c| {
+            c.n0 == m.n0
+                && c.noise == m.noise
+                && matches!(c.method, Method::DecAf | Method::SemanticBc(_))
+        }) {
+            let removals = m
+                .episodes
+                .iter()
+                .map(|e| e.reform_ticks.len())
+                .max()
+                .unwrap_or(0);
+            let mut pooled = Vec::new();
+            for k in 0..removals {
+                let diffs: Vec<f64> = m
+                    .episodes
+                    .iter()
+                    .zip(&other.episodes)
+                    .filter_map(|(a, b)| {
+                        Some(reform_or_censored(a, k, censor)? - reform_or_censored(b, k, censor)?)
+                    })
+                    .collect();
+                pooled.extend(&diffs);
+                let (md, ci) = mean_ci(&diffs);
+                p.write_record([
+                    m.n0.to_string(),
+                    m.noise.to_string(),
+                    other.method.name(),
+                    (k + 1).to_string(),
+                    diffs.len().to_string(),
+                    format!("{md:.2}"),
+                    format!("{ci:.2}"),
+                ])?;
+            }
+            let (md, ci) = mean_ci(&pooled);
+            p.write_record([
+                m.n0.to_string(),
+                m.noise.to_string(),
+                other.method.name(),
+                "all".to_string(),
+                pooled.len().to_string(),
+                format!("{md:.2}"),
+                format!("{ci:.2}"),
+            ])?;
+        }
+    }
+    p.flush()?;
+    Ok(())
+}
+
+/// `paired-masia.csv`: MASIA's ticks to formation minus DecAF's and minus SemanticBC-DecAF's
+/// at each SNR, paired by seed (the cap for an episode that did not form).
+fn write_masia_paired(
+    methods: &[Method],
+    masia: usize,
+    sizes: &[usize],
+    steps: &[Vec<Vec<Option<u64>>>],
+    episodes: usize,
+    cap: u64,
+    out: &Path,
+) -> Result<()> {
+    let mut w = csv::Writer::from_path(out.join("paired-masia.csv"))?;
+    w.write_record([
+        "versus",
+        "snr_db",
+        "n",
+        "episodes",
+        "mean_diff_steps",
+        "ci95",
+    ])?;
+    for (mi, m) in methods.iter().enumerate() {
+        if !matches!(m, Method::DecAf | Method::SemanticBc(_)) {
+            continue;
+        }
+        for (ni, n) in sizes.iter().enumerate() {
+            let diffs: Vec<f64> = steps[masia][ni]
+                .iter()
+                .zip(&steps[mi][ni])
+                .map(|(a, b)| a.unwrap_or(cap) as f64 - b.unwrap_or(cap) as f64)
+                .collect();
+            let (md, ci) = mean_ci(&diffs);
+            w.write_record([
+                m.name(),
+                m.snr().map_or(String::new(), |s| s.to_string()),
+                n.to_string(),
+                episodes.to_string(),
+                format!("{md:.2}"),
+                format!("{ci:.2}"),
+            ])?;
+        }
+    }
+    w.flush()?;
+    Ok(())
+}
+
+/// `masia-radio.csv`: MASIA (trained once, on the ideal link) under each radio of
+/// `e.masia_radios`, every size, the Figure 13 seeds; with the message cost beside it.
+fn masia_radio_table(
+    cfg: &SwarmConfig,
+    d: &Deciders,
+    e: &FormationEval,
+    out: &Path,
+    progress: &crate::progress::Progress,
+) -> Result<()> {
+    let cap = cfg.lockstep.max_ticks;
+    let mut w = csv::Writer::from_path(out.join("masia-radio.csv"))?;
+    w.write_record([
+        "loss",
+        "range_m",
+        "n",
+        "episodes",
+        "success_rate",
+        "mean_steps",
+        "ci95_steps",
+        "agent_contacts",
+        "obstacle_contacts",
+        "min_separation",
+        "delivered_share",
+        "message_bytes",
+        "bytes_per_follower_tick",
+        "bytes_per_swarm_tick",
+    ])?;
+    for &radio in &e.masia_radios {
+        for &n in &e.sizes {
+            let eps: Vec<Episode> = (0..e.episodes)
+                .into_par_iter()
+                .map(|k| {
+                    let seed = e.seed + k as u64;
+                    Ok(run_episode(
+                        cfg,
+                        d,
+                        Method::Masia(radio),
+                        n,
+                        seed,
+                        cap,
+                        0,
+                        0.0,
+                        e.hold_ticks,
+                    )?
+                    .0)
+                })
+                .collect::<Result<_>>()?;
+            let ok: Vec<f64> = eps
+                .iter()
+                .filter_map(|x| x.formed_at)
+                .map(|t| t as f64)
+                .collect();
+            let (mean, ci) = mean_ci(&ok);
+            let sent: u64 = eps.iter().map(|x| x.messages_sent).sum();
+            let received: u64 = eps.iter().map(|x| x.messages_received).sum();
+            // Every message could reach the n - 1 others.
+            let share = received as f64 / (sent as f64 * (n as f64 - 1.0)).max(1.0);
+            let bytes = masia::MESSAGE_BYTES;
+            w.write_record([
+                radio.loss.to_string(),
+                radio.range_m.to_string(),
+                n.to_string(),
+                e.episodes.to_string(),
+                format!("{:.3}", ok.len() as f64 / e.episodes as f64),
+                format!("{mean:.1}"),
+                format!("{ci:.1}"),
+                eps.iter()
+                    .map(|x| x.agent_contacts)
+                    .sum::<u64>()
+                    .to_string(),
+                eps.iter()
+                    .map(|x| x.obstacle_contacts)
+                    .sum::<u64>()
+                    .to_string(),
+                format!(
+                    "{:.4}",
+                    eps.iter()
+                        .map(|x| x.min_separation)
+                        .fold(f64::INFINITY, f64::min)
+                ),
+                format!("{share:.3}"),
+                bytes.to_string(),
+                bytes.to_string(),
+                (bytes * n).to_string(),
+            ])?;
+            progress.tick(&format!("{} N={n}: done", Method::Masia(radio).name()));
+        }
+    }
+    w.flush()?;
+    Ok(())
 }
 
 fn plot_steps(
@@ -708,6 +1166,18 @@ pub struct FormationEvalArgs {
     /// DecAF policy stem.
     #[arg(long, default_value = "models/policy/decaf/hybrid")]
     pub decaf_policy: PathBuf,
+    /// MASIA (MAPPO port) policy stem (`swarm train policy --method masia` writes it).
+    #[arg(long, default_value = DEFAULT_MASIA)]
+    pub masia_policy: PathBuf,
+    /// Leave MASIA out (Figures 13 and 14 and the tables without it).
+    #[arg(long)]
+    pub no_masia: bool,
+    /// MASIA under a real radio (the table `masia-radio.csv`): message loss rates.
+    #[arg(long, value_delimiter = ',', default_value = "0,0.1,0.3")]
+    pub masia_loss: Vec<f64>,
+    /// MASIA under a real radio: communication ranges (m; `inf`: unlimited).
+    #[arg(long, value_delimiter = ',', default_value = "1,2,inf")]
+    pub masia_range: Vec<f64>,
     /// Swarm sizes.
     #[arg(long, value_delimiter = ',', default_value = "3,4,5,6,7,8")]
     pub sizes: Vec<usize>,
@@ -910,10 +1380,42 @@ pub fn run(cfg: &SwarmConfig, args: &FormationEvalArgs) -> Result<()> {
     );
     let (semantic, _, _) = follower::policy::load(&args.semantic_policy)?;
     let (decaf, _, _) = follower::policy::load(&args.decaf_policy)?;
+    let masia_manifest = args.masia_policy.with_extension("json");
+    let masia = if args.no_masia {
+        None
+    } else if !masia_manifest.exists() && args.masia_policy == Path::new(DEFAULT_MASIA) {
+        // Said on stdout beside the tables, so a table without MASIA says why.
+        println!(
+            "MASIA left out: {} not found (train it with `swarm train policy --method masia`)",
+            masia_manifest.display()
+        );
+        None
+    } else {
+        Some(follower::masia::load(&args.masia_policy)?.0)
+    };
+    for &l in &args.masia_loss {
+        anyhow::ensure!(
+            (0.0..1.0).contains(&l),
+            "--masia-loss: {l} is outside [0, 1)"
+        );
+    }
+    for &r in &args.masia_range {
+        anyhow::ensure!(r > 0.0, "--masia-range: {r} m is not a positive range");
+    }
+    let radios: Vec<Radio> = args
+        .masia_loss
+        .iter()
+        .flat_map(|&loss| {
+            args.masia_range
+                .iter()
+                .map(move |&range_m| Radio { loss, range_m })
+        })
+        .collect();
     let d = Deciders {
         decaf: &decaf,
         semantic: &semantic,
         classical: ClassicalController::new(cfg),
+        masia: masia.as_ref(),
     };
     let layouts: Vec<Layout> = args
         .layouts
@@ -952,6 +1454,11 @@ pub fn run(cfg: &SwarmConfig, args: &FormationEvalArgs) -> Result<()> {
                 removal_episodes: args.removal_episodes,
                 removal_noise_m: args.removal_noise,
                 hold_ticks: args.hold_ticks,
+                masia_radios: if k == 0 && c == 0 && masia.is_some() {
+                    radios.clone()
+                } else {
+                    Vec::new()
+                },
             };
             let mut dir = if k == 0 {
                 args.out.clone()
@@ -1076,6 +1583,7 @@ pub fn run_stress(cfg: &SwarmConfig, args: &StressEvalArgs) -> Result<()> {
         decaf: &hybrid,
         semantic: &hybrid,
         classical: ClassicalController::new(cfg),
+        masia: None,
     };
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
@@ -1233,6 +1741,7 @@ mod tests {
             decaf: &p,
             semantic: &p,
             classical: ClassicalController::new(&cfg),
+            masia: None,
         };
         // The classical controller forms a triangle through the real broadcast at 10 dB.
         // It then holds the pattern for 30 ticks: the hover statistics cover them, and the
@@ -1249,8 +1758,75 @@ mod tests {
         assert_eq!((ep.agent_contacts, ep.obstacle_contacts), (0, 0), "{ep:?}");
         assert!(ep.min_separation >= 2.0 * cfg.physics.agent_radius + cfg.safety.margin - 1e-9);
         // Removal every 20 ticks: the reward trace covers every tick.
-        let (_, r) = run_episode(&cfg, &d, Method::SemanticBc(5.0), 4, 6, 60, 20, 0.1, 0).unwrap();
+        let (ep, r) = run_episode(&cfg, &d, Method::SemanticBc(5.0), 4, 6, 60, 20, 0.1, 0).unwrap();
         assert_eq!(r.len(), 60);
         assert!(r.iter().all(|v| v.is_finite()));
+        // Removals at ticks 20 and 40 (down to two): one re-form entry each.
+        assert_eq!(ep.reform_ticks.len(), 2, "{ep:?}");
+    }
+
+    #[test]
+    fn masia_messages_arrive_as_the_radio_lets_them() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let mut cfg = SwarmConfig::default_config();
+        cfg.extraction.detector = root.join(&cfg.extraction.detector).display().to_string();
+        let vm = VarMap::new();
+        let p = FormationPolicy::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), 5.0)
+            .unwrap();
+        let mvm = VarMap::new();
+        let m =
+            MasiaPolicy::new(VarBuilder::from_varmap(&mvm, DType::F32, &Device::Cpu), 5.0).unwrap();
+        let d = Deciders {
+            decaf: &p,
+            semantic: &p,
+            classical: ClassicalController::new(&cfg),
+            masia: Some(&m),
+        };
+        let (n, ticks) = (4u64, 30u64);
+        let run = |radio: Radio, removal_every: u64| {
+            run_episode(
+                &cfg,
+                &d,
+                Method::Masia(radio),
+                n as usize,
+                9,
+                ticks,
+                removal_every,
+                0.0,
+                0,
+            )
+            .unwrap()
+            .0
+        };
+        // The ideal link: every message of tick t - 1 reaches the n - 1 others at tick t.
+        let ideal = run(Radio::IDEAL, 0);
+        assert_eq!(ideal.messages_sent, n * ticks);
+        assert_eq!(ideal.messages_received, (ticks - 1) * n * (n - 1));
+        // Nothing crosses a 1 mm range (the followers start farther apart).
+        let none = run(
+            Radio {
+                loss: 0.0,
+                range_m: 1e-3,
+            },
+            0,
+        );
+        assert_eq!(none.messages_received, 0);
+        // A 30% loss delivers about 70%.
+        let lossy = run(
+            Radio {
+                loss: 0.3,
+                range_m: f64::INFINITY,
+            },
+            0,
+        );
+        let share = lossy.messages_received as f64 / ideal.messages_received as f64;
+        assert!((0.6..0.8).contains(&share), "{share}");
+        // A removed follower sends no more, and its last message is not delivered.
+        let removed = run(Radio::IDEAL, 10);
+        assert_eq!(removed.messages_sent, 10 * 4 + 10 * 3 + 10 * 2);
+        // Ticks 1-9: 4 x 3 deliveries; 10-19: 3 x 2; 20-29: 2 x 1.
+        assert_eq!(removed.messages_received, 9 * 12 + 10 * 6 + 10 * 2);
+        assert_eq!(removed.reform_ticks.len(), 2);
+        assert_eq!((ideal.agent_contacts, ideal.obstacle_contacts), (0, 0));
     }
 }

@@ -278,3 +278,10 @@ fn global_state(sim: &Sim) -> [f32; GLOBAL_DIM] {
     }
     g
 }
+
+/// The global-state part of a critic input.
+pub fn global_state_of(critic_in: &[f32; CRITIC_DIM]) -> [f32; GLOBAL_DIM] {
+    let mut g = [0f32; GLOBAL_DIM];
+    g.copy_from_slice(&critic_in[OBS_DIM..]);
+    g
+}

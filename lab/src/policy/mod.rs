@@ -8,4 +8,5 @@ pub mod env;
 pub mod eval;
 pub mod hover;
 pub mod mappo;
+pub mod masia;
 pub mod train;

@@ -579,6 +579,10 @@ pub fn train_source(
 /// The command line of `swarm train policy`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct PolicyTrainArgs {
+    /// mappo (the project's policies: teachers per size distilled into a hybrid, for each
+    /// source) or masia (the MASIA (MAPPO port) baseline, one policy for every size).
+    #[arg(long, default_value = "mappo")]
+    pub method: String,
     /// Swarm sizes with a teacher each.
     #[arg(long, value_delimiter = ',', default_value = "3,4,5,6,7,8")]
     pub sizes: Vec<usize>,
@@ -636,8 +640,13 @@ pub struct PolicyTrainArgs {
 }
 
 /// `swarm train policy`: validates the options, then trains each source's teachers and
-/// hybrid and prints the hybrids' evaluation.
+/// hybrid (or, with `--method masia`, the MASIA policy) and prints their evaluation.
 pub fn run(cfg: &SwarmConfig, args: &PolicyTrainArgs) -> Result<()> {
+    match args.method.as_str() {
+        "mappo" => {}
+        "masia" => return run_masia(cfg, args),
+        other => anyhow::bail!("--method: unknown method {other:?} (mappo, masia)"),
+    }
     let mut tc = PolicyTrainConfig {
         sizes: args.sizes.clone(),
         seed: args.seed,
@@ -718,6 +727,85 @@ pub fn run(cfg: &SwarmConfig, args: &PolicyTrainArgs) -> Result<()> {
                 e.n, e.success_rate, e.mean_steps, e.obstacle_collision_rate
             );
         }
+    }
+    Ok(())
+}
+
+/// `swarm train policy --method masia`: the options that apply, then [`super::masia::train`]
+/// into `<out>/masia/`.
+fn run_masia(cfg: &SwarmConfig, args: &PolicyTrainArgs) -> Result<()> {
+    use super::masia::{train, MasiaTrainConfig};
+    let mut tc = MasiaTrainConfig {
+        sizes: args.sizes.clone(),
+        seed: args.seed,
+        ..Default::default()
+    };
+    anyhow::ensure!(
+        args.sources == ["semantic", "decaf"] || args.sources == ["decaf"],
+        "--sources does not apply to --method masia (its followers sense locally and talk)"
+    );
+    if let Some(it) = &args.iterations {
+        anyhow::ensure!(
+            it.len() == 2,
+            "--iterations takes two counts for --method masia (stages a,c), got {it:?}"
+        );
+        tc.iterations = [it[0], it[1]];
+    }
+    if let Some(e) = args.n_envs {
+        anyhow::ensure!(e > 0, "--n-envs (episodes per size for masia) must be >= 1");
+        tc.envs_per_size = e;
+    }
+    if let Some(h) = args.horizon {
+        tc.horizon = h;
+    }
+    if let Some(w) = args.wall_fraction {
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&w),
+            "--wall-fraction must be in [0, 1], got {w}"
+        );
+        tc.wall_fraction = w;
+    }
+    if let Some(e) = args.entropy {
+        anyhow::ensure!(e.is_finite() && e >= 0.0, "--entropy must be >= 0, got {e}");
+        tc.ppo.entropy = e;
+    }
+    if let Some(m) = args.minibatch {
+        anyhow::ensure!(
+            m >= 1,
+            "--minibatch (chunks for masia) must be >= 1, got {m}"
+        );
+        tc.ppo.minibatch = m;
+    }
+    if let Some(e) = args.ppo_epochs {
+        anyhow::ensure!(e >= 1, "--ppo-epochs must be >= 1, got {e}");
+        tc.ppo.epochs = e;
+    }
+    if let Some(l) = args.initial_log_std {
+        anyhow::ensure!(
+            l.is_finite() && (-5.0..=1.0).contains(&l),
+            "--initial-log-std must be in [-5, 1], got {l}"
+        );
+        tc.initial_log_std = l;
+    }
+    if let Some(w) = args.hover_weight {
+        anyhow::ensure!(
+            w.is_finite() && w >= 0.0,
+            "--hover-weight must be >= 0, got {w}"
+        );
+        tc.hover.weight = w;
+    }
+    let evals = train(
+        cfg,
+        &tc,
+        &args.out.join("masia"),
+        &args.work.join("masia"),
+        &args.results.join("masia").join("train.csv"),
+    )?;
+    for e in evals {
+        println!(
+            "masia N={}: success {:.2}, mean steps {:.0}, obstacle contacts {:.2}, follower contacts {:.2}",
+            e.n, e.success_rate, e.mean_steps, e.obstacle_collision_rate, e.agent_collision_rate
+        );
     }
     Ok(())
 }
