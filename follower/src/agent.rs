@@ -17,7 +17,9 @@ use crate::channel::Channel;
 use crate::controller::ClassicalController;
 use crate::delivery::Delivery;
 use crate::extract::ObstacleFinder;
+use crate::masia::{MasiaMemory, MasiaPolicy, MESSAGE_DIM};
 use crate::observation::ObstacleSource;
+use crate::peers::{Inbound, PeerLink};
 use crate::policy::FormationPolicy;
 use crate::safety::SafetyLayer;
 use crate::scheme::{FrameReceiver, FrameRejection};
@@ -29,7 +31,7 @@ use crate::timing::{Stage, StageClock, StageTimes};
 use ipc_types::config::ChannelKind;
 use ipc_types::image_log::{ImageLogError, ImageLogWriter, ImageRecord, LinkSide};
 use ipc_types::rejections::Rejections;
-use ipc_types::services::{follower_node_name, StateWatch, WatchError};
+use ipc_types::services::{follower_node_name, FrameInbox, StateWatch, WatchError};
 use ipc_types::stamp::now_ns;
 use ipc_types::{
     ActionMode, FollowerAction, Footprint, Instance, IpcError, SchemeId, SwarmConfig, SwarmNode,
@@ -91,6 +93,12 @@ pub enum FollowerError {
     /// The learned policy cannot be loaded or failed.
     #[error(transparent)]
     Policy(#[from] crate::policy::PolicyError),
+    /// The MASIA policy cannot be loaded or failed.
+    #[error("MASIA policy: {0}")]
+    MasiaPolicy(crate::policy::PolicyError),
+    /// MASIA has a fixed number of message slots.
+    #[error("follower {id} has no MASIA message slot: MASIA has {slots} (followers 0-{last})", last = slots - 1)]
+    NoMasiaSlot { id: usize, slots: usize },
     /// The episode has no follower with this id.
     #[error("follower id {id} is outside the episode's {n_followers} followers")]
     UnknownId { id: usize, n_followers: u32 },
@@ -119,6 +127,7 @@ impl FollowerError {
             } => Some("broadcast.codec"),
             Self::Detector(_) => Some("extraction.detector"),
             Self::Policy(_) => Some("controller.policy"),
+            Self::MasiaPolicy(_) => Some("controller.masia_policy"),
             _ => None,
         }
     }
@@ -195,9 +204,15 @@ pub struct FollowerSummary {
     pub broadcast_late: u64,
     /// Mean CPU time per answered tick, by stage (`crate::timing`).
     pub cpu_us: StageTimes,
+    /// MASIA: peer messages sent, those of each sender id the aggregator used, and those
+    /// refused (malformed, stale, foreign), in total and by kind.
+    pub peer_messages_sent: u64,
+    pub peer_messages_used: Vec<u64>,
+    pub rejected_peer_messages: u64,
+    pub rejected_peer_message_kinds: String,
 }
 
-/// The decision maker: the classical baseline or the learned policy.
+/// The decision maker: the classical baseline, the learned policy or MASIA.
 enum Controller {
     Classical(ClassicalController),
     Policy {
@@ -205,45 +220,83 @@ enum Controller {
         source: ObstacleSource,
         shape: world::formation::Shape,
     },
+    /// MASIA (MAPPO port): local sensing plus the peers' messages (`crate::masia`).
+    Masia {
+        policy: Box<MasiaPolicy>,
+        memory: MasiaMemory,
+        shape: world::formation::Shape,
+    },
+}
+
+/// What a controller decided: the acceleration, the mode bits saying who decided and, for
+/// MASIA, the message to send the others.
+struct Decision {
+    accel: Vector2<f64>,
+    mode: u32,
+    message: Option<[f32; MESSAGE_DIM]>,
 }
 
 impl Controller {
     fn from_config(cfg: &SwarmConfig) -> Result<Self, FollowerError> {
-        if cfg.controller.kind == "policy" {
-            let (policy, manifest, _) = crate::policy::load(Path::new(&cfg.controller.policy))?;
-            let source = if cfg.controller.obstacle_source == "local" {
-                ObstacleSource::Local
-            } else {
-                ObstacleSource::Broadcast
-            };
-            info!(policy = %cfg.controller.policy, kind = %manifest.kind, ?source, "learned policy loaded");
-            Ok(Self::Policy {
-                policy,
-                source,
-                shape: world::formation::Shape::of(&cfg.formation),
-            })
-        } else {
-            Ok(Self::Classical(ClassicalController::new(cfg)))
+        let shape = world::formation::Shape::of(&cfg.formation);
+        match cfg.controller.kind.as_str() {
+            "policy" => {
+                let (policy, manifest, _) = crate::policy::load(Path::new(&cfg.controller.policy))?;
+                let source = if cfg.controller.obstacle_source == "local" {
+                    ObstacleSource::Local
+                } else {
+                    ObstacleSource::Broadcast
+                };
+                info!(policy = %cfg.controller.policy, kind = %manifest.kind, ?source, "learned policy loaded");
+                Ok(Self::Policy {
+                    policy,
+                    source,
+                    shape,
+                })
+            }
+            "masia" => {
+                let path = Path::new(&cfg.controller.masia_policy);
+                let (policy, _, _) =
+                    crate::masia::load(path).map_err(FollowerError::MasiaPolicy)?;
+                info!(policy = %cfg.controller.masia_policy, "MASIA (MAPPO port) policy loaded");
+                Ok(Self::Masia {
+                    policy: Box::new(policy),
+                    memory: MasiaMemory::new().map_err(|e| FollowerError::MasiaPolicy(e.into()))?,
+                    shape,
+                })
+            }
+            _ => Ok(Self::Classical(ClassicalController::new(cfg))),
         }
     }
 
-    /// The acceleration and the mode bits saying who decided.
+    fn is_masia(&self) -> bool {
+        matches!(self, Self::Masia { .. })
+    }
+
+    /// Decides; MASIA reads `peers`, this follower's id and the peers' messages of the last
+    /// tick (none for the others).
     fn act(
-        &self,
+        &mut self,
         obs: &LocalObservation,
         obstacles: &[ObstacleEstimate],
+        peers: Option<(usize, &Inbound)>,
         memory: &mut ObstacleMemory,
         fusion_distance: f64,
         clock: &mut StageClock,
-    ) -> Result<(Vector2<f64>, u32), FollowerError> {
+    ) -> Result<Decision, FollowerError> {
         let local = &obs.local_obstacles;
+        let decision = |accel, mode| Decision {
+            accel,
+            mode,
+            message: None,
+        };
         match self {
             Self::Classical(c) => {
                 let route = memory.route_map(local, obstacles, fusion_distance);
                 clock.lap(Stage::Route);
                 let a = c.act(obs, obstacles, &route);
                 clock.lap(Stage::Policy);
-                Ok((a, ActionMode::CLASSICAL))
+                Ok(decision(a, ActionMode::CLASSICAL))
             }
             Self::Policy {
                 policy,
@@ -259,7 +312,29 @@ impl Controller {
                 let v = crate::observation::build(obs, seen, &route, *shape);
                 let a = policy.act(&v)?;
                 clock.lap(Stage::Policy);
-                Ok((a, ActionMode::POLICY))
+                Ok(decision(a, ActionMode::POLICY))
+            }
+            Self::Masia {
+                policy,
+                memory: recurrent,
+                shape,
+            } => {
+                // MASIA's followers sense locally (its o_i is DecAF's observation).
+                let route = memory.route_map(local, local, fusion_distance);
+                clock.lap(Stage::Route);
+                let v = crate::observation::build(obs, local, &route, *shape);
+                let none: Inbound = [None; crate::masia::MAX_SLOTS];
+                let (id, inbound) = peers.unwrap_or((obs.id, &none));
+                let own = crate::masia::message(&v, id);
+                let a = policy
+                    .act(recurrent, &own, inbound)
+                    .map_err(FollowerError::MasiaPolicy)?;
+                clock.lap(Stage::Policy);
+                Ok(Decision {
+                    accel: a,
+                    mode: ActionMode::POLICY | ActionMode::MASIA,
+                    message: Some(own),
+                })
             }
         }
     }
@@ -272,9 +347,209 @@ struct Belief {
     obstacles: Vec<ObstacleEstimate>,
 }
 
+/// The receive side of the leader's broadcast: frames in, the believed obstacles out.
+struct BroadcastSide {
+    receiver: FrameReceiver,
+    finder: ObstacleFinder,
+    frames: FrameInbox,
+    channel: Channel,
+    footprint: Footprint,
+    image_log: Option<ImageLogWriter>,
+    bad_frames: Rejections,
+    belief: Option<Belief>,
+    last_frame_id: Option<u64>,
+    in_fallback: bool,
+    tracks: BroadcastTracks,
+    gate: DecodeGate,
+    delivery: Delivery,
+    decode_time: Duration,
+}
+
+impl BroadcastSide {
+    /// Takes the newest new frame that passes every check short of decoding (counting every
+    /// one that fails), decodes it unless the belief has settled, and updates the belief.
+    fn listen(
+        &mut self,
+        cfg: &SwarmConfig,
+        id: usize,
+        tick: u64,
+        s: &mut FollowerSummary,
+        clock: &mut StageClock,
+    ) -> Result<(), FollowerError> {
+        self.frames.clear_wakeups()?;
+        let (last_frame_id, bad_frames, delivery) =
+            (self.last_frame_id, &mut self.bad_frames, &mut self.delivery);
+        let newest = self.receiver.pick(
+            self.frames
+                .drain()?
+                .into_iter()
+                .filter(|(h, _)| last_frame_id != Some(h.frame_id)),
+            tick,
+            |e| {
+                bad_frames.record(&e);
+            },
+            |h| delivery.record(h, tick),
+        );
+        let Some((header, payload)) = newest else {
+            return Ok(());
+        };
+        self.last_frame_id = Some(header.frame_id);
+        if !self.gate.wants(tick) {
+            // Settled: this frame would not change the belief, but it proves the broadcast
+            // alive.
+            if let Some(b) = self.belief.as_mut() {
+                b.tick = header.tick;
+                b.received = Instant::now();
+            }
+            return Ok(());
+        }
+        let t0 = Instant::now();
+        let image_log = &mut self.image_log;
+        let found = self
+            .receiver
+            .decode(&header, &payload, tick, &mut self.channel, clock)
+            .inspect(|decoded| {
+                let Some(log) = image_log.as_mut() else {
+                    return;
+                };
+                let image = decoded.to_image();
+                let record = ImageRecord::from_gray(
+                    header.tick,
+                    header.frame_id,
+                    now_ns(),
+                    LinkSide::Follower { id: id as u32 },
+                    &image,
+                );
+                if let Err(e) = log.append(&record) {
+                    warn!(error = %e, "image log failed; recording stops");
+                    *image_log = None;
+                }
+            })
+            .and_then(|decoded| {
+                self.finder
+                    .find_decoded(&decoded, &self.footprint)
+                    .map_err(|e| FrameRejection::Finder(e.to_string()))
+            });
+        clock.lap(Stage::Detect);
+        match found {
+            Ok(obstacles) => {
+                debug!(
+                    frame = header.frame_id,
+                    obstacles = obstacles.len(),
+                    "frame decoded"
+                );
+                self.tracks
+                    .update(&obstacles, cfg.extraction.fusion_distance);
+                let believed = self.tracks.confirmed();
+                self.gate.decoded(tick, &believed);
+                self.belief = Some(Belief {
+                    tick: header.tick,
+                    received: Instant::now(),
+                    obstacles: believed,
+                });
+                s.frames += 1;
+                self.decode_time += t0.elapsed();
+            }
+            Err(FrameRejection::Decode(e)) if e.is_drop() => {
+                // The channel lost it: keep what we believed, as for a lost frame.
+                debug!(frame = header.frame_id, error = %e, "frame dropped");
+                s.dropped_frames += 1;
+            }
+            Err(e) => {
+                self.bad_frames.record(&e);
+            }
+        }
+        Ok(())
+    }
+
+    /// The obstacles to decide on (the belief fused with local sensing, or local sensing
+    /// alone when the broadcast is stale) and whether it is; logs each switch.
+    fn obstacles(
+        &mut self,
+        cfg: &SwarmConfig,
+        obs: &LocalObservation,
+        tick: u64,
+        s: &mut FollowerSummary,
+    ) -> (Vec<ObstacleEstimate>, bool) {
+        let stale_after = Duration::from_millis(cfg.broadcast.stale_ms);
+        let stale = self.belief.as_ref().is_none_or(|b| {
+            tick > b.tick + cfg.broadcast.stale_ticks && b.received.elapsed() > stale_after
+        });
+        if stale != self.in_fallback {
+            if stale {
+                s.fallback_entries += 1;
+                warn!(last_frame_tick = ?self.belief.as_ref().map(|b| b.tick), "fallback: broadcast stale, using local sensing only");
+            } else {
+                info!("broadcast back: using fused obstacles");
+            }
+            self.in_fallback = stale;
+        }
+        let obstacles = match (&self.belief, stale) {
+            (Some(b), false) => fuse(
+                &obs.local_obstacles,
+                &b.obstacles,
+                cfg.extraction.fusion_distance,
+            ),
+            _ => obs.local_obstacles.clone(),
+        };
+        (obstacles, stale)
+    }
+
+    /// Its counts into the summary.
+    fn summarise(self, s: &mut FollowerSummary) {
+        s.mean_decode_us = self.decode_time.as_secs_f64() * 1e6 / s.frames.max(1) as f64;
+        s.recorded_images = self.image_log.map_or(0, |log| log.records());
+        s.skipped_frames = self.gate.skipped();
+        s.rejected_frames = self.bad_frames.total();
+        s.rejected_frame_kinds = self.bad_frames.by_kind();
+        s.broadcast_sent = self.delivery.sent();
+        s.broadcast_received = self.delivery.received();
+        s.broadcast_late = self.delivery.late();
+    }
+}
+
+/// The safety layer's verdict on `a`: the action to send, with the mode bits and the
+/// summary's counts updated, and the size of the correction.
+fn make_safe(
+    safety: &SafetyLayer,
+    obs: &LocalObservation,
+    a: Vector2<f64>,
+    mode: &mut u32,
+    s: &mut FollowerSummary,
+) -> (Vector2<f64>, f64) {
+    match safety.filter_observed(obs, a) {
+        Ok(safe) => {
+            if safe.changed {
+                *mode |= ActionMode::SAFETY;
+                s.safety_changed += 1;
+                s.safety_correction_sum += safe.correction;
+                s.safety_correction_max = s.safety_correction_max.max(safe.correction);
+            }
+            if safe.infeasible {
+                *mode |= ActionMode::SAFETY_INFEASIBLE;
+                s.safety_infeasible += 1;
+                warn!(
+                    correction = safe.correction,
+                    "safety: no admissible action; sent the least-violating one"
+                );
+            }
+            (safe.accel, safe.correction)
+        }
+        Err(e) => {
+            // Only non-finite input gets here (a controller's NaN): brake instead.
+            warn!(error = %e, "safety layer refused the action; braking");
+            *mode |= ActionMode::SAFETY;
+            s.safety_changed += 1;
+            (safety.brake(obs.vel), 0.0)
+        }
+    }
+}
+
 /// Runs follower `args.id` until the world ends the episode, the world goes silent, the
 /// world declares us dead, or `stop` is raised. A write failure of the image log is logged
-/// and ends the recording, not the follower.
+/// and ends the recording, not the follower. Each tick: the state, the broadcast, the
+/// obstacles, the decision (with the peers' messages under MASIA), the safety layer, the
+/// action.
 pub fn run(
     cfg: &SwarmConfig,
     args: &FollowerArgs,
@@ -283,11 +558,11 @@ pub fn run(
     let id = args.id;
     // Loaded before joining the swarm: a bad weight file fails fast and alone.
     let Models {
-        mut receiver,
-        controller,
+        receiver,
+        mut controller,
         finder,
     } = Models::load(cfg, id)?;
-    let mut image_log = args
+    let image_log = args
         .record_images
         .as_deref()
         .map(ImageLogWriter::create)
@@ -298,26 +573,43 @@ pub fn run(
         Duration::from_millis(cfg.lockstep.startup_timeout_ms),
         Duration::from_millis(cfg.lockstep.world_timeout_ms),
     );
-    let frames = node.frame_inbox()?;
     let actions = node.action_outbox()?;
-    let mut channel = Channel::new(args.channel, args.snr_db, args.channel_seed);
-    let footprint = Footprint::new(Vector2::zeros(), cfg.arena.half_size);
-    let safety = SafetyLayer::from_config(cfg);
+    let mut peers = if controller.is_masia() {
+        if id >= crate::masia::MAX_SLOTS {
+            return Err(FollowerError::NoMasiaSlot {
+                id,
+                slots: crate::masia::MAX_SLOTS,
+            });
+        }
+        Some(PeerLink::open(&node, id)?)
+    } else {
+        None
+    };
     info!(finder = finder.name(), "obstacle finder ready");
+    let mut broadcast = BroadcastSide {
+        receiver,
+        finder,
+        frames: node.frame_inbox()?,
+        channel: Channel::new(args.channel, args.snr_db, args.channel_seed),
+        footprint: Footprint::new(Vector2::zeros(), cfg.arena.half_size),
+        image_log,
+        bad_frames: Rejections::new("broadcast frame"),
+        belief: None,
+        last_frame_id: None,
+        in_fallback: false,
+        tracks: BroadcastTracks::default(),
+        gate: DecodeGate::from_config(cfg, id),
+        delivery: Delivery::default(),
+        decode_time: Duration::ZERO,
+    };
+    let safety = SafetyLayer::from_config(cfg);
     info!(agent = id, instance = args.instance.as_str(), channel = ?args.channel, snr_db = args.snr_db, "follower up");
 
     let mut s = FollowerSummary::default();
     let mut bad_states = Rejections::new("world state");
-    let mut bad_frames = Rejections::new("broadcast frame");
     let mut last: Option<(u64, FollowerAction)> = None;
-    let mut belief: Option<Belief> = None;
-    let mut last_frame_id: Option<u64> = None;
-    let mut in_fallback = false;
     let mut memory = ObstacleMemory::default();
-    let mut tracks = BroadcastTracks::default();
-    let mut gate = DecodeGate::from_config(cfg, id);
-    let mut delivery = Delivery::default();
-    let (mut decode_time, mut act_time) = (Duration::ZERO, Duration::ZERO);
+    let mut act_time = Duration::ZERO;
     let mut clock = StageClock::new();
     loop {
         if stop.load(Ordering::Relaxed) {
@@ -369,173 +661,55 @@ pub fn run(
                 continue;
             }
         };
-
         clock.lap(Stage::Fuse);
-        // The newest broadcast frame that is new and passes every check short of decoding;
-        // every frame that fails one is counted, whichever publisher sent it.
-        frames.clear_wakeups()?;
-        let newest = receiver.pick(
-            frames
-                .drain()?
-                .into_iter()
-                .filter(|(h, _)| last_frame_id != Some(h.frame_id)),
-            tick,
-            |e| {
-                bad_frames.record(&e);
-            },
-            |h| delivery.record(h, tick),
-        );
-        if let Some((header, _)) = newest.as_ref().filter(|_| !gate.wants(tick)) {
-            // Settled: this frame would not change the belief, but it proves the broadcast
-            // alive.
-            last_frame_id = Some(header.frame_id);
-            if let Some(b) = belief.as_mut() {
-                b.tick = header.tick;
-                b.received = Instant::now();
-            }
-        } else if let Some((header, payload)) = newest {
-            last_frame_id = Some(header.frame_id);
-            let t0 = Instant::now();
-            let found = receiver
-                .decode(&header, &payload, tick, &mut channel, &mut clock)
-                .inspect(|decoded| {
-                    let Some(log) = image_log.as_mut() else {
-                        return;
-                    };
-                    let image = decoded.to_image();
-                    let record = ImageRecord::from_gray(
-                        header.tick,
-                        header.frame_id,
-                        now_ns(),
-                        LinkSide::Follower { id: id as u32 },
-                        &image,
-                    );
-                    if let Err(e) = log.append(&record) {
-                        warn!(error = %e, "image log failed; recording stops");
-                        image_log = None;
-                    }
-                })
-                .and_then(|decoded| {
-                    finder
-                        .find_decoded(&decoded, &footprint)
-                        .map_err(|e| FrameRejection::Finder(e.to_string()))
-                });
-            clock.lap(Stage::Detect);
-            match found {
-                Ok(obstacles) => {
-                    debug!(
-                        frame = header.frame_id,
-                        obstacles = obstacles.len(),
-                        "frame decoded"
-                    );
-                    tracks.update(&obstacles, cfg.extraction.fusion_distance);
-                    let believed = tracks.confirmed();
-                    gate.decoded(tick, &believed);
-                    belief = Some(Belief {
-                        tick: header.tick,
-                        received: Instant::now(),
-                        obstacles: believed,
-                    });
-                    s.frames += 1;
-                    decode_time += t0.elapsed();
-                }
-                Err(FrameRejection::Decode(e)) if e.is_drop() => {
-                    // The channel lost it: keep what we believed, as for a lost frame.
-                    debug!(frame = header.frame_id, error = %e, "frame dropped");
-                    s.dropped_frames += 1;
-                }
-                Err(e) => {
-                    bad_frames.record(&e);
-                }
-            }
-        }
-        let stale_after = Duration::from_millis(cfg.broadcast.stale_ms);
-        let stale = belief.as_ref().is_none_or(|b| {
-            tick > b.tick + cfg.broadcast.stale_ticks && b.received.elapsed() > stale_after
-        });
-        if stale != in_fallback {
-            if stale {
-                s.fallback_entries += 1;
-                warn!(last_frame_tick = ?belief.as_ref().map(|b| b.tick), "fallback: broadcast stale, using local sensing only");
-            } else {
-                info!("broadcast back: using fused obstacles");
-            }
-            in_fallback = stale;
-        }
-        let obstacles = match (&belief, stale) {
-            (Some(b), false) => fuse(
-                &obs.local_obstacles,
-                &b.obstacles,
-                cfg.extraction.fusion_distance,
-            ),
-            _ => obs.local_obstacles.clone(),
-        };
+        broadcast.listen(cfg, id, tick, &mut s, &mut clock)?;
+        let (obstacles, stale) = broadcast.obstacles(cfg, &obs, tick, &mut s);
+        let inbound = peers.as_mut().map(|p| p.inbound(&state)).transpose()?;
         clock.lap(Stage::Fuse);
         let t0 = Instant::now();
-        let (a, mut mode) = controller.act(
+        let Decision {
+            accel,
+            mut mode,
+            message,
+        } = controller.act(
             &obs,
             &obstacles,
+            inbound.as_ref().map(|i| (id, i)),
             &mut memory,
             cfg.extraction.fusion_distance,
             &mut clock,
         )?;
         // Whatever decided, the action passes the safety layer before it leaves.
-        let mut correction = 0.0;
-        let a = match safety.filter_observed(&obs, a) {
-            Ok(safe) => {
-                correction = safe.correction;
-                if safe.changed {
-                    mode |= ActionMode::SAFETY;
-                    s.safety_changed += 1;
-                    s.safety_correction_sum += safe.correction;
-                    s.safety_correction_max = s.safety_correction_max.max(safe.correction);
-                }
-                if safe.infeasible {
-                    mode |= ActionMode::SAFETY_INFEASIBLE;
-                    s.safety_infeasible += 1;
-                    warn!(
-                        correction = safe.correction,
-                        "safety: no admissible action; sent the least-violating one"
-                    );
-                }
-                safe.accel
-            }
-            Err(e) => {
-                // Only non-finite input gets here (a controller's NaN): brake instead.
-                warn!(error = %e, "safety layer refused the action; braking");
-                mode |= ActionMode::SAFETY;
-                s.safety_changed += 1;
-                safety.brake(obs.vel)
-            }
-        };
+        let (a, correction) = make_safe(&safety, &obs, accel, &mut mode, &mut s);
         act_time += t0.elapsed();
         clock.lap(Stage::Safety);
         if stale {
             mode |= ActionMode::FALLBACK;
             s.fallback_ticks += 1;
         }
+        if let (Some(p), Some(m)) = (peers.as_mut(), message) {
+            p.send(tick, &m)?;
+        }
         let mut action = FollowerAction::new(id as u32, tick, [a.x, a.y], mode);
         action.n_obstacles_seen = obstacles.len() as u32;
         action.safety_correction = correction as f32;
         // Cumulative, so the world's record (and the run summary) has it even when an
         // action is lost; the kinds stay in this process's summary line.
-        action.rejected_frames = u32::try_from(bad_frames.total()).unwrap_or(u32::MAX);
+        action.rejected_frames = u32::try_from(broadcast.bad_frames.total()).unwrap_or(u32::MAX);
         action.dropped_frames = u32::try_from(s.dropped_frames).unwrap_or(u32::MAX);
         actions.send(action)?;
         last = Some((tick, action));
         s.ticks += 1;
     }
-    s.mean_decode_us = decode_time.as_secs_f64() * 1e6 / s.frames.max(1) as f64;
     s.mean_act_us = act_time.as_secs_f64() * 1e6 / s.ticks.max(1) as f64;
     s.cpu_us = clock.per_tick(s.ticks);
-    s.recorded_images = image_log.map_or(0, |log| log.records());
-    s.skipped_frames = gate.skipped();
-    s.rejected_frames = bad_frames.total();
-    s.rejected_frame_kinds = bad_frames.by_kind();
+    broadcast.summarise(&mut s);
     s.rejected_states = bad_states.total();
     s.rejected_state_kinds = bad_states.by_kind();
-    s.broadcast_sent = delivery.sent();
-    s.broadcast_received = delivery.received();
-    s.broadcast_late = delivery.late();
+    if let Some(p) = peers {
+        s.peer_messages_sent = p.sent();
+        s.peer_messages_used = p.used();
+        (s.rejected_peer_messages, s.rejected_peer_message_kinds) = p.rejected();
+    }
     Ok(s)
 }

@@ -14,6 +14,7 @@
 //! - [`observation`]: the formation policy's input vector.
 //! - [`policy`]: the learned formation policy (MAPPO actor) and its weight files.
 //! - [`masia`]: the MASIA (MAPPO port) baseline: peer messages, attention aggregator, actor.
+//! - [`peers`]: a MASIA follower's peer-message link (publish own, read the others').
 //! - [`route`]: the shortest way to the slot around the known obstacles (navigation input).
 //! - [`safety`]: the safety layer every action passes before it is published.
 //! - [`agent`]: the follower's loop over iceoryx2.
@@ -32,6 +33,7 @@ pub mod digital;
 pub mod extract;
 pub mod masia;
 pub mod observation;
+pub mod peers;
 pub mod policy;
 pub mod route;
 pub mod safety;

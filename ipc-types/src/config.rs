@@ -342,10 +342,13 @@ pub struct ExtractionConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ControllerConfig {
-    /// `classical` (the non-learned baseline) or `policy` (the learned formation policy).
+    /// `classical` (the non-learned baseline), `policy` (the learned formation policy) or
+    /// `masia` (the MASIA (MAPPO port) baseline: followers that exchange messages).
     pub kind: String,
     /// Weights of the learned policy: `<stem>.safetensors` + `<stem>.json`.
     pub policy: String,
+    /// Weights of the MASIA policy (`swarm train policy --method masia`), the same way.
+    pub masia_policy: String,
     /// Obstacles the learned policy is given: `broadcast` (SemanticBC-DecAF: global
     /// estimates fused with local sensing) or `local` (DecAF: local sensing only).
     pub obstacle_source: String,
@@ -710,10 +713,19 @@ impl SwarmConfig {
         }
         non_negative("extraction.fusion_distance", e.fusion_distance)?;
         let c = &self.controller;
-        if c.kind != "classical" && c.kind != "policy" {
+        if !["classical", "policy", "masia"].contains(&c.kind.as_str()) {
             return Err(invalid(
                 "controller.kind",
-                format!("unknown controller {:?} (known: classical, policy)", c.kind),
+                format!(
+                    "unknown controller {:?} (known: classical, policy, masia)",
+                    c.kind
+                ),
+            ));
+        }
+        if c.kind == "masia" && c.masia_policy.is_empty() {
+            return Err(invalid(
+                "controller.masia_policy",
+                "a masia controller needs a weight file stem",
             ));
         }
         if c.kind == "policy" && c.policy.is_empty() {

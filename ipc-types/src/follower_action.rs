@@ -18,14 +18,17 @@ impl ActionMode {
     pub const SAFETY: u32 = 8;
     /// The safety layer found no admissible action and sent its least-violating one.
     pub const SAFETY_INFEASIBLE: u32 = 16;
+    /// The policy was MASIA (MAPPO port), reading its peers' messages.
+    pub const MASIA: u32 = 32;
 
     /// Every flag with its name in recordings.
-    pub const NAMED: [(u32, &'static str); 5] = [
+    pub const NAMED: [(u32, &'static str); 6] = [
         (Self::FALLBACK, "fallback"),
         (Self::CLASSICAL, "classical"),
         (Self::POLICY, "policy"),
         (Self::SAFETY, "safety"),
         (Self::SAFETY_INFEASIBLE, "safety_infeasible"),
+        (Self::MASIA, "masia"),
     ];
 
     /// Whether `flag` is set.

@@ -4,7 +4,8 @@
 //! Layout:
 //! - [`limits`]: the fixed sizes (followers, obstacles, image side, frame bytes) and the
 //!   wire format version.
-//! - [`world_state`], [`follower_action`], [`broadcast`]: one file per message on the wire.
+//! - [`world_state`], [`follower_action`], [`broadcast`], [`peer_message`]: one file per
+//!   message on the wire.
 //! - [`services`]: instance names, service names, and the one place that creates or opens
 //!   every iceoryx2 service with the same limits.
 //! - [`rejections`]: what a receiver refused from shared memory, counted by kind, each kind
@@ -28,6 +29,7 @@ pub mod follower_action;
 pub mod footprint;
 pub mod image_log;
 pub mod limits;
+pub mod peer_message;
 pub mod process;
 pub mod rejections;
 pub mod services;
@@ -39,5 +41,6 @@ pub use config::{ConfigError, SwarmConfig};
 pub use follower_action::{ActionMode, FollowerAction};
 pub use footprint::{Footprint, GrayImage};
 pub use limits::*;
+pub use peer_message::PeerMessage;
 pub use services::{Instance, IpcError, SwarmNode};
 pub use world_state::WorldState;

@@ -23,3 +23,7 @@ pub const MAX_BROADCAST_BYTES: usize = 64 * 1024;
 /// Extra ports and nodes every service admits beyond the swarm's own: one per host for
 /// iceoryx2's zenoh tunnel (see ARCHITECTURE.md, "Spanning hosts") plus the launcher's monitor.
 pub const SPARE_PORTS: usize = 4;
+
+/// Features of a MASIA peer message: the follower policy's observation length (the
+/// follower crate checks its `OBS_DIM` against this at compile time).
+pub const PEER_MESSAGE_FEATURES: usize = 68;

@@ -15,6 +15,7 @@ pub type PublisherId = iceoryx2::identifiers::UniquePublisherId;
 use crate::broadcast::BroadcastHeader;
 use crate::follower_action::FollowerAction;
 use crate::limits::{MAX_BROADCAST_BYTES, MAX_FOLLOWERS, SPARE_PORTS};
+use crate::peer_message::PeerMessage;
 use crate::world_state::WorldState;
 use core::fmt::Debug;
 use core::time::Duration;
@@ -40,6 +41,8 @@ const SUBSCRIBER_BUFFER: usize = 8;
 /// publisher, within a millisecond of the others; with 8, 32 followers over 3 hosts lost
 /// actions to the overflow every tick and ran at 6 ticks/s, round trip p99 1 s
 /// (`swarm bench lockstep --hosts 3`).
+/// MASIA's peer messages use it too: behind a tunnel, one publisher carries every remote
+/// follower's message of a tick.
 const ACTION_BUFFER: usize = MAX_PORTS;
 /// First loan size of the broadcast slice; larger frames grow the segment (power of two).
 const INITIAL_FRAME_BYTES: usize = 1024;
@@ -134,6 +137,11 @@ pub mod topic {
     pub const ACTION: &str = "followers/action";
     /// Wake-ups for new actions.
     pub const ACTION_EVENT: &str = "followers/action-event";
+    /// MASIA's peer messages, one publisher per follower, every follower subscribed,
+    /// [`crate::PeerMessage`].
+    pub const PEER_MESSAGE: &str = "followers/message";
+    /// Wake-ups for new peer messages.
+    pub const PEER_MESSAGE_EVENT: &str = "followers/message-event";
 }
 
 /// Node name of follower `id`.
@@ -321,7 +329,7 @@ impl SwarmNode {
     ) -> Result<(String, publish_subscribe::PortFactory<Svc, T, ()>), IpcError> {
         let name = self.instance.service_name(topic);
         let sn = ServiceName::new(&name).map_err(|e| err_service(&name, e))?;
-        let buffer = if topic == topic::ACTION {
+        let buffer = if topic == topic::ACTION || topic == topic::PEER_MESSAGE {
             ACTION_BUFFER
         } else {
             SUBSCRIBER_BUFFER
@@ -439,6 +447,17 @@ impl SwarmNode {
     /// The world's action receiver.
     pub fn action_inbox(&self) -> Result<Inbox<FollowerAction>, IpcError> {
         self.inbox(topic::ACTION, topic::ACTION_EVENT, 0)
+    }
+
+    /// A MASIA follower's peer-message sender.
+    pub fn peer_message_outbox(&self) -> Result<Outbox<PeerMessage>, IpcError> {
+        self.outbox(topic::PEER_MESSAGE, topic::PEER_MESSAGE_EVENT, 0)
+    }
+
+    /// A MASIA follower's receiver of every follower's messages (its own among them, which
+    /// it drops: it keeps its own message itself).
+    pub fn peer_message_inbox(&self) -> Result<Inbox<PeerMessage>, IpcError> {
+        self.inbox(topic::PEER_MESSAGE, topic::PEER_MESSAGE_EVENT, 0)
     }
 
     /// The leader's frame sender.

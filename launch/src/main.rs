@@ -83,7 +83,7 @@ enum Cmd {
         /// components.
         #[arg(long)]
         extraction: Option<String>,
-        /// Follower controller, overriding `controller.kind`: classical or policy.
+        /// Follower controller, overriding `controller.kind`: classical, policy or masia.
         #[arg(long)]
         controller: Option<String>,
         /// Fault injection (tests): this follower panics on the state of --panic-at-tick, a

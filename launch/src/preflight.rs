@@ -87,6 +87,24 @@ pub fn check(cfg: &LayeredConfig, leader: bool, followers: &[usize]) -> Result<(
             }
         }
     }
+    if cfg.controller.kind == "masia" {
+        let over: Vec<usize> = followers
+            .iter()
+            .copied()
+            .filter(|&id| id >= follower::masia::MAX_SLOTS)
+            .collect();
+        if !over.is_empty() {
+            problems.push(ModelProblem {
+                needed_by: crate::report::followers_named(&over),
+                key: Some("controller.kind"),
+                error: format!(
+                    "MASIA has {} message slots, so at most {} followers",
+                    follower::masia::MAX_SLOTS,
+                    follower::masia::MAX_SLOTS
+                ),
+            });
+        }
+    }
     for (mut p, ids) in follower_problems {
         // A detector or policy problem is every follower's; a decoder's, those using it.
         let users: Vec<usize> = if p.key == Some("broadcast.codec") {

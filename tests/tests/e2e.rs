@@ -929,3 +929,76 @@ fn a_process_speaking_for_another_follower_is_ignored_and_the_swarm_forms() {
         .count();
     assert_eq!(pushed, 0, "follower 1 was steered by the impostor");
 }
+
+#[test]
+fn masia_followers_hear_every_live_peer_and_reform_after_a_kill() {
+    let _g = serial();
+    let dir = scratch("masia");
+    assert!(
+        workspace_root()
+            .join("models/policy/masia/masia.safetensors")
+            .is_file(),
+        "the shipped MASIA policy is missing: run `swarm train policy --method masia`"
+    );
+    let (n, kill_at, ticks) = (4usize, 120u64, 400u64);
+    let (status, out) = run_launcher(&[
+        "--controller",
+        "masia",
+        "--followers",
+        &n.to_string(),
+        "--kill-at-tick",
+        &kill_at.to_string(),
+        "--kill-id",
+        "1",
+        "--max-ticks",
+        &ticks.to_string(),
+        "--instance",
+        &instance("masia"),
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(status.success(), "{out}");
+    let s = summary(&dir);
+    assert_eq!(s["obstacle_collisions"], 0, "{out}");
+    assert_eq!(s["agent_collisions"], 0, "{out}");
+    let rec = world::RunRecord::load(&dir.join("trajectory.bin")).unwrap();
+    assert!(
+        rec.frames.iter().skip(1).all(|f| f
+            .modes
+            .iter()
+            .all(|m| ActionMode(*m).has(ActionMode::MASIA))),
+        "every follower decided with MASIA"
+    );
+    // Every survivor used a message of every other survivor on (nearly) every tick it
+    // answered, and follower 1's only until it was killed; none was refused.
+    for id in [0usize, 2, 3] {
+        let log = std::fs::read_to_string(dir.join(format!("logs/follower-{id}.log"))).unwrap();
+        let line = log
+            .lines()
+            .find(|l| l.contains("follower summary"))
+            .unwrap_or_else(|| panic!("follower {id} did not exit cleanly:\n{log}"));
+        let field = |f: &str| log_field(line, f).unwrap_or_else(|| panic!("no {f} in {line}"));
+        let used: Vec<u64> = field("peer_messages_used")
+            .split(',')
+            .map(|v| v.parse().unwrap())
+            .collect();
+        let answered: u64 = field("ticks").parse().unwrap();
+        assert!(answered >= ticks - 5, "{line}");
+        assert_eq!(field("rejected_peer_messages"), "0", "{line}");
+        for peer in (0..n).filter(|p| *p != id) {
+            if peer == 1 {
+                assert!(
+                    (kill_at - 10..=kill_at + 10).contains(&used[1]),
+                    "follower {id} heard the killed follower {} times: {line}",
+                    used[1]
+                );
+            } else {
+                assert!(
+                    used[peer] + 5 >= answered,
+                    "follower {id} heard follower {peer} on {} of {answered} ticks: {line}",
+                    used[peer]
+                );
+            }
+        }
+    }
+}

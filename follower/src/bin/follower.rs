@@ -94,6 +94,15 @@ fn run() -> Result<()> {
                 ),
                 safety_max_correction = format!("{:.3}", s.safety_correction_max),
                 recorded_images = s.recorded_images,
+                peer_messages_sent = s.peer_messages_sent,
+                peer_messages_used = %s
+                    .peer_messages_used
+                    .iter()
+                    .map(u64::to_string)
+                    .collect::<Vec<_>>()
+                    .join(","),
+                rejected_peer_messages = s.rejected_peer_messages,
+                rejected_peer_message_kinds = %s.rejected_peer_message_kinds,
                 cpu_us_per_tick = format!("{:.0}", s.cpu_us.total()),
                 cpu_us = %follower::timing::Stage::ALL
                     .iter()

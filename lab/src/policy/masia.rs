@@ -92,7 +92,7 @@ impl Default for MasiaTrainConfig {
             sizes: (3..=8).collect(),
             envs_per_size: 8,
             horizon: 150,
-            iterations: [40, 220],
+            iterations: [50, 390],
             ppo: PpoConfig {
                 minibatch: 120,
                 ..PpoConfig::default()
@@ -192,7 +192,8 @@ struct MasiaRollout {
     values_norm: Vec<f32>,
     adv: Vec<f32>,
     ret: Vec<f32>,
-    /// Team reward (mean over the episode's followers) per (tick, episode).
+    /// Team reward (mean over the episode's followers) per (tick, episode), standardised
+    /// over the batch at the end of `collect`.
     team_reward: Vec<f32>,
     /// Global state per (tick, episode).
     global: Vec<f32>,
@@ -487,6 +488,22 @@ impl MasiaLearner {
             r.stats
                 .extend(v.finish()?.into_iter().map(|s| (n, s)).collect::<Vec<_>>());
             let _ = k;
+        }
+        // The reward-prediction target is the team reward standardised over the batch (the
+        // official config standardises rewards): raw, at about -28 per tick, its loss starts
+        // near 2000 and swamps the PPO loss it is added to.
+        let n = r.team_reward.len().max(1) as f64;
+        let m = r.team_reward.iter().map(|x| *x as f64).sum::<f64>() / n;
+        let sd = (r
+            .team_reward
+            .iter()
+            .map(|x| (*x as f64 - m).powi(2))
+            .sum::<f64>()
+            / n)
+            .sqrt()
+            .max(1e-6);
+        for x in &mut r.team_reward {
+            *x = ((*x as f64 - m) / sd) as f32;
         }
         let raw: Vec<f32> = r
             .values_norm
