@@ -92,7 +92,7 @@ impl Default for MasiaTrainConfig {
             sizes: (3..=8).collect(),
             envs_per_size: 8,
             horizon: 150,
-            iterations: [50, 390],
+            iterations: [50, 200],
             ppo: PpoConfig {
                 minibatch: 120,
                 ..PpoConfig::default()
