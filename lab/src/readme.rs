@@ -11,7 +11,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// The tables README.md holds, and the files each is drawn from.
-pub const TABLES: [(&str, &[&str]); 3] = [
+pub const TABLES: [(&str, &[&str]); 6] = [
     ("codec", &["results/codec/sweep.csv"]),
     ("detector", &["results/detector/comparison.csv"]),
     (
@@ -21,6 +21,18 @@ pub const TABLES: [(&str, &[&str]); 3] = [
             "results/formation/paired.csv",
         ],
     ),
+    (
+        "masia",
+        &[
+            "results/formation/summary.csv",
+            "results/formation/paired-masia.csv",
+        ],
+    ),
+    (
+        "masia-reform",
+        &["results/formation/fig14-reform-paired.csv"],
+    ),
+    ("masia-radio", &["results/formation/masia-radio.csv"]),
 ];
 
 /// The settings of `swarm readme`.
@@ -81,6 +93,9 @@ pub fn render(root: &Path, name: &str) -> Result<Vec<String>> {
         "codec" => codec(root),
         "detector" => detector(root),
         "formation" => formation(root),
+        "masia" => masia(root),
+        "masia-reform" => masia_reform(root),
+        "masia-radio" => masia_radio(root),
         _ => bail!("no README table {name:?}"),
     }
 }
@@ -206,6 +221,151 @@ fn formation(root: &Path) -> Result<Vec<String>> {
             ticks("SemanticBC-DecAF", "5")?,
             ticks("classical", &top)?,
             paired.join(" / ")
+        ));
+    }
+    Ok(out)
+}
+
+const MASIA: &str = "MASIA (MAPPO port)";
+
+/// Figure 13 with MASIA: its ticks to formation and the paired differences.
+fn masia(root: &Path) -> Result<Vec<String>> {
+    let (sfile, pfile) = (
+        "results/formation/summary.csv",
+        "results/formation/paired-masia.csv",
+    );
+    let s = rows(&root.join(sfile))?;
+    let p = rows(&root.join(pfile))?;
+    let mut sizes: Vec<u32> = p.iter().filter_map(|r| r.get("n")?.parse().ok()).collect();
+    sizes.sort_unstable();
+    sizes.dedup();
+    let mut out = vec![
+        format!("| N | {MASIA} ticks | success | paired {MASIA} - DecAF | paired {MASIA} - SemanticBC 5 dB |"),
+        "|---:|---:|---:|---:|---:|".to_string(),
+    ];
+    for n in sizes {
+        let n_text = n.to_string();
+        let keys = [("method", MASIA), ("snr_db", ""), ("n", n_text.as_str())];
+        let pair = |versus: &str, snr: &str| -> Result<String> {
+            let keys = [("versus", versus), ("snr_db", snr), ("n", n_text.as_str())];
+            Ok(format!(
+                "{:+.1} ± {:.1}",
+                value(&p, &keys, "mean_diff_steps", pfile)?,
+                value(&p, &keys, "ci95", pfile)?
+            ))
+        };
+        out.push(format!(
+            "| {n} | {:.1} ± {:.1} | {:.2} | {} | {} |",
+            value(&s, &keys, "mean_steps", sfile)?,
+            value(&s, &keys, "ci95_steps", sfile)?,
+            value(&s, &keys, "success_rate", sfile)?,
+            pair("DecAF", "")?,
+            pair("SemanticBC-DecAF", "5")?,
+        ));
+    }
+    Ok(out)
+}
+
+/// Figure 14's claim: ticks to re-form after each removal, MASIA minus the others, paired.
+fn masia_reform(root: &Path) -> Result<Vec<String>> {
+    let file = "results/formation/fig14-reform-paired.csv";
+    let r = rows(&root.join(file))?;
+    let mut n0s: Vec<u32> = r.iter().filter_map(|x| x.get("n0")?.parse().ok()).collect();
+    n0s.sort_unstable_by(|a, b| b.cmp(a));
+    n0s.dedup();
+    let mut noises: Vec<String> = r.iter().filter_map(|x| x.get("noise_m").cloned()).collect();
+    noises.sort();
+    noises.dedup();
+    let mut out = vec![
+        "| start N | estimate noise | removals | MASIA - SemanticBC-DecAF (ticks to re-form) | MASIA - DecAF |".to_string(),
+        "|---:|---:|---:|---:|---:|".to_string(),
+    ];
+    for n0 in n0s {
+        let n_text = n0.to_string();
+        for noise in &noises {
+            let cell = |versus: &str| -> Result<(String, f64)> {
+                let keys = [
+                    ("n0", n_text.as_str()),
+                    ("noise_m", noise.as_str()),
+                    ("removal", "all"),
+                ];
+                let hit: Vec<_> = r
+                    .iter()
+                    .filter(|x| {
+                        keys.iter()
+                            .all(|(k, v)| x.get(*k).map(String::as_str) == Some(*v))
+                            && x.get("versus").is_some_and(|v| v.starts_with(versus))
+                    })
+                    .collect();
+                let [row] = hit.as_slice() else {
+                    bail!(
+                        "{file}: {} rows for {versus} with {keys:?} (want one)",
+                        hit.len()
+                    );
+                };
+                let num = |c: &str| -> Result<f64> {
+                    row.get(c)
+                        .with_context(|| format!("{file}: no column {c}"))?
+                        .parse()
+                        .with_context(|| format!("{file}: {c} is not a number"))
+                };
+                Ok((
+                    format!("{:+.1} ± {:.1}", num("mean_diff_ticks")?, num("ci95")?),
+                    num("pairs")?,
+                ))
+            };
+            let (sem, pairs) = cell("SemanticBC-DecAF")?;
+            let (dec, _) = cell("DecAF")?;
+            out.push(format!("| {n0} | {noise} m | {pairs:.0} | {sem} | {dec} |"));
+        }
+    }
+    Ok(out)
+}
+
+/// MASIA under a real radio, trained once on the ideal link.
+fn masia_radio(root: &Path) -> Result<Vec<String>> {
+    let file = "results/formation/masia-radio.csv";
+    let r = rows(&root.join(file))?;
+    let mut out = vec![
+        "| message loss | range | N = 3 ticks (success) | N = 8 ticks (success) | messages delivered, N = 8 | contacts |".to_string(),
+        "|---:|---:|---:|---:|---:|---:|".to_string(),
+    ];
+    let mut radios: Vec<(String, String)> = Vec::new();
+    for x in &r {
+        let key = (x["loss"].clone(), x["range_m"].clone());
+        if !radios.contains(&key) {
+            radios.push(key);
+        }
+    }
+    for (loss, range) in radios {
+        let at = |n: &str, col: &str| -> Result<f64> {
+            value(
+                &r,
+                &[("loss", &loss), ("range_m", &range), ("n", n)],
+                col,
+                file,
+            )
+        };
+        let contacts: f64 = ["3", "4", "5", "6", "7", "8"]
+            .iter()
+            .filter_map(|n| Some(at(n, "agent_contacts").ok()? + at(n, "obstacle_contacts").ok()?))
+            .sum();
+        let loss_pct: f64 = loss
+            .parse()
+            .with_context(|| format!("{file}: loss {loss:?}"))?;
+        let range_text = if range == "inf" {
+            "unlimited".to_string()
+        } else {
+            format!("{range} m")
+        };
+        out.push(format!(
+            "| {:.0}% | {range_text} | {:.1} ({:.2}) | {:.1} ({:.2}) | {:.0}% | {contacts:.0} |",
+            100.0 * loss_pct,
+            at("3", "mean_steps")?,
+            at("3", "success_rate")?,
+            at("8", "mean_steps")?,
+            at("8", "success_rate")?,
+            100.0 * at("8", "delivered_share")?,
         ));
     }
     Ok(out)

@@ -962,12 +962,33 @@ fn masia_followers_hear_every_live_peer_and_reform_after_a_kill() {
     assert_eq!(s["obstacle_collisions"], 0, "{out}");
     assert_eq!(s["agent_collisions"], 0, "{out}");
     let rec = world::RunRecord::load(&dir.join("trajectory.bin")).unwrap();
+    // Every live follower decided with MASIA on every tick (follower 1 until it was
+    // killed: until the world declares it dead, it records what it flew for it; the last
+    // frame is the final state, which nobody answers).
+    let not_masia: Vec<(u64, usize, u32)> = rec
+        .frames
+        .iter()
+        .flat_map(|f| {
+            f.modes
+                .iter()
+                .zip(&f.alive)
+                .enumerate()
+                .filter(move |(id, (m, alive))| {
+                    **alive
+                        && f.tick < ticks
+                        && (*id != 1 || f.tick < kill_at)
+                        && !ActionMode(**m).has(ActionMode::MASIA)
+                })
+                .map(move |(id, (m, _))| (f.tick, id, *m))
+        })
+        .collect();
     assert!(
-        rec.frames.iter().skip(1).all(|f| f
-            .modes
-            .iter()
-            .all(|m| ActionMode(*m).has(ActionMode::MASIA))),
-        "every follower decided with MASIA"
+        not_masia.is_empty(),
+        "(tick, follower, mode) not decided by MASIA: {not_masia:?}"
+    );
+    assert!(
+        s["deaths"][0]["ticks_to_reform"].as_u64().is_some(),
+        "{out}"
     );
     // Every survivor used a message of every other survivor on (nearly) every tick it
     // answered, and follower 1's only until it was killed; none was refused.
