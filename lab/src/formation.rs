@@ -525,6 +525,8 @@ pub struct FormationEval {
     pub hold_ticks: u64,
     /// MASIA's radios for the `masia-radio.csv` table (empty: no table).
     pub masia_radios: Vec<Radio>,
+    /// The sizes of that table.
+    pub masia_radio_sizes: Vec<usize>,
 }
 
 /// Runs everything on `cfg`'s obstacle layout and writes `out/episodes.csv`,
@@ -951,7 +953,7 @@ fn masia_radio_table(
         "bytes_per_swarm_tick",
     ])?;
     for &radio in &e.masia_radios {
-        for &n in &e.sizes {
+        for &n in &e.masia_radio_sizes {
             let eps: Vec<Episode> = (0..e.episodes)
                 .into_par_iter()
                 .map(|k| {
@@ -1178,6 +1180,10 @@ pub struct FormationEvalArgs {
     /// MASIA under a real radio: communication ranges (m; `inf`: unlimited).
     #[arg(long, value_delimiter = ',', default_value = "1,2,inf")]
     pub masia_range: Vec<f64>,
+    /// MASIA under a real radio: the swarm sizes (the smallest and the largest of the
+    /// paper's by default, the README's columns).
+    #[arg(long, value_delimiter = ',', default_value = "3,8")]
+    pub masia_radio_sizes: Vec<usize>,
     /// Swarm sizes.
     #[arg(long, value_delimiter = ',', default_value = "3,4,5,6,7,8")]
     pub sizes: Vec<usize>,
@@ -1371,7 +1377,12 @@ pub fn evaluate_schemes(
 /// `swarm eval formation`: every layout of `--layouts`, printing a table per layout.
 pub fn run(cfg: &SwarmConfig, args: &FormationEvalArgs) -> Result<()> {
     anyhow::ensure!(args.episodes > 0, "--episodes must be >= 1");
-    for &n in args.sizes.iter().chain(&args.removal_sizes) {
+    for &n in args
+        .sizes
+        .iter()
+        .chain(&args.removal_sizes)
+        .chain(&args.masia_radio_sizes)
+    {
         anyhow::ensure!((2..=8).contains(&n), "swarm size {n} is outside 2..=8");
     }
     anyhow::ensure!(
@@ -1459,6 +1470,7 @@ pub fn run(cfg: &SwarmConfig, args: &FormationEvalArgs) -> Result<()> {
                 } else {
                     Vec::new()
                 },
+                masia_radio_sizes: args.masia_radio_sizes.clone(),
             };
             let mut dir = if k == 0 {
                 args.out.clone()
