@@ -59,3 +59,42 @@ pub fn clip_grads(
     }
     Ok(())
 }
+
+/// The 2-D diagonal Gaussian a rollout samples actions from (both MAPPO learners): the
+/// sampled action with its log-probability, and the log-probability of the action the
+/// safety layer flew instead.
+pub struct Gaussian2 {
+    std: [f32; 2],
+    logp_const: f64,
+}
+
+impl Gaussian2 {
+    /// From the actor's log standard deviations.
+    pub fn new(log_std: &[f32]) -> Self {
+        const LN_2PI: f64 = 1.837_877_066_409_345_5;
+        Self {
+            std: [log_std[0].exp(), log_std[1].exp()],
+            logp_const: -(log_std.iter().sum::<f32>() as f64) - LN_2PI,
+        }
+    }
+
+    /// An action around `mean` (2 values) and its log-probability.
+    pub fn sample(&self, rng: &mut impl rand::Rng, mean: &[f32]) -> ([f32; 2], f32) {
+        let mut a = [0f32; 2];
+        let mut z2 = 0f64;
+        for d in 0..2 {
+            let z: f32 = rng.sample(rand_distr::StandardNormal);
+            a[d] = mean[d] + self.std[d] * z;
+            z2 += (z * z) as f64;
+        }
+        (a, (-0.5 * z2 + self.logp_const) as f32)
+    }
+
+    /// The log-probability of `a` around `mean`.
+    pub fn logp(&self, a: &[f32; 2], mean: &[f32]) -> f32 {
+        let z2: f64 = (0..2)
+            .map(|d| (((a[d] - mean[d]) / self.std[d]) as f64).powi(2))
+            .sum();
+        (-0.5 * z2 + self.logp_const) as f32
+    }
+}

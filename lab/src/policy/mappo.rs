@@ -9,7 +9,7 @@
 
 use super::env::{EpisodeStats, VecEnv, CRITIC_DIM};
 use super::hover::HoverLoss;
-use crate::ppo::{clip_grads, dual_clipped_surrogate_loss};
+use crate::ppo::{clip_grads, dual_clipped_surrogate_loss, Gaussian2};
 use candle_core::{DType, Device, Tensor, Var, D};
 use candle_nn::{linear, AdamW, Linear, Module, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use follower::observation::OBS_DIM;
@@ -405,9 +405,7 @@ impl Learner {
             mean_actions: Vec::with_capacity(steps * m * 2),
         };
         let mut rewards = Vec::with_capacity(steps * m);
-        let log_std: Vec<f32> = self.actor.log_std.to_vec1()?;
-        let std: Vec<f32> = log_std.iter().map(|l| l.exp()).collect();
-        let logp_const = -(log_std.iter().sum::<f32>() as f64) - LN_2PI;
+        let gauss = Gaussian2::new(&self.actor.log_std.to_vec1::<f32>()?);
         for t in 0..=steps {
             let (obs, critic_in) = env.observe();
             let flat_c: Vec<f32> = critic_in.iter().flatten().copied().collect();
@@ -427,14 +425,8 @@ impl Learner {
                 .to_vec1()?;
             let mut accel = Vec::with_capacity(m);
             for i in 0..m {
-                let mut a = [0f32; 2];
-                let mut z2 = 0f64;
-                for d in 0..2 {
-                    let z: f32 = self.rng.sample(StandardNormal);
-                    a[d] = mean[2 * i + d] + std[d] * z;
-                    z2 += (z * z) as f64;
-                }
-                r.logp.push((-0.5 * z2 + logp_const) as f32);
+                let (a, logp) = gauss.sample(&mut self.rng, &mean[2 * i..2 * i + 2]);
+                r.logp.push(logp);
                 r.actions.extend(a);
                 accel.push(Vector2::new(a[0] as f64, a[1] as f64) * self.actor.accel_scale);
             }
@@ -451,10 +443,7 @@ impl Learner {
                 ];
                 let stored = &mut r.actions[first + 2 * i..first + 2 * i + 2];
                 if a[0] != stored[0] || a[1] != stored[1] {
-                    let z2: f64 = (0..2)
-                        .map(|d| (((a[d] - mean[2 * i + d]) / std[d]) as f64).powi(2))
-                        .sum();
-                    r.logp[first_logp + i] = (-0.5 * z2 + logp_const) as f32;
+                    r.logp[first_logp + i] = gauss.logp(&a, &mean[2 * i..2 * i + 2]);
                     stored.copy_from_slice(&a);
                 }
             }

@@ -28,7 +28,7 @@ use super::env::{global_state_of, EnvSpec, EpisodeStats, VecEnv, CRITIC_DIM, GLO
 use super::hover::HoverLoss;
 use super::mappo::{gae, hover_mse, orthogonal_init, Critic, PpoConfig, ValueNorm};
 use crate::csv::append_row;
-use crate::ppo::{clip_grads, dual_clipped_surrogate_loss};
+use crate::ppo::{clip_grads, dual_clipped_surrogate_loss, Gaussian2};
 use crate::progress::Progress;
 use anyhow::{Context, Result};
 use candle_core::{DType, Device, Module, Tensor, Var, D};
@@ -43,9 +43,8 @@ use ipc_types::config::PhysicsConfig;
 use ipc_types::SwarmConfig;
 use nalgebra::Vector2;
 use rand::seq::SliceRandom;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Instant;
@@ -377,9 +376,7 @@ impl MasiaLearner {
         let mut enc_h = Tensor::zeros((rows, ENC_HIDDEN), DType::F32, &dev)?;
         let mut act_h = Tensor::zeros((rows, ACTOR_HIDDEN), DType::F32, &dev)?;
         let mut rewards = Vec::with_capacity(ticks * rows);
-        let log_std: Vec<f32> = self.policy.actor.log_std.to_vec1()?;
-        let std: Vec<f32> = log_std.iter().map(|l| l.exp()).collect();
-        let logp_const = -(log_std.iter().sum::<f32>() as f64) - LN_2PI;
+        let gauss = Gaussian2::new(&self.policy.actor.log_std.to_vec1::<f32>()?);
         let scale = self.policy.accel_scale;
         let mut prev_msgs: Option<Tensor> = None;
         for t in 0..=ticks {
@@ -430,14 +427,8 @@ impl MasiaLearner {
             let first = r.actions.len();
             let mut accel_all = vec![Vector2::zeros(); rows];
             for i in 0..rows {
-                let mut a = [0f32; 2];
-                let mut z2 = 0f64;
-                for d in 0..2 {
-                    let n: f32 = self.rng.sample(StandardNormal);
-                    a[d] = mean[2 * i + d] + std[d] * n;
-                    z2 += (n * n) as f64;
-                }
-                r.logp.push((-0.5 * z2 + logp_const) as f32);
+                let (a, logp) = gauss.sample(&mut self.rng, &mean[2 * i..2 * i + 2]);
+                r.logp.push(logp);
                 r.actions.extend(a);
                 accel_all[i] = Vector2::new(a[0] as f64, a[1] as f64) * scale;
             }
@@ -462,10 +453,7 @@ impl MasiaLearner {
                         let a = [flown.x as f32, flown.y as f32];
                         let stored = &mut r.actions[first + 2 * row..first + 2 * row + 2];
                         if a[0] != stored[0] || a[1] != stored[1] {
-                            let z2: f64 = (0..2)
-                                .map(|d| (((a[d] - mean[2 * row + d]) / std[d]) as f64).powi(2))
-                                .sum();
-                            r.logp[first_logp + row] = (-0.5 * z2 + logp_const) as f32;
+                            r.logp[first_logp + row] = gauss.logp(&a, &mean[2 * row..2 * row + 2]);
                             stored.copy_from_slice(&a);
                         }
                     }
