@@ -238,6 +238,23 @@ pub struct MasiaUpdateStats {
     pub reward_loss: f64,
 }
 
+impl MasiaUpdateStats {
+    /// Every field, for summing over minibatches and averaging.
+    fn fields_mut(&mut self) -> [&mut f64; 9] {
+        [
+            &mut self.policy_loss,
+            &mut self.value_loss,
+            &mut self.entropy,
+            &mut self.approx_kl,
+            &mut self.clipfrac,
+            &mut self.hover_loss,
+            &mut self.recon_loss,
+            &mut self.spr_loss,
+            &mut self.reward_loss,
+        ]
+    }
+}
+
 /// Policy, auxiliary heads, target networks, critic and optimisers.
 pub struct MasiaLearner {
     /// Encoder and actor parameters (`encoder.*`, `actor.*`): what is shipped.
@@ -560,19 +577,9 @@ impl MasiaLearner {
         for _ in 0..p.epochs {
             chunks.shuffle(&mut self.rng);
             for mb in chunks.chunks(p.minibatch.max(1)) {
-                let s = self.minibatch(r, mb, &adv, &ret_n, &old_v, &vars, &cvars)?;
-                for (acc, v) in [
-                    (&mut stats.policy_loss, s.policy_loss),
-                    (&mut stats.value_loss, s.value_loss),
-                    (&mut stats.entropy, s.entropy),
-                    (&mut stats.approx_kl, s.approx_kl),
-                    (&mut stats.clipfrac, s.clipfrac),
-                    (&mut stats.hover_loss, s.hover_loss),
-                    (&mut stats.recon_loss, s.recon_loss),
-                    (&mut stats.spr_loss, s.spr_loss),
-                    (&mut stats.reward_loss, s.reward_loss),
-                ] {
-                    *acc += v;
+                let mut s = self.minibatch(r, mb, &adv, &ret_n, &old_v, &vars, &cvars)?;
+                for (acc, v) in stats.fields_mut().into_iter().zip(s.fields_mut()) {
+                    *acc += *v;
                 }
                 batches += 1.0;
                 self.gradient_steps += 1;
@@ -581,17 +588,7 @@ impl MasiaLearner {
                 }
             }
         }
-        for v in [
-            &mut stats.policy_loss,
-            &mut stats.value_loss,
-            &mut stats.entropy,
-            &mut stats.approx_kl,
-            &mut stats.clipfrac,
-            &mut stats.hover_loss,
-            &mut stats.recon_loss,
-            &mut stats.spr_loss,
-            &mut stats.reward_loss,
-        ] {
+        for v in stats.fields_mut() {
             *v /= batches.max(1.0);
         }
         Ok(stats)
