@@ -67,6 +67,13 @@ pub struct HostTunnel {
     pub discover_ms: u64,
     /// The `swarm-tunnel` binary (default: beside `swarm`, or `target/tunnel/release/`).
     pub binary: Option<PathBuf>,
+    /// Zenoh's role: `peer` (default), `router` (a hub that forwards between the hosts
+    /// connected to it) or `client` (reaches the others through its router). Two hosts need
+    /// nothing else; with more, either connect every host to every other as peers, or make
+    /// the host every other connects to the `router` and the others `client`s, so that
+    /// MASIA's followers on different hosts hear each other.
+    #[serde(default)]
+    pub mode: crate::supervisor::ZenohMode,
 }
 
 fn default_instance() -> String {
@@ -234,6 +241,7 @@ impl HostConfig {
                 tls_dir: t.tls_dir.clone(),
                 propagate_ms: t.propagate_ms,
                 discover_ms: t.discover_ms,
+                mode: t.mode,
             },
         })
     }

@@ -106,6 +106,42 @@ pub struct TunnelLaunch {
     /// Propagation and discovery periods (ms).
     pub propagate_ms: u64,
     pub discover_ms: u64,
+    /// Zenoh's role on this host.
+    pub mode: ZenohMode,
+}
+
+/// Raises a stop flag when dropped.
+struct StopOnDrop(Arc<AtomicBool>);
+
+impl Drop for StopOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+}
+
+/// A tunnel's zenoh role.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ZenohMode {
+    /// Talks to the hosts it is connected to.
+    #[default]
+    Peer,
+    /// Also forwards between the hosts connected to it: a hub, through which hosts that
+    /// reach only the hub hear each other (the followers' peer messages).
+    Router,
+    /// Reaches the others only through the router it connects to.
+    Client,
+}
+
+impl ZenohMode {
+    /// The tunnel's `--mode`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Peer => "peer",
+            Self::Router => "router",
+            Self::Client => "client",
+        }
+    }
 }
 
 /// The swarm over simulated hosts: world and leader on host 0 (where the supervisor itself
@@ -531,6 +567,13 @@ fn simulated_tunnel(spec: &SwarmSpec, hosts: &HostsSpec, k: usize) -> TunnelLaun
         tls_dir: hosts.tls.is_some().then(|| tls_dir(&spec.run_dir)),
         propagate_ms: hosts.propagate_ms,
         discover_ms: hosts.discover_ms,
+        // Host 0 is the star's hub: the only host every other reaches, so it routes (a
+        // follower's peer messages reach the followers of the other hosts through it).
+        mode: if k == 0 {
+            ZenohMode::Router
+        } else {
+            ZenohMode::Client
+        },
     }
 }
 
@@ -550,6 +593,8 @@ fn spawn_tunnel(
         t.propagate_ms.to_string(),
         "--discover-ms".into(),
         t.discover_ms.to_string(),
+        "--mode".into(),
+        t.mode.as_str().into(),
     ];
     for l in &t.listen {
         args.extend(["--listen".into(), l.clone()]);
@@ -636,6 +681,10 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         v
     };
     let stop = Arc::new(AtomicBool::new(false));
+    // However this ends, an early error return included, the monitor stops: the runtime's
+    // shutdown waits for its blocking thread (a tunnel that kept failing once hung the
+    // launcher there, its processes dead).
+    let _stop_monitor = StopOnDrop(Arc::clone(&stop));
     let (mut progress, monitor) = monitor::spawn(
         spec.instance.clone(),
         world::formation::Shape::of(&spec.config.formation),

@@ -361,3 +361,12 @@ pub fn skip_unless_ci(why: &str) {
         }
     }
 }
+
+/// The value of `field=` in a tracing line (quoted strings unquoted).
+pub fn log_field<'a>(line: &'a str, field: &str) -> Option<&'a str> {
+    let rest = &line[line.find(&format!(" {field}="))? + field.len() + 2..];
+    match rest.strip_prefix('"') {
+        Some(quoted) => quoted.split('"').next(),
+        None => rest.split_whitespace().next(),
+    }
+}

@@ -181,6 +181,62 @@ fn three_hosts_form_lose_a_host_and_the_rest_reform() {
     );
 }
 
+/// MASIA across hosts: followers 0, 2 on host 1 and 1, 3 on host 2 hear each other through
+/// host 0's tunnel (the hub routes), not only their same-host peers.
+#[test]
+fn masia_followers_on_different_hosts_hear_each_other_through_the_hub() {
+    need_hosts!();
+    let _g = serial();
+    let dir = scratch("hosts-masia");
+    let pre = prefix("hm");
+    let (n, ticks) = (4usize, 300u64);
+    let (status, out) = run_hosts(
+        &dir,
+        &pre,
+        &instance("hm"),
+        n,
+        ticks,
+        &["--controller", "masia"],
+    );
+    assert!(status.success(), "{out}");
+    let s = summary(&dir);
+    assert_eq!(s["unexpected_deaths"], 0, "{out}");
+    assert_eq!(s["agent_collisions"], 0, "{out}");
+    assert_eq!(s["obstacle_collisions"], 0, "{out}");
+    for id in 0..n {
+        let log = log(&dir, &format!("follower-{id}"));
+        let line = log
+            .lines()
+            .find(|l| l.contains("follower summary"))
+            .unwrap_or_else(|| panic!("follower {id} did not exit cleanly:\n{log}"));
+        let field = |f: &str| log_field(line, f).unwrap_or_else(|| panic!("no {f} in {line}"));
+        let used: Vec<u64> = field("peer_messages_used")
+            .split(',')
+            .map(|v| v.parse().unwrap())
+            .collect();
+        let answered: u64 = field("ticks").parse().unwrap();
+        assert!(answered + 5 >= ticks, "{line}");
+        assert_eq!(field("rejected_peer_messages"), "0", "{line}");
+        // Same-host and other-host peers alike, on nearly every tick (a tunnel tick late
+        // now and then: the message arrives after the aggregator read).
+        for peer in (0..n).filter(|p| *p != id) {
+            assert!(
+                used[peer] * 10 >= answered * 9,
+                "follower {id} (host {}) heard follower {peer} (host {}) on {} of {answered} \
+                 ticks: {line}",
+                1 + id % 2,
+                1 + peer % 2,
+                used[peer]
+            );
+        }
+    }
+    assert!(
+        namespaces(&pre).is_empty(),
+        "hosts left behind: {:?}",
+        namespaces(&pre)
+    );
+}
+
 /// Host 1's tunnel (its followers' only way to the world) and host 0's (the world's: every
 /// remote follower's actions then come from a new publisher, which the world must rebind).
 #[test]
@@ -540,4 +596,72 @@ fn two_host_files_run_one_swarm_with_swarm_host() {
     assert!(tunnel.contains("summary: tunnel stopped"), "{tunnel}");
     assert!(tunnel.contains("tls/10.77.1.1:7447"), "{tunnel}");
     assert!(log(&dir.join("h0"), "world").contains("summary"));
+}
+
+/// A tunnel that exits at every start ends the run with an error naming it, and the launcher
+/// exits (it once hung in its shutdown, waiting for the monitor it had not stopped).
+#[test]
+fn a_tunnel_that_cannot_start_ends_the_run_and_the_launcher_exits() {
+    need_hosts!();
+    let _g = serial();
+    let dir = scratch("hosts-bad-tunnel");
+    let bins = dir.join("bin");
+    std::fs::create_dir_all(&bins).unwrap();
+    for b in ["world", "leader", "follower"] {
+        let link = bins.join(b);
+        let _ = std::fs::remove_file(&link);
+        std::os::unix::fs::symlink(bin_dir().join(b), &link).unwrap();
+    }
+    let tunnel = bins.join("swarm-tunnel");
+    std::fs::write(
+        &tunnel,
+        "#!/bin/sh\necho 'this tunnel cannot start' >&2\nexit 3\n",
+    )
+    .unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&tunnel, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let pre = prefix("hb");
+    let mut child = Command::new(bin_dir().join("swarm"))
+        .args(["run", "--bin-dir", bins.to_str().unwrap()])
+        .args([
+            "--followers",
+            "2",
+            "--hosts",
+            "3",
+            "--host-prefix",
+            &pre,
+            "--no-kill",
+        ])
+        .args(["--max-ticks", "100", "--instance", &instance("hb")])
+        .args(["--run-dir", dir.join("run").to_str().unwrap()])
+        .current_dir(workspace_root())
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(90);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("the launcher did not exit within 90 s of a tunnel that cannot start");
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    let out = child.wait_with_output().unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    assert!(!status.success(), "{text}");
+    assert!(
+        text.contains("tunnel exits right after every start"),
+        "{text}"
+    );
+    assert!(
+        namespaces(&pre).is_empty(),
+        "hosts left behind: {:?}",
+        namespaces(&pre)
+    );
 }

@@ -69,6 +69,10 @@ struct Args {
     /// Another host's zenoh endpoint (repeat for several).
     #[arg(long)]
     connect: Vec<String>,
+    /// Zenoh's role: `peer` (the default) or `router`. A router also forwards between the
+    /// hosts connected to it, so hosts that reach only a hub hear each other through it.
+    #[arg(long, default_value = "peer", value_parser = ["peer", "router", "client"])]
+    mode: String,
     /// A zenoh configuration file (JSON5) instead of `--listen` / `--connect`.
     #[arg(long, conflicts_with_all = ["listen", "connect"])]
     zenoh_config: Option<PathBuf>,
@@ -107,9 +111,9 @@ fn iceoryx_config(instance: &str) -> Result<iceoryx2::config::Config> {
     Ok(cfg)
 }
 
-/// Zenoh in peer mode with explicit endpoints: no multicast or gossip scouting (hosts are
-/// named, nothing is discovered on the network), no zenoh shared memory (the hosts share
-/// none).
+/// Zenoh in peer (or router) mode with explicit endpoints: no multicast or gossip scouting
+/// (hosts are named, nothing is discovered on the network), no zenoh shared memory (the hosts
+/// share none).
 fn zenoh_config(args: &Args) -> Result<zenoh::Config> {
     if let Some(path) = &args.zenoh_config {
         return zenoh::Config::from_file(path)
@@ -121,13 +125,21 @@ fn zenoh_config(args: &Args) -> Result<zenoh::Config> {
     let mut cfg = zenoh::Config::default();
     let endpoints = |list: &[String]| serde_json::to_string(list).expect("strings serialise");
     for (key, value) in [
-        ("mode", "\"peer\"".to_string()),
+        (
+            "mode",
+            serde_json::to_string(&args.mode).expect("strings serialise"),
+        ),
         ("listen/endpoints", endpoints(&args.listen)),
         ("connect/endpoints", endpoints(&args.connect)),
         ("scouting/multicast/enabled", "false".into()),
         ("scouting/gossip/enabled", "false".into()),
         // A host whose peer's tunnel restarted reconnects within 200 ms: zenoh's default
         // backoff (1 s, doubling to 4 s) outlasts the followers' 1 s world timeout.
+        // A client (a host behind the hub) waits for its router however long it takes, as a
+        // peer does by default: zenoh's client default gives up at once and exits, so a
+        // client that started before the hub listened, or was refused, ended its tunnel.
+        ("connect/timeout_ms", "-1".into()),
+        ("connect/exit_on_failure", "false".into()),
         (
             "connect/retry",
             r#"{"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 2}"#.into(),
@@ -331,6 +343,7 @@ fn run(args: &Args) -> Result<()> {
         connect = ?args.connect,
         propagate_ms = args.propagate_ms,
         discover_ms = args.discover_ms,
+        mode = args.mode.as_str(),
         "tunnel up"
     );
     let (period, discover_every) = (
