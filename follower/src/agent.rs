@@ -17,7 +17,7 @@ use crate::channel::Channel;
 use crate::controller::ClassicalController;
 use crate::delivery::Delivery;
 use crate::extract::ObstacleFinder;
-use crate::masia::{MasiaMemory, MasiaPolicy, MESSAGE_DIM};
+use crate::masia::{MasiaMemory, MasiaPolicy};
 use crate::observation::ObstacleSource;
 use crate::peers::{Inbound, PeerLink};
 use crate::policy::FormationPolicy;
@@ -35,6 +35,7 @@ use ipc_types::services::{follower_node_name, FrameInbox, StateWatch, WatchError
 use ipc_types::stamp::now_ns;
 use ipc_types::{
     ActionMode, FollowerAction, Footprint, Instance, IpcError, SchemeId, SwarmConfig, SwarmNode,
+    WorldState,
 };
 use nalgebra::Vector2;
 use std::path::{Path, PathBuf};
@@ -208,6 +209,10 @@ pub struct FollowerSummary {
     /// refused (malformed, stale, foreign), in total and by kind.
     pub peer_messages_sent: u64,
     pub peer_messages_used: Vec<u64>,
+    /// Live peers' messages the aggregator went without (lost or late).
+    pub peer_messages_missed: u64,
+    /// Mean wait per tick for same-tick peer messages (µs).
+    pub peer_wait_us: f64,
     pub rejected_peer_messages: u64,
     pub rejected_peer_message_kinds: String,
 }
@@ -228,12 +233,18 @@ enum Controller {
     },
 }
 
-/// What a controller decided: the acceleration, the mode bits saying who decided and, for
-/// MASIA, the message to send the others.
+/// What a controller decided: the acceleration and the mode bits saying who decided.
 struct Decision {
     accel: Vector2<f64>,
     mode: u32,
-    message: Option<[f32; MESSAGE_DIM]>,
+}
+
+/// A MASIA follower's exchange with its peers this tick: its link, the state it answers and
+/// how long a same-tick policy waits for the others' messages.
+struct PeerTurn<'a> {
+    link: &'a mut PeerLink,
+    state: &'a WorldState,
+    wait: Duration,
 }
 
 impl Controller {
@@ -258,7 +269,11 @@ impl Controller {
                 let path = Path::new(&cfg.controller.masia_policy);
                 let (policy, _, _) =
                     crate::masia::load(path).map_err(FollowerError::MasiaPolicy)?;
-                info!(policy = %cfg.controller.masia_policy, "MASIA (MAPPO port) policy loaded");
+                info!(
+                    policy = %cfg.controller.masia_policy,
+                    messages = policy.timing.name(),
+                    "MASIA (MAPPO port) policy loaded"
+                );
                 Ok(Self::Masia {
                     policy: Box::new(policy),
                     memory: MasiaMemory::new().map_err(|e| FollowerError::MasiaPolicy(e.into()))?,
@@ -273,23 +288,19 @@ impl Controller {
         matches!(self, Self::Masia { .. })
     }
 
-    /// Decides; MASIA reads `peers`, this follower's id and the peers' messages of the last
-    /// tick (none for the others).
+    /// Decides; MASIA sends its message and reads the peers' through `peers` (without a
+    /// link it hears nobody).
     fn act(
         &mut self,
         obs: &LocalObservation,
         obstacles: &[ObstacleEstimate],
-        peers: Option<(usize, &Inbound)>,
+        peers: Option<PeerTurn>,
         memory: &mut ObstacleMemory,
         fusion_distance: f64,
         clock: &mut StageClock,
     ) -> Result<Decision, FollowerError> {
         let local = &obs.local_obstacles;
-        let decision = |accel, mode| Decision {
-            accel,
-            mode,
-            message: None,
-        };
+        let decision = |accel, mode| Decision { accel, mode };
         match self {
             Self::Classical(c) => {
                 let route = memory.route_map(local, obstacles, fusion_distance);
@@ -323,18 +334,18 @@ impl Controller {
                 let route = memory.route_map(local, local, fusion_distance);
                 clock.lap(Stage::Route);
                 let v = crate::observation::build(obs, local, &route, *shape);
-                let none: Inbound = [None; crate::masia::MAX_SLOTS];
-                let (id, inbound) = peers.unwrap_or((obs.id, &none));
-                let own = crate::masia::message(&v, id);
+                let own = crate::masia::message(&v, obs.id);
+                clock.lap(Stage::Policy);
+                let inbound: Inbound = match peers {
+                    Some(t) => t.link.exchange(t.state, &own, policy.timing, t.wait)?,
+                    None => [None; crate::masia::MAX_SLOTS],
+                };
+                clock.lap(Stage::Ipc);
                 let a = policy
-                    .act(recurrent, &own, inbound)
+                    .act(recurrent, &own, &inbound)
                     .map_err(FollowerError::MasiaPolicy)?;
                 clock.lap(Stage::Policy);
-                Ok(Decision {
-                    accel: a,
-                    mode: ActionMode::POLICY | ActionMode::MASIA,
-                    message: Some(own),
-                })
+                Ok(decision(a, ActionMode::POLICY | ActionMode::MASIA))
             }
         }
     }
@@ -603,6 +614,7 @@ pub fn run(
         decode_time: Duration::ZERO,
     };
     let safety = SafetyLayer::from_config(cfg);
+    let peer_wait = Duration::from_millis(cfg.controller.masia_peer_wait_ms);
     info!(agent = id, instance = args.instance.as_str(), channel = ?args.channel, snr_db = args.snr_db, "follower up");
 
     let mut s = FollowerSummary::default();
@@ -664,17 +676,17 @@ pub fn run(
         clock.lap(Stage::Fuse);
         broadcast.listen(cfg, id, tick, &mut s, &mut clock)?;
         let (obstacles, stale) = broadcast.obstacles(cfg, &obs, tick, &mut s);
-        let inbound = peers.as_mut().map(|p| p.inbound(&state)).transpose()?;
         clock.lap(Stage::Fuse);
         let t0 = Instant::now();
-        let Decision {
-            accel,
-            mut mode,
-            message,
-        } = controller.act(
+        let turn = peers.as_mut().map(|link| PeerTurn {
+            link,
+            state: &state,
+            wait: peer_wait,
+        });
+        let Decision { accel, mut mode } = controller.act(
             &obs,
             &obstacles,
-            inbound.as_ref().map(|i| (id, i)),
+            turn,
             &mut memory,
             cfg.extraction.fusion_distance,
             &mut clock,
@@ -686,9 +698,6 @@ pub fn run(
         if stale {
             mode |= ActionMode::FALLBACK;
             s.fallback_ticks += 1;
-        }
-        if let (Some(p), Some(m)) = (peers.as_mut(), message) {
-            p.send(tick, &m)?;
         }
         let mut action = FollowerAction::new(id as u32, tick, [a.x, a.y], mode);
         action.n_obstacles_seen = obstacles.len() as u32;
@@ -709,6 +718,8 @@ pub fn run(
     if let Some(p) = peers {
         s.peer_messages_sent = p.sent();
         s.peer_messages_used = p.used();
+        s.peer_messages_missed = p.missed();
+        s.peer_wait_us = p.mean_wait_us();
         (s.rejected_peer_messages, s.rejected_peer_message_kinds) = p.rejected();
     }
     Ok(s)

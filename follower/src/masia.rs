@@ -22,7 +22,8 @@
 //!   key (its bias), i.e. a phantom sender. The official code always has all agents;
 //! - the aggregator reads the messages of the previous tick (its own included), the actor
 //!   its own observation of this tick: what a radio gives without a second round trip per
-//!   tick; training uses the same delay (ARCHITECTURE.md, "MASIA").
+//!   tick; training uses the same delay ([`MessageTiming`]; the same-tick alternative, a
+//!   two-phase tick, was trained and measured against it: ARCHITECTURE.md, "MASIA").
 //!
 //! o_i is the DecAF observation ([`crate::observation`], local sensing only): MASIA's
 //! followers know what they sense and what the others tell them, not the leader's map.
@@ -51,8 +52,64 @@ pub const Z_DIM: usize = LATENT_PER_SLOT * MAX_SLOTS;
 pub const OB_EMBED: usize = 32;
 /// The actor's hidden and GRU width.
 pub const ACTOR_HIDDEN: usize = 64;
-/// The forward pass this build computes, recorded in every MASIA manifest.
+/// The forward pass this build computes with messages of the previous tick, recorded in its
+/// manifests ([`MessageTiming::actor_version`]).
 pub const MASIA_VERSION: &str = "masia-mappo-port-1: masked-attention, previous-tick-messages";
+/// The same forward pass with messages of the same tick (a two-phase tick).
+pub const MASIA_VERSION_SAME_TICK: &str =
+    "masia-mappo-port-1: masked-attention, same-tick-messages";
+
+/// Which tick's messages the aggregator of tick t reads. A policy is trained with one and
+/// deployed with the same (its manifest's `actor` says which).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MessageTiming {
+    /// Tick t - 1's (none at the first tick): every follower sends and acts in one pass,
+    /// what a radio gives with no second round trip per tick.
+    #[default]
+    PreviousTick,
+    /// Tick t's: every follower sends its message, waits for the others' of the same tick
+    /// (a two-phase tick, one more round trip on the bus), then acts.
+    SameTick,
+}
+
+impl MessageTiming {
+    /// The manifest's `actor` for a policy trained with this timing.
+    pub fn actor_version(self) -> &'static str {
+        match self {
+            Self::PreviousTick => MASIA_VERSION,
+            Self::SameTick => MASIA_VERSION_SAME_TICK,
+        }
+    }
+
+    /// The timing a manifest's `actor` names, if it names one this build computes.
+    pub fn from_actor_version(actor: &str) -> Option<Self> {
+        [Self::PreviousTick, Self::SameTick]
+            .into_iter()
+            .find(|t| t.actor_version() == actor)
+    }
+
+    /// The name used on the command line and in tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::PreviousTick => "previous-tick",
+            Self::SameTick => "same-tick",
+        }
+    }
+}
+
+impl std::str::FromStr for MessageTiming {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "previous-tick" => Ok(Self::PreviousTick),
+            "same-tick" => Ok(Self::SameTick),
+            other => Err(format!(
+                "message timing {other:?}: \"previous-tick\" or \"same-tick\""
+            )),
+        }
+    }
+}
 /// Bytes of one message on the wire's payload: the observation as f32 (the slot is the
 /// sender's id, which the frame carries anyway).
 pub const MESSAGE_BYTES: usize = OBS_DIM * 4;
@@ -202,15 +259,22 @@ pub struct MasiaPolicy {
     pub actor: Actor,
     /// Acceleration per unit of output, m/s^2.
     pub accel_scale: f64,
+    /// Which tick's messages the aggregator reads.
+    pub timing: MessageTiming,
 }
 
 impl MasiaPolicy {
     /// Builds both networks under `vb` (`encoder.*`, `actor.*`).
-    pub fn new(vb: VarBuilder, accel_scale: f64) -> candle_core::Result<Self> {
+    pub fn new(
+        vb: VarBuilder,
+        accel_scale: f64,
+        timing: MessageTiming,
+    ) -> candle_core::Result<Self> {
         Ok(Self {
             encoder: Encoder::new(vb.pp("encoder"))?,
             actor: Actor::new(vb.pp("actor"))?,
             accel_scale,
+            timing,
         })
     }
 }
@@ -232,9 +296,11 @@ impl MasiaMemory {
 }
 
 impl MasiaPolicy {
-    /// The deployed action (the mean, m/s^2) of a follower with input `own` of this tick, given the messages of the previous tick that arrived (`inbox[s]` from slot
-    /// `s`, the follower's own previous message included). An empty inbox (the first tick)
-    /// gives z = 0 and leaves the encoder's state as it is, as in training.
+    /// The deployed action (the mean, m/s^2) of a follower with input `own` of this tick,
+    /// given the messages that arrived of the tick [`Self::timing`] names (`inbox[s]` from
+    /// slot `s`, the follower's own included). An empty inbox (the first tick under
+    /// previous-tick timing) gives z = 0 and leaves the encoder's state as it is, as in
+    /// training.
     pub fn act(
         &self,
         memory: &mut MasiaMemory,
@@ -274,19 +340,21 @@ impl MasiaPolicy {
 }
 
 /// Loads a MASIA policy saved with [`crate::policy::save`] (manifest kind [`MASIA_KIND`],
-/// actor [`MASIA_VERSION`]).
+/// actor [`MASIA_VERSION`] or [`MASIA_VERSION_SAME_TICK`], which sets its timing).
 pub fn load(stem: &Path) -> Result<(MasiaPolicy, PolicyManifest, VarMap), PolicyError> {
     let (w, m) = policy_paths(stem);
     let manifest = crate::policy::read_manifest(&m)?;
-    if manifest.kind != MASIA_KIND || manifest.actor != MASIA_VERSION {
+    let timing = MessageTiming::from_actor_version(&manifest.actor);
+    let Some(timing) = timing.filter(|_| manifest.kind == MASIA_KIND) else {
         return Err(PolicyError::Incompatible {
             path: m.display().to_string(),
             what: format!("kind {:?}, actor {:?}", manifest.kind, manifest.actor),
             expected: format!(
-                "kind {MASIA_KIND:?}, actor {MASIA_VERSION:?} (retrain with `swarm train policy --method masia`)"
+                "kind {MASIA_KIND:?}, actor {MASIA_VERSION:?} or {MASIA_VERSION_SAME_TICK:?} \
+                 (retrain with `swarm train policy --method masia`)"
             ),
         });
-    }
+    };
     if manifest.obs_dim != OBS_DIM || manifest.hidden != ACTOR_HIDDEN {
         return Err(PolicyError::Incompatible {
             path: m.display().to_string(),
@@ -299,6 +367,7 @@ pub fn load(stem: &Path) -> Result<(MasiaPolicy, PolicyManifest, VarMap), Policy
     let policy = MasiaPolicy::new(
         VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu),
         manifest.accel_scale,
+        timing,
     )?;
     varmap.load(&w).map_err(|e| PolicyError::Weights {
         path: w.display().to_string(),
@@ -313,8 +382,12 @@ mod tests {
 
     fn policy() -> (MasiaPolicy, VarMap) {
         let vm = VarMap::new();
-        let p =
-            MasiaPolicy::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), 5.0).unwrap();
+        let p = MasiaPolicy::new(
+            VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+            5.0,
+            MessageTiming::PreviousTick,
+        )
+        .unwrap();
         (p, vm)
     }
 
@@ -399,6 +472,7 @@ mod tests {
         crate::policy::save(&vm, &manifest, &stem).unwrap();
         let (q, m, _) = load(&stem).unwrap();
         assert_eq!(m, manifest);
+        assert_eq!(q.timing, MessageTiming::PreviousTick);
         let mut mem = MasiaMemory::new().unwrap();
         assert_eq!(q.act(&mut mem, &own, &inbox).unwrap(), told);
         // A formation policy's manifest is refused by name.
@@ -411,6 +485,23 @@ mod tests {
         .unwrap();
         let err = load(&stem).err().unwrap().to_string();
         assert!(err.contains("--method masia"), "{err}");
+        // The manifest's actor names the timing the policy was trained with.
+        other.kind = MASIA_KIND.into();
+        other.actor = MASIA_VERSION_SAME_TICK.into();
+        std::fs::write(
+            stem.with_extension("json"),
+            serde_json::to_string(&other).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(load(&stem).unwrap().0.timing, MessageTiming::SameTick);
+        other.actor = "masia-mappo-port-0".into();
+        std::fs::write(
+            stem.with_extension("json"),
+            serde_json::to_string(&other).unwrap(),
+        )
+        .unwrap();
+        let err = load(&stem).err().unwrap().to_string();
+        assert!(err.contains("same-tick-messages"), "{err}");
         let _ = std::fs::remove_dir_all(dir);
     }
 }

@@ -3,13 +3,18 @@
 //! arrived (its own kept locally; a dead sender's slot masked; malformed, stale and foreign
 //! messages dropped and counted like frames). Lost or late messages are simply missing:
 //! the aggregator masks their slots, as in training under loss.
+//!
+//! A policy trained on same-tick messages gets a two-phase tick instead: the follower sends
+//! its message of tick t, then waits (at most `controller.masia_peer_wait_ms`) for every
+//! live peer's message of tick t before it acts.
 
-use crate::masia::{self, MAX_SLOTS, MESSAGE_DIM};
+use crate::masia::{self, MessageTiming, MAX_SLOTS, MESSAGE_DIM};
 use crate::observation::OBS_DIM;
 use ipc_types::peer_message::PeerMessage;
 use ipc_types::rejections::Rejections;
 use ipc_types::services::{Inbox, Outbox};
 use ipc_types::{IpcError, SwarmNode, WorldState, PEER_MESSAGE_FEATURES};
+use std::time::{Duration, Instant};
 
 // The wire carries the policy observation as it is.
 const _: () = assert!(OBS_DIM == PEER_MESSAGE_FEATURES);
@@ -30,6 +35,10 @@ pub struct PeerLink {
     rejected: Rejections,
     /// Messages used, per sender id (the summary's proof that every peer was heard).
     used: [u64; MAX_SLOTS],
+    /// Live peers' messages the aggregator went without (lost, or later than it read).
+    missed: u64,
+    /// Time spent waiting for same-tick messages.
+    waited: Duration,
     sent: u64,
 }
 
@@ -44,14 +53,37 @@ impl PeerLink {
             held: [[None; 2]; MAX_SLOTS],
             rejected: Rejections::new("peer message"),
             used: [0; MAX_SLOTS],
+            missed: 0,
+            waited: Duration::ZERO,
             sent: 0,
         })
     }
 
-    /// The messages of tick `state.tick - 1` for the aggregator of tick `state.tick`: the
-    /// newest valid one per live peer, and this follower's own. A peer's message of this
-    /// tick (it was quicker) is kept for the next.
-    pub fn inbound(&mut self, state: &WorldState) -> Result<Inbound, IpcError> {
+    /// This tick's exchange: publishes `own` (this follower's message of `state.tick`) and
+    /// returns what the aggregator reads under `timing`: the messages of the previous tick
+    /// (at once), or those of this tick (after waiting up to `wait` for every live peer's).
+    pub fn exchange(
+        &mut self,
+        state: &WorldState,
+        own: &[f32; MESSAGE_DIM],
+        timing: MessageTiming,
+        wait: Duration,
+    ) -> Result<Inbound, IpcError> {
+        match timing {
+            MessageTiming::PreviousTick => {
+                let inbound = self.inbound(state)?;
+                self.send(state.tick, own)?;
+                Ok(inbound)
+            }
+            MessageTiming::SameTick => {
+                self.send(state.tick, own)?;
+                self.same_tick(state, wait)
+            }
+        }
+    }
+
+    /// Moves the arrived messages into `held`, validated.
+    fn ingest(&mut self, state: &WorldState) -> Result<(), IpcError> {
         let now = state.tick;
         for m in self.inbox.drain()? {
             if m.id as usize == self.id && m.format_version == ipc_types::FORMAT_VERSION {
@@ -68,15 +100,51 @@ impl PeerLink {
                 self.held[slot][(m.tick + 1 - now) as usize] = Some(m);
             }
         }
+        Ok(())
+    }
+
+    /// The live peers (the world's word), this follower excluded.
+    fn live_peers(&self, state: &WorldState) -> Vec<usize> {
+        state
+            .alive_ids()
+            .filter(|&s| s != self.id && s < MAX_SLOTS)
+            .collect()
+    }
+
+    /// The held messages of tick `of` from the live peers, counted; `held` moves on a tick.
+    fn take(&mut self, state: &WorldState, of: u64, which: usize) -> Inbound {
         let mut out: Inbound = [None; MAX_SLOTS];
-        for (slot, held) in self.held.iter_mut().enumerate() {
+        let live = self.live_peers(state);
+        for slot in live {
             // A sender the world has declared dead is masked, whatever it still sent.
-            if let Some(m) = held[0].filter(|m| m.tick + 1 == now && state.is_alive(slot)) {
-                out[slot] = Some(masia::message(&m.features, slot));
-                self.used[slot] += 1;
+            match self.held[slot][which].filter(|m| m.tick == of) {
+                Some(m) => {
+                    out[slot] = Some(masia::message(&m.features, slot));
+                    self.used[slot] += 1;
+                }
+                None => self.missed += 1,
             }
+        }
+        for held in self.held.iter_mut() {
             *held = [held[1], None];
         }
+        out
+    }
+
+    /// The messages of tick `state.tick - 1` for the aggregator of tick `state.tick`: the
+    /// newest valid one per live peer, and this follower's own. A peer's message of this
+    /// tick (it was quicker) is kept for the next.
+    fn inbound(&mut self, state: &WorldState) -> Result<Inbound, IpcError> {
+        let now = state.tick;
+        self.ingest(state)?;
+        if now == 0 {
+            // The first tick: nobody has sent anything yet (no message is missed).
+            for held in self.held.iter_mut() {
+                *held = [held[1], None];
+            }
+            return Ok([None; MAX_SLOTS]);
+        }
+        let mut out = self.take(state, now - 1, 0);
         if let Some((t, own)) = self.own_last {
             if t + 1 == now && self.id < MAX_SLOTS {
                 out[self.id] = Some(own);
@@ -85,9 +153,34 @@ impl PeerLink {
         Ok(out)
     }
 
+    /// The messages of tick `state.tick` (this follower's own, sent already, included),
+    /// after waiting up to `wait` for every live peer's.
+    fn same_tick(&mut self, state: &WorldState, wait: Duration) -> Result<Inbound, IpcError> {
+        let now = state.tick;
+        let start = Instant::now();
+        loop {
+            self.ingest(state)?;
+            let live = self.live_peers(state);
+            let complete = live
+                .iter()
+                .all(|&s| self.held[s][1].is_some_and(|m| m.tick == now));
+            let left = wait.saturating_sub(start.elapsed());
+            if complete || left.is_zero() {
+                break;
+            }
+            self.inbox.wait(left)?;
+        }
+        self.waited += start.elapsed();
+        let mut out = self.take(state, now, 1);
+        if self.id < MAX_SLOTS {
+            out[self.id] = self.own_last.filter(|(t, _)| *t == now).map(|(_, m)| m);
+        }
+        Ok(out)
+    }
+
     /// Publishes this follower's message of `tick` (before its action, so that on one host
     /// every message of a tick is out before the world can publish the next state).
-    pub fn send(&mut self, tick: u64, own: &[f32; MESSAGE_DIM]) -> Result<(), IpcError> {
+    fn send(&mut self, tick: u64, own: &[f32; MESSAGE_DIM]) -> Result<(), IpcError> {
         let mut features = [0f32; PEER_MESSAGE_FEATURES];
         features.copy_from_slice(&own[..OBS_DIM]);
         self.outbox
@@ -105,6 +198,16 @@ impl PeerLink {
     /// Messages used, per sender id (own id: 0).
     pub fn used(&self) -> Vec<u64> {
         self.used.to_vec()
+    }
+
+    /// Live peers' messages the aggregator went without.
+    pub fn missed(&self) -> u64 {
+        self.missed
+    }
+
+    /// Mean wait per tick for same-tick messages (µs; 0 under previous-tick timing).
+    pub fn mean_wait_us(&self) -> f64 {
+        self.waited.as_secs_f64() * 1e6 / self.sent.max(1) as f64
     }
 
     /// Rejected messages, total and by kind.

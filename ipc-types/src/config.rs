@@ -349,6 +349,10 @@ pub struct ControllerConfig {
     pub policy: String,
     /// Weights of the MASIA policy (`swarm train policy --method masia`), the same way.
     pub masia_policy: String,
+    /// A MASIA policy trained on same-tick messages (a two-phase tick) waits at most this
+    /// long (ms) for the live peers' messages of the tick before it acts without the
+    /// missing ones; below `lockstep.action_deadline_ms`.
+    pub masia_peer_wait_ms: u64,
     /// Obstacles the learned policy is given: `broadcast` (SemanticBC-DecAF: global
     /// estimates fused with local sensing) or `local` (DecAF: local sensing only).
     pub obstacle_source: String,
@@ -719,6 +723,16 @@ impl SwarmConfig {
                 format!(
                     "unknown controller {:?} (known: classical, policy, masia)",
                     c.kind
+                ),
+            ));
+        }
+        let deadline = self.lockstep.action_deadline_ms;
+        if c.masia_peer_wait_ms == 0 || c.masia_peer_wait_ms >= deadline {
+            return Err(invalid(
+                "controller.masia_peer_wait_ms",
+                format!(
+                    "must be in 1..{deadline} (below lockstep.action_deadline_ms), got {}",
+                    c.masia_peer_wait_ms
                 ),
             ));
         }

@@ -16,7 +16,7 @@ use candle_core::{Device, Tensor};
 use follower::channel::Channel;
 use follower::controller::ClassicalController;
 use follower::extract::ObstacleFinder;
-use follower::masia::{self, MasiaMemory, MasiaPolicy, MAX_SLOTS, MESSAGE_DIM};
+use follower::masia::{self, MasiaMemory, MasiaPolicy, MessageTiming, MAX_SLOTS, MESSAGE_DIM};
 use follower::observation::{self, OBS_DIM};
 use follower::policy::FormationPolicy;
 use follower::safety::SafetyLayer;
@@ -410,7 +410,8 @@ pub fn run_episode(
 
 /// The MASIA followers of one episode: their recurrent states and the messages of the
 /// previous tick, delivered over the evaluation's [`Radio`]. The aggregator of tick t reads
-/// the messages of tick t - 1, as in training and in the processes.
+/// the messages of tick t - 1 (or, for a policy trained so, those of tick t: a two-phase
+/// tick), as in training and in the processes.
 struct MasiaSquad<'a> {
     policy: &'a MasiaPolicy,
     radio: Radio,
@@ -464,10 +465,18 @@ impl<'a> MasiaSquad<'a> {
     ) -> Result<()> {
         let mut sent = vec![None; self.last.len()];
         for (k, &id) in ids.iter().enumerate() {
-            let own = masia::message(&obs[k], id);
-            let here = sim.bodies[id].pos;
+            sent[id] = Some((masia::message(&obs[k], id), sim.bodies[id].pos));
+        }
+        let heard = match self.policy.timing {
+            MessageTiming::PreviousTick => &self.last,
+            MessageTiming::SameTick => &sent,
+        };
+        for &id in ids {
+            let Some((own, here)) = sent[id] else {
+                continue;
+            };
             let mut inbox = [None; MAX_SLOTS];
-            for (s, msg) in self.last.iter().enumerate() {
+            for (s, msg) in heard.iter().enumerate() {
                 let Some((m, at)) = msg else { continue };
                 if s != id {
                     if (at - here).norm() > self.radio.range_m
@@ -480,7 +489,6 @@ impl<'a> MasiaSquad<'a> {
                 inbox[s] = Some(*m);
             }
             accel[id] = self.policy.act(&mut self.memories[id], &own, &inbox)?;
-            sent[id] = Some((own, here));
         }
         self.sent += ids.len() as u64;
         self.last = sent;
@@ -760,9 +768,13 @@ struct ReformCurve {
     episodes: Vec<Episode>,
 }
 
+/// Figure 14 removes a follower every so many ticks; a swarm that did not re-form before the
+/// next removal counts this whole interval.
+pub const REMOVAL_EVERY: u64 = 80;
+
 /// Re-form ticks of episode `ep` after removal `k`, censored at the removal interval when the
 /// swarm did not re-form before the next removal.
-fn reform_or_censored(ep: &Episode, k: usize, censor: u64) -> Option<f64> {
+pub(crate) fn reform_or_censored(ep: &Episode, k: usize, censor: u64) -> Option<f64> {
     ep.reform_ticks.get(k).map(|r| r.unwrap_or(censor) as f64)
 }
 
@@ -772,7 +784,7 @@ fn reform_or_censored(ep: &Episode, k: usize, censor: u64) -> Option<f64> {
 /// re-form counts the whole removal interval).
 fn write_reforms(curves: &[ReformCurve], first_seed: u64, out: &Path) -> Result<()> {
     let _ = first_seed;
-    let censor = 80;
+    let censor = REMOVAL_EVERY;
     let mut w = csv::Writer::from_path(out.join("fig14-reform.csv"))?;
     w.write_record([
         "n0",
@@ -1461,7 +1473,7 @@ pub fn run(cfg: &SwarmConfig, args: &FormationEvalArgs) -> Result<()> {
                 } else {
                     Vec::new()
                 },
-                removal_every: 80,
+                removal_every: REMOVAL_EVERY,
                 removal_episodes: args.removal_episodes,
                 removal_noise_m: args.removal_noise,
                 hold_ticks: args.hold_ticks,
@@ -1786,8 +1798,12 @@ mod tests {
         let p = FormationPolicy::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), 5.0)
             .unwrap();
         let mvm = VarMap::new();
-        let m =
-            MasiaPolicy::new(VarBuilder::from_varmap(&mvm, DType::F32, &Device::Cpu), 5.0).unwrap();
+        let m = MasiaPolicy::new(
+            VarBuilder::from_varmap(&mvm, DType::F32, &Device::Cpu),
+            5.0,
+            MessageTiming::PreviousTick,
+        )
+        .unwrap();
         let d = Deciders {
             decaf: &p,
             semantic: &p,
@@ -1840,5 +1856,30 @@ mod tests {
         assert_eq!(removed.messages_received, 9 * 12 + 10 * 6 + 10 * 2);
         assert_eq!(removed.reform_ticks.len(), 2);
         assert_eq!((ideal.agent_contacts, ideal.obstacle_contacts), (0, 0));
+        // Same-tick messages (a two-phase tick): every tick's messages are heard that tick,
+        // the first's too.
+        let same = MasiaPolicy::new(
+            VarBuilder::from_varmap(&mvm, DType::F32, &Device::Cpu),
+            5.0,
+            MessageTiming::SameTick,
+        )
+        .unwrap();
+        let d = Deciders {
+            masia: Some(&same),
+            ..d
+        };
+        let (same_tick, _) = run_episode(
+            &cfg,
+            &d,
+            Method::Masia(Radio::IDEAL),
+            n as usize,
+            9,
+            ticks,
+            0,
+            0.0,
+            0,
+        )
+        .unwrap();
+        assert_eq!(same_tick.messages_received, ticks * n * (n - 1));
     }
 }

@@ -28,6 +28,7 @@ pub mod csv;
 pub mod detector;
 pub mod formation;
 pub mod manifest;
+pub mod masia_timing;
 pub mod plot;
 pub mod policy;
 pub mod ppo;

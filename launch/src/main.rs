@@ -287,6 +287,15 @@ enum EvalCmd {
         #[command(flatten)]
         args: lab::formation::FormationEvalArgs,
     },
+    /// MASIA (MAPPO port) with messages of the previous tick against a policy trained on
+    /// messages of the same tick (a two-phase tick): ticks to formation and to re-form,
+    /// paired by seed (results/formation/masia-timing*.csv).
+    MasiaTiming {
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        args: lab::masia_timing::MasiaTimingArgs,
+    },
     /// Swarms beyond the paper's sizes (16, 32, 64) from the start box to their ring
     /// patterns: classical controller and learned hybrid, contacts and hover.
     Stress {
@@ -972,6 +981,14 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             ipc_types::process::init_logging(Some(&args.out), "eval-formation")?;
             let cfg = common.config.load()?;
             lab::formation::run(&cfg, &args)
+        }
+        Cmd::Eval {
+            which: EvalCmd::MasiaTiming { common, args },
+        } => {
+            nn::set_threads(args.threads)?;
+            ipc_types::process::init_logging(Some(&args.out), "eval-masia-timing")?;
+            let cfg = common.config.load()?;
+            lab::masia_timing::run(&cfg, &args)
         }
         Cmd::Eval {
             which: EvalCmd::Stress { common, args },

@@ -40,10 +40,17 @@ fn every_shipped_config_file_loads() {
             "default.toml",
             "host-followers.toml",
             "host-world.toml",
+            "masia-same-tick.toml",
+            "masia.toml",
             "raw-classical.toml"
         ]
     );
-    for name in ["default.toml", "raw-classical.toml"] {
+    for name in [
+        "default.toml",
+        "masia-same-tick.toml",
+        "masia.toml",
+        "raw-classical.toml",
+    ] {
         LayeredConfig::load(&[root().join("config").join(name)], &[])
             .unwrap_or_else(|e| panic!("{name}: {e}"));
     }

@@ -638,15 +638,6 @@ fn a_run_leaves_an_mcap_recording_of_every_topic() {
     assert_eq!(counts.len(), 7, "{counts:?}");
 }
 
-/// The value of `field=` in a tracing line (quoted strings unquoted).
-fn log_field<'a>(line: &'a str, field: &str) -> Option<&'a str> {
-    let rest = &line[line.find(&format!(" {field}="))? + field.len() + 2..];
-    match rest.strip_prefix('"') {
-        Some(quoted) => quoted.split('"').next(),
-        None => rest.split_whitespace().next(),
-    }
-}
-
 /// Runs 3 followers for 300 ticks in instance `name` beside a rogue process `exe args...`
 /// (its output in `dir/<tag>.out` and `.err`) and waits for the rogue to stop after the
 /// run. Returns the launcher's status and output and how many messages the rogue says it
@@ -930,6 +921,66 @@ fn a_process_speaking_for_another_follower_is_ignored_and_the_swarm_forms() {
     assert_eq!(pushed, 0, "follower 1 was steered by the impostor");
 }
 
+/// A MASIA policy trained on same-tick messages runs a two-phase tick: every follower sends
+/// its message of tick t and waits for the others' of the same tick before it acts, so the
+/// first tick's messages are heard too and none goes missing on one host.
+#[test]
+fn masia_same_tick_followers_hear_this_ticks_messages() {
+    let _g = serial();
+    let dir = scratch("masia-same-tick");
+    let stem = workspace_root().join("models/policy/masia-same-tick/masia");
+    assert!(
+        stem.with_extension("safetensors").is_file(),
+        "the shipped same-tick MASIA policy is missing: run `swarm train policy --method \
+         masia --masia-messages same-tick`"
+    );
+    let (n, ticks) = (3usize, 200u64);
+    let (status, out) = run_launcher(&[
+        "--controller",
+        "masia",
+        "--set",
+        &format!("controller.masia_policy={}", stem.display()),
+        "--followers",
+        &n.to_string(),
+        "--no-kill",
+        "--max-ticks",
+        &ticks.to_string(),
+        "--instance",
+        &instance("masia2"),
+        "--run-dir",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(status.success(), "{out}");
+    let s = summary(&dir);
+    assert_eq!(s["obstacle_collisions"], 0, "{out}");
+    assert_eq!(s["agent_collisions"], 0, "{out}");
+    for id in 0..n {
+        let log = std::fs::read_to_string(dir.join(format!("logs/follower-{id}.log"))).unwrap();
+        assert!(
+            log.contains("same-tick"),
+            "follower {id} did not load the same-tick policy"
+        );
+        let line = log
+            .lines()
+            .find(|l| l.contains("follower summary"))
+            .unwrap_or_else(|| panic!("follower {id} did not exit cleanly:\n{log}"));
+        let field = |f: &str| log_field(line, f).unwrap_or_else(|| panic!("no {f} in {line}"));
+        let used: Vec<u64> = field("peer_messages_used")
+            .split(',')
+            .map(|v| v.parse().unwrap())
+            .collect();
+        let answered: u64 = field("ticks").parse().unwrap();
+        assert_eq!(answered, ticks, "{line}");
+        assert_eq!(field("rejected_peer_messages"), "0", "{line}");
+        // Every peer's message of every tick, the first included (previous-tick timing
+        // has none at tick 0), within the wait.
+        for peer in (0..n).filter(|p| *p != id) {
+            assert_eq!(used[peer], answered, "follower {id}, peer {peer}: {line}");
+        }
+        assert_eq!(field("peer_messages_missed"), "0", "{line}");
+    }
+}
+
 #[test]
 fn masia_followers_hear_every_live_peer_and_reform_after_a_kill() {
     let _g = serial();
@@ -990,6 +1041,8 @@ fn masia_followers_hear_every_live_peer_and_reform_after_a_kill() {
         s["deaths"][0]["ticks_to_reform"].as_u64().is_some(),
         "{out}"
     );
+    let died = s["deaths"][0]["tick"].as_u64().unwrap();
+    assert!((kill_at..kill_at + 60).contains(&died), "{out}");
     // Every survivor used a message of every other survivor on (nearly) every tick it
     // answered, and follower 1's only until it was killed; none was refused.
     for id in [0usize, 2, 3] {
@@ -1008,9 +1061,11 @@ fn masia_followers_hear_every_live_peer_and_reform_after_a_kill() {
         assert_eq!(field("rejected_peer_messages"), "0", "{line}");
         for peer in (0..n).filter(|p| *p != id) {
             if peer == 1 {
+                // Until the tick it was killed at (the monitor sees tick 120 some ticks
+                // late at a few hundred ticks per second; the summary has the tick).
                 assert!(
-                    (kill_at - 10..=kill_at + 10).contains(&used[1]),
-                    "follower {id} heard the killed follower {} times: {line}",
+                    (died - 10..=died + 1).contains(&used[1]),
+                    "follower {id} heard the follower killed at tick {died} {} times: {line}",
                     used[1]
                 );
             } else {

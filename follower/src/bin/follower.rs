@@ -101,6 +101,8 @@ fn run() -> Result<()> {
                     .map(u64::to_string)
                     .collect::<Vec<_>>()
                     .join(","),
+                peer_messages_missed = s.peer_messages_missed,
+                peer_wait_us = format!("{:.0}", s.peer_wait_us),
                 rejected_peer_messages = s.rejected_peer_messages,
                 rejected_peer_message_kinds = %s.rejected_peer_message_kinds,
                 cpu_us_per_tick = format!("{:.0}", s.cpu_us.total()),

@@ -8,8 +8,9 @@
 //!
 //! - Batch: one VecEnv per size N = 3..8 (`envs_per_size` episodes each), every episode padded
 //!   to [`MAX_SLOTS`] message slots with a mask; no follower dies inside a training episode.
-//! - Tick t: the aggregator reads the messages of tick t - 1 (none at t = 0: z = 0), the actor
-//!   its own message of tick t ([`follower::masia`] says why); the safety layer filters every
+//! - Tick t: the aggregator reads the messages of tick t - 1 (none at t = 0: z = 0), or with
+//!   `messages = same-tick` those of tick t ([`MessageTiming`]), the actor its own message of
+//!   tick t ([`follower::masia`] says why); the safety layer filters every
 //!   sampled action and the learner trains on what was flown (as [`super::mappo`]).
 //! - Update: chunks of [`CHUNK`] ticks of one episode (all its slots), each replayed from the
 //!   recurrent states stored at its first tick (MAPPO's recurrent training); PPO's clipped
@@ -34,7 +35,7 @@ use anyhow::{Context, Result};
 use candle_core::{DType, Device, Module, Tensor, Var, D};
 use candle_nn::{linear, AdamW, Linear, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use follower::masia::{
-    self, Encoder, MasiaPolicy, ACTOR_HIDDEN, ENC_HIDDEN, MASIA_KIND, MASIA_VERSION, MAX_SLOTS,
+    self, Encoder, MasiaPolicy, MessageTiming, ACTOR_HIDDEN, ENC_HIDDEN, MASIA_KIND, MAX_SLOTS,
     MESSAGE_DIM, Z_DIM,
 };
 use follower::observation::{ObstacleSource, OBS_DIM};
@@ -83,6 +84,9 @@ pub struct MasiaTrainConfig {
     pub initial_log_std: f64,
     /// The hover loss, as for the other policies.
     pub hover: HoverLoss,
+    /// Which tick's messages the aggregator reads (the deployed follower reads the same).
+    #[serde(default)]
+    pub messages: MessageTiming,
 }
 
 impl Default for MasiaTrainConfig {
@@ -101,6 +105,7 @@ impl Default for MasiaTrainConfig {
             seed: 1,
             initial_log_std: follower::policy::INITIAL_LOG_STD,
             hover: HoverLoss::default(),
+            messages: MessageTiming::PreviousTick,
         }
     }
 }
@@ -290,6 +295,7 @@ impl MasiaLearner {
         let policy = MasiaPolicy::new(
             VarBuilder::from_varmap(&vm, DType::F32, &dev),
             physics.max_accel,
+            tc.messages,
         )?;
         let aux_vm = VarMap::new();
         let aux = AuxHeads::new(VarBuilder::from_varmap(&aux_vm, DType::F32, &dev))?;
@@ -427,6 +433,13 @@ impl MasiaLearner {
             }
             r.enc_h.extend(enc_h.flatten_all()?.to_vec1::<f32>()?);
             r.act_h.extend(act_h.flatten_all()?.to_vec1::<f32>()?);
+            if self.policy.timing == MessageTiming::SameTick {
+                prev_msgs = Some(Tensor::from_slice(
+                    &msgs,
+                    (e_total, MAX_SLOTS, MESSAGE_DIM),
+                    &dev,
+                )?);
+            }
             let z = match &prev_msgs {
                 None => Tensor::zeros((e_total, Z_DIM), DType::F32, &dev)?,
                 Some(p) => {
@@ -630,14 +643,19 @@ impl MasiaLearner {
         for t in 0..CHUNK {
             // The aggregator of tick t reads the messages of tick t - 1; at an episode's first
             // tick there are none: z = 0 and the hidden states stay zero (as in `collect`).
+            // Same-tick timing reads those of tick t, always there.
+            let lag = match self.policy.timing {
+                MessageTiming::PreviousTick => 1,
+                MessageTiming::SameTick => 0,
+            };
             let mut prev = Vec::with_capacity(slot_rows * MESSAGE_DIM);
             let mut has_prev = Vec::with_capacity(c);
             for &(e, t0) in mb {
-                if t0 + t == 0 {
+                if t0 + t < lag {
                     prev.extend(std::iter::repeat_n(0f32, MAX_SLOTS * MESSAGE_DIM));
                     has_prev.push(0f32);
                 } else {
-                    let at = ((t0 + t - 1) * rows + e * MAX_SLOTS) * MESSAGE_DIM;
+                    let at = ((t0 + t - lag) * rows + e * MAX_SLOTS) * MESSAGE_DIM;
                     prev.extend_from_slice(&r.msgs[at..at + MAX_SLOTS * MESSAGE_DIM]);
                     has_prev.push(1f32);
                 }
@@ -1082,7 +1100,7 @@ pub fn train(
         obs_dim: OBS_DIM,
         hidden: ACTOR_HIDDEN,
         accel_scale: cfg.physics.max_accel,
-        actor: MASIA_VERSION.into(),
+        actor: tc.messages.actor_version().into(),
         training,
         metrics: serde_json::json!({
             "total_training_s": training_s,
@@ -1151,6 +1169,13 @@ pub fn evaluate(
                 msgs[row * MESSAGE_DIM..(row + 1) * MESSAGE_DIM]
                     .copy_from_slice(&masia::message(&obs[e * n + s], s));
             }
+        }
+        if policy.timing == MessageTiming::SameTick {
+            prev = Some(Tensor::from_slice(
+                &msgs,
+                (episodes, MAX_SLOTS, MESSAGE_DIM),
+                &dev,
+            )?);
         }
         let z = match &prev {
             None => Tensor::zeros((episodes, Z_DIM), DType::F32, &dev)?,
@@ -1277,7 +1302,14 @@ mod tests {
     fn the_replayed_chunks_give_the_rollout_means() {
         // Replaying from the stored recurrent states must reproduce the rollout's means:
         // otherwise PPO's ratio starts away from 1 (a wrong hidden state or message delay).
-        let (cfg, tc) = tiny();
+        for messages in [MessageTiming::PreviousTick, MessageTiming::SameTick] {
+            replay_matches_rollout(messages);
+        }
+    }
+
+    fn replay_matches_rollout(messages: MessageTiming) {
+        let (cfg, mut tc) = tiny();
+        tc.messages = messages;
         let mut l = MasiaLearner::new(&tc, &cfg.physics).unwrap();
         // Larger actor outputs than at initialisation, so a wrong replay cannot hide.
         {
@@ -1307,6 +1339,9 @@ mod tests {
             }
         }
         assert!(spread > 0.1, "the test's actions are too small: {spread}");
-        assert!(worst < 1e-5, "replay differs from the rollout by {worst}");
+        assert!(
+            worst < 1e-5,
+            "{messages:?}: replay differs from the rollout by {worst}"
+        );
     }
 }

@@ -637,6 +637,10 @@ pub struct PolicyTrainArgs {
     /// Per-iteration CSVs.
     #[arg(long, default_value = "results/policy/training")]
     pub results: PathBuf,
+    /// MASIA only: which tick's messages the aggregator reads, `previous-tick` (the shipped
+    /// `masia/`) or `same-tick` (a two-phase tick; written to `masia-same-tick/`).
+    #[arg(long, default_value = "previous-tick")]
+    pub masia_messages: follower::masia::MessageTiming,
 }
 
 /// `swarm train policy`: validates the options, then trains each source's teachers and
@@ -794,12 +798,17 @@ fn run_masia(cfg: &SwarmConfig, args: &PolicyTrainArgs) -> Result<()> {
         );
         tc.hover.weight = w;
     }
+    tc.messages = args.masia_messages;
+    let dir = match tc.messages {
+        follower::masia::MessageTiming::PreviousTick => "masia",
+        follower::masia::MessageTiming::SameTick => "masia-same-tick",
+    };
     let evals = train(
         cfg,
         &tc,
-        &args.out.join("masia"),
-        &args.work.join("masia"),
-        &args.results.join("masia").join("train.csv"),
+        &args.out.join(dir),
+        &args.work.join(dir),
+        &args.results.join(dir).join("train.csv"),
     )?;
     for e in evals {
         println!(
