@@ -374,6 +374,9 @@ struct BroadcastSide {
     gate: DecodeGate,
     delivery: Delivery,
     decode_time: Duration,
+    /// Whether the frames are decoded: not for MASIA, whose followers sense locally and
+    /// talk (the frames are still taken off the bus and counted, so delivery is reported).
+    decodes: bool,
 }
 
 impl BroadcastSide {
@@ -405,6 +408,9 @@ impl BroadcastSide {
             return Ok(());
         };
         self.last_frame_id = Some(header.frame_id);
+        if !self.decodes {
+            return Ok(());
+        }
         if !self.gate.wants(tick) {
             // Settled: this frame would not change the belief, but it proves the broadcast
             // alive.
@@ -612,6 +618,7 @@ pub fn run(
         gate: DecodeGate::from_config(cfg, id),
         delivery: Delivery::default(),
         decode_time: Duration::ZERO,
+        decodes: !controller.is_masia(),
     };
     let safety = SafetyLayer::from_config(cfg);
     let peer_wait = Duration::from_millis(cfg.controller.masia_peer_wait_ms);
@@ -675,7 +682,12 @@ pub fn run(
         };
         clock.lap(Stage::Fuse);
         broadcast.listen(cfg, id, tick, &mut s, &mut clock)?;
-        let (obstacles, stale) = broadcast.obstacles(cfg, &obs, tick, &mut s);
+        // MASIA decides on local sensing and messages: no broadcast belief, so no fallback.
+        let (obstacles, stale) = if broadcast.decodes {
+            broadcast.obstacles(cfg, &obs, tick, &mut s)
+        } else {
+            (Vec::new(), false)
+        };
         clock.lap(Stage::Fuse);
         let t0 = Instant::now();
         let turn = peers.as_mut().map(|link| PeerTurn {
