@@ -643,6 +643,61 @@ pub struct PolicyTrainArgs {
     pub masia_messages: follower::masia::MessageTiming,
 }
 
+/// What the options both methods share set.
+struct Shared<'a> {
+    ppo: &'a mut PpoConfig,
+    hover: &'a mut HoverLoss,
+    initial_log_std: &'a mut f64,
+    wall_fraction: &'a mut f64,
+}
+
+impl PolicyTrainArgs {
+    /// Checks the options both methods share and writes those given into `to`; a minibatch
+    /// counts samples (mappo, at least 2) or chunks (masia, at least 1).
+    fn apply_shared(&self, min_minibatch: usize, to: Shared) -> Result<()> {
+        if let Some(w) = self.wall_fraction {
+            anyhow::ensure!(
+                (0.0..=1.0).contains(&w),
+                "--wall-fraction must be in [0, 1], got {w}"
+            );
+            *to.wall_fraction = w;
+        }
+        if let Some(e) = self.entropy {
+            anyhow::ensure!(
+                e.is_finite() && e >= 0.0,
+                "--entropy must be a finite number >= 0, got {e}"
+            );
+            to.ppo.entropy = e;
+        }
+        if let Some(m) = self.minibatch {
+            anyhow::ensure!(
+                m >= min_minibatch,
+                "--minibatch must be >= {min_minibatch}, got {m}"
+            );
+            to.ppo.minibatch = m;
+        }
+        if let Some(e) = self.ppo_epochs {
+            anyhow::ensure!(e >= 1, "--ppo-epochs must be >= 1, got {e}");
+            to.ppo.epochs = e;
+        }
+        if let Some(l) = self.initial_log_std {
+            anyhow::ensure!(
+                l.is_finite() && (-5.0..=1.0).contains(&l),
+                "--initial-log-std must be in [-5, 1], got {l}"
+            );
+            *to.initial_log_std = l;
+        }
+        if let Some(w) = self.hover_weight {
+            anyhow::ensure!(
+                w.is_finite() && w >= 0.0,
+                "--hover-weight must be a finite number >= 0, got {w}"
+            );
+            to.hover.weight = w;
+        }
+        Ok(())
+    }
+}
+
 /// `swarm train policy`: validates the options, then trains each source's teachers and
 /// hybrid (or, with `--method masia`, the MASIA policy) and prints their evaluation.
 pub fn run(cfg: &SwarmConfig, args: &PolicyTrainArgs) -> Result<()> {
@@ -669,13 +724,6 @@ pub fn run(cfg: &SwarmConfig, args: &PolicyTrainArgs) -> Result<()> {
         );
         tc.iterations = [it[0], it[1], it[2]];
     }
-    if let Some(w) = args.wall_fraction {
-        anyhow::ensure!(
-            (0.0..=1.0).contains(&w),
-            "--wall-fraction must be in [0, 1], got {w}"
-        );
-        tc.wall_fraction = w;
-    }
     if let Some(e) = args.n_envs {
         anyhow::ensure!(e > 0, "--n-envs must be >= 1");
         tc.n_envs = e;
@@ -684,28 +732,15 @@ pub fn run(cfg: &SwarmConfig, args: &PolicyTrainArgs) -> Result<()> {
         anyhow::ensure!(h > 0, "--horizon must be >= 1");
         tc.horizon = h;
     }
-    if let Some(e) = args.entropy {
-        anyhow::ensure!(
-            e.is_finite() && e >= 0.0,
-            "--entropy must be a finite number >= 0, got {e}"
-        );
-        tc.ppo.entropy = e;
-    }
-    if let Some(m) = args.minibatch {
-        anyhow::ensure!(m >= 2, "--minibatch must be >= 2, got {m}");
-        tc.ppo.minibatch = m;
-    }
-    if let Some(e) = args.ppo_epochs {
-        anyhow::ensure!(e >= 1, "--ppo-epochs must be >= 1, got {e}");
-        tc.ppo.epochs = e;
-    }
-    if let Some(l) = args.initial_log_std {
-        anyhow::ensure!(
-            l.is_finite() && (-5.0..=1.0).contains(&l),
-            "--initial-log-std must be in [-5, 1], got {l}"
-        );
-        tc.initial_log_std = l;
-    }
+    args.apply_shared(
+        2,
+        Shared {
+            ppo: &mut tc.ppo,
+            hover: &mut tc.hover,
+            initial_log_std: &mut tc.initial_log_std,
+            wall_fraction: &mut tc.wall_fraction,
+        },
+    )?;
     if let Some(l) = args.obstacle_lr {
         anyhow::ensure!(
             l.is_finite() && l > 0.0 && l < 1.0,
@@ -714,13 +749,6 @@ pub fn run(cfg: &SwarmConfig, args: &PolicyTrainArgs) -> Result<()> {
         tc.ppo.obstacle_lr = l;
     }
     tc.warm_start = !args.no_warm_start;
-    if let Some(w) = args.hover_weight {
-        anyhow::ensure!(
-            w.is_finite() && w >= 0.0,
-            "--hover-weight must be a finite number >= 0, got {w}"
-        );
-        tc.hover.weight = w;
-    }
     for s in &args.sources {
         let source = source_from_name(s)
             .with_context(|| format!("--sources: unknown source {s:?} (semantic, decaf)"))?;
@@ -762,42 +790,15 @@ fn run_masia(cfg: &SwarmConfig, args: &PolicyTrainArgs) -> Result<()> {
     if let Some(h) = args.horizon {
         tc.horizon = h;
     }
-    if let Some(w) = args.wall_fraction {
-        anyhow::ensure!(
-            (0.0..=1.0).contains(&w),
-            "--wall-fraction must be in [0, 1], got {w}"
-        );
-        tc.wall_fraction = w;
-    }
-    if let Some(e) = args.entropy {
-        anyhow::ensure!(e.is_finite() && e >= 0.0, "--entropy must be >= 0, got {e}");
-        tc.ppo.entropy = e;
-    }
-    if let Some(m) = args.minibatch {
-        anyhow::ensure!(
-            m >= 1,
-            "--minibatch (chunks for masia) must be >= 1, got {m}"
-        );
-        tc.ppo.minibatch = m;
-    }
-    if let Some(e) = args.ppo_epochs {
-        anyhow::ensure!(e >= 1, "--ppo-epochs must be >= 1, got {e}");
-        tc.ppo.epochs = e;
-    }
-    if let Some(l) = args.initial_log_std {
-        anyhow::ensure!(
-            l.is_finite() && (-5.0..=1.0).contains(&l),
-            "--initial-log-std must be in [-5, 1], got {l}"
-        );
-        tc.initial_log_std = l;
-    }
-    if let Some(w) = args.hover_weight {
-        anyhow::ensure!(
-            w.is_finite() && w >= 0.0,
-            "--hover-weight must be >= 0, got {w}"
-        );
-        tc.hover.weight = w;
-    }
+    args.apply_shared(
+        1,
+        Shared {
+            ppo: &mut tc.ppo,
+            hover: &mut tc.hover,
+            initial_log_std: &mut tc.initial_log_std,
+            wall_fraction: &mut tc.wall_fraction,
+        },
+    )?;
     tc.messages = args.masia_messages;
     let dir = match tc.messages {
         follower::masia::MessageTiming::PreviousTick => "masia",
@@ -823,6 +824,59 @@ fn run_masia(cfg: &SwarmConfig, args: &PolicyTrainArgs) -> Result<()> {
 mod tests {
     use super::*;
     use candle_core::Var;
+
+    fn args_of(line: &[&str]) -> PolicyTrainArgs {
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: PolicyTrainArgs,
+        }
+        use clap::Parser;
+        let mut argv = vec!["train"];
+        argv.extend_from_slice(line);
+        Cli::try_parse_from(argv).unwrap().args
+    }
+
+    #[test]
+    fn the_shared_options_land_where_given_and_bad_ones_are_named() {
+        let (mut ppo, mut hover, mut log_std, mut walls) =
+            (PpoConfig::default(), HoverLoss::default(), -0.5, 0.5);
+        let mut apply = |line: &[&str], min: usize| {
+            args_of(line).apply_shared(
+                min,
+                Shared {
+                    ppo: &mut ppo,
+                    hover: &mut hover,
+                    initial_log_std: &mut log_std,
+                    wall_fraction: &mut walls,
+                },
+            )
+        };
+        apply(
+            &[
+                "--entropy",
+                "0.02",
+                "--minibatch",
+                "1",
+                "--wall-fraction",
+                "0.25",
+            ],
+            1,
+        )
+        .unwrap();
+        let err = apply(&["--minibatch", "1"], 2).unwrap_err().to_string();
+        assert!(err.contains("--minibatch must be >= 2"), "{err}");
+        let err = apply(&["--initial-log-std", "3"], 1)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("--initial-log-std"), "{err}");
+        let err = apply(&["--wall-fraction", "1.5"], 1)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("--wall-fraction"), "{err}");
+        assert_eq!((ppo.entropy, ppo.minibatch, walls), (0.02, 1, 0.25));
+        assert_eq!(log_std, -0.5);
+    }
 
     /// The actor's parameters by name.
     fn actor_weights(l: &Learner) -> Vec<(String, Vec<f32>)> {
