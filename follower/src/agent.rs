@@ -215,6 +215,9 @@ pub struct FollowerSummary {
     pub peer_wait_us: f64,
     pub rejected_peer_messages: u64,
     pub rejected_peer_message_kinds: String,
+    /// World states found by a wait that no wake-up ended (behind their wake-up, across a
+    /// tunnel: `ipc_types::services::Inbox::wait`).
+    pub states_without_wakeup: u64,
 }
 
 /// The decision maker: the classical baseline, the learned policy or MASIA.
@@ -726,6 +729,7 @@ pub fn run(
     s.cpu_us = clock.per_tick(s.ticks);
     broadcast.summarise(&mut s);
     s.rejected_states = bad_states.total();
+    s.states_without_wakeup = states.found_without_wakeup();
     s.rejected_state_kinds = bad_states.by_kind();
     if let Some(p) = peers {
         s.peer_messages_sent = p.sent();

@@ -173,7 +173,27 @@ pub struct Inbox<T: Debug + Copy + ZeroCopySend + 'static> {
     subscriber: Subscriber<Svc, T, ()>,
     listener: Listener<Svc>,
     failed_waits: core::cell::Cell<u32>,
+    /// When the last wake-up came and the gap to the next re-check after it.
+    recheck: core::cell::Cell<Option<(std::time::Instant, Duration)>>,
+    /// Whether the last wait ended without a wake-up.
+    unwoken: core::cell::Cell<bool>,
+    /// Drains after a wait without a wake-up that found samples.
+    found_unwoken: core::cell::Cell<u64>,
 }
+
+/// Re-checks after a wake-up, first this long after it, then at doubling gaps: a wake-up
+/// that crossed a zenoh tunnel can come before its sample. The tunnel forwards a service's
+/// samples and its events in separate steps of each propagation (iceoryx2 0.9.3's
+/// `Tunnel::propagate`: every publish-subscribe service, then every event service), so a
+/// sample published between the two steps leaves one period after its event, and the far
+/// side's listener wakes, finds nothing, and would sleep out its whole timeout (100 ms for
+/// the world's actions, 50 ms for a follower's state). The doubling gaps cover tunnels
+/// propagating every 1 ms (the default) up to every 16 ms.
+const RECHECK_FIRST: Duration = Duration::from_millis(1);
+/// The last re-check gap; after it the waits are whole again until the next wake-up.
+const RECHECK_LAST: Duration = Duration::from_millis(16);
+/// The shortest wait handed to the listener.
+const MIN_WAIT: Duration = Duration::from_micros(50);
 
 /// Consecutive failed waits tolerated before a wait error is reported. A signal (SIGINT,
 /// SIGTERM, SIGCHLD in the launcher) interrupts the listener's socket read, which iceoryx2
@@ -223,6 +243,11 @@ impl StateWatch {
             last_heard: std::time::Instant::now(),
             last_tick: None,
         }
+    }
+
+    /// States found by a wait that no wake-up ended ([`Inbox::found_without_wakeup`]).
+    pub fn found_without_wakeup(&self) -> u64 {
+        self.inbox.found_without_wakeup()
     }
 
     /// Waits up to 50 ms; the newest state received (not yet validated), `None` if nothing
@@ -426,6 +451,9 @@ impl SwarmNode {
             subscriber,
             listener,
             failed_waits: core::cell::Cell::new(0),
+            recheck: core::cell::Cell::new(None),
+            unwoken: core::cell::Cell::new(false),
+            found_unwoken: core::cell::Cell::new(0),
         })
     }
 
@@ -566,10 +594,46 @@ impl<T: Debug + Copy + ZeroCopySend + 'static> Outbox<T> {
 
 impl<T: Debug + Copy + ZeroCopySend + 'static> Inbox<T> {
     /// Waits up to `timeout` for a wake-up; returns whether one came. Samples may also be
-    /// there without a wake-up (history), so callers always drain after waiting.
+    /// there without a wake-up (history, or a sample behind its wake-up across a tunnel:
+    /// [`RECHECK_FIRST`]), so callers always drain after waiting; after a wake-up the waits
+    /// end early a few times so that they do.
     pub fn wait(&self, timeout: Duration) -> Result<bool, IpcError> {
+        let now = std::time::Instant::now();
+        let (timeout, recheck) = match self.recheck.get() {
+            Some((at, gap)) if at + gap <= now => {
+                // Overdue (the caller was busy): one wait that returns at once stands for
+                // every re-check passed, and the schedule moves to the next one ahead.
+                let (mut at, mut gap) = (at, gap);
+                while at + gap <= now && gap < RECHECK_LAST {
+                    (at, gap) = (at + gap, gap * 2);
+                }
+                self.recheck.set((at + gap > now).then_some((at, gap)));
+                (Duration::ZERO, false)
+            }
+            Some((at, gap)) => {
+                let due = at + gap - now;
+                (timeout.min(due), due <= timeout)
+            }
+            None => (timeout, false),
+        };
+        // A zero timeout would block for ever (the listener's socket takes it as "no
+        // timeout"), as an overdue re-check once did.
+        let timeout = timeout.max(MIN_WAIT);
         let mut woke = false;
-        match self.listener.timed_wait_all(|_| woke = true, timeout) {
+        let result = self.listener.timed_wait_all(|_| woke = true, timeout);
+        self.unwoken.set(!woke);
+        if woke {
+            self.recheck
+                .set(Some((std::time::Instant::now(), RECHECK_FIRST)));
+        } else if recheck {
+            // This wait was a re-check: the next one waits twice as long, then whole.
+            self.recheck.set(
+                self.recheck
+                    .get()
+                    .and_then(|(at, gap)| (gap < RECHECK_LAST).then(|| (at + gap, gap * 2))),
+            );
+        }
+        match result {
             Ok(()) => {
                 self.failed_waits.set(0);
                 Ok(woke)
@@ -619,7 +683,16 @@ impl<T: Debug + Copy + ZeroCopySend + 'static> Inbox<T> {
         {
             out.push(f(sample.origin(), *sample.payload()));
         }
+        if !out.is_empty() && self.unwoken.replace(false) {
+            self.found_unwoken.set(self.found_unwoken.get() + 1);
+        }
         Ok(out)
+    }
+
+    /// Drains that found samples after a wait that no wake-up ended (history at start-up,
+    /// or samples that came after their wake-up, across a tunnel).
+    pub fn found_without_wakeup(&self) -> u64 {
+        self.found_unwoken.get()
     }
 }
 
@@ -699,6 +772,62 @@ mod tests {
         assert!(Instance::new(&"x".repeat(25)).is_err());
         let i = Instance::new("t1").unwrap();
         assert_eq!(i.service_name(topic::WORLD_STATE), "sbc/t1/world/state");
+    }
+
+    #[test]
+    fn a_sample_behind_its_wake_up_is_found_by_the_re_check() {
+        // What a tunnel can do: the wake-up arrives, its sample a moment later with none.
+        let i = Instance::new(&format!("ut-rc-{}", std::process::id())).unwrap();
+        let n = SwarmNode::create(&i, "world").unwrap();
+        let out = n.action_outbox().unwrap();
+        let inbox = n.action_inbox().unwrap();
+        let action = |tick| FollowerAction::new(0, tick, [0.0, 0.0], 0);
+        out.send(action(1)).unwrap();
+        assert!(inbox.wait(Duration::from_secs(1)).unwrap());
+        assert_eq!(inbox.drain().unwrap().len(), 1);
+        // Published without a notification.
+        out.publisher.send_copy(action(2)).unwrap();
+        let t0 = std::time::Instant::now();
+        let mut found = Vec::new();
+        while found.is_empty() && t0.elapsed() < Duration::from_secs(1) {
+            assert!(!inbox.wait(Duration::from_secs(1)).unwrap());
+            found = inbox.drain().unwrap();
+        }
+        // Within the re-checks (1, 3, 7 ... ms after the wake-up), not the 1 s timeout.
+        assert!(
+            t0.elapsed() < Duration::from_millis(200),
+            "{:?}",
+            t0.elapsed()
+        );
+        assert_eq!(found.iter().map(|a| a.tick).collect::<Vec<_>>(), [2]);
+        assert_eq!(inbox.found_without_wakeup(), 1);
+        // The re-checks that passed while the caller was busy stand as one wait that
+        // returns at once; after the last, the waits are whole again.
+        std::thread::sleep(Duration::from_millis(40));
+        let t1 = std::time::Instant::now();
+        assert!(!inbox.wait(Duration::from_millis(150)).unwrap());
+        assert!(
+            t1.elapsed() < Duration::from_millis(20),
+            "{:?}",
+            t1.elapsed()
+        );
+        let t2 = std::time::Instant::now();
+        assert!(!inbox.wait(Duration::from_millis(150)).unwrap());
+        assert!(
+            t2.elapsed() >= Duration::from_millis(140),
+            "{:?}",
+            t2.elapsed()
+        );
+    }
+
+    #[test]
+    fn a_zero_timeout_returns_at_once() {
+        let i = Instance::new(&format!("ut-zt-{}", std::process::id())).unwrap();
+        let n = SwarmNode::create(&i, "world").unwrap();
+        let inbox = n.action_inbox().unwrap();
+        let t0 = std::time::Instant::now();
+        assert!(!inbox.wait(Duration::ZERO).unwrap());
+        assert!(t0.elapsed() < Duration::from_millis(100));
     }
 
     #[test]

@@ -22,6 +22,9 @@ pub struct BenchRow {
     pub ticks_per_s: f64,
     /// Round trip state -> all actions, mean / p50 / p99, microseconds.
     pub rt_us: [f64; 3],
+    /// The tail: longest round trip, the share above 50 ms and the actions' own hop (p99),
+    /// so that a tail cannot hide behind a percentile.
+    pub timing: world::record::LockstepTiming,
     /// Mean CPU microseconds per follower-tick, by stage, over the followers that reported.
     pub cpu_us: StageTimes,
     /// Followers whose exit summary was read.
@@ -125,6 +128,7 @@ pub async fn lockstep(
                     s.round_trip_us_p50,
                     s.round_trip_us_p99,
                 ],
+                timing: s.timing,
                 cpu_us,
                 reported,
                 decoded_per_tick,
@@ -144,7 +148,7 @@ pub async fn lockstep(
         .collect();
     writeln!(
         w,
-        "config,followers,ticks,ticks_per_s,rt_mean_us,rt_p50_us,rt_p99_us,followers_reported,decoded_per_tick,{},cpu_total_us,tunnel_cpu_share",
+        "config,followers,ticks,ticks_per_s,rt_mean_us,rt_p50_us,rt_p99_us,rt_max_us,rt_over_50ms,action_hop_p99_us,action_drains_without_wakeup,followers_reported,decoded_per_tick,{},cpu_total_us,tunnel_cpu_share",
         stages.join(",")
     )?;
     for r in &rows {
@@ -156,7 +160,7 @@ pub async fn lockstep(
             .collect();
         writeln!(
             w,
-            "{},{},{},{:.1},{:.1},{:.1},{:.1},{},{:.4},{},{:.1},{}",
+            "{},{},{},{:.1},{:.1},{:.1},{:.1},{:.1},{:.4},{:.1},{},{},{:.4},{},{:.1},{}",
             r.config,
             r.followers,
             r.ticks,
@@ -164,6 +168,10 @@ pub async fn lockstep(
             r.rt_us[0],
             r.rt_us[1],
             r.rt_us[2],
+            r.timing.round_trip_us_max,
+            r.timing.over_50ms,
+            r.timing.action_hop_us_p99,
+            r.timing.action_drains_without_wakeup,
             r.reported,
             r.decoded_per_tick,
             cpu.join(","),
@@ -181,11 +189,21 @@ pub async fn lockstep(
 
 /// The tables as Markdown: the lockstep, then each follower's CPU per tick by stage.
 pub fn table(rows: &[BenchRow]) -> String {
-    let mut s = String::from("| config | followers | ticks | ticks/s | round trip mean (us) | p50 (us) | p99 (us) |\n|---|---:|---:|---:|---:|---:|---:|\n");
+    let mut s = String::from("| config | followers | ticks | ticks/s | round trip mean (us) | p50 (us) | p99 (us) | max (us) | above 50 ms | action hop p99 (us) | drains without wake-up |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
     for r in rows {
         s += &format!(
-            "| {} | {} | {} | {:.0} | {:.0} | {:.0} | {:.0} |\n",
-            r.config, r.followers, r.ticks, r.ticks_per_s, r.rt_us[0], r.rt_us[1], r.rt_us[2]
+            "| {} | {} | {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.1}% | {:.0} | {} |\n",
+            r.config,
+            r.followers,
+            r.ticks,
+            r.ticks_per_s,
+            r.rt_us[0],
+            r.rt_us[1],
+            r.rt_us[2],
+            r.timing.round_trip_us_max,
+            r.timing.over_50ms * 100.0,
+            r.timing.action_hop_us_p99,
+            r.timing.action_drains_without_wakeup
         );
     }
     s += "\nCPU per follower-tick (us, mean over the followers):\n\n| config | followers |";

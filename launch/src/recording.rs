@@ -1146,6 +1146,7 @@ mod tests {
                 round_trip_us_mean: 100.0,
                 round_trip_us_p50: 90.0,
                 round_trip_us_p99: 300.0,
+                timing: Default::default(),
                 stats: world::sim::SimStats {
                     agent_collisions: 0,
                     obstacle_collisions: 0,

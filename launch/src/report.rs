@@ -223,6 +223,10 @@ pub struct RunReport {
     pub round_trip_us_p50: f64,
     /// Round trip, 99th percentile, microseconds.
     pub round_trip_us_p99: f64,
+    /// Round trip, longest, microseconds.
+    pub round_trip_us_max: f64,
+    /// Share of the round trips above 50 ms.
+    pub round_trips_over_50ms: f64,
     /// Every formation (the first, and the one after every death) was reached, the world
     /// exited cleanly and the run was not interrupted.
     pub success: bool,
@@ -469,6 +473,8 @@ impl RunReport {
             ticks_per_s: s.ticks_per_s,
             round_trip_us_p50: s.round_trip_us_p50,
             round_trip_us_p99: s.round_trip_us_p99,
+            round_trip_us_max: s.timing.round_trip_us_max,
+            round_trips_over_50ms: s.timing.over_50ms,
             success,
             failures,
             exit_code: code,
@@ -661,8 +667,13 @@ impl RunReport {
         );
         out += &self.delivery_text();
         out += &format!(
-            "  lockstep: {} ticks at {:.0} ticks/s, round trip p50 {:.0} us, p99 {:.0} us\n",
-            self.ticks, self.ticks_per_s, self.round_trip_us_p50, self.round_trip_us_p99
+            "  lockstep: {} ticks at {:.0} ticks/s, round trip p50 {:.0} us, p99 {:.0} us, max {:.0} us ({:.1}% above 50 ms)\n",
+            self.ticks,
+            self.ticks_per_s,
+            self.round_trip_us_p50,
+            self.round_trip_us_p99,
+            self.round_trip_us_max,
+            self.round_trips_over_50ms * 100.0
         );
         if let Some(e) = &self.recording_error {
             out += &format!("  recording: run.mcap NOT written: {e}\n");
@@ -956,6 +967,7 @@ mod tests {
             round_trip_us_mean: 1.0,
             round_trip_us_p50: 1.0,
             round_trip_us_p99: 1.0,
+            timing: Default::default(),
             stats: SimStats {
                 agent_collisions: 0,
                 obstacle_collisions: 0,

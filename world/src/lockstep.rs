@@ -9,8 +9,8 @@
 use crate::formation::formation_error;
 use crate::leader_watch::LeaderMonitor;
 use crate::record::{
-    Death, DeathReason, EndReason, Frame, LeaderChange, LeaderEvent, RunRecord, WorldSummary,
-    RECORD_FORMAT,
+    Death, DeathReason, EndReason, Frame, LeaderChange, LeaderEvent, LockstepTiming, RunRecord,
+    WorldSummary, RECORD_FORMAT,
 };
 use crate::scenario::{Scenario, ScenarioError};
 use crate::sim::Sim;
@@ -188,6 +188,9 @@ pub fn run(
     let mut frames: Vec<Frame> = Vec::with_capacity(max_ticks as usize + 1);
     let mut deaths: Vec<Death> = Vec::new();
     let mut round_trips_us: Vec<f64> = Vec::with_capacity(max_ticks as usize);
+    // Per answered tick: publish -> the world's drain of each action of that tick (the
+    // action's own stamp; one clock on one machine, simulated hosts included).
+    let mut action_hops_us: Vec<f64> = Vec::with_capacity(max_ticks as usize);
     let mut fallback_ticks = 0u64;
     let mut bad_actions = Rejections::new("action");
     let mut follower_rejected_frames = vec![0u64; n];
@@ -238,6 +241,7 @@ pub fn run(
                     continue;
                 }
                 if pending.remove(&id) {
+                    action_hops_us.push(now_ns().saturating_sub(a.stamp_ns) as f64 / 1e3);
                     accel[id] = Vector2::new(a.accel[0], a.accel[1]);
                     modes[id] = a.mode;
                     corrections[id] = a.safety_correction;
@@ -360,6 +364,15 @@ pub fn run(
     let wall_s = loop_start.map(|t| t.elapsed().as_secs_f64()).unwrap_or(0.0);
     let mut sorted = round_trips_us.clone();
     sorted.sort_by(f64::total_cmp);
+    action_hops_us.sort_by(f64::total_cmp);
+    let timing = LockstepTiming {
+        round_trip_us_max: sorted.last().copied().unwrap_or(0.0),
+        over_50ms: sorted.iter().filter(|&&r| r > 50e3).count() as f64 / sorted.len().max(1) as f64,
+        action_hop_us_p50: percentile(&action_hops_us, 0.5),
+        action_hop_us_p99: percentile(&action_hops_us, 0.99),
+        action_drains_without_wakeup: actions.found_without_wakeup(),
+    };
+    info!(?timing, "lockstep timing");
     let summary = WorldSummary {
         ticks: sim.tick,
         n_followers: n,
@@ -374,6 +387,7 @@ pub fn run(
         round_trip_us_mean: sorted.iter().sum::<f64>() / sorted.len().max(1) as f64,
         round_trip_us_p50: percentile(&sorted, 0.5),
         round_trip_us_p99: percentile(&sorted, 0.99),
+        timing,
         stats: sim.stats,
         fallback_ticks,
         rejected_actions: bad_actions.total(),

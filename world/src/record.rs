@@ -11,7 +11,7 @@ use std::path::Path;
 /// state's wall-clock stamp and the commanded accelerations; 3: the safety corrections;
 /// 4: the leader's comings and goings and the count of refused actions; 5: the broadcast
 /// frames each follower refused; 6: the digital frames each follower dropped.
-pub const RECORD_FORMAT: u32 = 6;
+pub const RECORD_FORMAT: u32 = 7;
 
 /// The world's state at the start of one tick, and what the followers answered.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -125,6 +125,8 @@ pub struct WorldSummary {
     pub round_trip_us_p50: f64,
     /// 99th percentile of the same.
     pub round_trip_us_p99: f64,
+    /// The tail of the same and where its time went.
+    pub timing: LockstepTiming,
     /// Contact and separation statistics.
     pub stats: SimStats,
     /// Follower-ticks spent in broadcast fallback.
@@ -140,6 +142,23 @@ pub struct WorldSummary {
     /// Digital frames each follower dropped on a failed CRC or syndrome, by id, counted as
     /// `follower_rejected_frames` is (`FollowerAction::dropped_frames`).
     pub follower_dropped_frames: Vec<u64>,
+}
+
+/// The round trips' tail, and the two hops' share of it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct LockstepTiming {
+    /// Longest round trip, microseconds.
+    pub round_trip_us_max: f64,
+    /// Share of the round trips above 50 ms (half the default action deadline).
+    pub over_50ms: f64,
+    /// An action's hop: its publish (the follower's stamp) -> the world's drain, median
+    /// and 99th percentile over every action that completed its tick (one clock: one
+    /// machine, simulated hosts included).
+    pub action_hop_us_p50: f64,
+    pub action_hop_us_p99: f64,
+    /// Drains of the action inbox that found actions after a wait no wake-up ended
+    /// (samples behind their wake-up, across a tunnel: `ipc_types::services::Inbox`).
+    pub action_drains_without_wakeup: u64,
 }
 
 /// One stretch of the run with a constant formation size.
@@ -335,6 +354,7 @@ mod tests {
                 round_trip_us_mean: 10.0,
                 round_trip_us_p50: 9.0,
                 round_trip_us_p99: 20.0,
+                timing: LockstepTiming::default(),
                 stats: sim.stats,
                 fallback_ticks: 2,
                 rejected_actions: 3,

@@ -101,6 +101,7 @@ fn run() -> Result<()> {
                     .map(u64::to_string)
                     .collect::<Vec<_>>()
                     .join(","),
+                states_without_wakeup = s.states_without_wakeup,
                 peer_messages_missed = s.peer_messages_missed,
                 peer_wait_us = format!("{:.0}", s.peer_wait_us),
                 rejected_peer_messages = s.rejected_peer_messages,
