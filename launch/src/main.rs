@@ -744,10 +744,16 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
                 );
                 spec.panic = Some(KillPlan { tick, id });
             }
+            let placement = spec.placement();
             spec.announce = Some(format!(
-                "starting world, leader and {followers} followers (instance {}, logs in {})",
+                "starting world, leader and {followers} followers (instance {}, logs in {}){}",
                 spec.instance.as_str(),
-                run_dir.join("logs").display()
+                run_dir.join("logs").display(),
+                if placement.len() > 1 {
+                    format!("\n  {}", placement.join("\n  "))
+                } else {
+                    String::new()
+                }
             ));
             let outcome = supervisor::run(&spec).await?;
             finish_run(&spec, &outcome, host_set)

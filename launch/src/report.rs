@@ -154,6 +154,8 @@ pub struct RunReport {
     /// Across hosts: tunnels that exited and were restarted (host, tick).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub tunnel_restarts: Vec<HostKillPlan>,
+    /// Where each process ran, a line per host.
+    pub placement: Vec<String>,
     /// Every follower death the world recorded, in order.
     pub deaths: Vec<FollowerDeath>,
     /// Whether the launcher started a leader.
@@ -441,6 +443,7 @@ impl RunReport {
             fault_injection: outcome.killed,
             host_lost: outcome.host_killed,
             tunnel_restarts: outcome.tunnel_restarts.clone(),
+            placement: outcome.placement.clone(),
             deaths,
             leader_started: outcome.leader.is_some(),
             leader,
@@ -600,6 +603,9 @@ impl RunReport {
             "swarm: {n} followers, seed {}, scheme {}, channel {}\n",
             self.seed, self.scheme, self.channel
         );
+        if self.placement.len() > 1 {
+            out += &format!("  placement: {}\n", self.placement.join("; "));
+        }
         for line in failure_lines(&self.process_failures) {
             out += &format!("  {line}\n");
         }
@@ -1089,6 +1095,7 @@ mod tests {
             monitor_rejected_states: 0,
             host_killed: None,
             tunnel_restarts: Vec::new(),
+            placement: vec!["here: world, leader, 3 followers 0, 1, 2".into()],
         }
     }
 

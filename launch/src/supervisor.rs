@@ -337,6 +337,53 @@ pub struct SwarmOutcome {
     pub host_killed: Option<HostKillPlan>,
     /// Tunnels that exited during the run and were restarted: (host, world tick).
     pub tunnel_restarts: Vec<HostKillPlan>,
+    /// Where each process ran ([`SwarmSpec::placement`]).
+    pub placement: Vec<String>,
+}
+
+impl SwarmSpec {
+    /// Where each process runs, a line per host: `host-0: world, leader, tunnel`,
+    /// `host-1: followers 0, 2, tunnel`. One host: `here: ...`; a real host's share
+    /// (`swarm host`) lists its own processes only.
+    pub fn placement(&self) -> Vec<String> {
+        let line = |name: &str, world: bool, followers: &[usize], tunnel: bool| {
+            let mut parts = Vec::new();
+            if world {
+                parts.push("world".to_string());
+                if self.leader {
+                    parts.push("leader".to_string());
+                }
+            }
+            if !followers.is_empty() {
+                let ids: Vec<String> = followers.iter().map(usize::to_string).collect();
+                parts.push(format!(
+                    "{} follower{} {}",
+                    followers.len(),
+                    if followers.len() == 1 { "" } else { "s" },
+                    ids.join(", ")
+                ));
+            }
+            if tunnel {
+                parts.push("tunnel".to_string());
+            }
+            format!("{name}: {}", parts.join(", "))
+        };
+        match (&self.hosts, &self.part) {
+            (_, Some(part)) => vec![line(&part.tunnel.host, part.world, &part.followers, true)],
+            (Some(h), None) => (0..h.enter.len())
+                .map(|k| {
+                    let ids: Vec<usize> = (0..self.followers)
+                        .filter(|&f| k > 0 && h.host_of_follower(f) == k)
+                        .collect();
+                    line(&format!("host-{k}"), k == 0, &ids, true)
+                })
+                .collect(),
+            (None, None) => {
+                let ids: Vec<usize> = (0..self.followers).collect();
+                vec![line("here", true, &ids, false)]
+            }
+        }
+    }
 }
 
 /// Why the run could not be started.
@@ -1078,6 +1125,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         monitor_rejected_states,
         host_killed,
         tunnel_restarts,
+        placement: spec.placement(),
     })
 }
 

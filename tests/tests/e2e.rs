@@ -1012,6 +1012,10 @@ fn masia_followers_hear_every_live_peer_and_reform_after_a_kill() {
     let s = summary(&dir);
     assert_eq!(s["obstacle_collisions"], 0, "{out}");
     assert_eq!(s["agent_collisions"], 0, "{out}");
+    assert_eq!(
+        s["placement"],
+        serde_json::json!(["here: world, leader, 4 followers 0, 1, 2, 3"])
+    );
     let rec = world::RunRecord::load(&dir.join("trajectory.bin")).unwrap();
     // Every live follower decided with MASIA on every tick (follower 1 until it was
     // killed: until the world declares it dead, it records what it flew for it; the last

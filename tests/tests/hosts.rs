@@ -203,6 +203,16 @@ fn masia_followers_on_different_hosts_hear_each_other_through_the_hub() {
     assert_eq!(s["unexpected_deaths"], 0, "{out}");
     assert_eq!(s["agent_collisions"], 0, "{out}");
     assert_eq!(s["obstacle_collisions"], 0, "{out}");
+    // Where each process ran: in the first lines and in the summary.
+    let placement = [
+        "host-0: world, leader, tunnel",
+        "host-1: 2 followers 0, 2, tunnel",
+        "host-2: 2 followers 1, 3, tunnel",
+    ];
+    assert_eq!(s["placement"], serde_json::json!(placement), "{out}");
+    for line in placement {
+        assert!(out.contains(line), "{out}");
+    }
     for id in 0..n {
         let log = log(&dir, &format!("follower-{id}"));
         let line = log
