@@ -36,8 +36,6 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
-use std::fmt::Write as _;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use world::formation::Shape;
 use world::lockstep::wire_state;
@@ -556,13 +554,25 @@ pub fn evaluate_layout(
     if d.masia.is_some() {
         methods.push(Method::Masia(Radio::IDEAL));
     }
-    let mut ep_csv = std::fs::File::create(out.join("episodes.csv"))?;
-    writeln!(
-        ep_csv,
-        "method,n,snr_db,seed,success,steps,agent_contacts,obstacle_contacts,min_separation,\
-         min_obstacle_gap,hover_speed,hover_error,effort,safety_changed,safety_correction,\
-         safety_infeasible"
-    )?;
+    let mut ep_csv = csv::Writer::from_path(out.join("episodes.csv"))?;
+    ep_csv.write_record([
+        "method",
+        "n",
+        "snr_db",
+        "seed",
+        "success",
+        "steps",
+        "agent_contacts",
+        "obstacle_contacts",
+        "min_separation",
+        "min_obstacle_gap",
+        "hover_speed",
+        "hover_error",
+        "effort",
+        "safety_changed",
+        "safety_correction",
+        "safety_infeasible",
+    ])?;
     // (method index, n) -> per-seed steps (None: not formed) and outcomes
     let mut steps: Vec<Vec<Vec<Option<u64>>>> =
         vec![vec![Vec::new(); e.sizes.len()]; methods.len()];
@@ -581,24 +591,24 @@ pub fn evaluate_layout(
                 .collect::<Result<_>>()?;
             for (k, ep) in outcomes.into_iter().enumerate() {
                 let seed = e.seed + k as u64;
-                writeln!(
-                    ep_csv,
-                    "{},{n},{},{seed},{},{},{},{},{:.5},{:.5},{},{},{:.4},{:.5},{:.4},{}",
+                ep_csv.write_record([
                     m.name(),
+                    n.to_string(),
                     m.snr().map_or(String::new(), |s| s.to_string()),
-                    ep.formed_at.is_some() as u8,
-                    ep.formed_at.unwrap_or(cap),
-                    ep.agent_contacts,
-                    ep.obstacle_contacts,
-                    ep.min_separation,
-                    ep.min_obstacle_gap,
+                    seed.to_string(),
+                    (ep.formed_at.is_some() as u8).to_string(),
+                    ep.formed_at.unwrap_or(cap).to_string(),
+                    ep.agent_contacts.to_string(),
+                    ep.obstacle_contacts.to_string(),
+                    format!("{:.5}", ep.min_separation),
+                    format!("{:.5}", ep.min_obstacle_gap),
                     opt(ep.hover_speed),
                     opt(ep.hover_error),
-                    ep.effort,
-                    ep.safety_changed,
-                    ep.safety_correction,
-                    ep.safety_infeasible,
-                )?;
+                    format!("{:.4}", ep.effort),
+                    format!("{:.5}", ep.safety_changed),
+                    format!("{:.4}", ep.safety_correction),
+                    ep.safety_infeasible.to_string(),
+                ])?;
                 steps[mi][ni].push(ep.formed_at);
                 episodes[mi][ni].push(ep);
             }
@@ -606,13 +616,28 @@ pub fn evaluate_layout(
         }
     }
     let mut lines = Vec::new();
-    let mut summary = std::fs::File::create(out.join("summary.csv"))?;
-    writeln!(
-        summary,
-        "method,snr_db,n,episodes,success_rate,mean_steps,ci95_steps,obstacle_collision_rate,\
-         agent_contacts,obstacle_contacts,episodes_with_agent_contact,min_separation,\
-         hover_speed,hover_error,effort,safety_changed,safety_correction,safety_infeasible"
-    )?;
+    ep_csv.flush()?;
+    let mut summary = csv::Writer::from_path(out.join("summary.csv"))?;
+    summary.write_record([
+        "method",
+        "snr_db",
+        "n",
+        "episodes",
+        "success_rate",
+        "mean_steps",
+        "ci95_steps",
+        "obstacle_collision_rate",
+        "agent_contacts",
+        "obstacle_contacts",
+        "episodes_with_agent_contact",
+        "min_separation",
+        "hover_speed",
+        "hover_error",
+        "effort",
+        "safety_changed",
+        "safety_correction",
+        "safety_infeasible",
+    ])?;
     for (mi, m) in methods.iter().enumerate() {
         for (ni, &n) in e.sizes.iter().enumerate() {
             let eps = &episodes[mi][ni];
@@ -638,17 +663,26 @@ pub fn evaluate_layout(
             let changed = mean_of(&|x| Some(x.safety_changed)).unwrap_or(f64::NAN);
             let corr = mean_of(&|x| (x.safety_changed > 0.0).then_some(x.safety_correction));
             let infeasible: u64 = eps.iter().map(|x| x.safety_infeasible).sum();
-            writeln!(
-                summary,
-                "{},{},{n},{},{sr:.3},{mean:.1},{ci:.1},{cr:.3},{agent},{obstacle},{with_agent},\
-                 {min_sep:.4},{},{},{effort:.3},{changed:.4},{},{infeasible}",
+            summary.write_record([
                 m.name(),
                 m.snr().map_or(String::new(), |s| s.to_string()),
-                e.episodes,
+                n.to_string(),
+                e.episodes.to_string(),
+                format!("{sr:.3}"),
+                format!("{mean:.1}"),
+                format!("{ci:.1}"),
+                format!("{cr:.3}"),
+                agent.to_string(),
+                obstacle.to_string(),
+                with_agent.to_string(),
+                format!("{min_sep:.4}"),
                 opt(hover),
                 opt(hover_err),
+                format!("{effort:.3}"),
+                format!("{changed:.4}"),
                 opt(corr),
-            )?;
+                infeasible.to_string(),
+            ])?;
             lines.push(format!(
                 "| {} | {} | {n} | {sr:.2} | {mean:.1} ± {ci:.1} | {agent} | {obstacle} | \
                  {min_sep:.3} | {} | {:.1}% |",
@@ -660,8 +694,9 @@ pub fn evaluate_layout(
         }
     }
     // Paired comparison SemanticBC (each SNR) vs DecAF: steps with the cap for failures.
-    let mut paired = std::fs::File::create(out.join("paired.csv"))?;
-    writeln!(paired, "snr_db,n,episodes,mean_diff_steps,ci95")?;
+    summary.flush()?;
+    let mut paired = csv::Writer::from_path(out.join("paired.csv"))?;
+    paired.write_record(["snr_db", "n", "episodes", "mean_diff_steps", "ci95"])?;
     for (mi, m) in methods.iter().enumerate() {
         if let Method::SemanticBc(snr) = m {
             for (ni, &n) in e.sizes.iter().enumerate() {
@@ -671,10 +706,17 @@ pub fn evaluate_layout(
                     .map(|(s, dcf)| s.unwrap_or(cap) as f64 - dcf.unwrap_or(cap) as f64)
                     .collect();
                 let (md, ci) = mean_ci(&diffs);
-                writeln!(paired, "{snr},{n},{},{md:.2},{ci:.2}", e.episodes)?;
+                paired.write_record([
+                    snr.to_string(),
+                    n.to_string(),
+                    e.episodes.to_string(),
+                    format!("{md:.2}"),
+                    format!("{ci:.2}"),
+                ])?;
             }
         }
     }
+    paired.flush()?;
     if let Some(mi) = methods.iter().position(|m| matches!(m, Method::Masia(_))) {
         write_masia_paired(&methods, mi, &e.sizes, &steps, e.episodes, cap, out)?;
         if !e.masia_radios.is_empty() {
@@ -1288,10 +1330,23 @@ pub fn evaluate_schemes(
 ) -> Result<Vec<String>> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let cap = cfg.lockstep.max_ticks;
-    let mut csv = String::from(
-        "scheme,snr_db,n,episodes,success_rate,mean_steps,ci95_steps,agent_contacts,\
-         obstacle_contacts,min_separation,decoded_frames,dropped_frames,frame_loss\n",
-    );
+    let p = out.join("schemes.csv");
+    let mut csv = csv::Writer::from_path(&p)?;
+    csv.write_record([
+        "scheme",
+        "snr_db",
+        "n",
+        "episodes",
+        "success_rate",
+        "mean_steps",
+        "ci95_steps",
+        "agent_contacts",
+        "obstacle_contacts",
+        "min_separation",
+        "decoded_frames",
+        "dropped_frames",
+        "frame_loss",
+    ])?;
     let mut lines = Vec::new();
     let mut curves = Vec::new();
     let run = |c: &SwarmConfig, m: Method, n: usize| -> Result<Vec<Episode>> {
@@ -1319,12 +1374,21 @@ pub fn evaluate_schemes(
             let loss = dropped as f64 / (decoded + dropped).max(1) as f64;
             let sr = ok.len() as f64 / eps.len().max(1) as f64;
             let snr_s = snr.map_or(String::new(), |s| s.to_string());
-            writeln!(
-                csv,
-                "{label},{snr_s},{n},{},{sr:.3},{mean:.1},{ci:.1},{agent},{obstacle},{min_sep:.4},\
-             {decoded},{dropped},{loss:.4}",
-                eps.len()
-            )?;
+            csv.write_record([
+                label.to_string(),
+                snr_s.clone(),
+                n.to_string(),
+                eps.len().to_string(),
+                format!("{sr:.3}"),
+                format!("{mean:.1}"),
+                format!("{ci:.1}"),
+                agent.to_string(),
+                obstacle.to_string(),
+                format!("{min_sep:.4}"),
+                decoded.to_string(),
+                dropped.to_string(),
+                format!("{loss:.4}"),
+            ])?;
             lines.push(format!(
             "| {label} | {snr_s} | {n} | {sr:.2} | {mean:.1} ± {ci:.1} | {agent} | {obstacle} | \
              {min_sep:.3} | {loss:.2} |"
@@ -1362,8 +1426,7 @@ pub fn evaluate_schemes(
         });
         curves.extend(points_of);
     }
-    let p = out.join("schemes.csv");
-    std::fs::write(&p, csv)?;
+    csv.flush()?;
     let png = out.join("schemes.png");
     let root = BitMapBackend::new(&png, (1000, 640)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -1612,19 +1675,36 @@ pub fn run_stress(cfg: &SwarmConfig, args: &StressEvalArgs) -> Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let ep_path = args.out.join("episodes.csv");
-    let mut ep_csv = std::fs::File::create(&ep_path)
+    let mut ep_csv = csv::Writer::from_path(&ep_path)
         .with_context(|| format!("creating {}", ep_path.display()))?;
-    writeln!(
-        ep_csv,
-        "controller,n,seed,success,steps,agent_contacts,obstacle_contacts,min_separation,\
-         hover_speed,hover_error,safety_changed,safety_infeasible"
-    )?;
-    let mut summary = std::fs::File::create(args.out.join("summary.csv"))?;
-    writeln!(
-        summary,
-        "controller,n,episodes,formed,mean_steps,agent_contacts,obstacle_contacts,\
-         min_separation,hover_speed,safety_changed,safety_infeasible"
-    )?;
+    ep_csv.write_record([
+        "controller",
+        "n",
+        "seed",
+        "success",
+        "steps",
+        "agent_contacts",
+        "obstacle_contacts",
+        "min_separation",
+        "hover_speed",
+        "hover_error",
+        "safety_changed",
+        "safety_infeasible",
+    ])?;
+    let mut summary = csv::Writer::from_path(args.out.join("summary.csv"))?;
+    summary.write_record([
+        "controller",
+        "n",
+        "episodes",
+        "formed",
+        "mean_steps",
+        "agent_contacts",
+        "obstacle_contacts",
+        "min_separation",
+        "hover_speed",
+        "safety_changed",
+        "safety_infeasible",
+    ])?;
     let progress = Progress::new((args.sizes.len() * 2) as u64);
     let opt = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v:.4}"));
     println!("| controller | N | formed | mean ticks | follower-follower contacts | follower-obstacle contacts | min separation (m) | hover speed (m/s) | actions changed by the safety layer |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|");
@@ -1652,20 +1732,20 @@ pub fn run_stress(cfg: &SwarmConfig, args: &StressEvalArgs) -> Result<()> {
                 })
                 .collect::<Result<_>>()?;
             for (k, ep) in eps.iter().enumerate() {
-                writeln!(
-                    ep_csv,
-                    "{label},{n},{},{},{},{},{},{:.5},{},{},{:.5},{}",
-                    args.seed_set.stress_first() + k as u64,
-                    ep.formed_at.is_some() as u8,
-                    ep.formed_at.unwrap_or(args.max_ticks),
-                    ep.agent_contacts,
-                    ep.obstacle_contacts,
-                    ep.min_separation,
+                ep_csv.write_record([
+                    label.to_string(),
+                    n.to_string(),
+                    (args.seed_set.stress_first() + k as u64).to_string(),
+                    (ep.formed_at.is_some() as u8).to_string(),
+                    ep.formed_at.unwrap_or(args.max_ticks).to_string(),
+                    ep.agent_contacts.to_string(),
+                    ep.obstacle_contacts.to_string(),
+                    format!("{:.5}", ep.min_separation),
                     opt(ep.hover_speed),
                     opt(ep.hover_error),
-                    ep.safety_changed,
-                    ep.safety_infeasible
-                )?;
+                    format!("{:.5}", ep.safety_changed),
+                    ep.safety_infeasible.to_string(),
+                ])?;
             }
             let formed: Vec<f64> = eps
                 .iter()
@@ -1687,13 +1767,19 @@ pub fn run_stress(cfg: &SwarmConfig, args: &StressEvalArgs) -> Result<()> {
                 (!hovers.is_empty()).then(|| hovers.iter().sum::<f64>() / hovers.len() as f64);
             let changed = eps.iter().map(|e| e.safety_changed).sum::<f64>() / eps.len() as f64;
             let infeasible: u64 = eps.iter().map(|e| e.safety_infeasible).sum();
-            writeln!(
-                summary,
-                "{label},{n},{},{},{mean_steps:.1},{agent},{obstacle},{min_sep:.4},{},{changed:.4},{infeasible}",
-                eps.len(),
-                formed.len(),
-                opt(hover)
-            )?;
+            summary.write_record([
+                label.to_string(),
+                n.to_string(),
+                eps.len().to_string(),
+                formed.len().to_string(),
+                format!("{mean_steps:.1}"),
+                agent.to_string(),
+                obstacle.to_string(),
+                format!("{min_sep:.4}"),
+                opt(hover),
+                format!("{changed:.4}"),
+                infeasible.to_string(),
+            ])?;
             println!(
                 "| {label} | {n} | {}/{} | {mean_steps:.1} | {agent} | {obstacle} | {min_sep:.3} | {} | {:.1}% |",
                 formed.len(),
@@ -1704,6 +1790,8 @@ pub fn run_stress(cfg: &SwarmConfig, args: &StressEvalArgs) -> Result<()> {
             progress.tick(&format!("stress: {label} N={n} done"));
         }
     }
+    ep_csv.flush()?;
+    summary.flush()?;
     progress.finish();
     println!("files: {}", args.out.display());
     Ok(())

@@ -5,7 +5,6 @@ use crate::supervisor::{self, follower_summary_path, SwarmSpec};
 use anyhow::{Context, Result};
 use follower::timing::{Stage, StageTimes};
 use ipc_types::Instance;
-use std::io::Write;
 use std::path::Path;
 use world::record::RunRecord;
 
@@ -141,49 +140,56 @@ pub async fn lockstep(
     }
     let csv = out_dir.join("lockstep.csv");
     let mut w =
-        std::fs::File::create(&csv).with_context(|| format!("creating {}", csv.display()))?;
-    let stages: Vec<String> = Stage::ALL
-        .iter()
-        .map(|s| format!("cpu_{}_us", s.name()))
-        .collect();
-    writeln!(
-        w,
-        "config,followers,ticks,ticks_per_s,rt_mean_us,rt_p50_us,rt_p99_us,rt_max_us,rt_over_50ms,action_hop_p99_us,action_drains_without_wakeup,followers_reported,decoded_per_tick,{},cpu_total_us,tunnel_cpu_share",
-        stages.join(",")
-    )?;
+        csv::Writer::from_path(&csv).with_context(|| format!("creating {}", csv.display()))?;
+    let mut header: Vec<String> = [
+        "config",
+        "followers",
+        "ticks",
+        "ticks_per_s",
+        "rt_mean_us",
+        "rt_p50_us",
+        "rt_p99_us",
+        "rt_max_us",
+        "rt_over_50ms",
+        "action_hop_p99_us",
+        "action_drains_without_wakeup",
+        "followers_reported",
+        "decoded_per_tick",
+    ]
+    .map(String::from)
+    .to_vec();
+    header.extend(Stage::ALL.iter().map(|s| format!("cpu_{}_us", s.name())));
+    header.extend(["cpu_total_us".to_string(), "tunnel_cpu_share".to_string()]);
+    w.write_record(&header)?;
     for r in &rows {
-        let cpu: Vec<String> = r
-            .cpu_us
-            .values()
-            .iter()
-            .map(|v| format!("{v:.1}"))
-            .collect();
-        writeln!(
-            w,
-            "{},{},{},{:.1},{:.1},{:.1},{:.1},{:.1},{:.4},{:.1},{},{},{:.4},{},{:.1},{}",
-            r.config,
-            r.followers,
-            r.ticks,
-            r.ticks_per_s,
-            r.rt_us[0],
-            r.rt_us[1],
-            r.rt_us[2],
-            r.timing.round_trip_us_max,
-            r.timing.over_50ms,
-            r.timing.action_hop_us_p99,
-            r.timing.action_drains_without_wakeup,
-            r.reported,
-            r.decoded_per_tick,
-            cpu.join(","),
-            r.cpu_us.total(),
-            // One share per host, host 0 first; empty on one host.
+        let mut row = vec![
+            r.config.clone(),
+            r.followers.to_string(),
+            r.ticks.to_string(),
+            format!("{:.1}", r.ticks_per_s),
+            format!("{:.1}", r.rt_us[0]),
+            format!("{:.1}", r.rt_us[1]),
+            format!("{:.1}", r.rt_us[2]),
+            format!("{:.1}", r.timing.round_trip_us_max),
+            format!("{:.4}", r.timing.over_50ms),
+            format!("{:.1}", r.timing.action_hop_us_p99),
+            r.timing.action_drains_without_wakeup.to_string(),
+            r.reported.to_string(),
+            format!("{:.4}", r.decoded_per_tick),
+        ];
+        row.extend(r.cpu_us.values().iter().map(|v| format!("{v:.1}")));
+        row.push(format!("{:.1}", r.cpu_us.total()));
+        // One share per host, host 0 first; empty on one host.
+        row.push(
             r.tunnel_cpu
                 .iter()
                 .map(|c| format!("{c:.3}"))
                 .collect::<Vec<_>>()
-                .join("/")
-        )?;
+                .join("/"),
+        );
+        w.write_record(&row)?;
     }
+    w.flush()?;
     Ok(rows)
 }
 

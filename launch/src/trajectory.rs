@@ -3,7 +3,6 @@
 
 use lab::plot::{register_font, PlotError};
 use plotters::prelude::*;
-use std::io::Write;
 use std::path::Path;
 use world::formation::pattern;
 use world::record::RunRecord;
@@ -17,30 +16,41 @@ fn disc(c: [f64; 2], r: f64, n: usize) -> Vec<(f64, f64)> {
         .collect()
 }
 
+/// One row of `trajectory.csv`: a follower at a tick.
+#[derive(serde::Serialize)]
+struct TrajectoryRow {
+    tick: u64,
+    id: usize,
+    alive: u8,
+    x: f64,
+    y: f64,
+    vx: f64,
+    vy: f64,
+    formation_error: f64,
+    mode: u32,
+}
+
 /// Writes the trajectory CSV: one row per tick and follower.
 pub fn write_csv(rec: &RunRecord, path: &Path) -> Result<(), PlotError> {
     let io = |source| PlotError::Io {
         path: path.display().to_string(),
         source,
     };
-    let mut w = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
-    writeln!(w, "tick,id,alive,x,y,vx,vy,formation_error,mode").map_err(io)?;
+    let mut w = csv::Writer::from_path(path).map_err(|e| io(e.into()))?;
     for f in &rec.frames {
         for i in 0..f.pos.len() {
-            writeln!(
-                w,
-                "{},{},{},{},{},{},{},{},{}",
-                f.tick,
-                i,
-                f.alive[i] as u8,
-                f.pos[i][0],
-                f.pos[i][1],
-                f.vel[i][0],
-                f.vel[i][1],
-                f.formation_error,
-                f.modes[i]
-            )
-            .map_err(io)?;
+            w.serialize(TrajectoryRow {
+                tick: f.tick,
+                id: i,
+                alive: f.alive[i] as u8,
+                x: f.pos[i][0],
+                y: f.pos[i][1],
+                vx: f.vel[i][0],
+                vy: f.vel[i][1],
+                formation_error: f.formation_error,
+                mode: f.modes[i],
+            })
+            .map_err(|e| io(e.into()))?;
         }
     }
     w.flush().map_err(io)
