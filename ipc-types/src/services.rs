@@ -187,11 +187,18 @@ pub struct Inbox<T: Debug + Copy + ZeroCopySend + 'static> {
 /// `Tunnel::propagate`: every publish-subscribe service, then every event service), so a
 /// sample published between the two steps leaves one period after its event, and the far
 /// side's listener wakes, finds nothing, and would sleep out its whole timeout (100 ms for
-/// the world's actions, 50 ms for a follower's state). The doubling gaps cover tunnels
-/// propagating every 1 ms (the default) up to every 16 ms.
-const RECHECK_FIRST: Duration = Duration::from_millis(1);
-/// The last re-check gap; after it the waits are whole again until the next wake-up.
+/// the world's actions, 50 ms for a follower's state). `swarm-tunnel` propagates twice per
+/// period, so such a sample follows its event by microseconds, which the first re-check
+/// (0.2 ms) covers; the later ones (0.6, 1.4, 3.0, 6.2, 12.6, 25.4 ms) cover a tunnel that
+/// does not (one period behind, up to 16 ms periods).
+const RECHECK_FIRST: Duration = Duration::from_micros(200);
+/// The longest re-check gap; after it the waits are whole again until the next wake-up.
 const RECHECK_LAST: Duration = Duration::from_millis(16);
+
+/// The re-check after the one due at `at + gap`, if any.
+fn next_recheck(at: std::time::Instant, gap: Duration) -> Option<(std::time::Instant, Duration)> {
+    (gap * 2 <= RECHECK_LAST).then(|| (at + gap, gap * 2))
+}
 /// The shortest wait handed to the listener.
 const MIN_WAIT: Duration = Duration::from_micros(50);
 
@@ -603,11 +610,11 @@ impl<T: Debug + Copy + ZeroCopySend + 'static> Inbox<T> {
             Some((at, gap)) if at + gap <= now => {
                 // Overdue (the caller was busy): one wait that returns at once stands for
                 // every re-check passed, and the schedule moves to the next one ahead.
-                let (mut at, mut gap) = (at, gap);
-                while at + gap <= now && gap < RECHECK_LAST {
-                    (at, gap) = (at + gap, gap * 2);
+                let mut next = next_recheck(at, gap);
+                while let Some((at, gap)) = next.filter(|&(at, gap)| at + gap <= now) {
+                    next = next_recheck(at, gap);
                 }
-                self.recheck.set((at + gap > now).then_some((at, gap)));
+                self.recheck.set(next);
                 (Duration::ZERO, false)
             }
             Some((at, gap)) => {
@@ -630,7 +637,7 @@ impl<T: Debug + Copy + ZeroCopySend + 'static> Inbox<T> {
             self.recheck.set(
                 self.recheck
                     .get()
-                    .and_then(|(at, gap)| (gap < RECHECK_LAST).then(|| (at + gap, gap * 2))),
+                    .and_then(|(at, gap)| next_recheck(at, gap)),
             );
         }
         match result {
@@ -793,7 +800,7 @@ mod tests {
             assert!(!inbox.wait(Duration::from_secs(1)).unwrap());
             found = inbox.drain().unwrap();
         }
-        // Within the re-checks (1, 3, 7 ... ms after the wake-up), not the 1 s timeout.
+        // Within the re-checks (0.2, 0.6, 1.4 ... ms after the wake-up), not the 1 s timeout.
         assert!(
             t0.elapsed() < Duration::from_millis(200),
             "{:?}",

@@ -368,9 +368,14 @@ fn run(args: &Args) -> Result<()> {
                 services = tunneled;
             }
         }
-        if let Err(e) = tunnel.propagate() {
-            propagate_errors += 1;
-            warn!(error = ?e, "propagation failed");
+        // Twice: a sample published between the first pass's publish-subscribe step and its
+        // event step (its event then leaves first) goes out with the second, microseconds
+        // later instead of a period later.
+        for _ in 0..2 {
+            if let Err(e) = tunnel.propagate() {
+                propagate_errors += 1;
+                warn!(error = ?e, "propagation failed");
+            }
         }
         propagations += 1;
         std::thread::sleep(period.saturating_sub(now.elapsed()));
