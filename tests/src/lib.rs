@@ -370,3 +370,45 @@ pub fn log_field<'a>(line: &'a str, field: &str) -> Option<&'a str> {
         None => rest.split_whitespace().next(),
     }
 }
+
+/// What a MASIA follower's exit summary says of its peer link.
+pub struct PeerCounts {
+    /// The summary line itself (for messages).
+    pub line: String,
+    /// Ticks it answered.
+    pub ticks: u64,
+    /// Messages used, per sender id.
+    pub used: Vec<u64>,
+    /// Messages refused.
+    pub rejected: u64,
+    /// Live peers' messages it went without.
+    pub missed: u64,
+}
+
+/// Follower `id`'s exit summary in `run_dir/logs/follower-<id>.log`, read as its peer
+/// link's counts (panics naming the follower if it left none).
+pub fn peer_counts(run_dir: &Path, id: usize) -> PeerCounts {
+    let path = run_dir.join(format!("logs/follower-{id}.log"));
+    let log = std::fs::read_to_string(&path).unwrap_or_default();
+    let line = log
+        .lines()
+        .find(|l| l.contains("follower summary"))
+        .unwrap_or_else(|| panic!("follower {id} did not exit cleanly:\n{log}"))
+        .to_string();
+    let field = |f: &str| {
+        log_field(&line, f)
+            .unwrap_or_else(|| panic!("no {f} in {line}"))
+            .to_string()
+    };
+    let number = |f: &str| -> u64 { field(f).parse().unwrap() };
+    PeerCounts {
+        ticks: number("ticks"),
+        used: field("peer_messages_used")
+            .split(',')
+            .map(|v| v.parse().unwrap())
+            .collect(),
+        rejected: number("rejected_peer_messages"),
+        missed: number("peer_messages_missed"),
+        line,
+    }
+}

@@ -960,24 +960,16 @@ fn masia_same_tick_followers_hear_this_ticks_messages() {
             log.contains("same-tick"),
             "follower {id} did not load the same-tick policy"
         );
-        let line = log
-            .lines()
-            .find(|l| l.contains("follower summary"))
-            .unwrap_or_else(|| panic!("follower {id} did not exit cleanly:\n{log}"));
-        let field = |f: &str| log_field(line, f).unwrap_or_else(|| panic!("no {f} in {line}"));
-        let used: Vec<u64> = field("peer_messages_used")
-            .split(',')
-            .map(|v| v.parse().unwrap())
-            .collect();
-        let answered: u64 = field("ticks").parse().unwrap();
-        assert_eq!(answered, ticks, "{line}");
-        assert_eq!(field("rejected_peer_messages"), "0", "{line}");
+        let c = peer_counts(&dir, id);
+        let line = &c.line;
+        assert_eq!(c.ticks, ticks, "{line}");
+        assert_eq!(c.rejected, 0, "{line}");
         // Every peer's message of every tick, the first included (previous-tick timing
         // has none at tick 0), within the wait.
         for peer in (0..n).filter(|p| *p != id) {
-            assert_eq!(used[peer], answered, "follower {id}, peer {peer}: {line}");
+            assert_eq!(c.used[peer], c.ticks, "follower {id}, peer {peer}: {line}");
         }
-        assert_eq!(field("peer_messages_missed"), "0", "{line}");
+        assert_eq!(c.missed, 0, "{line}");
     }
 }
 
@@ -1050,19 +1042,15 @@ fn masia_followers_hear_every_live_peer_and_reform_after_a_kill() {
     // Every survivor used a message of every other survivor on (nearly) every tick it
     // answered, and follower 1's only until it was killed; none was refused.
     for id in [0usize, 2, 3] {
-        let log = std::fs::read_to_string(dir.join(format!("logs/follower-{id}.log"))).unwrap();
-        let line = log
-            .lines()
-            .find(|l| l.contains("follower summary"))
-            .unwrap_or_else(|| panic!("follower {id} did not exit cleanly:\n{log}"));
-        let field = |f: &str| log_field(line, f).unwrap_or_else(|| panic!("no {f} in {line}"));
-        let used: Vec<u64> = field("peer_messages_used")
-            .split(',')
-            .map(|v| v.parse().unwrap())
-            .collect();
-        let answered: u64 = field("ticks").parse().unwrap();
+        let PeerCounts {
+            line,
+            ticks: answered,
+            used,
+            rejected,
+            ..
+        } = peer_counts(&dir, id);
         assert!(answered >= ticks - 5, "{line}");
-        assert_eq!(field("rejected_peer_messages"), "0", "{line}");
+        assert_eq!(rejected, 0, "{line}");
         for peer in (0..n).filter(|p| *p != id) {
             if peer == 1 {
                 // Until the tick it was killed at (the monitor sees tick 120 some ticks

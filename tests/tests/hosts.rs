@@ -214,19 +214,15 @@ fn masia_followers_on_different_hosts_hear_each_other_through_the_hub() {
         assert!(out.contains(line), "{out}");
     }
     for id in 0..n {
-        let log = log(&dir, &format!("follower-{id}"));
-        let line = log
-            .lines()
-            .find(|l| l.contains("follower summary"))
-            .unwrap_or_else(|| panic!("follower {id} did not exit cleanly:\n{log}"));
-        let field = |f: &str| log_field(line, f).unwrap_or_else(|| panic!("no {f} in {line}"));
-        let used: Vec<u64> = field("peer_messages_used")
-            .split(',')
-            .map(|v| v.parse().unwrap())
-            .collect();
-        let answered: u64 = field("ticks").parse().unwrap();
+        let PeerCounts {
+            line,
+            ticks: answered,
+            used,
+            rejected,
+            ..
+        } = peer_counts(&dir, id);
         assert!(answered + 5 >= ticks, "{line}");
-        assert_eq!(field("rejected_peer_messages"), "0", "{line}");
+        assert_eq!(rejected, 0, "{line}");
         // Same-host and other-host peers alike, on nearly every tick (a tunnel tick late
         // now and then: the message arrives after the aggregator read).
         for peer in (0..n).filter(|p| *p != id) {
