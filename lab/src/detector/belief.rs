@@ -24,7 +24,6 @@ use ipc_types::config::ChannelKind;
 use ipc_types::{Footprint, SwarmConfig};
 use nalgebra::Vector2;
 use plotters::prelude::*;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// Settings of `swarm eval belief`.
@@ -182,28 +181,36 @@ pub fn evaluate(cfg: &SwarmConfig, args: &BeliefEvalArgs) -> Result<Vec<BeliefRo
 /// Writes `belief.csv`.
 pub fn write_csv(rows: &[BeliefRow], path: &Path) -> Result<()> {
     let mut w =
-        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    writeln!(
-        w,
-        "layout,channel,snr_db,frames,true_obstacles,believed,matched,precision,recall,mean_error_m,p95_error_m"
-    )?;
+        csv::Writer::from_path(path).with_context(|| format!("creating {}", path.display()))?;
+    w.write_record([
+        "layout",
+        "channel",
+        "snr_db",
+        "frames",
+        "true_obstacles",
+        "believed",
+        "matched",
+        "precision",
+        "recall",
+        "mean_error_m",
+        "p95_error_m",
+    ])?;
     for r in rows {
-        writeln!(
-            w,
-            "{},{},{},{},{},{},{},{:.4},{:.4},{:.4},{:.4}",
-            r.layout,
-            channel_name(r.channel),
-            r.snr_db,
-            r.frames,
-            r.truth,
-            r.believed,
-            r.matched,
-            r.precision(),
-            r.recall(),
-            r.mean_m,
-            r.p95_m
-        )?;
+        w.write_record([
+            r.layout.to_string(),
+            channel_name(r.channel).to_string(),
+            r.snr_db.to_string(),
+            r.frames.to_string(),
+            r.truth.to_string(),
+            r.believed.to_string(),
+            r.matched.to_string(),
+            format!("{:.4}", r.precision()),
+            format!("{:.4}", r.recall()),
+            format!("{:.4}", r.mean_m),
+            format!("{:.4}", r.p95_m),
+        ])?;
     }
+    w.flush()?;
     Ok(())
 }
 
