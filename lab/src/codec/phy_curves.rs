@@ -27,7 +27,6 @@ use ipc_types::config::ChannelKind;
 use phy::curves::{measure, snr_at_bler, CurvePoint, CurveSettings};
 use phy::{Budget, FrameCodec, Pair};
 use plotters::prelude::*;
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 /// The BLER the fall-off SNR is read at.
@@ -172,12 +171,13 @@ pub fn run(args: &PhyCurvesArgs) -> Result<Vec<PathBuf>> {
         }
     }
     let csv_path = args.out.join("phy-ber.csv");
-    std::fs::write(&csv_path, csv(&curves))
-        .with_context(|| format!("writing {}", csv_path.display()))?;
+    write_csv(&curves, &csv_path).with_context(|| format!("writing {}", csv_path.display()))?;
     let png_path = args.out.join("phy-ber.png");
     figure(&curves, &png_path)?;
     let sionna_path = args.out.join("phy-ber-sionna.csv");
-    let mut table = String::from("es_n0_db,blocks,block_errors,bler,sionna_bler\n");
+    let mut table = csv::Writer::from_path(&sionna_path)
+        .with_context(|| format!("writing {}", sionna_path.display()))?;
+    table.write_record(["es_n0_db", "blocks", "block_errors", "bler", "sionna_bler"])?;
     for (snr, blocks, errors, published) in published_comparison(args.max_frames, args.seed)? {
         let bler = errors as f64 / blocks as f64;
         let line = format!(
@@ -185,10 +185,15 @@ pub fn run(args: &PhyCurvesArgs) -> Result<Vec<PathBuf>> {
         );
         tracing::info!("{line}");
         println!("{line}");
-        let _ = writeln!(table, "{snr:.2},{blocks},{errors},{bler:.6},{published}");
+        table.write_record([
+            format!("{snr:.2}"),
+            blocks.to_string(),
+            errors.to_string(),
+            format!("{bler:.6}"),
+            published.to_string(),
+        ])?;
     }
-    std::fs::write(&sionna_path, table)
-        .with_context(|| format!("writing {}", sionna_path.display()))?;
+    table.flush()?;
     Ok(vec![csv_path, png_path, sionna_path])
 }
 
@@ -224,43 +229,60 @@ pub fn published_comparison(blocks: usize, seed: u64) -> Result<Vec<(f64, usize,
     Ok(out)
 }
 
-fn csv(curves: &[MeasuredCurve]) -> String {
-    let mut out = String::from(
-        "budget,pair,modulation,rate,code_block_bits,payload_bits,coded_bits,channel_uses,bandwidth_ratio,\
-         lifting_size,snr_db,frames,blocks,bit_errors,ber,block_errors,bler,mean_iterations,\
-         snr_bler_0_1_db,normal_approximation_snr_db\n",
-    );
+fn write_csv(curves: &[MeasuredCurve], path: &Path) -> Result<()> {
+    let mut w = csv::Writer::from_path(path)?;
+    w.write_record([
+        "budget",
+        "pair",
+        "modulation",
+        "rate",
+        "code_block_bits",
+        "payload_bits",
+        "coded_bits",
+        "channel_uses",
+        "bandwidth_ratio",
+        "lifting_size",
+        "snr_db",
+        "frames",
+        "blocks",
+        "bit_errors",
+        "ber",
+        "block_errors",
+        "bler",
+        "mean_iterations",
+        "snr_bler_0_1_db",
+        "normal_approximation_snr_db",
+    ])?;
     let opt = |v: Option<f64>| v.map_or(String::new(), |s| format!("{s:.3}"));
     for c in curves {
         let codec = &c.codec;
         for p in &c.points {
-            let _ = writeln!(
-                out,
-                "{},{},{},{},{},{},{},{},{:.5},{},{:.2},{},{},{},{:.6e},{},{:.6e},{:.2},{},{}",
-                codec.budget().name(),
-                codec.pair().label(),
-                codec.pair().modulation.name(),
-                codec.pair().rate.label(),
-                codec.code_params().k_prime,
-                codec.payload_per_block(),
-                codec.coded_bits_per_block(),
-                codec.channel_uses(),
-                codec.bandwidth_ratio(),
-                codec.code_params().z,
-                p.snr_db,
-                p.frames,
-                p.blocks,
-                p.bit_errors,
-                p.ber(),
-                p.block_errors,
-                p.bler(),
-                p.mean_iterations,
+            w.write_record([
+                codec.budget().name().to_string(),
+                codec.pair().label().to_string(),
+                codec.pair().modulation.name().to_string(),
+                codec.pair().rate.label().to_string(),
+                codec.code_params().k_prime.to_string(),
+                codec.payload_per_block().to_string(),
+                codec.coded_bits_per_block().to_string(),
+                codec.channel_uses().to_string(),
+                format!("{:.5}", codec.bandwidth_ratio()),
+                codec.code_params().z.to_string(),
+                format!("{:.2}", p.snr_db),
+                p.frames.to_string(),
+                p.blocks.to_string(),
+                p.bit_errors.to_string(),
+                format!("{:.6e}", p.ber()),
+                p.block_errors.to_string(),
+                format!("{:.6e}", p.bler()),
+                format!("{:.2}", p.mean_iterations),
                 opt(c.falls_below),
                 opt(c.reference),
-            );
+            ])?;
         }
     }
-    out
+    w.flush()?;
+    Ok(())
 }
 
 /// Two rows (budgets) of two panels (BLER, BER), log10 on the y axis; points with no error
