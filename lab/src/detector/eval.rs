@@ -33,7 +33,6 @@ use nalgebra::Vector2;
 use plotters::prelude::*;
 use serde::Serialize;
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -391,15 +390,21 @@ fn epoch_curves(
 }
 
 fn write_curves_csv(path: &Path, curves: &[(&str, &[Curve])]) -> Result<()> {
-    let mut f = std::fs::File::create(path).with_context(|| format!("{}", path.display()))?;
-    writeln!(f, "panel,curve,epoch,value")?;
+    let mut f = csv::Writer::from_path(path).with_context(|| format!("{}", path.display()))?;
+    f.write_record(["panel", "curve", "epoch", "value"])?;
     for (panel, cs) in curves {
         for c in cs.iter() {
             for p in &c.points {
-                writeln!(f, "{panel},{},{},{:.6}", c.label, p.0, p.1)?;
+                f.write_record([
+                    panel.to_string(),
+                    c.label.to_string(),
+                    p.0.to_string(),
+                    format!("{:.6}", p.1),
+                ])?;
             }
         }
     }
+    f.flush()?;
     Ok(())
 }
 
@@ -704,11 +709,15 @@ pub fn evaluate(
     let mut pooled = ConfusionMatrix::default();
     let mut pooled_by_layout: Vec<(&'static str, ConfusionMatrix)> = Vec::new();
     let mut pooled_names = Vec::new();
-    let mut cm_csv = std::fs::File::create(out.join("fig10-confusion.csv"))?;
-    writeln!(
-        cm_csv,
-        "condition,method,layout,tp,fn_pred_background,fp_true_background"
-    )?;
+    let mut cm_csv = csv::Writer::from_path(out.join("fig10-confusion.csv"))?;
+    cm_csv.write_record([
+        "condition",
+        "method",
+        "layout",
+        "tp",
+        "fn_pred_background",
+        "fp_true_background",
+    ])?;
     for cond in &conditions {
         let name = cond.name();
         let [d, c] = evaluate_condition(cfg, &det, &test, cond, recon, &noise, args.match_radius)?;
@@ -726,11 +735,14 @@ pub fn evaluate(
             let all = std::iter::once(("all", &m.confusion));
             for (layout, cm) in all.chain(m.confusion_by_layout.iter().map(|(l, c)| (*l, c))) {
                 let x = cm.matrix;
-                writeln!(
-                    cm_csv,
-                    "{name},{},{layout},{},{},{}",
-                    m.row.method, x[0][0], x[1][0], x[0][1]
-                )?;
+                cm_csv.write_record([
+                    name.to_string(),
+                    m.row.method.to_string(),
+                    layout.to_string(),
+                    x[0][0].to_string(),
+                    x[1][0].to_string(),
+                    x[0][1].to_string(),
+                ])?;
             }
         }
         if cond.channel.is_some() && !cond.sensor {
@@ -756,11 +768,14 @@ pub fn evaluate(
         by_layout.extend(c.by_layout);
     }
     let x = pooled.matrix;
-    writeln!(
-        cm_csv,
-        "pooled,detector,all,{},{},{}",
-        x[0][0], x[1][0], x[0][1]
-    )?;
+    cm_csv.write_record([
+        "pooled".to_string(),
+        "detector".to_string(),
+        "all".to_string(),
+        x[0][0].to_string(),
+        x[1][0].to_string(),
+        x[0][1].to_string(),
+    ])?;
     draw_confusion(
         &pooled,
         &format!("Detector confusion matrix ({})", pooled_names.join(", ")),
@@ -768,11 +783,14 @@ pub fn evaluate(
     )?;
     for (layout, cm) in &pooled_by_layout {
         let x = cm.matrix;
-        writeln!(
-            cm_csv,
-            "pooled,detector,{layout},{},{},{}",
-            x[0][0], x[1][0], x[0][1]
-        )?;
+        cm_csv.write_record([
+            "pooled".to_string(),
+            "detector".to_string(),
+            layout.to_string(),
+            x[0][0].to_string(),
+            x[1][0].to_string(),
+            x[0][1].to_string(),
+        ])?;
         draw_confusion(
             cm,
             &format!(
@@ -794,57 +812,78 @@ pub fn evaluate(
             pos_rows.push((c.row.position, kind, snr));
         }
     }
-    let mut pcsv = std::fs::File::create(out.join("position-error.csv"))?;
-    writeln!(
-        pcsv,
-        "method,channel,snr_db,obstacles,matched,false_estimates,mean_m,p95_m"
-    )?;
+    cm_csv.flush()?;
+    let mut pcsv = csv::Writer::from_path(out.join("position-error.csv"))?;
+    pcsv.write_record([
+        "method",
+        "channel",
+        "snr_db",
+        "obstacles",
+        "matched",
+        "false_estimates",
+        "mean_m",
+        "p95_m",
+    ])?;
     for (s, kind, snr) in &pos_rows {
-        writeln!(
-            pcsv,
-            "{},{},{snr},{},{},{},{:.5},{:.5}",
-            s.method,
+        pcsv.write_record([
+            s.method.to_string(),
             match kind {
                 ChannelKind::Awgn => "awgn",
                 ChannelKind::Rayleigh => "rayleigh",
-            },
-            s.obstacles,
-            s.matched,
-            s.false_estimates,
-            s.mean_m,
-            s.p95_m
-        )?;
+            }
+            .to_string(),
+            snr.to_string(),
+            s.obstacles.to_string(),
+            s.matched.to_string(),
+            s.false_estimates.to_string(),
+            format!("{:.5}", s.mean_m),
+            format!("{:.5}", s.p95_m),
+        ])?;
     }
+    pcsv.flush()?;
     if !pos_rows.is_empty() {
         draw_positions(&pos_rows, &out.join("position-error.png"))?;
     }
 
-    let mut ccsv = std::fs::File::create(out.join("comparison.csv"))?;
-    writeln!(ccsv, "method,layout,condition,images,precision,recall,map50,map50_95,obstacles,matched,false_estimates,position_mean_m,position_p95_m,ms_per_frame")?;
+    let mut ccsv = csv::Writer::from_path(out.join("comparison.csv"))?;
+    ccsv.write_record([
+        "method",
+        "layout",
+        "condition",
+        "images",
+        "precision",
+        "recall",
+        "map50",
+        "map50_95",
+        "obstacles",
+        "matched",
+        "false_estimates",
+        "position_mean_m",
+        "position_p95_m",
+        "ms_per_frame",
+    ])?;
     let mut table = vec![
         "| method | scenes | condition | precision | recall | mAP@0.5 | mAP@0.5:0.95 | position error mean / p95 (m) | missed | false | ms/frame |".to_string(),
         "|---|---|---|---|---|---|---|---|---|---|---|".to_string(),
     ];
     for r in comparison.iter().chain(&by_layout) {
         let (m, p) = (&r.metrics, &r.position);
-        writeln!(
-            ccsv,
-            "{},{},{},{},{:.5},{:.5},{:.5},{:.5},{},{},{},{:.5},{:.5},{:.4}",
-            r.method,
-            r.layout,
-            m.condition,
-            m.images,
-            m.precision,
-            m.recall,
-            m.map50,
-            m.map50_95,
-            p.obstacles,
-            p.matched,
-            p.false_estimates,
-            p.mean_m,
-            p.p95_m,
-            r.ms_per_frame
-        )?;
+        ccsv.write_record([
+            r.method.to_string(),
+            r.layout.to_string(),
+            m.condition.to_string(),
+            m.images.to_string(),
+            format!("{:.5}", m.precision),
+            format!("{:.5}", m.recall),
+            format!("{:.5}", m.map50),
+            format!("{:.5}", m.map50_95),
+            p.obstacles.to_string(),
+            p.matched.to_string(),
+            p.false_estimates.to_string(),
+            format!("{:.5}", p.mean_m),
+            format!("{:.5}", p.p95_m),
+            format!("{:.4}", r.ms_per_frame),
+        ])?;
         table.push(format!(
             "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} / {:.3} | {} | {} | {:.2} |",
             r.method,
@@ -861,6 +900,7 @@ pub fn evaluate(
             r.ms_per_frame
         ));
     }
+    ccsv.flush()?;
     if args.training_csv.exists() {
         training_figures(&args.training_csv, out)?;
     } else {
