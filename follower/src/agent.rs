@@ -242,12 +242,10 @@ struct Decision {
     mode: u32,
 }
 
-/// A MASIA follower's exchange with its peers this tick: its link, the state it answers and
-/// how long a same-tick policy waits for the others' messages.
+/// A MASIA follower's exchange with its peers this tick: its link and the state it answers.
 struct PeerTurn<'a> {
     link: &'a mut PeerLink,
     state: &'a WorldState,
-    wait: Duration,
 }
 
 impl Controller {
@@ -340,7 +338,7 @@ impl Controller {
                 let own = crate::masia::message(&v, obs.id);
                 clock.lap(Stage::Policy);
                 let inbound: Inbound = match peers {
-                    Some(t) => t.link.exchange(t.state, &own, policy.timing, t.wait)?,
+                    Some(t) => t.link.exchange(t.state, &own, policy.timing)?,
                     None => [None; crate::masia::MAX_SLOTS],
                 };
                 clock.lap(Stage::Ipc);
@@ -483,7 +481,9 @@ impl BroadcastSide {
     }
 
     /// The obstacles to decide on (the belief fused with local sensing, or local sensing
-    /// alone when the broadcast is stale) and whether it is; logs each switch.
+    /// alone when the broadcast is stale) and whether it is; logs each switch. Without
+    /// decoding (MASIA, which decides on local sensing and messages) there is no belief,
+    /// so none and no fallback.
     fn obstacles(
         &mut self,
         cfg: &SwarmConfig,
@@ -491,6 +491,9 @@ impl BroadcastSide {
         tick: u64,
         s: &mut FollowerSummary,
     ) -> (Vec<ObstacleEstimate>, bool) {
+        if !self.decodes {
+            return (Vec::new(), false);
+        }
         let stale_after = Duration::from_millis(cfg.broadcast.stale_ms);
         let stale = self.belief.as_ref().is_none_or(|b| {
             tick > b.tick + cfg.broadcast.stale_ticks && b.received.elapsed() > stale_after
@@ -601,7 +604,8 @@ pub fn run(
                 slots: crate::masia::MAX_SLOTS,
             });
         }
-        Some(PeerLink::open(&node, id)?)
+        let wait = Duration::from_millis(cfg.controller.masia_peer_wait_ms);
+        Some(PeerLink::open(&node, id, wait)?)
     } else {
         None
     };
@@ -624,7 +628,6 @@ pub fn run(
         decodes: !controller.is_masia(),
     };
     let safety = SafetyLayer::from_config(cfg);
-    let peer_wait = Duration::from_millis(cfg.controller.masia_peer_wait_ms);
     info!(agent = id, instance = args.instance.as_str(), channel = ?args.channel, snr_db = args.snr_db, "follower up");
 
     let mut s = FollowerSummary::default();
@@ -685,18 +688,12 @@ pub fn run(
         };
         clock.lap(Stage::Fuse);
         broadcast.listen(cfg, id, tick, &mut s, &mut clock)?;
-        // MASIA decides on local sensing and messages: no broadcast belief, so no fallback.
-        let (obstacles, stale) = if broadcast.decodes {
-            broadcast.obstacles(cfg, &obs, tick, &mut s)
-        } else {
-            (Vec::new(), false)
-        };
+        let (obstacles, stale) = broadcast.obstacles(cfg, &obs, tick, &mut s);
         clock.lap(Stage::Fuse);
         let t0 = Instant::now();
         let turn = peers.as_mut().map(|link| PeerTurn {
             link,
             state: &state,
-            wait: peer_wait,
         });
         let Decision { accel, mut mode } = controller.act(
             &obs,

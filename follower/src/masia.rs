@@ -74,6 +74,17 @@ pub enum MessageTiming {
 }
 
 impl MessageTiming {
+    /// Both timings.
+    pub const ALL: [Self; 2] = [Self::PreviousTick, Self::SameTick];
+
+    /// Ticks between the messages the aggregator reads and the tick it decides on.
+    pub fn lag(self) -> usize {
+        match self {
+            Self::PreviousTick => 1,
+            Self::SameTick => 0,
+        }
+    }
+
     /// The manifest's `actor` for a policy trained with this timing.
     pub fn actor_version(self) -> &'static str {
         match self {
@@ -84,9 +95,7 @@ impl MessageTiming {
 
     /// The timing a manifest's `actor` names, if it names one this build computes.
     pub fn from_actor_version(actor: &str) -> Option<Self> {
-        [Self::PreviousTick, Self::SameTick]
-            .into_iter()
-            .find(|t| t.actor_version() == actor)
+        Self::ALL.into_iter().find(|t| t.actor_version() == actor)
     }
 
     /// The name used on the command line and in tables.
@@ -101,13 +110,10 @@ impl MessageTiming {
 impl std::str::FromStr for MessageTiming {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "previous-tick" => Ok(Self::PreviousTick),
-            "same-tick" => Ok(Self::SameTick),
-            other => Err(format!(
-                "message timing {other:?}: \"previous-tick\" or \"same-tick\""
-            )),
-        }
+        Self::ALL
+            .into_iter()
+            .find(|t| t.name() == s)
+            .ok_or_else(|| format!("message timing {s:?}: \"previous-tick\" or \"same-tick\""))
     }
 }
 /// Bytes of one message on the wire's payload: the observation as f32 (the slot is the

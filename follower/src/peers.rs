@@ -39,12 +39,14 @@ pub struct PeerLink {
     missed: u64,
     /// Time spent waiting for same-tick messages.
     waited: Duration,
+    /// How long a same-tick exchange waits for the live peers' messages at most.
+    wait: Duration,
     sent: u64,
 }
 
 impl PeerLink {
     /// Opens follower `id`'s publisher and subscriber.
-    pub fn open(node: &SwarmNode, id: usize) -> Result<Self, IpcError> {
+    pub fn open(node: &SwarmNode, id: usize, wait: Duration) -> Result<Self, IpcError> {
         Ok(Self {
             id,
             outbox: node.peer_message_outbox()?,
@@ -55,19 +57,20 @@ impl PeerLink {
             used: [0; MAX_SLOTS],
             missed: 0,
             waited: Duration::ZERO,
+            wait,
             sent: 0,
         })
     }
 
     /// This tick's exchange: publishes `own` (this follower's message of `state.tick`) and
     /// returns what the aggregator reads under `timing`: the messages of the previous tick
-    /// (at once), or those of this tick (after waiting up to `wait` for every live peer's).
+    /// (at once), or those of this tick (after waiting up to the link's wait for every live
+    /// peer's).
     pub fn exchange(
         &mut self,
         state: &WorldState,
         own: &[f32; MESSAGE_DIM],
         timing: MessageTiming,
-        wait: Duration,
     ) -> Result<Inbound, IpcError> {
         match timing {
             MessageTiming::PreviousTick => {
@@ -77,7 +80,7 @@ impl PeerLink {
             }
             MessageTiming::SameTick => {
                 self.send(state.tick, own)?;
-                self.same_tick(state, wait)
+                self.same_tick(state)
             }
         }
     }
@@ -111,11 +114,12 @@ impl PeerLink {
             .collect()
     }
 
-    /// The held messages of tick `of` from the live peers, counted; `held` moves on a tick.
-    fn take(&mut self, state: &WorldState, of: u64, which: usize) -> Inbound {
+    /// The held messages of tick `of` (`state.tick - 1` or `state.tick`) from the live
+    /// peers, counted; then `held` moves on a tick.
+    fn take(&mut self, state: &WorldState, of: u64) -> Inbound {
+        let which = (of + 1 - state.tick) as usize;
         let mut out: Inbound = [None; MAX_SLOTS];
-        let live = self.live_peers(state);
-        for slot in live {
+        for slot in self.live_peers(state) {
             // A sender the world has declared dead is masked, whatever it still sent.
             match self.held[slot][which].filter(|m| m.tick == of) {
                 Some(m) => {
@@ -125,10 +129,15 @@ impl PeerLink {
                 None => self.missed += 1,
             }
         }
+        self.advance();
+        out
+    }
+
+    /// The messages held for this tick become last tick's.
+    fn advance(&mut self) {
         for held in self.held.iter_mut() {
             *held = [held[1], None];
         }
-        out
     }
 
     /// The messages of tick `state.tick - 1` for the aggregator of tick `state.tick`: the
@@ -139,12 +148,10 @@ impl PeerLink {
         self.ingest(state)?;
         if now == 0 {
             // The first tick: nobody has sent anything yet (no message is missed).
-            for held in self.held.iter_mut() {
-                *held = [held[1], None];
-            }
+            self.advance();
             return Ok([None; MAX_SLOTS]);
         }
-        let mut out = self.take(state, now - 1, 0);
+        let mut out = self.take(state, now - 1);
         if let Some((t, own)) = self.own_last {
             if t + 1 == now && self.id < MAX_SLOTS {
                 out[self.id] = Some(own);
@@ -154,24 +161,24 @@ impl PeerLink {
     }
 
     /// The messages of tick `state.tick` (this follower's own, sent already, included),
-    /// after waiting up to `wait` for every live peer's.
-    fn same_tick(&mut self, state: &WorldState, wait: Duration) -> Result<Inbound, IpcError> {
+    /// after waiting up to the link's wait for every live peer's.
+    fn same_tick(&mut self, state: &WorldState) -> Result<Inbound, IpcError> {
         let now = state.tick;
         let start = Instant::now();
+        let live = self.live_peers(state);
         loop {
             self.ingest(state)?;
-            let live = self.live_peers(state);
             let complete = live
                 .iter()
                 .all(|&s| self.held[s][1].is_some_and(|m| m.tick == now));
-            let left = wait.saturating_sub(start.elapsed());
+            let left = self.wait.saturating_sub(start.elapsed());
             if complete || left.is_zero() {
                 break;
             }
             self.inbox.wait(left)?;
         }
         self.waited += start.elapsed();
-        let mut out = self.take(state, now, 1);
+        let mut out = self.take(state, now);
         if self.id < MAX_SLOTS {
             out[self.id] = self.own_last.filter(|(t, _)| *t == now).map(|(_, m)| m);
         }

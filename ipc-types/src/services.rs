@@ -195,12 +195,13 @@ const RECHECK_FIRST: Duration = Duration::from_micros(200);
 /// The longest re-check gap; after it the waits are whole again until the next wake-up.
 const RECHECK_LAST: Duration = Duration::from_millis(16);
 
+/// The shortest wait handed to the listener.
+const MIN_WAIT: Duration = Duration::from_micros(50);
+
 /// The re-check after the one due at `at + gap`, if any.
 fn next_recheck(at: std::time::Instant, gap: Duration) -> Option<(std::time::Instant, Duration)> {
     (gap * 2 <= RECHECK_LAST).then(|| (at + gap, gap * 2))
 }
-/// The shortest wait handed to the listener.
-const MIN_WAIT: Duration = Duration::from_micros(50);
 
 /// Consecutive failed waits tolerated before a wait error is reported. A signal (SIGINT,
 /// SIGTERM, SIGCHLD in the launcher) interrupts the listener's socket read, which iceoryx2

@@ -1503,15 +1503,7 @@ pub fn run(cfg: &SwarmConfig, args: &FormationEvalArgs) -> Result<()> {
         classical: ClassicalController::new(cfg),
         masia: masia.as_ref(),
     };
-    let layouts: Vec<Layout> = args
-        .layouts
-        .iter()
-        .map(|l| {
-            Layout::from_name(l)
-                .with_context(|| format!("--layouts: unknown layout {l:?} (scattered, wall)"))
-        })
-        .collect::<Result<_>>()?;
-    anyhow::ensure!(!layouts.is_empty(), "--layouts needs at least one layout");
+    let layouts = parse_layouts(&args.layouts)?;
     let channels: Vec<ChannelKind> = if args.channels.is_empty() {
         vec![cfg.channel.kind]
     } else {
@@ -1607,6 +1599,19 @@ impl SeedSet {
             SeedSet::Test => 3_200_000_000,
         }
     }
+}
+
+/// The layouts of `--layouts`, at least one.
+pub fn parse_layouts(names: &[String]) -> Result<Vec<Layout>> {
+    let layouts: Vec<Layout> = names
+        .iter()
+        .map(|l| {
+            Layout::from_name(l)
+                .with_context(|| format!("--layouts: unknown layout {l:?} (scattered, wall)"))
+        })
+        .collect::<Result<_>>()?;
+    anyhow::ensure!(!layouts.is_empty(), "--layouts needs at least one layout");
+    Ok(layouts)
 }
 
 /// A channel of `--channels`.

@@ -6,14 +6,14 @@
 //! part (`swarm bench lockstep`, docs/experiments/formation.md).
 
 use crate::formation::{
-    reform_or_censored, run_episode, Deciders, Episode, Method, Radio, SeedSet, REMOVAL_EVERY,
+    parse_layouts, reform_or_censored, run_episode, Deciders, Episode, Method, Radio, SeedSet,
+    REMOVAL_EVERY,
 };
 use crate::progress::Progress;
 use crate::stats::mean_ci;
 use anyhow::{Context, Result};
 use follower::controller::ClassicalController;
 use follower::masia::{MasiaPolicy, MessageTiming};
-use ipc_types::config::Layout;
 use ipc_types::SwarmConfig;
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
@@ -79,15 +79,7 @@ pub fn run(cfg: &SwarmConfig, args: &MasiaTimingArgs) -> Result<()> {
     };
     let previous = load(&args.previous_tick_policy, MessageTiming::PreviousTick)?;
     let same = load(&args.same_tick_policy, MessageTiming::SameTick)?;
-    let layouts: Vec<Layout> = args
-        .layouts
-        .iter()
-        .map(|l| {
-            Layout::from_name(l)
-                .with_context(|| format!("--layouts: unknown layout {l:?} (scattered, wall)"))
-        })
-        .collect::<Result<_>>()?;
-    anyhow::ensure!(!layouts.is_empty(), "--layouts needs at least one layout");
+    let layouts = parse_layouts(&args.layouts)?;
     // Unused by MASIA episodes, but a Deciders holds them.
     let vm = candle_nn::VarMap::new();
     let formation = follower::policy::FormationPolicy::new(

@@ -69,8 +69,8 @@ struct Args {
     /// Another host's zenoh endpoint (repeat for several).
     #[arg(long)]
     connect: Vec<String>,
-    /// Zenoh's role: `peer` (the default) or `router`. A router also forwards between the
-    /// hosts connected to it, so hosts that reach only a hub hear each other through it.
+    /// Zenoh's role: `peer` (the default), `router` (also forwards between the hosts
+    /// connected to it, a hub) or `client` (reaches the others through its router).
     #[arg(long, default_value = "peer", value_parser = ["peer", "router", "client"])]
     mode: String,
     /// A zenoh configuration file (JSON5) instead of `--listen` / `--connect`.
@@ -111,7 +111,7 @@ fn iceoryx_config(instance: &str) -> Result<iceoryx2::config::Config> {
     Ok(cfg)
 }
 
-/// Zenoh in peer (or router) mode with explicit endpoints: no multicast or gossip scouting
+/// Zenoh in peer, router or client mode with explicit endpoints: no multicast or gossip scouting
 /// (hosts are named, nothing is discovered on the network), no zenoh shared memory (the hosts
 /// share none).
 fn zenoh_config(args: &Args) -> Result<zenoh::Config> {
@@ -133,13 +133,13 @@ fn zenoh_config(args: &Args) -> Result<zenoh::Config> {
         ("connect/endpoints", endpoints(&args.connect)),
         ("scouting/multicast/enabled", "false".into()),
         ("scouting/gossip/enabled", "false".into()),
-        // A host whose peer's tunnel restarted reconnects within 200 ms: zenoh's default
-        // backoff (1 s, doubling to 4 s) outlasts the followers' 1 s world timeout.
         // A client (a host behind the hub) waits for its router however long it takes, as a
         // peer does by default: zenoh's client default gives up at once and exits, so a
         // client that started before the hub listened, or was refused, ended its tunnel.
         ("connect/timeout_ms", "-1".into()),
         ("connect/exit_on_failure", "false".into()),
+        // A host whose peer's tunnel restarted reconnects within 200 ms: zenoh's default
+        // backoff (1 s, doubling to 4 s) outlasts the followers' 1 s world timeout.
         (
             "connect/retry",
             r#"{"period_init_ms": 50, "period_max_ms": 200, "period_increase_factor": 2}"#.into(),

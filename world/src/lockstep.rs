@@ -188,9 +188,9 @@ pub fn run(
     let mut frames: Vec<Frame> = Vec::with_capacity(max_ticks as usize + 1);
     let mut deaths: Vec<Death> = Vec::new();
     let mut round_trips_us: Vec<f64> = Vec::with_capacity(max_ticks as usize);
-    // Per answered tick: publish -> the world's drain of each action of that tick (the
-    // action's own stamp; one clock on one machine, simulated hosts included).
-    let mut action_hops_us: Vec<f64> = Vec::with_capacity(max_ticks as usize);
+    // Every action that completed its tick: its publish -> the world's drain (the action's
+    // own stamp; one clock on one machine, simulated hosts included).
+    let mut action_hops_us: Vec<f64> = Vec::with_capacity(max_ticks as usize * n);
     let mut fallback_ticks = 0u64;
     let mut bad_actions = Rejections::new("action");
     let mut follower_rejected_frames = vec![0u64; n];
@@ -218,7 +218,8 @@ pub fn run(
                 break 'episode;
             }
             let left = deadline.saturating_sub(window.elapsed());
-            actions.wait(left.max(Duration::from_micros(50)))?;
+            // (The inbox never hands the listener a zero timeout.)
+            actions.wait(left)?;
             for (origin, a) in actions.drain_with_origin()? {
                 if let Err(e) = a.validate(n as u32) {
                     bad_actions.record(&e);

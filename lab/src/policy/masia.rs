@@ -644,10 +644,7 @@ impl MasiaLearner {
             // The aggregator of tick t reads the messages of tick t - 1; at an episode's first
             // tick there are none: z = 0 and the hidden states stay zero (as in `collect`).
             // Same-tick timing reads those of tick t, always there.
-            let lag = match self.policy.timing {
-                MessageTiming::PreviousTick => 1,
-                MessageTiming::SameTick => 0,
-            };
+            let lag = self.policy.timing.lag();
             let mut prev = Vec::with_capacity(slot_rows * MESSAGE_DIM);
             let mut has_prev = Vec::with_capacity(c);
             for &(e, t0) in mb {
