@@ -91,6 +91,12 @@ pub enum FollowerError {
     /// The world declared this follower dead (it missed too many deadlines).
     #[error("the world declared follower {id} dead at tick {tick}")]
     DeclaredDead { id: usize, tick: u64 },
+    /// A returning follower asked to fly its dead id again and the world never let it.
+    #[error(
+        "follower {id} asked to fly again for {waited_ms} ms and the world did not let it \
+         (see the world's log for why)"
+    )]
+    NotAdmitted { id: usize, waited_ms: u64 },
     /// The learned policy cannot be loaded or failed.
     #[error(transparent)]
     Policy(#[from] crate::policy::PolicyError),
@@ -531,6 +537,65 @@ impl BroadcastSide {
     }
 }
 
+/// Whether this process has flown its id yet. One that has not and finds its id dead is a
+/// returning follower (a restarted process, a replacement vehicle): it asks the world to
+/// fly again (`ActionMode::JOIN`) until the world lets it or `timeout` passes. One that
+/// has flown and finds its id dead was declared dead and exits.
+struct Admission {
+    flown: bool,
+    asking_since: Option<Instant>,
+    timeout: Duration,
+}
+
+impl Admission {
+    /// The request to send for the state of `tick`, in which our id is dead.
+    fn request(
+        &mut self,
+        id: usize,
+        tick: u64,
+        incarnation: u32,
+    ) -> Result<FollowerAction, FollowerError> {
+        if self.flown {
+            return Err(FollowerError::DeclaredDead { id, tick });
+        }
+        let since = *self.asking_since.get_or_insert_with(|| {
+            info!(
+                agent = id,
+                tick, "follower {id} is dead in the world: asking to fly again"
+            );
+            Instant::now()
+        });
+        if since.elapsed() > self.timeout {
+            return Err(FollowerError::NotAdmitted {
+                id,
+                waited_ms: since.elapsed().as_millis() as u64,
+            });
+        }
+        let mut request = FollowerAction::new(id as u32, tick, [0.0, 0.0], ActionMode::JOIN);
+        request.incarnation = incarnation;
+        Ok(request)
+    }
+
+    /// Our id is alive in the state: we fly.
+    fn flying(&mut self, id: usize, tick: u64) {
+        if !self.flown && self.asking_since.is_some() {
+            info!(agent = id, tick, "the world let follower {id} fly again");
+        }
+        self.flown = true;
+    }
+}
+
+/// A random non-zero number naming this process to the world
+/// (`FollowerAction::incarnation`).
+fn draw_incarnation() -> u32 {
+    loop {
+        let x: u32 = rand::random();
+        if x != 0 {
+            return x;
+        }
+    }
+}
+
 /// The safety layer's verdict on `a`: the action to send, with the mode bits and the
 /// summary's counts updated, and the size of the correction.
 fn make_safe(
@@ -628,7 +693,13 @@ pub fn run(
         decodes: !controller.is_masia(),
     };
     let safety = SafetyLayer::from_config(cfg);
-    info!(agent = id, instance = args.instance.as_str(), channel = ?args.channel, snr_db = args.snr_db, "follower up");
+    let incarnation = draw_incarnation();
+    let mut admission = Admission {
+        flown: false,
+        asking_since: None,
+        timeout: Duration::from_millis(cfg.lockstep.startup_timeout_ms),
+    };
+    info!(agent = id, instance = args.instance.as_str(), channel = ?args.channel, snr_db = args.snr_db, process = format_args!("{incarnation:08x}"), "follower up");
 
     let mut s = FollowerSummary::default();
     let mut bad_states = Rejections::new("world state");
@@ -679,13 +750,17 @@ pub fn run(
         let obs = match observe(cfg, &state, id) {
             Ok(o) => o,
             Err(SensorError::NotAlive { .. }) => {
-                return Err(FollowerError::DeclaredDead { id, tick })
+                let request = admission.request(id, tick, incarnation)?;
+                actions.send(request)?;
+                last = Some((tick, request));
+                continue;
             }
             Err(e) => {
                 warn!(error = %e, "cannot observe");
                 continue;
             }
         };
+        admission.flying(id, tick);
         clock.lap(Stage::Fuse);
         broadcast.listen(cfg, id, tick, &mut s, &mut clock)?;
         let (obstacles, stale) = broadcast.obstacles(cfg, &obs, tick, &mut s);
@@ -718,6 +793,7 @@ pub fn run(
         // action is lost; the kinds stay in this process's summary line.
         action.rejected_frames = u32::try_from(broadcast.bad_frames.total()).unwrap_or(u32::MAX);
         action.dropped_frames = u32::try_from(s.dropped_frames).unwrap_or(u32::MAX);
+        action.incarnation = incarnation;
         actions.send(action)?;
         last = Some((tick, action));
         s.ticks += 1;

@@ -234,6 +234,10 @@ pub struct LockstepConfig {
     pub world_timeout_ms: u64,
     /// Ticks per second to pace the world at; 0 runs as fast as the followers answer.
     pub pace_hz: f64,
+    /// A follower that returns (a restarted process for a dead id) takes off at rest in the
+    /// start box at least this far from every live follower (metres; the nearest such spot
+    /// to its own start).
+    pub return_clearance: f64,
 }
 
 /// The followers' local sensing.
@@ -408,6 +412,11 @@ pub struct LaunchConfig {
     pub kill_at_tick: u64,
     /// Scenario seed of the demo.
     pub seed: u64,
+    /// Restart a follower's process when it ends before the episode does (killed, crashed,
+    /// declared dead); the world lets it fly its id again (`swarm run --restart-dead`).
+    pub restart_dead: bool,
+    /// How long after the exit the restart comes (ms).
+    pub restart_delay_ms: u64,
 }
 
 /// The whole configuration.
@@ -602,6 +611,7 @@ impl SwarmConfig {
             ));
         }
         non_negative("lockstep.pace_hz", l.pace_hz)?;
+        positive("lockstep.return_clearance", l.return_clearance)?;
         if l.pace_hz > 0.0 && 1000.0 / l.pace_hz >= l.world_timeout_ms as f64 {
             return Err(invalid(
                 "lockstep.pace_hz",

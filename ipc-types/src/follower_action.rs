@@ -20,15 +20,20 @@ impl ActionMode {
     pub const SAFETY_INFEASIBLE: u32 = 16;
     /// The policy was MASIA (MAPPO port), reading its peers' messages.
     pub const MASIA: u32 = 32;
+    /// A follower process that has never flown asks to fly a dead id again (a restarted
+    /// or replacement vehicle); the world admits it under its identity rules
+    /// (`world::speakers`). The acceleration is not stepped with.
+    pub const JOIN: u32 = 64;
 
     /// Every flag with its name in recordings.
-    pub const NAMED: [(u32, &'static str); 6] = [
+    pub const NAMED: [(u32, &'static str); 7] = [
         (Self::FALLBACK, "fallback"),
         (Self::CLASSICAL, "classical"),
         (Self::POLICY, "policy"),
         (Self::SAFETY, "safety"),
         (Self::SAFETY_INFEASIBLE, "safety_infeasible"),
         (Self::MASIA, "masia"),
+        (Self::JOIN, "join"),
     ];
 
     /// Whether `flag` is set.
@@ -83,8 +88,10 @@ pub struct FollowerAction {
     /// Digital frames this follower dropped because a code block failed its syndrome or
     /// CRC (the channel's losses, not malformed input), cumulative like `rejected_frames`.
     pub dropped_frames: u32,
-    /// Padding kept explicit.
-    pub reserved: u32,
+    /// The sending process's incarnation: a random non-zero number drawn at its start, so
+    /// the world can tell a restarted follower (same id, maybe the same relaying
+    /// publisher) from the process it replaces. (Format 4 had a zero `reserved` here.)
+    pub incarnation: u32,
 }
 
 /// Why a received action cannot be used.
@@ -104,11 +111,11 @@ pub enum ActionError {
          correction"
     )]
     NonFinite { id: u32, tick: u64 },
-    /// Another publisher than the one that first answered for this follower id (a process
-    /// speaking for a follower it is not).
+    /// Another publisher or process than the one that answers for this follower id (a
+    /// process speaking for a follower it is not).
     #[error(
-        "action for follower {id} (tick {tick}) from publisher {from}, but publisher {bound} \
-         answers for that follower"
+        "action for follower {id} (tick {tick}) from {from}, but {bound} answers for that \
+         follower"
     )]
     Impostor {
         id: u32,
@@ -116,6 +123,11 @@ pub enum ActionError {
         from: String,
         bound: String,
     },
+    /// A request to fly a dead id again that the identity rules refuse: it comes from a
+    /// publisher that was there when the id died without answering for it, or from the
+    /// dead process itself.
+    #[error("follower {id} may not return (tick {tick}): {why}")]
+    ReturnRefused { id: u32, tick: u64, why: String },
 }
 
 impl crate::rejections::RejectionKind for ActionError {
@@ -125,6 +137,7 @@ impl crate::rejections::RejectionKind for ActionError {
             Self::Id { .. } => "id",
             Self::NonFinite { .. } => "non-finite",
             Self::Impostor { .. } => "impostor",
+            Self::ReturnRefused { .. } => "return refused",
         }
     }
 }
@@ -143,7 +156,7 @@ impl FollowerAction {
             safety_correction: 0.0,
             rejected_frames: 0,
             dropped_frames: 0,
-            reserved: 0,
+            incarnation: 0,
         }
     }
 

@@ -4,8 +4,9 @@
 /// Wire format version carried in every message; a mismatch is a stale peer. 3: the
 /// follower action's last field (format 2's zero `reserved`) is its count of rejected
 /// broadcast frames; 4: digital schemes (scheme ids 3, 4) and the follower action's count of
-/// dropped digital frames.
-pub const FORMAT_VERSION: u32 = 4;
+/// dropped digital frames; 5: the follower action's last word (format 4's zero `reserved`)
+/// is the sender's incarnation, and its mode may ask to rejoin.
+pub const FORMAT_VERSION: u32 = 5;
 
 /// Largest swarm a world can host (followers, not counting the leader).
 pub const MAX_FOLLOWERS: usize = 64;

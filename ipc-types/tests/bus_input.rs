@@ -80,7 +80,7 @@ fn action_from_bytes(bytes: &[u8]) -> FollowerAction {
         safety_correction: f.f32(),
         rejected_frames: f.u32(),
         dropped_frames: f.u32(),
-        reserved: f.u32(),
+        incarnation: f.u32(),
     };
     assert!(f.0.is_empty(), "every byte of the action read");
     a

@@ -6,6 +6,7 @@
 //!   the effective configuration written once for all of them; who failed and why.
 //! - [`monitor`]: the launcher's read-only view of the world state over iceoryx2.
 //! - [`report`]: the run summary.
+//! - [`restart`]: when a follower whose process ended is started again (`--restart-dead`).
 //! - [`trajectory`]: `trajectory.png` and its CSV.
 //! - [`hosts`]: simulated hosts (network + mount namespaces) for `swarm run --hosts`.
 //! - [`host`]: one real machine's share of a swarm spanning hosts (`swarm host`).
@@ -27,5 +28,6 @@ pub mod monitor;
 pub mod preflight;
 pub mod recording;
 pub mod report;
+pub mod restart;
 pub mod supervisor;
 pub mod trajectory;

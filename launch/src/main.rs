@@ -2,7 +2,7 @@
 //! recording; and dispatch the offline commands into `lab`.
 
 use anyhow::{Context, Result};
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
 use ipc_types::config::{ConfigArgs, LayeredConfig, Origin};
 use ipc_types::Instance;
 use launch::report::RunReport;
@@ -95,6 +95,8 @@ enum Cmd {
         #[arg(long, requires = "panic_follower")]
         panic_at_tick: Option<u64>,
         #[command(flatten)]
+        restart: RestartArgs,
+        #[command(flatten)]
         hosts: HostArgs,
     },
     /// This machine's share of a swarm spanning real hosts (world and leader, followers, or
@@ -113,6 +115,8 @@ enum Cmd {
         /// Directory with the world, leader and follower binaries (default: next to `swarm`).
         #[arg(long)]
         bin_dir: Option<PathBuf>,
+        #[command(flatten)]
+        restart: RestartArgs,
     },
     /// Make simulated hosts (network + mount namespaces, as `run --hosts`; root) and keep
     /// them until Ctrl-C: prints per host its address and the `nsenter` prefix that runs a
@@ -648,6 +652,43 @@ fn hosts_spec(
     })
 }
 
+/// Followers that come back: `launch.restart_dead` and `launch.restart_delay_ms` from the
+/// command line.
+#[derive(Args)]
+struct RestartArgs {
+    /// Restart a follower's process that ends before the episode does (killed, crashed,
+    /// declared dead); the world lets it fly its id again and the pattern grows back
+    /// (`launch.restart_dead`). After `--kill-host` the lost host returns too.
+    #[arg(long)]
+    restart_dead: bool,
+    /// How long after the exit the restart comes, ms (`launch.restart_delay_ms`).
+    #[arg(long, requires = "restart_dead")]
+    restart_delay_ms: Option<u64>,
+}
+
+impl RestartArgs {
+    /// Their keys, as options over the configuration's layers.
+    fn apply(&self, layers: &mut ipc_types::config::layers::Layers) -> Result<()> {
+        if self.restart_dead {
+            layers.value(
+                "launch.restart_dead",
+                toml::Value::Boolean(true),
+                Origin::Option("--restart-dead".into()),
+            )?;
+        }
+        if let Some(ms) = self.restart_delay_ms {
+            let v = i64::try_from(ms)
+                .map_err(|_| anyhow::anyhow!("--restart-delay-ms {ms} is too large"))?;
+            layers.value(
+                "launch.restart_delay_ms",
+                toml::Value::Integer(v),
+                Origin::Option(format!("--restart-delay-ms {ms}")),
+            )?;
+        }
+        Ok(())
+    }
+}
+
 async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> {
     match cli.cmd {
         Cmd::Run {
@@ -670,6 +711,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             controller,
             panic_follower,
             panic_at_tick,
+            restart,
             hosts,
         } => {
             let run_dir = run_dir.unwrap_or_else(|| {
@@ -703,6 +745,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
                     layers.value(key, v, Origin::Option(format!("{option} {shown}")))?;
                 }
             }
+            restart.apply(&mut layers)?;
             let mut spec = base_spec(
                 layers.finish()?,
                 bin_dir(&common)?,
@@ -762,6 +805,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             config,
             sets,
             bin_dir: bin,
+            restart,
         } => {
             let host = launch::host::HostConfig::load(&config)?;
             let run_dir = host.run_dir();
@@ -773,8 +817,10 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
                 },
                 bin_dir: bin,
             };
+            let mut layers = common.config.layers()?;
+            restart.apply(&mut layers)?;
             let mut spec = base_spec(
-                common.config.load()?,
+                layers.finish()?,
                 bin_dir(&common)?,
                 host.followers,
                 run_dir.clone(),

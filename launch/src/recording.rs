@@ -1135,6 +1135,7 @@ mod tests {
                 tick: 2,
                 reason: DeathReason::NodeDead,
             }],
+            returns: vec![],
             leader_events: vec![],
             summary: WorldSummary {
                 ticks: 3,

@@ -8,6 +8,7 @@
 //! the first such failure as the cause; a run that never started flying gets the short
 //! [`StartupReport`] instead.
 
+use crate::restart::FollowerRestart;
 use crate::supervisor::{
     HostKillPlan, KillEvent, LauncherSignal, ProcessEnd, ProcessFailure, Role, SwarmOutcome,
 };
@@ -118,6 +119,26 @@ pub struct FollowerDeath {
     pub ticks_to_reform: Option<u64>,
 }
 
+/// A follower that flew again: a new process for a dead id, admitted by the world.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FollowerReturn {
+    /// Follower id.
+    pub id: usize,
+    /// First tick at which it counted again.
+    pub tick: u64,
+    /// The new process's incarnation, as its log and the world's name it.
+    pub process: String,
+    /// Where it took off (m).
+    pub at: [f64; 2],
+    /// The tick the launcher restarted it at (`None`: somebody else started it).
+    pub restarted_at_tick: Option<u64>,
+    /// Live followers after it (and after every other return of the same tick).
+    pub formation_size_after: usize,
+    /// Ticks from the return until the swarm formed the pattern for the new size; `None`:
+    /// not formed (before the next change or the end of the run).
+    pub ticks_to_reform: Option<u64>,
+}
+
 /// A change of the leader's presence.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct LeaderReport {
@@ -158,6 +179,14 @@ pub struct RunReport {
     pub placement: Vec<String>,
     /// Every follower death the world recorded, in order.
     pub deaths: Vec<FollowerDeath>,
+    /// Follower processes the launcher started again (`--restart-dead`), in order.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub restarts: Vec<FollowerRestart>,
+    /// Every follower that came back, in order.
+    pub returns: Vec<FollowerReturn>,
+    /// Across hosts: lost hosts that returned (their tunnel restarted at the tick).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub host_returns: Vec<HostKillPlan>,
     /// Whether the launcher started a leader.
     pub leader_started: bool,
     /// The leader's comings and goings, in order.
@@ -303,7 +332,15 @@ impl RunReport {
             .iter()
             .enumerate()
             .map(|(k, d)| {
-                let end = outcome.followers.get(d.id).copied().unwrap_or_default();
+                // The id's nth death is its nth process's (each return is a new process).
+                let nth = rec.deaths[..k].iter().filter(|e| e.id == d.id).count();
+                let end = outcome
+                    .earlier_ends
+                    .get(d.id)
+                    .and_then(|ends| ends.get(nth))
+                    .or_else(|| outcome.followers.get(d.id))
+                    .copied()
+                    .unwrap_or_default();
                 let by_fault = outcome
                     .killed
                     .is_some_and(|kill| kill.id == d.id && d.tick >= kill.tick)
@@ -325,6 +362,26 @@ impl RunReport {
                     cause,
                     process: describe_end(&end, &format!("follower-{}", d.id)),
                     formation_size_after: phase.map_or(n.saturating_sub(k + 1), |p| p.size),
+                    ticks_to_reform: phase.and_then(|p| p.ticks_to_form()),
+                }
+            })
+            .collect();
+        let returns: Vec<FollowerReturn> = rec
+            .returns
+            .iter()
+            .map(|r| {
+                let phase = phase_after(&phases, r.tick);
+                FollowerReturn {
+                    id: r.id,
+                    tick: r.tick,
+                    process: format!("{:08x}", r.incarnation),
+                    at: r.at,
+                    restarted_at_tick: outcome
+                        .restarts
+                        .iter()
+                        .rfind(|x| x.id == r.id && x.tick <= r.tick)
+                        .map(|x| x.tick),
+                    formation_size_after: phase.map_or(0, |p| p.size),
                     ticks_to_reform: phase.and_then(|p| p.ticks_to_form()),
                 }
             })
@@ -445,6 +502,9 @@ impl RunReport {
             tunnel_restarts: outcome.tunnel_restarts.clone(),
             placement: outcome.placement.clone(),
             deaths,
+            restarts: outcome.restarts.clone(),
+            returns,
+            host_returns: outcome.host_returns.clone(),
             leader_started: outcome.leader.is_some(),
             leader,
             unexpected_deaths,
@@ -642,6 +702,28 @@ impl RunReport {
             out += &format!(
                 "  tick {}: host {}'s tunnel exited and was restarted\n",
                 t.tick, t.host
+            );
+        }
+        for h in &self.host_returns {
+            out += &format!(
+                "  tick {}: host {} returned (its tunnel and followers restarted)\n",
+                h.tick, h.host
+            );
+        }
+        for r in &self.restarts {
+            out += &format!(
+                "  tick {}: follower {} restarted by the launcher (the process before: {})\n",
+                r.tick, r.id, r.previous
+            );
+        }
+        for r in &self.returns {
+            let reform = match r.ticks_to_reform {
+                Some(t) => format!("formed for {} in {t} ticks", r.formation_size_after),
+                None => format!("NOT formed for {}", r.formation_size_after),
+            };
+            out += &format!(
+                "  tick {}: follower {} returned (process {}, took off at ({:.1}, {:.1})); {reform}\n",
+                r.tick, r.id, r.process, r.at[0], r.at[1]
             );
         }
         out += &self.leader_text();
@@ -1015,6 +1097,7 @@ mod tests {
             scenario,
             frames,
             deaths: vec![],
+            returns: vec![],
             leader_events: vec![],
             summary: summary(5, 2, 2),
         }
@@ -1095,6 +1178,9 @@ mod tests {
             monitor_rejected_states: 0,
             host_killed: None,
             tunnel_restarts: Vec::new(),
+            host_returns: Vec::new(),
+            restarts: Vec::new(),
+            earlier_ends: vec![Vec::new(); n],
             placement: vec!["here: world, leader, 3 followers 0, 1, 2".into()],
         }
     }
@@ -1109,6 +1195,69 @@ mod tests {
             elsewhere: false,
         };
         o
+    }
+
+    #[test]
+    fn a_return_is_reported_with_its_restart_and_the_formation_for_the_new_size() {
+        // Follower 1 SIGKILLed at tick 10 (3 -> 2), restarted at 13, flying from 16 (-> 3).
+        let mut rec = run(3, 40, vec![death(1, 10)], leader_joined(), 5, None);
+        rec.returns = vec![world::record::Return {
+            id: 1,
+            tick: 16,
+            incarnation: 0xab12,
+            at: [0.5, -0.5],
+        }];
+        for f in rec.frames.iter_mut().filter(|f| f.tick >= 16) {
+            f.alive[1] = true;
+            f.formation_error = if f.tick >= 16 + 7 { 0.05 } else { 1.0 };
+        }
+        let mut outcome = with_fault(clean_outcome(3), 1, 10);
+        // The killed process's end is the first; the restarted one ended cleanly.
+        outcome.earlier_ends[1] = vec![outcome.followers[1]];
+        outcome.followers[1] = clean_outcome(1).followers[0];
+        outcome.restarts = vec![FollowerRestart {
+            id: 1,
+            tick: 13,
+            previous: "SIGKILL of the fault injection at tick 10".into(),
+        }];
+        let r = RunReport::new(&rec, &outcome);
+        assert_eq!(r.deaths[0].cause, DeathCause::Launcher, "{:?}", r.deaths);
+        assert!(
+            r.deaths[0].process.contains("fault injection"),
+            "{:?}",
+            r.deaths
+        );
+        assert_eq!(
+            r.returns,
+            vec![FollowerReturn {
+                id: 1,
+                tick: 16,
+                process: "0000ab12".into(),
+                at: [0.5, -0.5],
+                restarted_at_tick: Some(13),
+                formation_size_after: 3,
+                ticks_to_reform: Some(7),
+            }]
+        );
+        assert!(r.success, "{:?}", r.failures);
+        let text = r.text();
+        assert!(
+            text.contains("tick 13: follower 1 restarted by the launcher")
+                && text.contains("tick 16: follower 1 returned (process 0000ab12")
+                && text.contains("formed for 3 in 7 ticks"),
+            "{text}"
+        );
+        // A return whose pattern never forms fails the run, naming the size.
+        for f in rec.frames.iter_mut().filter(|f| f.tick >= 16) {
+            f.formation_error = 1.0;
+        }
+        let r = RunReport::new(&rec, &outcome);
+        assert_eq!(r.returns[0].ticks_to_reform, None);
+        assert!(
+            r.failures.iter().any(|f| f.contains("formation for 3")),
+            "{:?}",
+            r.failures
+        );
     }
 
     fn death(id: usize, tick: u64) -> Death {

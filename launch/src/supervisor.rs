@@ -337,6 +337,13 @@ pub struct SwarmOutcome {
     pub host_killed: Option<HostKillPlan>,
     /// Tunnels that exited during the run and were restarted: (host, world tick).
     pub tunnel_restarts: Vec<HostKillPlan>,
+    /// Lost hosts that returned (`--restart-dead`): their tunnel restarted at the tick.
+    pub host_returns: Vec<HostKillPlan>,
+    /// Follower processes started again (`--restart-dead`), in order.
+    pub restarts: Vec<crate::restart::FollowerRestart>,
+    /// By follower id: how each process that a restart replaced ended, in order (the last
+    /// process's end is in `followers`).
+    pub earlier_ends: Vec<Vec<ProcessEnd>>,
     /// Where each process ran ([`SwarmSpec::placement`]).
     pub placement: Vec<String>,
 }
@@ -844,8 +851,9 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         path: summaries.display().to_string(),
         source,
     })?;
-    let mut followers = Vec::with_capacity(local_ids.len());
-    for &k in &local_ids {
+    // A restarted follower neither records images (its log would replace the first
+    // process's) nor repeats the first one's planned panic.
+    let follower_args = |k: usize, first: bool| -> Vec<String> {
         let mut a = common(&[]);
         a.extend([
             "--id".into(),
@@ -855,24 +863,42 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
                 .display()
                 .to_string(),
         ]);
-        if k == 0 {
+        if k == 0 && first {
             // One follower's reconstructions show what the channel did; all of them would
             // multiply the disk traffic without showing more.
             a.extend(image_log("follower-0"));
         }
-        if let Some(p) = spec.panic.filter(|p| p.id == k) {
+        if let Some(p) = spec.panic.filter(|p| p.id == k && first) {
             a.extend(["--fault-panic-at-tick".into(), p.tick.to_string()]);
         }
-        let host = spec.hosts.as_ref().map(|h| h.host_of_follower(k));
+        a
+    };
+    let follower_host = |k: usize| spec.hosts.as_ref().map(|h| h.host_of_follower(k));
+    let mut followers = Vec::with_capacity(local_ids.len());
+    for &k in &local_ids {
         followers.push(spawn(
             spec,
             &logs,
             &format!("follower-{k}"),
             "follower",
-            &a,
-            host,
+            &follower_args(k, true),
+            follower_host(k),
         )?);
     }
+    let launch_cfg = &spec.config.launch;
+    let mut restarts = launch_cfg.restart_dead.then(|| {
+        crate::restart::Restarts::new(
+            local_ids.len(),
+            Duration::from_millis(launch_cfg.restart_delay_ms),
+            std::time::Instant::now(),
+        )
+    });
+    let mut restarted: Vec<crate::restart::FollowerRestart> = Vec::new();
+    let mut earlier_ends: Vec<Vec<ProcessEnd>> = vec![Vec::new(); spec.followers];
+    let mut host_returns: Vec<HostKillPlan> = Vec::new();
+    // When the world last moved on (without the world here, its silence ends restarts).
+    let (mut seen_tick, mut tick_moved) = (0u64, std::time::Instant::now());
+    let world_gone_after = Duration::from_millis(2 * spec.config.lockstep.world_timeout_ms);
 
     // Created once, before the loop: a signal stream only sees signals sent after it exists.
     use tokio::signal::unix::{signal, SignalKind};
@@ -880,6 +906,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     let mut sigterm = signal(SignalKind::terminate()).ok();
     let mut killed = None;
     let (mut host_killed, mut tunnel_killed, mut tunnel_restarts) = (None, false, Vec::new());
+    let mut host_lost_at = None;
     let mut interrupted = false;
     let (mut failures, mut lockstep_started, mut stopped_at_startup) = (Vec::new(), false, false);
     let mut last_report = 0u64;
@@ -952,6 +979,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
                         tick: p.tick,
                         host: plan.host,
                     });
+                    host_lost_at = Some(std::time::Instant::now());
                 }
             }
             if let (Some(plan), false) = (h.kill_tunnel, tunnel_killed) {
@@ -973,7 +1001,32 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         }
         for (k, (t, (launch, host))) in tunnels.iter_mut().zip(&tunnel_launches).enumerate() {
             t.poll(p.tick);
+            // A lost host stays down, unless followers come back: then it returns (its
+            // tunnel first, its followers after) a restart delay after the loss.
             let lost_with_host = host_killed.is_some_and(|d| d.host == k);
+            let host_returns_now = lost_with_host
+                && restarts.is_some()
+                && !host_returns.iter().any(|r: &HostKillPlan| r.host == k)
+                && host_lost_at.is_some_and(|t: std::time::Instant| {
+                    t.elapsed() >= Duration::from_millis(spec.config.launch.restart_delay_ms)
+                });
+            if !t.running() && host_returns_now {
+                let _ = t.child.wait().await;
+                warn!(host = %launch.host, tick = p.tick, "the lost host returns: restarting its tunnel");
+                if spec.progress {
+                    println!(
+                        "tick {:>4}: {} returns (tunnel restarted)",
+                        p.tick, launch.host
+                    );
+                }
+                *t = spawn_tunnel(spec, launch, &logs, *host)?;
+                tunnel_started[k] = std::time::Instant::now();
+                host_returns.push(HostKillPlan {
+                    tick: p.tick,
+                    host: k,
+                });
+                continue;
+            }
             if !t.running() && !lost_with_host {
                 // Reaped: wait on it so the restart below does not leave a zombie.
                 let _ = t.child.wait().await;
@@ -1033,6 +1086,71 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
             warn!(process = ?first.role, error = %first.error, "a process failed during start-up: stopping the run");
             stopped_at_startup = true;
             break;
+        }
+        if p.tick != seen_tick {
+            (seen_tick, tick_moved) = (p.tick, std::time::Instant::now());
+        }
+        let world_flies = !p.done
+            && match &world {
+                Some(w) => w.running(),
+                None => tick_moved.elapsed() < world_gone_after,
+            };
+        if let (Some(r), true) = (restarts.as_mut(), lockstep_started && world_flies) {
+            for (i, f) in followers.iter_mut().enumerate() {
+                let k = local_ids[i];
+                // Only an abnormal end (one that finished its episode exits 0), and a lost
+                // host's followers only once their host has returned.
+                let host = follower_host(k);
+                let host_down = host.is_some_and(|h| {
+                    host_killed.is_some_and(|d| d.host == h)
+                        && !host_returns.iter().any(|r| r.host == h)
+                });
+                if f.running() || f.end.success() {
+                    continue;
+                }
+                // (Asked even while the host is down: the delay runs from the exit.)
+                let next = r.next(i, std::time::Instant::now());
+                if host_down {
+                    continue;
+                }
+                match next {
+                    crate::restart::Next::Wait | crate::restart::Next::Down => continue,
+                    crate::restart::Next::GiveUp => {
+                        warn!(
+                            agent = k,
+                            "follower ends right after every start: not restarting it again"
+                        );
+                        if spec.progress {
+                            println!(
+                                "tick {:>4}: follower {k} ends at every start, left down",
+                                p.tick
+                            );
+                        }
+                        continue;
+                    }
+                    crate::restart::Next::Restart => {}
+                }
+                let previous = crate::report::describe_end(&f.end, &format!("follower-{k}"));
+                earlier_ends[k].push(f.end);
+                *f = spawn(
+                    spec,
+                    &logs,
+                    &format!("follower-{k}"),
+                    "follower",
+                    &follower_args(k, false),
+                    host,
+                )?;
+                r.restarted(i, std::time::Instant::now());
+                warn!(agent = k, tick = p.tick, %previous, "follower restarted");
+                if spec.progress {
+                    println!("tick {:>4}: follower {k} restarted", p.tick);
+                }
+                restarted.push(crate::restart::FollowerRestart {
+                    id: k,
+                    tick: p.tick,
+                    previous,
+                });
+            }
         }
         // The episode ends with the world; on a host without it, when the followers here
         // have all exited (on the world's final state or its silence).
@@ -1125,6 +1243,9 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         monitor_rejected_states,
         host_killed,
         tunnel_restarts,
+        host_returns,
+        restarts: restarted,
+        earlier_ends,
         placement: spec.placement(),
     })
 }

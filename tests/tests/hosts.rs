@@ -181,6 +181,65 @@ fn three_hosts_form_lose_a_host_and_the_rest_reform() {
     );
 }
 
+/// A lost host comes back (`--restart-dead`): its tunnel, then its followers are started
+/// again, and the world lets the new processes, heard through host 0's tunnel as the dead
+/// ones were, fly their ids again; the pattern grows back to the full size.
+#[test]
+fn a_lost_host_returns_and_its_followers_fly_again() {
+    need_hosts!();
+    let _g = serial();
+    let dir = scratch("hosts-return");
+    let pre = prefix("hr");
+    let cfg = config_with(&dir, &[("pace_hz = 0.0", "pace_hz = 100.0")]);
+    let (status, out) = run_hosts(
+        &dir,
+        &pre,
+        &instance("hr"),
+        4,
+        800,
+        &[
+            "--kill-host",
+            "2",
+            "--kill-host-at-tick",
+            "150",
+            "--restart-dead",
+            "--restart-delay-ms",
+            "1000",
+            "--config",
+            cfg.to_str().unwrap(),
+        ],
+    );
+    assert!(status.success(), "{out}");
+    let s = summary(&dir);
+    assert_eq!(s["success"], true, "{out}");
+    assert_eq!(s["host_returns"][0]["host"], 2, "{out}");
+    // Followers 1 and 3 ran on host 2: dead by missed deadlines, restarted, back.
+    let ids = |key: &str| {
+        let mut v: Vec<u64> = s[key]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|d| d["id"].as_u64().unwrap())
+            .collect();
+        v.sort_unstable();
+        v
+    };
+    assert_eq!(ids("deaths"), [1, 3], "{out}");
+    assert_eq!(ids("restarts"), [1, 3], "{out}");
+    assert_eq!(ids("returns"), [1, 3], "{out}");
+    let returns = s["returns"].as_array().unwrap();
+    let last = returns.iter().max_by_key(|r| r["tick"].as_u64()).unwrap();
+    assert_eq!(last["formation_size_after"], 4, "{out}");
+    assert!(last["ticks_to_reform"].is_u64(), "{out}");
+    for r in returns {
+        assert!(r["restarted_at_tick"].is_u64(), "{r}");
+    }
+    assert!(out.contains("host 2 returned"), "{out}");
+    assert_eq!(s["agent_collisions"], 0, "{out}");
+    assert_eq!(s["obstacle_collisions"], 0, "{out}");
+    assert!(namespaces(&pre).is_empty(), "hosts left behind");
+}
+
 /// MASIA across hosts: followers 0, 2 on host 1 and 1, 3 on host 2 hear each other through
 /// host 0's tunnel (the hub routes), not only their same-host peers.
 #[test]

@@ -9,7 +9,8 @@
 //! - [`sim`]: one episode in memory (bodies, liveness, contact statistics).
 //! - [`lockstep`]: the world process's loop over iceoryx2.
 //! - [`leader_watch`]: whether the leader is up, from the instance's node listing.
-//! - [`speakers`]: each follower id bound to the publisher that first answered for it.
+//! - [`speakers`]: each follower id bound to the publisher and process that answer for it,
+//!   and who may fly a dead id again.
 //! - [`record`]: the recorded run the launcher turns into a summary and a picture.
 //! - [`replay`]: headless JSON-lines replay for tests and cross-checks.
 //!

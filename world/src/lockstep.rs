@@ -4,23 +4,27 @@
 //! Liveness: a follower is dead when iceoryx2 lists its node as dead (same host: its process
 //! is gone) or when it misses `missed_deadlines_to_dead` deadlines in a row (any host, e.g.
 //! behind a tunnel). On every missed deadline the world re-publishes state(t): a heartbeat
-//! that keeps the others from timing out and lets a late joiner catch up.
+//! that keeps the others from timing out and lets a late joiner catch up. A dead id flies
+//! again when a new process asks to (`ActionMode::JOIN`) and the identity rules
+//! (`crate::speakers`) admit it: it takes off at rest at its return spot at the end of the
+//! tick, and the pattern grows for the larger size.
 
 use crate::formation::formation_error;
 use crate::leader_watch::LeaderMonitor;
 use crate::record::{
-    Death, DeathReason, EndReason, Frame, LeaderChange, LeaderEvent, LockstepTiming, RunRecord,
-    WorldSummary, RECORD_FORMAT,
+    Death, DeathReason, EndReason, Frame, LeaderChange, LeaderEvent, LockstepTiming, Return,
+    RunRecord, WorldSummary, RECORD_FORMAT,
 };
 use crate::scenario::{Scenario, ScenarioError};
 use crate::sim::Sim;
+use crate::speakers::{Speaker, Speakers, Verdict};
 use ipc_types::rejections::Rejections;
-use ipc_types::services::{follower_node_name, list_nodes};
+use ipc_types::services::{follower_node_name, list_nodes, PublisherId};
 use ipc_types::stamp::now_ns;
 use ipc_types::world_state::STATE_FLAG_DONE;
 use ipc_types::{
-    ActionMode, Instance, IpcError, SwarmConfig, SwarmNode, WorldState, FORMAT_VERSION,
-    MAX_FOLLOWERS, MAX_OBSTACLES,
+    ActionMode, FollowerAction, Instance, IpcError, SwarmConfig, SwarmNode, WorldState,
+    FORMAT_VERSION, MAX_FOLLOWERS, MAX_OBSTACLES,
 };
 use nalgebra::Vector2;
 use std::collections::BTreeSet;
@@ -139,6 +143,190 @@ fn stamp_leader_changes(leader: &LeaderMonitor, tick: u64, events: &mut Vec<Lead
     }
 }
 
+/// Ticks within which a request to return still counts: a joiner answers the state it saw,
+/// and a fast world may have stepped a few times before the request arrives.
+const RETURN_WINDOW_TICKS: u64 = 20;
+
+/// The actions of one tick as they come in.
+struct TickActions {
+    pending: BTreeSet<usize>,
+    accel: Vec<Vector2<f64>>,
+    modes: Vec<u32>,
+    corrections: Vec<f32>,
+}
+
+/// Everything the world keeps about the followers over the episode, beside the physics.
+struct Bookkeeping {
+    n: usize,
+    misses: Vec<u32>,
+    deaths: Vec<Death>,
+    returns: Vec<Return>,
+    /// Dead ids a new process asked to fly again, with its speaker (admitted at the end of
+    /// the tick if a clear spot exists).
+    joiners: Vec<(usize, Speaker<PublisherId>)>,
+    speakers: Speakers<PublisherId>,
+    bad_actions: Rejections,
+    follower_rejected_frames: Vec<u64>,
+    follower_dropped_frames: Vec<u64>,
+    /// Every action that completed its tick: its publish -> the world's drain (the action's
+    /// own stamp; one clock on one machine, simulated hosts included).
+    action_hops_us: Vec<f64>,
+}
+
+impl Bookkeeping {
+    fn new(n: usize, max_ticks: u64) -> Self {
+        Self {
+            n,
+            misses: vec![0; n],
+            deaths: Vec::new(),
+            returns: Vec::new(),
+            joiners: Vec::new(),
+            speakers: Speakers::new(n),
+            bad_actions: Rejections::new("action"),
+            follower_rejected_frames: vec![0; n],
+            follower_dropped_frames: vec![0; n],
+            action_hops_us: Vec::with_capacity(max_ticks as usize * n),
+        }
+    }
+
+    /// Takes one action off the bus for the tick being collected: validated, its speaker
+    /// judged, its counts kept; a live follower's answer completes its part of the tick, a
+    /// dead id's request to return is noted.
+    fn take(&mut self, origin: PublisherId, a: FollowerAction, tick: u64, now: &mut TickActions) {
+        if let Err(e) = a.validate(self.n as u32) {
+            self.bad_actions.record(&e);
+            return;
+        }
+        let id = a.id as usize;
+        // Only the process that answers for a follower speaks for it.
+        let verdict = match self.speakers.admit(id, a.tick, origin, a.incarnation) {
+            Ok(v) => v,
+            Err(e) => {
+                self.bad_actions.record(&e);
+                return;
+            }
+        };
+        match verdict {
+            Verdict::Late => {
+                debug!(
+                    agent = id,
+                    got = a.tick,
+                    "late action of a dead follower ignored"
+                );
+                return;
+            }
+            Verdict::MayReturn => {
+                let recent = a.tick <= tick && tick - a.tick <= RETURN_WINDOW_TICKS;
+                if ActionMode(a.mode).has(ActionMode::JOIN)
+                    && recent
+                    && !self.joiners.iter().any(|(j, _)| *j == id)
+                {
+                    self.joiners.push((
+                        id,
+                        Speaker {
+                            origin,
+                            incarnation: a.incarnation,
+                        },
+                    ));
+                }
+                return;
+            }
+            Verdict::Speaks => {}
+        }
+        // Cumulative on the follower's side: the largest is the newest, whatever order
+        // actions (and heartbeat re-sends) arrive in.
+        self.follower_rejected_frames[id] =
+            self.follower_rejected_frames[id].max(u64::from(a.rejected_frames));
+        self.follower_dropped_frames[id] =
+            self.follower_dropped_frames[id].max(u64::from(a.dropped_frames));
+        if a.tick != tick {
+            debug!(agent = id, got = a.tick, "stale action ignored");
+            return;
+        }
+        if now.pending.remove(&id) {
+            self.action_hops_us
+                .push(now_ns().saturating_sub(a.stamp_ns) as f64 / 1e3);
+            now.accel[id] = Vector2::new(a.accel[0], a.accel[1]);
+            now.modes[id] = a.mode;
+            now.corrections[id] = a.safety_correction;
+            self.misses[id] = 0;
+        }
+    }
+
+    /// After a missed deadline: which of the still pending followers are dead (their node
+    /// is, or they missed `k_dead` deadlines in a row; at start-up only the first counts).
+    fn declare_dead(
+        &mut self,
+        sim: &mut Sim,
+        now: &mut TickActions,
+        dead_nodes: &[String],
+        present: &[PublisherId],
+        k_dead: u32,
+    ) {
+        let tick = sim.tick;
+        let in_startup = tick == 0;
+        let mut declared = Vec::new();
+        for &id in &now.pending {
+            let reason = if dead_nodes.contains(&follower_node_name(id)) {
+                Some(DeathReason::NodeDead)
+            } else if !in_startup {
+                self.misses[id] += 1;
+                (self.misses[id] >= k_dead).then_some(DeathReason::MissedDeadlines(self.misses[id]))
+            } else {
+                None
+            };
+            if let Some(reason) = reason {
+                declared.push((id, reason));
+            }
+        }
+        for (id, reason) in declared {
+            warn!(
+                agent = id,
+                ?reason,
+                formation_size = sim.formation_size() - 1,
+                "follower declared dead"
+            );
+            now.pending.remove(&id);
+            sim.kill(id);
+            self.speakers.died(id, present.to_vec());
+            self.deaths.push(Death { id, tick, reason });
+        }
+    }
+
+    /// Lets the dead ids that asked to fly again take off, each at its return spot; one
+    /// with no clear spot keeps asking.
+    fn admit_returns(&mut self, sim: &mut Sim) {
+        for (id, who) in std::mem::take(&mut self.joiners) {
+            if sim.alive[id] {
+                continue;
+            }
+            let Some(at) = sim.return_spot(id) else {
+                warn!(
+                    agent = id,
+                    "no clear spot to take off from: the return waits"
+                );
+                continue;
+            };
+            sim.revive(id, at);
+            self.speakers.returned(id, who.origin, who.incarnation);
+            self.misses[id] = 0;
+            info!(
+                agent = id,
+                process = format_args!("{:08x}", who.incarnation),
+                at = ?[at.x, at.y],
+                formation_size = sim.formation_size(),
+                "follower returned"
+            );
+            self.returns.push(Return {
+                id,
+                tick: sim.tick,
+                incarnation: who.incarnation,
+                at: [at.x, at.y],
+            });
+        }
+    }
+}
+
 /// Runs one episode over iceoryx2 until the cap, until every follower is gone, or until
 /// `stop` is raised. Returns the recorded run.
 pub fn run(
@@ -184,18 +372,10 @@ pub fn run(
     let k_dead = cfg.lockstep.missed_deadlines_to_dead;
     let pace =
         (cfg.lockstep.pace_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / cfg.lockstep.pace_hz));
-    let mut misses = vec![0u32; n];
     let mut frames: Vec<Frame> = Vec::with_capacity(max_ticks as usize + 1);
-    let mut deaths: Vec<Death> = Vec::new();
     let mut round_trips_us: Vec<f64> = Vec::with_capacity(max_ticks as usize);
-    // Every action that completed its tick: its publish -> the world's drain (the action's
-    // own stamp; one clock on one machine, simulated hosts included).
-    let mut action_hops_us: Vec<f64> = Vec::with_capacity(max_ticks as usize * n);
     let mut fallback_ticks = 0u64;
-    let mut bad_actions = Rejections::new("action");
-    let mut follower_rejected_frames = vec![0u64; n];
-    let mut follower_dropped_frames = vec![0u64; n];
-    let mut speakers = crate::speakers::Speakers::new(n);
+    let mut book = Bookkeeping::new(n, max_ticks);
     let started = Instant::now();
     let mut loop_start = None;
     let end;
@@ -207,12 +387,14 @@ pub fn run(
         let state = wire_state(&sim, 0);
         let stamp_ns = state.stamp_ns;
         states.send(state)?;
-        let mut pending: BTreeSet<usize> = sim.alive_ids().into_iter().collect();
-        let mut accel = vec![Vector2::zeros(); n];
-        let mut modes = vec![0u32; n];
-        let mut corrections = vec![0f32; n];
+        let mut now = TickActions {
+            pending: sim.alive_ids().into_iter().collect(),
+            accel: vec![Vector2::zeros(); n],
+            modes: vec![0; n],
+            corrections: vec![0.0; n],
+        };
         let mut window = Instant::now();
-        while !pending.is_empty() {
+        while !now.pending.is_empty() {
             if stop.load(Ordering::Relaxed) {
                 end = EndReason::Stopped;
                 break 'episode;
@@ -221,35 +403,9 @@ pub fn run(
             // (The inbox never hands the listener a zero timeout.)
             actions.wait(left)?;
             for (origin, a) in actions.drain_with_origin()? {
-                if let Err(e) = a.validate(n as u32) {
-                    bad_actions.record(&e);
-                    continue;
-                }
-                let id = a.id as usize;
-                // Only the process that first answered for a follower speaks for it.
-                if let Err(e) = speakers.admit(id, a.tick, origin) {
-                    bad_actions.record(&e);
-                    continue;
-                }
-                // Cumulative on the follower's side: the largest is the newest, whatever
-                // order actions (and heartbeat re-sends) arrive in.
-                follower_rejected_frames[id] =
-                    follower_rejected_frames[id].max(u64::from(a.rejected_frames));
-                follower_dropped_frames[id] =
-                    follower_dropped_frames[id].max(u64::from(a.dropped_frames));
-                if a.tick != tick {
-                    debug!(agent = id, got = a.tick, "stale action ignored");
-                    continue;
-                }
-                if pending.remove(&id) {
-                    action_hops_us.push(now_ns().saturating_sub(a.stamp_ns) as f64 / 1e3);
-                    accel[id] = Vector2::new(a.accel[0], a.accel[1]);
-                    modes[id] = a.mode;
-                    corrections[id] = a.safety_correction;
-                    misses[id] = 0;
-                }
+                book.take(origin, a, tick, &mut now);
             }
-            if pending.is_empty() || window.elapsed() < deadline {
+            if now.pending.is_empty() || window.elapsed() < deadline {
                 continue;
             }
             // Deadline missed: liveness check, then heartbeat.
@@ -259,56 +415,32 @@ pub fn run(
             });
             // Before the clean-up below removes a dead leader's node.
             leader.observe(&nodes);
-            let dead_nodes = nodes.dead;
-            let in_startup = tick == 0;
-            let mut declared = Vec::new();
-            for &id in &pending {
-                let reason = if dead_nodes.contains(&follower_node_name(id)) {
-                    Some(DeathReason::NodeDead)
-                } else if !in_startup {
-                    misses[id] += 1;
-                    (misses[id] >= k_dead).then_some(DeathReason::MissedDeadlines(misses[id]))
-                } else {
-                    None
-                };
-                if let Some(reason) = reason {
-                    declared.push((id, reason));
-                }
-            }
-            for (id, reason) in declared {
-                warn!(
-                    agent = id,
-                    ?reason,
-                    formation_size = sim.formation_size() - 1,
-                    "follower declared dead"
-                );
-                pending.remove(&id);
-                sim.kill(id);
-                deaths.push(Death { id, tick, reason });
-            }
-            if in_startup && !pending.is_empty() && started.elapsed() > startup_timeout {
+            let present = actions.publishers();
+            book.declare_dead(&mut sim, &mut now, &nodes.dead, &present, k_dead);
+            if tick == 0 && !now.pending.is_empty() && started.elapsed() > startup_timeout {
                 return Err(WorldError::Startup {
-                    missing: pending.into_iter().collect(),
+                    missing: now.pending.into_iter().collect(),
                     timeout_ms: cfg.lockstep.startup_timeout_ms,
                 });
             }
             // Any dead node, also an unnamed one (a SIGKILLed tunnel): its clean-up removes
             // its publishers.
-            if !dead_nodes.is_empty() {
+            if !nodes.dead.is_empty() {
                 let cleaned = node.cleanup_dead_nodes();
                 debug!(cleaned, "cleaned up dead nodes");
             }
             // The ids bound to a publisher that is gone (cleaned up above, or by any node
-            // created since, e.g. the restarted tunnel's) are free for their next speaker.
+            // created since, e.g. the restarted tunnel's) are free for their process's next
+            // publisher.
             let present = actions.publishers();
-            for id in speakers.release_gone(|o| present.contains(o)) {
+            for id in book.speakers.release_gone(|o| present.contains(o)) {
                 warn!(
                     agent = id,
-                    "the publisher bound to this follower is gone: the next to answer binds"
+                    "the publisher bound to this follower is gone: its process may bind the next"
                 );
             }
-            if !pending.is_empty() {
-                debug!(waiting_for = ?pending, "deadline missed; re-publishing state");
+            if !now.pending.is_empty() {
+                debug!(waiting_for = ?now.pending, "deadline missed; re-publishing state");
                 states.send(wire_state(&sim, 0))?;
             }
             window = Instant::now();
@@ -322,17 +454,27 @@ pub fn run(
         } else {
             round_trips_us.push(published.elapsed().as_secs_f64() * 1e6);
         }
-        fallback_ticks += modes
+        // Those that asked in time for this tick fly from the next state on; their frame
+        // shows them at rest where they take off.
+        book.admit_returns(&mut sim);
+        fallback_ticks += now
+            .modes
             .iter()
             .filter(|m| ActionMode(**m).has(ActionMode::FALLBACK))
             .count() as u64;
         stamp_leader_changes(&leader, tick, &mut leader_events);
-        frames.push(frame(&sim, stamp_ns, &modes, &accel, &corrections));
+        frames.push(frame(
+            &sim,
+            stamp_ns,
+            &now.modes,
+            &now.accel,
+            &now.corrections,
+        ));
         if sim.formation_size() == 0 {
             end = EndReason::AllDead;
             break;
         }
-        sim.step(&accel);
+        sim.step(&now.accel);
         if sim.tick >= max_ticks {
             end = EndReason::MaxTicks;
             break;
@@ -365,12 +507,12 @@ pub fn run(
     let wall_s = loop_start.map(|t| t.elapsed().as_secs_f64()).unwrap_or(0.0);
     let mut sorted = round_trips_us.clone();
     sorted.sort_by(f64::total_cmp);
-    action_hops_us.sort_by(f64::total_cmp);
+    book.action_hops_us.sort_by(f64::total_cmp);
     let timing = LockstepTiming {
         round_trip_us_max: sorted.last().copied().unwrap_or(0.0),
         over_50ms: sorted.iter().filter(|&&r| r > 50e3).count() as f64 / sorted.len().max(1) as f64,
-        action_hop_us_p50: percentile(&action_hops_us, 0.5),
-        action_hop_us_p99: percentile(&action_hops_us, 0.99),
+        action_hop_us_p50: percentile(&book.action_hops_us, 0.5),
+        action_hop_us_p99: percentile(&book.action_hops_us, 0.99),
         action_drains_without_wakeup: actions.found_without_wakeup(),
     };
     info!(?timing, "lockstep timing");
@@ -391,12 +533,12 @@ pub fn run(
         timing,
         stats: sim.stats,
         fallback_ticks,
-        rejected_actions: bad_actions.total(),
-        follower_rejected_frames,
-        follower_dropped_frames,
+        rejected_actions: book.bad_actions.total(),
+        follower_rejected_frames: book.follower_rejected_frames,
+        follower_dropped_frames: book.follower_dropped_frames,
     };
-    if bad_actions.total() > 0 {
-        info!(by_kind = %bad_actions.by_kind(), "rejected actions");
+    if book.bad_actions.total() > 0 {
+        info!(by_kind = %book.bad_actions.by_kind(), "rejected actions");
     }
     Ok(RunRecord {
         format: RECORD_FORMAT,
@@ -404,7 +546,8 @@ pub fn run(
         config: cfg.clone(),
         scenario,
         frames,
-        deaths,
+        deaths: book.deaths,
+        returns: book.returns,
         leader_events,
         summary,
     })

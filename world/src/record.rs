@@ -10,8 +10,9 @@ use std::path::Path;
 /// Version of the record layout; readers refuse other versions. 2: frames carry the
 /// state's wall-clock stamp and the commanded accelerations; 3: the safety corrections;
 /// 4: the leader's comings and goings and the count of refused actions; 5: the broadcast
-/// frames each follower refused; 6: the digital frames each follower dropped.
-pub const RECORD_FORMAT: u32 = 7;
+/// frames each follower refused; 6: the digital frames each follower dropped; 7: the
+/// lockstep's timing tail; 8: the followers that came back.
+pub const RECORD_FORMAT: u32 = 8;
 
 /// The world's state at the start of one tick, and what the followers answered.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -60,6 +61,20 @@ pub struct Death {
     pub tick: u64,
     /// Why.
     pub reason: DeathReason,
+}
+
+/// A follower flying again: a new process for a dead id, admitted under the identity
+/// rules (`world::speakers`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Return {
+    /// Follower id.
+    pub id: usize,
+    /// First tick at which it counts again (its frame shows it alive at `at`, at rest).
+    pub tick: u64,
+    /// The new process's incarnation (`FollowerAction::incarnation`).
+    pub incarnation: u32,
+    /// Where it took off (`Sim::return_spot`).
+    pub at: [f64; 2],
 }
 
 /// What the world noticed about the leader, from the node listing of its instance. The
@@ -196,6 +211,8 @@ pub struct RunRecord {
     pub frames: Vec<Frame>,
     /// Followers that left, in order.
     pub deaths: Vec<Death>,
+    /// Followers that came back, in order.
+    pub returns: Vec<Return>,
     /// The leader's comings and goings, in order (none without a leader, or with one on
     /// another host).
     pub leader_events: Vec<LeaderEvent>,
@@ -334,6 +351,7 @@ mod tests {
                 tick: 2,
                 reason: DeathReason::NodeDead,
             }],
+            returns: vec![],
             leader_events: vec![
                 LeaderEvent {
                     tick: 0,

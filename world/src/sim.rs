@@ -136,6 +136,52 @@ impl Sim {
         }
     }
 
+    /// Where follower `id` takes off when it returns: at rest in the start box, the spot
+    /// nearest its own start that keeps `lockstep.return_clearance` from every live
+    /// follower and the scenario's obstacle clearance from every obstacle. `None`: no spot
+    /// of the box does (the world then lets it wait).
+    pub fn return_spot(&self, id: usize) -> Option<Vector2<f64>> {
+        // A 0.1 m grid over the box, nearest the own start first: a take-off spot a
+        // vehicle's operator would pick, deterministic for the replay.
+        const STEP: f64 = 0.1;
+        let s = &self.cfg.scenario;
+        let half = match s.layout {
+            ipc_types::config::Layout::Scattered => s.start_half_size,
+            ipc_types::config::Layout::Wall => s.wall.start_half_size,
+        };
+        let own = self.scenario.start.get(id).copied().unwrap_or([0.0, 0.0]);
+        let own = Vector2::new(own[0], own[1]);
+        let k = (half / STEP).floor() as i64;
+        let mut spots: Vec<Vector2<f64>> = (-k..=k)
+            .flat_map(|i| (-k..=k).map(move |j| Vector2::new(i as f64 * STEP, j as f64 * STEP)))
+            .chain(std::iter::once(own))
+            .collect();
+        spots.sort_by(|a, b| (a - own).norm().total_cmp(&(b - own).norm()));
+        let r = self.cfg.physics.agent_radius;
+        let live = self.live_positions();
+        spots.into_iter().find(|p| {
+            live.iter()
+                .all(|q| (p - q).norm() >= self.cfg.lockstep.return_clearance)
+                && self
+                    .scenario
+                    .obstacles
+                    .iter()
+                    .all(|o| (p - o.center()).norm() - o.radius - r >= s.obstacle_clearance)
+        })
+    }
+
+    /// Brings follower `id` back into the episode at rest at `at` (a [`Self::return_spot`]).
+    pub fn revive(&mut self, id: usize, at: Vector2<f64>) {
+        if id < self.alive.len() {
+            self.bodies[id] = Body {
+                pos: at,
+                vel: Vector2::zeros(),
+            };
+            self.alive[id] = true;
+            self.update_stats();
+        }
+    }
+
     /// Steps the physics with one commanded acceleration per follower (dead ones ignored).
     pub fn step(&mut self, accel: &[Vector2<f64>]) {
         let ids = self.alive_ids();
@@ -221,6 +267,50 @@ mod tests {
         assert_eq!(sim.live_positions().len(), 3);
         assert_eq!(sim.pattern().len(), 3);
         assert_eq!(sim.tick, 1);
+    }
+
+    #[test]
+    fn a_returning_follower_takes_off_clear_of_everyone_nearest_its_start() {
+        let cfg = SwarmConfig::default_config();
+        let sc = Scenario::generate(&cfg, 3, 4).unwrap();
+        let mut sim = Sim::new(&cfg, sc.clone());
+        sim.kill(2);
+        // Nobody moved: its own start is clear.
+        let own = Vector2::new(sc.start[2][0], sc.start[2][1]);
+        assert_eq!(sim.return_spot(2), Some(own));
+        // A live follower parked on its start pushes it to the nearest clear spot.
+        sim.bodies[0].pos = own;
+        let spot = sim.return_spot(2).unwrap();
+        let clearance = cfg.lockstep.return_clearance;
+        for &i in &sim.alive_ids() {
+            assert!((spot - sim.bodies[i].pos).norm() >= clearance, "{spot}");
+        }
+        assert!((spot - own).norm() < clearance + 0.1, "nearest: {spot}");
+        sim.revive(2, spot);
+        assert_eq!(sim.formation_size(), 4);
+        assert_eq!(sim.bodies[2].vel, Vector2::zeros());
+        sim.step(&[Vector2::zeros(); 4]);
+        assert_eq!(sim.pattern().len(), 4);
+        // A box full of live followers leaves no spot.
+        let crowded = Scenario {
+            start: (0..25)
+                .map(|i| [(i % 5) as f64 - 2.0, (i / 5) as f64 - 2.0])
+                .collect(),
+            obstacles: vec![],
+            ..sc
+        };
+        let mut sim = Sim::new(&cfg, crowded);
+        sim.kill(12);
+        sim.bodies[0].pos = Vector2::new(0.0, 0.0);
+        let tight = SwarmConfig {
+            lockstep: ipc_types::config::LockstepConfig {
+                return_clearance: 1.5,
+                ..cfg.lockstep.clone()
+            },
+            ..cfg
+        };
+        let sim = Sim { cfg: tight, ..sim };
+        assert_eq!(sim.return_spot(12), None);
     }
 
     #[test]

@@ -96,6 +96,7 @@ fn run() -> Result<()> {
                 end = ?s.end,
                 alive = s.alive_at_end,
                 deaths = rec.deaths.len(),
+                returns = rec.returns.len(),
                 leader_events = ?rec
                     .leader_events
                     .iter()
