@@ -295,8 +295,13 @@ pub async fn run(
     let mut down = DelayLine::new(impairment, seed ^ 0x9e37_79b9_7f4a_7c15);
     let mut buf = vec![0u8; 65_536];
     let mut ticker = tokio::time::interval(Duration::from_millis(50));
+    // tokio's timers have a 1 ms resolution and fire late by up to that (measured: 20 ms
+    // each way gave a 42.7 ms UDP round trip on an idle machine): the due packets wait on a
+    // timerfd instead, the kernel's high-resolution timer.
+    let timer = PreciseTimer::new()?;
     while !stop.load(Ordering::Relaxed) {
         let due = [up.next_due(), down.next_due()].into_iter().flatten().min();
+        timer.arm(due)?;
         tokio::select! {
             r = near.readable() => {
                 let mut guard = r?;
@@ -312,7 +317,11 @@ pub async fn run(
                 }
                 guard.clear_ready();
             }
-            _ = sleep_until(due) => {}
+            r = timer.fd.readable() => {
+                let mut guard = r?;
+                timer.drain();
+                guard.clear_ready();
+            }
             _ = ticker.tick() => {}
         }
         let now = Instant::now();
@@ -331,10 +340,55 @@ pub async fn run(
     })
 }
 
-async fn sleep_until(at: Option<Instant>) {
-    match at {
-        Some(at) => tokio::time::sleep_until(at).await,
-        None => std::future::pending().await,
+/// A one-shot monotonic timerfd on the runtime: readable once the armed time has come.
+struct PreciseTimer {
+    fd: AsyncFd<TimerHandle>,
+}
+
+/// The timerfd as tokio registers it (nix's type offers `AsFd` only).
+struct TimerHandle(nix::sys::timerfd::TimerFd);
+
+impl AsRawFd for TimerHandle {
+    fn as_raw_fd(&self) -> std::os::fd::RawFd {
+        use std::os::fd::AsFd;
+        self.0.as_fd().as_raw_fd()
+    }
+}
+
+impl PreciseTimer {
+    fn new() -> std::io::Result<Self> {
+        use nix::sys::timerfd::{ClockId, TimerFd, TimerFlags};
+        let t = TimerFd::new(
+            ClockId::CLOCK_MONOTONIC,
+            TimerFlags::TFD_NONBLOCK | TimerFlags::TFD_CLOEXEC,
+        )?;
+        // SAFETY: the TimerFd is moved into the AsyncFd, which keeps the descriptor open
+        // until it is dropped.
+        let fd = unsafe { AsyncFd::register(TimerHandle(t)) }?;
+        Ok(Self { fd })
+    }
+
+    /// Fires at `at` (at once if it has passed); `None` disarms.
+    fn arm(&self, at: Option<Instant>) -> std::io::Result<()> {
+        use nix::sys::time::TimeSpec;
+        use nix::sys::timerfd::{Expiration, TimerSetTimeFlags};
+        let Some(at) = at else {
+            return Ok(self.fd.get_ref().0.unset()?);
+        };
+        // A zero time would disarm it: 1 us is "now".
+        let left = at
+            .saturating_duration_since(Instant::now())
+            .max(Duration::from_micros(1));
+        Ok(self.fd.get_ref().0.set(
+            Expiration::OneShot(TimeSpec::from_duration(left)),
+            TimerSetTimeFlags::empty(),
+        )?)
+    }
+
+    /// Consumes the expiry count so the descriptor is no longer readable.
+    fn drain(&self) {
+        let mut count = [0u8; 8];
+        let _ = nix::unistd::read(&self.fd.get_ref().0, &mut count);
     }
 }
 
