@@ -17,6 +17,7 @@
 //! so a perfect reconstruction (the raw scheme at high SNR) has a finite value.
 
 use crate::codec::train::{reconstruct, Codec, ImageSet};
+use crate::csv::{plain, to_text, write_rows, Fixed};
 use crate::plot::{line_chart, register_font, ChartSpec, Curve};
 use crate::stats::mean_ci;
 use anyhow::{bail, Context, Result};
@@ -27,7 +28,7 @@ use ipc_types::config::ChannelKind;
 use ipc_types::{GrayImage, SwarmConfig, IMAGE_SIDE};
 use leader::scheme::{BroadcastScheme, RawScheme};
 use plotters::prelude::*;
-use std::fmt::Write as _;
+use serde::Serialize;
 use std::path::{Path, PathBuf};
 
 /// The PSNR floor's MSE: half an 8-bit quantisation step, squared.
@@ -77,7 +78,115 @@ struct DigitalSetup {
     /// The follower's receiver.
     rx: follower::digital::DigitalReceiver,
     /// The source coder's outcome for `source.csv`.
-    source: String,
+    source: SourceRow,
+}
+
+/// A row of `source.csv`: what the source coder made of the test images under one digital
+/// configuration, with no channel.
+#[derive(Debug, Clone, Default, Serialize)]
+struct SourceRow {
+    scheme: String,
+    pair: String,
+    budget: String,
+    channel_uses: usize,
+    #[serde(serialize_with = "Fixed::<3>::serialize")]
+    bandwidth_ratio: f64,
+    payload_bits: usize,
+    bitstream_capacity_bytes: usize,
+    images_fitted: usize,
+    images: usize,
+    side64: usize,
+    side32: usize,
+    side16: usize,
+    #[serde(serialize_with = "Fixed::<1>::serialize")]
+    mean_bytes: f64,
+    #[serde(serialize_with = "Fixed::<1>::serialize")]
+    mean_quality: f64,
+    /// Mean SSIM of the codec alone over the images that fit (NaN when none does).
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    ssim_codec_alone: f64,
+    /// Empty, or why no image fits the budget.
+    note: String,
+}
+
+/// A row of `export/index.csv`: one exported reconstruction and its scores.
+#[derive(Debug, Clone, Default, Serialize)]
+struct IndexRow {
+    scheme: String,
+    channel: &'static str,
+    #[serde(serialize_with = "plain")]
+    snr_db: f64,
+    decoder: usize,
+    original: String,
+    reconstructed: String,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    ssim: f64,
+    #[serde(serialize_with = "Fixed::<4>::serialize")]
+    psnr: f64,
+}
+
+/// A row of `sweep.csv`: one scheme, channel and SNR over the test images.
+#[derive(Debug, Clone, Default, Serialize)]
+struct SweepRow {
+    scheme: String,
+    channel: &'static str,
+    #[serde(serialize_with = "plain")]
+    snr_db: f64,
+    images: usize,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    ssim_mean: f64,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    ssim_ci95: f64,
+    #[serde(serialize_with = "Fixed::<4>::serialize")]
+    psnr_mean: f64,
+    #[serde(serialize_with = "Fixed::<4>::serialize")]
+    psnr_ci95: f64,
+    /// Share of the frames dropped on a failed CRC (0 for the non-digital schemes).
+    #[serde(serialize_with = "Fixed::<4>::serialize")]
+    frame_loss: f64,
+}
+
+/// A row of `paired.csv`: the per-image differences at one channel and SNR.
+#[derive(Debug, Clone, Default, Serialize)]
+struct PairedRow {
+    channel: &'static str,
+    #[serde(serialize_with = "plain")]
+    snr_db: f64,
+    images: usize,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    ssim_diff_mean: f64,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    ssim_diff_ci95: f64,
+    #[serde(serialize_with = "Fixed::<4>::serialize")]
+    psnr_diff_mean: f64,
+    #[serde(serialize_with = "Fixed::<4>::serialize")]
+    psnr_diff_ci95: f64,
+}
+
+/// A row of `fig7-decoders.csv`: one decoder's SSIM.
+#[derive(Debug, Clone, Default, Serialize)]
+struct DecoderRow {
+    scheme: &'static str,
+    decoder: usize,
+    images: usize,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    ssim_mean: f64,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    ssim_ci95: f64,
+}
+
+/// A row of `fig9-convergence.csv`: one epoch of one training run, as its CSV read.
+#[derive(Debug, Clone, Default, Serialize)]
+struct ConvergenceRow {
+    run: String,
+    #[serde(serialize_with = "plain")]
+    epoch: f64,
+    #[serde(serialize_with = "plain")]
+    reward_awgn: f64,
+    #[serde(serialize_with = "plain")]
+    reward_rayleigh: f64,
+    #[serde(serialize_with = "plain")]
+    decoder_loss: f64,
 }
 
 /// Every (modulation, rate) pair in both budgets, and the obstacle list.
@@ -147,23 +256,27 @@ fn digital_setups(cfg: &SwarmConfig, originals: &[GrayImage]) -> Result<Vec<Digi
             }
         }
         let n = fitted.max(1) as f64;
-        let source = format!(
-            "{name},{},{},{uses},{:.3},{},{capacity},{fitted},{},{},{},{},{:.1},{:.1},{:.6}",
-            pair.label(),
-            budget.name(),
-            uses as f64 / semantic_uses,
-            tx.codec().payload_bits(),
-            originals.len(),
-            sides[0],
-            sides[1],
-            sides[2],
-            bytes as f64 / n,
-            quality as f64 / n,
-            if fitted > 0 { ssim / n } else { f64::NAN },
-        ) + &if fitted == 0 {
-            format!(",no image fits: the smallest takes {smallest} bytes")
-        } else {
-            ",".to_string()
+        let source = SourceRow {
+            scheme: name.clone(),
+            pair: pair.label(),
+            budget: budget.name(),
+            channel_uses: uses,
+            bandwidth_ratio: uses as f64 / semantic_uses,
+            payload_bits: tx.codec().payload_bits(),
+            bitstream_capacity_bytes: capacity,
+            images_fitted: fitted,
+            images: originals.len(),
+            side64: sides[0],
+            side32: sides[1],
+            side16: sides[2],
+            mean_bytes: bytes as f64 / n,
+            mean_quality: quality as f64 / n,
+            ssim_codec_alone: if fitted > 0 { ssim / n } else { f64::NAN },
+            note: if fitted == 0 {
+                format!("no image fits: the smallest takes {smallest} bytes")
+            } else {
+                String::new()
+            },
         };
         out.push(DigitalSetup {
             name,
@@ -377,20 +490,13 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
 
     // The digital schemes' frames, and the source coder alone.
     let digital = digital_setups(cfg, &originals)?;
-    let mut source_csv = String::from(
-        "scheme,pair,budget,channel_uses,bandwidth_ratio,payload_bits,bitstream_capacity_bytes,\
-         images_fitted,images,side64,side32,side16,mean_bytes,mean_quality,ssim_codec_alone,note\n",
-    );
-    for d in &digital {
-        writeln!(source_csv, "{}", d.source)?;
-    }
+    let source_rows: Vec<SourceRow> = digital.iter().map(|d| d.source.clone()).collect();
     // (scheme, channel, snr) -> frames dropped on a failed CRC.
     let mut losses: Vec<(String, ChannelKind, f64, usize)> = Vec::new();
 
     // The sweep.
     let mut rows: Vec<Row> = Vec::new();
-    let mut index =
-        String::from("scheme,channel,snr_db,decoder,original,reconstructed,ssim,psnr\n");
+    let mut index: Vec<IndexRow> = Vec::new();
     let codecs: [(&'static str, &Codec, u8); 2] =
         [("semantic", &semantic, sm.bits), ("mse", &mse, mm.bits)];
     for kind in [ChannelKind::Awgn, ChannelKind::Rayleigh] {
@@ -437,11 +543,16 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
                         let seed = test_first + i as u64;
                         let rel = format!("{dir}/{seed:06}-d{decoder}.png");
                         save_png(&export.join(&rel), &img8)?;
-                        writeln!(
-                            index,
-                            "{name},{},{snr},{decoder},original/{seed:06}.png,{rel},{ssim:.6},{psnr:.4}",
-                            channel_name(kind)
-                        )?;
+                        index.push(IndexRow {
+                            scheme: name.clone(),
+                            channel: channel_name(kind),
+                            snr_db: snr,
+                            decoder,
+                            original: format!("original/{seed:06}.png"),
+                            reconstructed: rel,
+                            ssim,
+                            psnr,
+                        });
                     }
                 }
             }
@@ -450,12 +561,12 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
     let mut files = Vec::new();
     if !args.no_export {
         let p = export.join("index.csv");
-        std::fs::write(&p, &index)?;
+        write_rows(&p, &index)?;
         files.push(p);
     }
 
     let p = args.out.join("source.csv");
-    std::fs::write(&p, &source_csv)?;
+    write_rows(&p, &source_rows)?;
     files.push(p);
 
     // Summary CSV and Figures 6 and 8.
@@ -474,9 +585,7 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
             .filter(|d| d.frames.iter().any(|f| f.is_some()))
             .map(|d| (d.name.clone(), d.label.clone())),
     );
-    let mut summary = String::from(
-        "scheme,channel,snr_db,images,ssim_mean,ssim_ci95,psnr_mean,psnr_ci95,frame_loss\n",
-    );
+    let mut summary: Vec<SweepRow> = Vec::new();
     let mut curves: Vec<Vec<(Curve, Curve)>> = Vec::new();
     for kind in [ChannelKind::Awgn, ChannelKind::Rayleigh] {
         let mut per_kind = Vec::new();
@@ -495,13 +604,17 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
                     .iter()
                     .find(|(n, k, s, _)| n == scheme && *k == kind && *s == snr)
                     .map_or(0, |l| l.3);
-                writeln!(
-                    summary,
-                    "{scheme},{},{snr},{},{sm_:.6},{sc:.6},{pm:.4},{pc:.4},{:.4}",
-                    channel_name(kind),
-                    sel.len(),
-                    lost as f64 / sel.len().max(1) as f64
-                )?;
+                summary.push(SweepRow {
+                    scheme: scheme.clone(),
+                    channel: channel_name(kind),
+                    snr_db: snr,
+                    images: sel.len(),
+                    ssim_mean: sm_,
+                    ssim_ci95: sc,
+                    psnr_mean: pm,
+                    psnr_ci95: pc,
+                    frame_loss: lost as f64 / sel.len().max(1) as f64,
+                });
                 ssim_pts.push((snr, sm_, sc));
                 psnr_pts.push((snr, pm, pc));
             }
@@ -520,7 +633,7 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
         curves.push(per_kind);
     }
     let p = args.out.join("sweep.csv");
-    std::fs::write(&p, &summary)?;
+    write_rows(&p, &summary)?;
     files.push(p);
     let p = args.out.join("paired.csv");
     std::fs::write(&p, paired_differences(&rows, "semantic", "mse", &snrs)?)?;
@@ -578,9 +691,7 @@ pub fn run(cfg: &SwarmConfig, args: &CodecEvalArgs) -> Result<Vec<PathBuf>> {
 /// `a - b` per channel and SNR: mean and 95% CI of the per-image differences of SSIM and
 /// PSNR (rows of the same image share the image and the noise draw).
 fn paired_differences(rows: &[Row], a: &str, b: &str, snrs: &[f64]) -> Result<String> {
-    let mut csv = String::from(
-        "channel,snr_db,images,ssim_diff_mean,ssim_diff_ci95,psnr_diff_mean,psnr_diff_ci95\n",
-    );
+    let mut out: Vec<PairedRow> = Vec::new();
     for kind in [ChannelKind::Awgn, ChannelKind::Rayleigh] {
         for &snr in snrs {
             let of = |scheme: &str| -> Vec<&Row> {
@@ -599,15 +710,18 @@ fn paired_differences(rows: &[Row], a: &str, b: &str, snrs: &[f64]) -> Result<St
             let dp: Vec<f64> = ra.iter().zip(&rb).map(|(x, y)| x.psnr - y.psnr).collect();
             let (sm, sc) = mean_ci(&ds);
             let (pm, pc) = mean_ci(&dp);
-            writeln!(
-                csv,
-                "{},{snr},{},{sm:.6},{sc:.6},{pm:.4},{pc:.4}",
-                channel_name(kind),
-                ds.len()
-            )?;
+            out.push(PairedRow {
+                channel: channel_name(kind),
+                snr_db: snr,
+                images: ds.len(),
+                ssim_diff_mean: sm,
+                ssim_diff_ci95: sc,
+                psnr_diff_mean: pm,
+                psnr_diff_ci95: pc,
+            });
         }
     }
-    Ok(csv)
+    to_text(&out)
 }
 
 fn cbr(m: &leader::codec::EncoderManifest) -> f64 {
@@ -632,7 +746,7 @@ fn figure7(
 ) -> Result<Vec<PathBuf>> {
     let snr = -2.0;
     let kind = ChannelKind::Awgn;
-    let mut csv = String::from("scheme,decoder,images,ssim_mean,ssim_ci95\n");
+    let mut csv: Vec<DecoderRow> = Vec::new();
     let mut bars: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
     for (name, codec, bits) in [("semantic", semantic, sbits), ("mse", mse, mbits)] {
         let recs = reconstruct(codec, bits, x, kind, snr, noise_seed(kind, snr))?;
@@ -645,13 +759,19 @@ fn figure7(
                 ss.push(nn::metrics::ssim(&a.pixels, &b.pixels, IMAGE_SIDE, 1.0)?);
             }
             let (m, c) = mean_ci(&ss);
-            writeln!(csv, "{name},{k},{},{m:.6},{c:.6}", ss.len())?;
+            csv.push(DecoderRow {
+                scheme: name,
+                decoder: k,
+                images: ss.len(),
+                ssim_mean: m,
+                ssim_ci95: c,
+            });
             pts.push((m, c));
         }
         bars.push((name.to_string(), pts));
     }
     let csv_path = out.join("fig7-decoders.csv");
-    std::fs::write(&csv_path, csv)?;
+    write_rows(&csv_path, &csv)?;
     let path = out.join("fig7-decoders.png");
     register_font();
     let root = BitMapBackend::new(&path, (900, 560)).into_drawing_area();
@@ -737,6 +857,20 @@ fn read_columns(path: &Path, cols: &[&str]) -> Result<Vec<Vec<f64>>> {
     Ok(out)
 }
 
+/// The rows of `fig9-convergence.csv` of one run: `cols` are its epoch, AWGN and Rayleigh
+/// reward and decoder loss columns.
+fn convergence_rows(run: &str, cols: &[Vec<f64>]) -> Vec<ConvergenceRow> {
+    (0..cols[0].len())
+        .map(|i| ConvergenceRow {
+            run: run.to_string(),
+            epoch: cols[0][i],
+            reward_awgn: cols[1][i],
+            reward_rayleigh: cols[2][i],
+            decoder_loss: cols[3][i],
+        })
+        .collect()
+}
+
 /// Figure 9: (a) encoder reward per epoch, AWGN and Rayleigh images; (b) decoder loss per
 /// epoch for each receiver count that was trained.
 fn figure9(training: &Path, shipped_receivers: usize, out: &Path) -> Result<Vec<PathBuf>> {
@@ -759,14 +893,7 @@ fn figure9(training: &Path, shipped_receivers: usize, out: &Path) -> Result<Vec<
         },
     ];
     let mut b = Vec::new();
-    let mut csv = String::from("run,epoch,reward_awgn,reward_rayleigh,decoder_loss\n");
-    for (i, e) in cols[0].iter().enumerate() {
-        writeln!(
-            csv,
-            "semantic,{e},{},{},{}",
-            cols[1][i], cols[2][i], cols[3][i]
-        )?;
-    }
+    let mut csv = convergence_rows("semantic", &cols);
     // (b): the shipped run and the receiver-count study runs.
     let shipped_k = shipped_receivers;
     b.push(Curve {
@@ -792,16 +919,14 @@ fn figure9(training: &Path, shipped_receivers: usize, out: &Path) -> Result<Vec<
             path,
             &["epoch", "reward_awgn", "reward_rayleigh", "decoder_loss"],
         )?;
-        for (i, e) in c[0].iter().enumerate() {
-            writeln!(csv, "receivers-{k},{e},{},{},{}", c[1][i], c[2][i], c[3][i])?;
-        }
+        csv.extend(convergence_rows(&format!("receivers-{k}"), &c));
         b.push(Curve {
             label: format!("K = {k}"),
             points: c[0].iter().zip(&c[3]).map(|(e, y)| (*e, *y, 0.0)).collect(),
         });
     }
     let csv_path = out.join("fig9-convergence.csv");
-    std::fs::write(&csv_path, csv)?;
+    write_rows(&csv_path, &csv)?;
     let path = out.join("fig9-convergence.png");
     let root = BitMapBackend::new(&path, (1400, 560)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -898,6 +1023,7 @@ fn grid(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::fmt::Write as _;
 
     /// The obstacle list's "no channel" SSIM is that of exactly the bits sent (quantised and
     /// cut to fit the frame): the same as its decoded frames at an SNR far above its cliff.
@@ -911,8 +1037,10 @@ mod tests {
             .iter()
             .find(|d| d.name.starts_with("digital-list"))
             .unwrap();
-        // `ssim_codec_alone`, the 15th column of its source.csv row.
-        let alone: f64 = list.source.split(',').nth(14).unwrap().parse().unwrap();
+        // `ssim_codec_alone` of its source.csv row, as written (6 decimals).
+        let alone: f64 = format!("{:.6}", list.source.ssim_codec_alone)
+            .parse()
+            .unwrap();
         let (received, drops) = digital_images(list, ChannelKind::Awgn, 30.0).unwrap();
         assert_eq!(drops, 0);
         let sent = originals
@@ -995,6 +1123,280 @@ mod tests {
             err.contains("wall_fraction 0.25") && err.contains("with 0"),
             "{err}"
         );
+    }
+
+    /// Awkward floats for the byte-identity tests: signs, zeros, rounding edges, values
+    /// `Display` writes without an exponent where the `csv` crate's float writer would not.
+    const AWKWARD: [f64; 10] = [
+        -8.0,
+        -0.0,
+        0.5,
+        2.25,
+        1.0 / 3.0,
+        -2.0 / 3.0,
+        1e-7,
+        0.00049999,
+        12345678901234567890.0,
+        f64::NAN,
+    ];
+
+    fn awkward(i: usize, j: usize) -> f64 {
+        AWKWARD[(i + j) % AWKWARD.len()]
+    }
+
+    /// `source.csv` reads as the hand-made line did, header, `NaN` and the note included.
+    #[test]
+    fn source_csv_is_byte_identical_to_the_hand_made_lines() {
+        let rows: Vec<SourceRow> = (0..AWKWARD.len())
+            .map(|i| SourceRow {
+                scheme: format!("digital-webp-16qam-1of2-{i}"),
+                pair: "16-QAM 1/2".into(),
+                budget: format!("{}-uses", 1000 + i),
+                channel_uses: 1000 + i,
+                bandwidth_ratio: awkward(i, 0),
+                payload_bits: 4096 * i,
+                bitstream_capacity_bytes: 500 + i,
+                images_fitted: i,
+                images: 10,
+                side64: i,
+                side32: 2 * i,
+                side16: 3 * i,
+                mean_bytes: awkward(i, 1),
+                mean_quality: awkward(i, 2),
+                ssim_codec_alone: if i == 0 { f64::NAN } else { awkward(i, 3) },
+                note: if i == 0 {
+                    format!("no image fits: the smallest takes {} bytes", 700 + i)
+                } else {
+                    String::new()
+                },
+            })
+            .collect();
+        // The old writer, verbatim.
+        let mut expected = String::from(
+            "scheme,pair,budget,channel_uses,bandwidth_ratio,payload_bits,bitstream_capacity_bytes,\
+             images_fitted,images,side64,side32,side16,mean_bytes,mean_quality,ssim_codec_alone,note\n",
+        );
+        for r in &rows {
+            let (name, uses, capacity, fitted) = (
+                &r.scheme,
+                r.channel_uses,
+                r.bitstream_capacity_bytes,
+                r.images_fitted,
+            );
+            let line = format!(
+                "{name},{},{},{uses},{:.3},{},{capacity},{fitted},{},{},{},{},{:.1},{:.1},{:.6}",
+                r.pair,
+                r.budget,
+                r.bandwidth_ratio,
+                r.payload_bits,
+                r.images,
+                r.side64,
+                r.side32,
+                r.side16,
+                r.mean_bytes,
+                r.mean_quality,
+                r.ssim_codec_alone,
+            ) + &if fitted == 0 {
+                format!(",no image fits: the smallest takes {} bytes", 700)
+            } else {
+                ",".to_string()
+            };
+            writeln!(expected, "{line}").unwrap();
+        }
+        assert_eq!(to_text(&rows).unwrap(), expected);
+    }
+
+    /// `export/index.csv`, with and without rows.
+    #[test]
+    fn index_csv_is_byte_identical_to_the_hand_made_lines() {
+        let header = "scheme,channel,snr_db,decoder,original,reconstructed,ssim,psnr\n";
+        assert_eq!(to_text::<IndexRow>(&[]).unwrap(), header);
+        let mut rows = Vec::new();
+        let mut expected = String::from(header);
+        for (i, &snr) in AWKWARD.iter().enumerate() {
+            let (name, kind, decoder, seed) = ("semantic", ChannelKind::Rayleigh, i % 3, 5_000 + i);
+            let (ssim, psnr) = (awkward(i, 1), awkward(i, 2));
+            let dir = format!("{name}/{}/{snr:+05.1}", channel_name(kind));
+            let rel = format!("{dir}/{seed:06}-d{decoder}.png");
+            writeln!(
+                expected,
+                "{name},{},{snr},{decoder},original/{seed:06}.png,{rel},{ssim:.6},{psnr:.4}",
+                channel_name(kind)
+            )
+            .unwrap();
+            rows.push(IndexRow {
+                scheme: name.into(),
+                channel: channel_name(kind),
+                snr_db: snr,
+                decoder,
+                original: format!("original/{seed:06}.png"),
+                reconstructed: rel,
+                ssim,
+                psnr,
+            });
+        }
+        assert_eq!(to_text(&rows).unwrap(), expected);
+    }
+
+    /// `sweep.csv`.
+    #[test]
+    fn sweep_csv_is_byte_identical_to_the_hand_made_lines() {
+        let mut rows = Vec::new();
+        let mut expected = String::from(
+            "scheme,channel,snr_db,images,ssim_mean,ssim_ci95,psnr_mean,psnr_ci95,frame_loss\n",
+        );
+        for (i, &snr) in AWKWARD.iter().enumerate() {
+            let (scheme, kind, n, lost) = ("raw", ChannelKind::Awgn, 7 * i, i);
+            let (sm_, sc, pm, pc) = (awkward(i, 1), awkward(i, 2), awkward(i, 3), awkward(i, 4));
+            writeln!(
+                expected,
+                "{scheme},{},{snr},{},{sm_:.6},{sc:.6},{pm:.4},{pc:.4},{:.4}",
+                channel_name(kind),
+                n,
+                lost as f64 / n.max(1) as f64
+            )
+            .unwrap();
+            rows.push(SweepRow {
+                scheme: scheme.into(),
+                channel: channel_name(kind),
+                snr_db: snr,
+                images: n,
+                ssim_mean: sm_,
+                ssim_ci95: sc,
+                psnr_mean: pm,
+                psnr_ci95: pc,
+                frame_loss: lost as f64 / n.max(1) as f64,
+            });
+        }
+        assert_eq!(to_text(&rows).unwrap(), expected);
+    }
+
+    /// `paired.csv`, through [`paired_differences`] itself and row by row.
+    #[test]
+    fn paired_csv_is_byte_identical_to_the_hand_made_lines() {
+        let header =
+            "channel,snr_db,images,ssim_diff_mean,ssim_diff_ci95,psnr_diff_mean,psnr_diff_ci95\n";
+        let mut rows = Vec::new();
+        let mut expected = String::from(header);
+        for (i, &snr) in AWKWARD.iter().enumerate() {
+            let kind = ChannelKind::Rayleigh;
+            let (sm, sc, pm, pc) = (awkward(i, 1), awkward(i, 2), awkward(i, 3), awkward(i, 4));
+            writeln!(
+                expected,
+                "{},{snr},{},{sm:.6},{sc:.6},{pm:.4},{pc:.4}",
+                channel_name(kind),
+                i
+            )
+            .unwrap();
+            rows.push(PairedRow {
+                channel: channel_name(kind),
+                snr_db: snr,
+                images: i,
+                ssim_diff_mean: sm,
+                ssim_diff_ci95: sc,
+                psnr_diff_mean: pm,
+                psnr_diff_ci95: pc,
+            });
+        }
+        assert_eq!(to_text(&rows).unwrap(), expected);
+        // One image per scheme: the mean is the difference, the CI that of one sample.
+        let row = |scheme: &str, ssim: f64| Row {
+            scheme: scheme.to_string(),
+            image: 0,
+            channel: ChannelKind::Awgn,
+            snr_db: -0.5,
+            ssim,
+            psnr: 10.0 * ssim,
+        };
+        let text = paired_differences(&[row("a", 0.75), row("b", 0.5)], "a", "b", &[-0.5]).unwrap();
+        let (_, c) = mean_ci(&[0.25]);
+        let (_, pc) = mean_ci(&[2.5]);
+        assert_eq!(
+            text,
+            format!(
+                "{header}awgn,-0.5,1,{:.6},{c:.6},{:.4},{pc:.4}\nrayleigh,-0.5,0,{:.6},{:.6},{:.4},{:.4}\n",
+                0.25,
+                2.5,
+                mean_ci(&[]).0,
+                mean_ci(&[]).1,
+                mean_ci(&[]).0,
+                mean_ci(&[]).1
+            )
+        );
+    }
+
+    /// `fig7-decoders.csv`.
+    #[test]
+    fn decoder_csv_is_byte_identical_to_the_hand_made_lines() {
+        let mut rows = Vec::new();
+        let mut expected = String::from("scheme,decoder,images,ssim_mean,ssim_ci95\n");
+        for (k, &m) in AWKWARD.iter().enumerate() {
+            let (name, c, n) = ("mse", awkward(k, 1), 1000);
+            writeln!(expected, "{name},{k},{},{m:.6},{c:.6}", n).unwrap();
+            rows.push(DecoderRow {
+                scheme: name,
+                decoder: k,
+                images: n,
+                ssim_mean: m,
+                ssim_ci95: c,
+            });
+        }
+        assert_eq!(to_text(&rows).unwrap(), expected);
+    }
+
+    /// `fig9-convergence.csv` through [`figure9`] from training CSVs on disk: the values as
+    /// read, in `Display`'s shortest form.
+    #[test]
+    fn convergence_csv_is_byte_identical_to_the_hand_made_lines() {
+        let dir = std::env::temp_dir().join(format!("fig9-csv-{}", std::process::id()));
+        let training = dir.join("training");
+        std::fs::create_dir_all(&training).unwrap();
+        let header = "epoch,batches,reward,reward_awgn,reward_rayleigh,decoder_loss,policy_loss,\
+                      value_loss,policy_std,seconds,val_ssim\n";
+        let run = |rows: &[[f64; 4]]| -> String {
+            let mut t = String::from(header);
+            for r in rows {
+                writeln!(
+                    t,
+                    "{},1,0.5,{},{},{},0,0,0.1,1.00,0.5;0.6",
+                    r[0], r[1], r[2], r[3]
+                )
+                .unwrap();
+            }
+            t
+        };
+        let semantic: Vec<[f64; 4]> = (0..AWKWARD.len())
+            .map(|i| [i as f64 + 1.0, awkward(i, 0), awkward(i, 1), awkward(i, 2)])
+            .collect();
+        let study = [
+            [1.0, 1e-7, -0.0, 2.5e-3],
+            [2.0, 0.1, 0.2, 0.30000000000000004],
+        ];
+        std::fs::write(training.join("semantic.csv"), run(&semantic)).unwrap();
+        std::fs::write(training.join("receivers-2.csv"), run(&study)).unwrap();
+        // The shipped receiver count: left out of the study.
+        std::fs::write(training.join("receivers-4.csv"), run(&study)).unwrap();
+        figure9(&training, 4, &dir).unwrap();
+        let written = std::fs::read_to_string(dir.join("fig9-convergence.csv")).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+        // The old writer, verbatim, over the columns as read.
+        let mut csv = String::from("run,epoch,reward_awgn,reward_rayleigh,decoder_loss\n");
+        for (k, rows) in [(None, &semantic[..]), (Some(2), &study[..])] {
+            let c: Vec<Vec<f64>> = (0..4)
+                .map(|j| rows.iter().map(|r| r[j]).collect())
+                .collect();
+            for (i, e) in c[0].iter().enumerate() {
+                match k {
+                    None => writeln!(csv, "semantic,{e},{},{},{}", c[1][i], c[2][i], c[3][i]),
+                    Some(k) => {
+                        writeln!(csv, "receivers-{k},{e},{},{},{}", c[1][i], c[2][i], c[3][i])
+                    }
+                }
+                .unwrap();
+            }
+        }
+        assert_eq!(written, csv);
+        assert!(written.contains("12345678901234567000"), "{written}");
     }
 
     #[test]

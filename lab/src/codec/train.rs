@@ -17,7 +17,7 @@
 //! Rayleigh block fading (each with probability 1/2), and every receiver draws its own SNR
 //! uniformly from `snr_range_db`.
 
-use crate::csv::append_csv;
+use crate::csv::{append_row, Fixed};
 use crate::progress::Progress;
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor, Var, D};
@@ -993,23 +993,47 @@ impl Trainer {
     }
 }
 
-const CSV_HEADER: &str = "epoch,batches,reward,reward_awgn,reward_rayleigh,decoder_loss,policy_loss,value_loss,policy_std,seconds,val_ssim";
+/// An [`EpochRow`] as the per-epoch CSV writes it (losses and rewards to 6 decimals, the
+/// wall time to 2).
+#[derive(Debug, Default, Serialize)]
+struct EpochCsvRow<'a> {
+    epoch: usize,
+    batches: usize,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    reward: f64,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    reward_awgn: f64,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    reward_rayleigh: f64,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    decoder_loss: f64,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    policy_loss: f64,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    value_loss: f64,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    policy_std: f64,
+    #[serde(serialize_with = "Fixed::<2>::serialize")]
+    seconds: f64,
+    val_ssim: &'a str,
+}
 
-fn csv_line(r: &EpochRow) -> String {
-    format!(
-        "{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.2},{}",
-        r.epoch,
-        r.batches,
-        r.reward,
-        r.reward_awgn,
-        r.reward_rayleigh,
-        r.decoder_loss,
-        r.policy_loss,
-        r.value_loss,
-        r.policy_std,
-        r.seconds,
-        r.val_ssim
-    )
+impl<'a> From<&'a EpochRow> for EpochCsvRow<'a> {
+    fn from(r: &'a EpochRow) -> Self {
+        Self {
+            epoch: r.epoch,
+            batches: r.batches,
+            reward: r.reward,
+            reward_awgn: r.reward_awgn,
+            reward_rayleigh: r.reward_rayleigh,
+            decoder_loss: r.decoder_loss,
+            policy_loss: r.policy_loss,
+            value_loss: r.value_loss,
+            policy_std: r.policy_std,
+            seconds: r.seconds,
+            val_ssim: &r.val_ssim,
+        }
+    }
 }
 
 /// Trains a codec: resumes from the work directory's checkpoint when its configuration
@@ -1076,7 +1100,7 @@ pub fn train(cfg: &SwarmConfig, tc: &CodecTrainConfig, paths: &RunPaths) -> Resu
             .map(|s| format!("{s:.4}"))
             .collect::<Vec<_>>()
             .join(";");
-        append_csv(&paths.csv(), CSV_HEADER, &csv_line(&row))?;
+        append_row(&paths.csv(), &EpochCsvRow::from(&row))?;
         save(
             &trainer.codec,
             tc,
@@ -1440,6 +1464,63 @@ mod tests {
                 "{method:?} (antithetic {antithetic}): {first} -> {last}"
             );
         }
+    }
+
+    /// The per-epoch CSV through `append_row` reads as the hand-made header and lines did.
+    #[test]
+    fn epoch_csv_is_byte_identical_to_the_hand_made_lines() {
+        let path = std::env::temp_dir().join(format!("codec-epoch-{}.csv", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        let v = [
+            -0.0,
+            1.0 / 3.0,
+            -2.0 / 3.0,
+            1e-7,
+            0.0049999,
+            12345.678915,
+            f64::NAN,
+            2.0,
+        ];
+        let mut expected = String::from("epoch,batches,reward,reward_awgn,reward_rayleigh,decoder_loss,policy_loss,value_loss,policy_std,seconds,val_ssim\n");
+        for i in 0..v.len() {
+            let at = |j: usize| v[(i + j) % v.len()];
+            let r = EpochRow {
+                epoch: i + 1,
+                batches: 100 * i,
+                reward: at(0),
+                reward_awgn: at(1),
+                reward_rayleigh: at(2),
+                decoder_loss: at(3),
+                policy_loss: at(4),
+                value_loss: at(5),
+                policy_std: at(6),
+                seconds: at(7),
+                val_ssim: if i == 0 {
+                    String::new()
+                } else {
+                    "0.5000;0.6123".into()
+                },
+            };
+            append_row(&path, &EpochCsvRow::from(&r)).unwrap();
+            // The old writer, verbatim.
+            expected += &format!(
+                "{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.2},{}\n",
+                r.epoch,
+                r.batches,
+                r.reward,
+                r.reward_awgn,
+                r.reward_rayleigh,
+                r.decoder_loss,
+                r.policy_loss,
+                r.value_loss,
+                r.policy_std,
+                r.seconds,
+                r.val_ssim
+            );
+        }
+        let written = std::fs::read_to_string(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        assert_eq!(written, expected);
     }
 
     #[test]

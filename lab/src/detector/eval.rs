@@ -993,7 +993,7 @@ mod tests {
             &csv,
             format!(
                 "{}\n0,1,1e-3,0.1,0.01,0,1.0,clean,all,3,0.5,0.4,0.3,0.1\n0,1,1e-3,0.1,0.01,0,1.0,clean,wall,1,0.4,0.3,0.2,0.1\n0,1,1e-3,0.1,0.01,0,1.0,awgn-5db,all,3,0.4,0.3,0.2,0.1\n0,1,1e-3,0.1,0.01,0,1.0,awgn-5db-sensor,all,3,0.3,0.3,0.1,0.05\n1,2,1e-3,0.1,0.01,0,1.0,clean,all,3,0.6,0.5,0.4,0.2\n1,2,1e-3,0.1,0.01,0,1.0,clean,wall,1,0.5,0.4,0.3,0.2\n1,2,1e-3,0.1,0.01,0,1.0,awgn-5db,all,3,0.5,0.4,0.3,0.2\n1,2,1e-3,0.1,0.01,0,1.0,awgn-5db-sensor,all,3,0.4,0.4,0.2,0.1\n",
-                crate::detector::train::EPOCH_HEADER
+                crate::csv::header::<crate::detector::train::EpochCsvRow>().unwrap()
             ),
         )
         .unwrap();

@@ -28,7 +28,7 @@
 //! mAP@0.5:0.95, averaged over the validation conditions) is shipped as
 //! `<out>/<name>.safetensors` + `.json`.
 
-use crate::csv::append_csv;
+use crate::csv::{append_row, Fixed, Sci};
 use crate::progress::Progress;
 use anyhow::{bail, Context, Result};
 use candle_core::backprop::GradStore;
@@ -874,10 +874,66 @@ struct TrainState {
     selected_on: Option<String>,
 }
 
-/// Header of the per-epoch CSV (one row per epoch and test condition).
-/// One row per test condition and layout (`all`, `scattered`, `wall`) per epoch; CSVs
-/// written before the layout split have no `layout` column (every row is `all`).
-pub const EPOCH_HEADER: &str = "epoch,steps,lr,box_loss,obj_loss,cls_loss,train_s,condition,layout,images,precision,recall,map50,map50_95";
+/// A row of the per-epoch CSV: one per test condition and layout (`all`, `scattered`,
+/// `wall`) per epoch; CSVs written before the layout split have no `layout` column (every
+/// row is `all`).
+#[derive(Debug, Default, Serialize)]
+pub(crate) struct EpochCsvRow<'a> {
+    epoch: usize,
+    steps: usize,
+    #[serde(serialize_with = "Sci::<6>::serialize")]
+    lr: f64,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    box_loss: f64,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    obj_loss: f64,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    cls_loss: f64,
+    #[serde(serialize_with = "Fixed::<1>::serialize")]
+    train_s: f64,
+    condition: &'a str,
+    layout: &'a str,
+    images: usize,
+    #[serde(serialize_with = "Fixed::<5>::serialize")]
+    precision: f64,
+    #[serde(serialize_with = "Fixed::<5>::serialize")]
+    recall: f64,
+    #[serde(serialize_with = "Fixed::<5>::serialize")]
+    map50: f64,
+    #[serde(serialize_with = "Fixed::<5>::serialize")]
+    map50_95: f64,
+}
+
+impl<'a> EpochCsvRow<'a> {
+    /// The row of `r` (test condition, `layout`) after epoch `epoch`: `steps` so far, the
+    /// last learning rate, the epoch's mean losses and training time.
+    fn new(
+        epoch: usize,
+        steps: usize,
+        lr: f64,
+        losses: [f64; 3],
+        train_s: f64,
+        layout: &'a str,
+        r: &'a ConditionMetrics,
+    ) -> Self {
+        Self {
+            epoch,
+            steps,
+            lr,
+            box_loss: losses[0],
+            obj_loss: losses[1],
+            cls_loss: losses[2],
+            train_s,
+            condition: &r.condition,
+            layout,
+            images: r.images,
+            precision: r.precision,
+            recall: r.recall,
+            map50: r.map50,
+            map50_95: r.map50_95,
+        }
+    }
+}
 
 /// The indices of each layout's scenes, scattered then wall, layouts with no scene left out:
 /// what every per-layout metric (training CSV, evaluation rows, confusion) is taken over.
@@ -1117,22 +1173,9 @@ pub fn train(
             rows.push(all);
         }
         for (layout, r) in &csv_rows {
-            append_csv(
+            append_row(
                 &csv,
-                EPOCH_HEADER,
-                &format!(
-                    "{epoch},{},{lr:.6e},{:.6},{:.6},{:.6},{train_s:.1},{},{layout},{},{:.5},{:.5},{:.5},{:.5}",
-                    state.steps,
-                    mean[0],
-                    mean[1],
-                    mean[2],
-                    r.condition,
-                    r.images,
-                    r.precision,
-                    r.recall,
-                    r.map50,
-                    r.map50_95
-                ),
+                &EpochCsvRow::new(epoch, state.steps, lr, mean, train_s, layout, r),
             )?;
         }
         let fitness = rows.iter().map(|r| r.fitness()).sum::<f64>() / rows.len().max(1) as f64;
@@ -1353,6 +1396,69 @@ pub fn run(args: &DetectorTrainArgs, cfg: &SwarmConfig) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The per-epoch CSV through `append_row` reads as the hand-made header and lines did.
+    #[test]
+    fn epoch_csv_is_byte_identical_to_the_hand_made_lines() {
+        let path = std::env::temp_dir().join(format!("detector-epoch-{}.csv", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        let v = [
+            -0.0,
+            1.0 / 3.0,
+            -2.0 / 3.0,
+            1e-7,
+            0.0049999,
+            12345.678915,
+            f64::NAN,
+            2.0,
+        ];
+        let mut expected = String::from("epoch,steps,lr,box_loss,obj_loss,cls_loss,train_s,condition,layout,images,precision,recall,map50,map50_95\n");
+        for i in 0..v.len() {
+            let at = |j: usize| v[(i + j) % v.len()];
+            let r = ConditionMetrics {
+                condition: if i % 2 == 0 {
+                    "clean".into()
+                } else {
+                    "awgn-5db-sensor".into()
+                },
+                images: 3 * i,
+                precision: at(0),
+                recall: at(1),
+                map50: at(2),
+                map50_95: at(3),
+            };
+            let (epoch, steps, lr, mean, train_s) = (
+                i,
+                40 * i,
+                at(4) * 1e-3,
+                [at(5), at(6), at(7)],
+                at(1) * 100.0,
+            );
+            let layout = ["all", "scattered", "wall"][i % 3];
+            append_row(
+                &path,
+                &EpochCsvRow::new(epoch, steps, lr, mean, train_s, layout, &r),
+            )
+            .unwrap();
+            // The old writer, verbatim.
+            expected += &format!(
+                "{epoch},{},{lr:.6e},{:.6},{:.6},{:.6},{train_s:.1},{},{layout},{},{:.5},{:.5},{:.5},{:.5}\n",
+                steps,
+                mean[0],
+                mean[1],
+                mean[2],
+                r.condition,
+                r.images,
+                r.precision,
+                r.recall,
+                r.map50,
+                r.map50_95
+            );
+        }
+        let written = std::fs::read_to_string(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        assert_eq!(written, expected);
+    }
 
     #[test]
     fn strides_select_the_network_and_bad_ones_are_named() {

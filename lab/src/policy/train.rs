@@ -9,7 +9,7 @@ use super::env::{self, EnvSpec, VecEnv};
 use super::eval::{evaluate, EvalStats};
 use super::hover::HoverLoss;
 use super::mappo::{self, Learner, PpoConfig, Stage, UpdateStats};
-use crate::csv::append_csv;
+use crate::csv::{append_row, Fixed};
 use crate::progress::Progress;
 use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor};
@@ -149,28 +149,68 @@ fn episode_row(
     }
 }
 
-const ITER_HEADER: &str = "stage,iteration,agent_steps,episodic_return,success_rate,final_error,obstacle_collision_rate,sps,policy_loss,value_loss,entropy,approx_kl,clipfrac,explained_variance,hover_loss";
+/// An [`IterationRow`] as the teachers' `train.csv` writes it (its update statistics
+/// inline, each column at its own precision).
+#[derive(Debug, Default, Serialize)]
+struct IterationCsvRow<'a> {
+    stage: &'a str,
+    iteration: usize,
+    agent_steps: u64,
+    #[serde(serialize_with = "Fixed::<4>::serialize")]
+    episodic_return: f64,
+    #[serde(serialize_with = "Fixed::<3>::serialize")]
+    success_rate: f64,
+    #[serde(serialize_with = "Fixed::<4>::serialize")]
+    final_error: f64,
+    #[serde(serialize_with = "Fixed::<3>::serialize")]
+    obstacle_collision_rate: f64,
+    #[serde(serialize_with = "Fixed::<0>::serialize")]
+    sps: f64,
+    #[serde(serialize_with = "Fixed::<5>::serialize")]
+    policy_loss: f64,
+    #[serde(serialize_with = "Fixed::<5>::serialize")]
+    value_loss: f64,
+    #[serde(serialize_with = "Fixed::<4>::serialize")]
+    entropy: f64,
+    #[serde(serialize_with = "Fixed::<5>::serialize")]
+    approx_kl: f64,
+    #[serde(serialize_with = "Fixed::<4>::serialize")]
+    clipfrac: f64,
+    #[serde(serialize_with = "Fixed::<4>::serialize")]
+    explained_variance: f64,
+    #[serde(serialize_with = "Fixed::<5>::serialize")]
+    hover_loss: f64,
+}
 
-fn iter_line(r: &IterationRow) -> String {
-    let u = &r.update;
-    format!(
-        "{},{},{},{:.4},{:.3},{:.4},{:.3},{:.0},{:.5},{:.5},{:.4},{:.5},{:.4},{:.4},{:.5}",
-        r.stage,
-        r.iteration,
-        r.agent_steps,
-        r.episodic_return,
-        r.success_rate,
-        r.final_error,
-        r.obstacle_collision_rate,
-        r.sps,
-        u.policy_loss,
-        u.value_loss,
-        u.entropy,
-        u.approx_kl,
-        u.clipfrac,
-        u.explained_variance,
-        u.hover_loss
-    )
+impl<'a> From<&'a IterationRow> for IterationCsvRow<'a> {
+    fn from(r: &'a IterationRow) -> Self {
+        let u = &r.update;
+        Self {
+            stage: &r.stage,
+            iteration: r.iteration,
+            agent_steps: r.agent_steps,
+            episodic_return: r.episodic_return,
+            success_rate: r.success_rate,
+            final_error: r.final_error,
+            obstacle_collision_rate: r.obstacle_collision_rate,
+            sps: r.sps,
+            policy_loss: u.policy_loss,
+            value_loss: u.value_loss,
+            entropy: u.entropy,
+            approx_kl: u.approx_kl,
+            clipfrac: u.clipfrac,
+            explained_variance: u.explained_variance,
+            hover_loss: u.hover_loss,
+        }
+    }
+}
+
+/// A row of the distillation's CSV: one epoch's action MSE (6 decimals).
+#[derive(Debug, Default, Serialize)]
+struct DistillCsvRow {
+    epoch: usize,
+    #[serde(serialize_with = "Fixed::<6>::serialize")]
+    action_mse: f64,
 }
 
 /// Checkpoint files of a stage. Stage a has no obstacles, so it is the same for both
@@ -305,7 +345,7 @@ pub fn train_teacher(
                 r.len(),
                 u,
             );
-            append_csv(csv, ITER_HEADER, &iter_line(&row))?;
+            append_row(csv, &IterationCsvRow::from(&row))?;
             progress.tick(&format!(
                 "teacher {n} {} {} it {it}: return {:.2}, success {:.2}, error {:.3} m, {:.0} sps",
                 source_name(source),
@@ -418,7 +458,13 @@ pub fn distill(
         }
         let l = sum / batches.max(1.0);
         losses.push(l);
-        append_csv(csv, "epoch,action_mse", &format!("{epoch},{l:.6}"))?;
+        append_row(
+            csv,
+            &DistillCsvRow {
+                epoch,
+                action_mse: l,
+            },
+        )?;
         progress.tick(&format!(
             "distill {} epoch {epoch}: action MSE {l:.5}",
             source_name(source)
@@ -824,6 +870,94 @@ fn run_masia(cfg: &SwarmConfig, args: &PolicyTrainArgs) -> Result<()> {
 mod tests {
     use super::*;
     use candle_core::Var;
+
+    const AWKWARD: [f64; 8] = [
+        -0.0,
+        1.0 / 3.0,
+        -2.0 / 3.0,
+        1e-7,
+        0.49999,
+        2.5,
+        12345.6789,
+        f64::NAN,
+    ];
+
+    /// The teachers' `train.csv` through `append_row` reads as the hand-made header and
+    /// lines did.
+    #[test]
+    fn iteration_csv_is_byte_identical_to_the_hand_made_lines() {
+        let path = std::env::temp_dir().join(format!("policy-iter-{}.csv", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        let mut expected = String::from("stage,iteration,agent_steps,episodic_return,success_rate,final_error,obstacle_collision_rate,sps,policy_loss,value_loss,entropy,approx_kl,clipfrac,explained_variance,hover_loss\n");
+        for i in 0..AWKWARD.len() {
+            let at = |j: usize| AWKWARD[(i + j) % AWKWARD.len()];
+            let r = IterationRow {
+                stage: Stage::Formation.name().into(),
+                iteration: i,
+                agent_steps: 1_000_000 * i as u64,
+                episodic_return: at(0),
+                success_rate: at(1),
+                final_error: at(2),
+                obstacle_collision_rate: at(3),
+                sps: at(4),
+                update: UpdateStats {
+                    policy_loss: at(5),
+                    value_loss: at(6),
+                    entropy: at(7),
+                    approx_kl: at(8),
+                    clipfrac: at(9),
+                    explained_variance: at(10),
+                    hover_loss: at(11),
+                },
+            };
+            append_row(&path, &IterationCsvRow::from(&r)).unwrap();
+            // The old writer, verbatim.
+            let u = &r.update;
+            expected += &format!(
+                "{},{},{},{:.4},{:.3},{:.4},{:.3},{:.0},{:.5},{:.5},{:.4},{:.5},{:.4},{:.4},{:.5}\n",
+                r.stage,
+                r.iteration,
+                r.agent_steps,
+                r.episodic_return,
+                r.success_rate,
+                r.final_error,
+                r.obstacle_collision_rate,
+                r.sps,
+                u.policy_loss,
+                u.value_loss,
+                u.entropy,
+                u.approx_kl,
+                u.clipfrac,
+                u.explained_variance,
+                u.hover_loss
+            );
+        }
+        let written = std::fs::read_to_string(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        assert_eq!(written, expected);
+    }
+
+    /// The distillation's CSV likewise.
+    #[test]
+    fn distill_csv_is_byte_identical_to_the_hand_made_lines() {
+        let path = std::env::temp_dir().join(format!("policy-distill-{}.csv", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        let mut expected = String::from("epoch,action_mse\n");
+        for (epoch, &l) in AWKWARD.iter().enumerate() {
+            append_row(
+                &path,
+                &DistillCsvRow {
+                    epoch,
+                    action_mse: l,
+                },
+            )
+            .unwrap();
+            expected += &format!("{epoch},{l:.6}\n");
+        }
+        let written = std::fs::read_to_string(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        assert_eq!(written, expected);
+    }
 
     fn args_of(line: &[&str]) -> PolicyTrainArgs {
         #[derive(clap::Parser)]
