@@ -5,10 +5,11 @@
 #
 #   launch/swarm.sh [N] [extra `swarm run` options, e.g. --seed 3 --no-kill]
 #   launch/swarm.sh 8 --hosts 3     # over three simulated hosts with zenoh tunnels (root)
+#   launch/swarm.sh 8 --live        # watch it in Foxglove: Open connection, ws://localhost:8765
 #
 # Leaves runs/<date>-<time>-n<N>/ (UTC, as every `swarm run` names its directory): logs/<process>.log, trajectory.png, trajectory.csv,
-# trajectory.bin (the world's record), images/ (the leader's and follower 0's image logs),
-# run.mcap (all of it for Foxglove, docs/recording.md) and summary.json. Exit 0 when every
+# trajectory.bin (the world's record), run.mcap (the recorder's, written while the run
+# flies: all of it for Foxglove, docs/recording.md) and summary.json. Exit 0 when every
 # formation was reached and nobody died unexpectedly (the other codes: `swarm run --help`).
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -10,8 +10,8 @@
 //! each kind is logged once, the counts go into the summary line); every action carries the
 //! count of rejected frames so far (`FollowerAction::rejected_frames`) for the run summary.
 //!
-//! With `record_images`, each reconstruction the decoder produces is appended to an image
-//! log (what the follower really had, for the run's MCAP recording).
+//! A follower that `recording.follower_images` names publishes each reconstruction its
+//! decoder produces on `followers/image` (what it really had, for the run's recording).
 
 use crate::channel::Channel;
 use crate::controller::ClassicalController;
@@ -29,7 +29,7 @@ use crate::sensor::{
 };
 use crate::timing::{Stage, StageClock, StageTimes};
 use ipc_types::config::ChannelKind;
-use ipc_types::image_log::{ImageLogError, ImageLogWriter, ImageRecord, LinkSide};
+use ipc_types::image_frame::{ImageFrame, LinkSide};
 use ipc_types::rejections::Rejections;
 use ipc_types::services::{follower_node_name, FrameInbox, StateWatch, WatchError};
 use ipc_types::stamp::now_ns;
@@ -38,7 +38,7 @@ use ipc_types::{
     WorldState,
 };
 use nalgebra::Vector2;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 use tracing::{debug, info, info_span, warn};
@@ -56,8 +56,6 @@ pub struct FollowerArgs {
     pub snr_db: f64,
     /// Seed of this follower's channel noise.
     pub channel_seed: u64,
-    /// Image log to append each decoded reconstruction to (none: no recording).
-    pub record_images: Option<PathBuf>,
     /// Fault injection (`follower --fault-panic-at-tick`): panic on the first state of this
     /// tick or later instead of answering it, a real crash for the tests of how the
     /// launcher reports one.
@@ -73,7 +71,6 @@ impl FollowerArgs {
             channel: cfg.channel.kind,
             snr_db: cfg.channel.snr_db,
             channel_seed: cfg.channel.seed + id as u64,
-            record_images: None,
             panic_at_tick: None,
         }
     }
@@ -118,9 +115,6 @@ pub enum FollowerError {
         scheme: &'static str,
         source: crate::scheme::ReceiverError,
     },
-    /// The image log asked for cannot be created.
-    #[error(transparent)]
-    ImageLog(#[from] ImageLogError),
 }
 
 impl FollowerError {
@@ -201,8 +195,8 @@ pub struct FollowerSummary {
     pub safety_correction_sum: f64,
     /// Largest correction (m/s^2).
     pub safety_correction_max: f64,
-    /// Reconstructions appended to the image log.
-    pub recorded_images: u64,
+    /// Reconstructions published on `followers/image` (`recording.follower_images`).
+    pub published_images: u64,
     /// The leader's frames sent while this follower listened (first id seen to last),
     /// those of them received, and those received `delivery::LATE_TICKS` or more ticks
     /// after their tick (`crate::delivery`).
@@ -372,7 +366,10 @@ struct BroadcastSide {
     frames: FrameInbox,
     channel: Channel,
     footprint: Footprint,
-    image_log: Option<ImageLogWriter>,
+    /// Where this follower's reconstructions go for the recorder (`None`: it publishes
+    /// none, the configuration does not name it).
+    images: Option<ipc_types::services::Outbox<ImageFrame>>,
+    published_images: u64,
     bad_frames: Rejections,
     belief: Option<Belief>,
     last_frame_id: Option<u64>,
@@ -428,25 +425,25 @@ impl BroadcastSide {
             return Ok(());
         }
         let t0 = Instant::now();
-        let image_log = &mut self.image_log;
+        let (images, published) = (&self.images, &mut self.published_images);
         let found = self
             .receiver
             .decode(&header, &payload, tick, &mut self.channel, clock)
             .inspect(|decoded| {
-                let Some(log) = image_log.as_mut() else {
-                    return;
-                };
-                let image = decoded.to_image();
-                let record = ImageRecord::from_gray(
-                    header.tick,
-                    header.frame_id,
-                    now_ns(),
-                    LinkSide::Follower { id: id as u32 },
-                    &image,
-                );
-                if let Err(e) = log.append(&record) {
-                    warn!(error = %e, "image log failed; recording stops");
-                    *image_log = None;
+                if let Some(out) = images {
+                    let image = ImageFrame::from_gray(
+                        header.tick,
+                        header.frame_id,
+                        now_ns(),
+                        LinkSide::Follower { id: id as u32 },
+                        &decoded.to_image(),
+                    );
+                    // The recording's loss, never the follower's: logged, flying on.
+                    match image.map(|i| out.send(i)) {
+                        Some(Ok(())) => *published += 1,
+                        Some(Err(e)) => warn!(error = %e, "reconstruction not published"),
+                        None => {}
+                    }
                 }
             })
             .and_then(|decoded| {
@@ -527,7 +524,7 @@ impl BroadcastSide {
     /// Its counts into the summary.
     fn summarise(self, s: &mut FollowerSummary) {
         s.mean_decode_us = self.decode_time.as_secs_f64() * 1e6 / s.frames.max(1) as f64;
-        s.recorded_images = self.image_log.map_or(0, |log| log.records());
+        s.published_images = self.published_images;
         s.skipped_frames = self.gate.skipped();
         s.rejected_frames = self.bad_frames.total();
         s.rejected_frame_kinds = self.bad_frames.by_kind();
@@ -650,11 +647,6 @@ pub fn run(
         mut controller,
         finder,
     } = Models::load(cfg, id)?;
-    let image_log = args
-        .record_images
-        .as_deref()
-        .map(ImageLogWriter::create)
-        .transpose()?;
     let node = SwarmNode::create(&args.instance, &follower_node_name(id))?;
     let mut states = StateWatch::new(
         node.world_state_inbox()?,
@@ -681,7 +673,12 @@ pub fn run(
         frames: node.frame_inbox()?,
         channel: Channel::new(args.channel, args.snr_db, args.channel_seed),
         footprint: Footprint::new(Vector2::zeros(), cfg.arena.half_size),
-        image_log,
+        images: if cfg.recording.follower_images.contains(&id) {
+            Some(node.follower_image_outbox()?)
+        } else {
+            None
+        },
+        published_images: 0,
         bad_frames: Rejections::new("broadcast frame"),
         belief: None,
         last_frame_id: None,

@@ -419,6 +419,22 @@ pub struct LaunchConfig {
     pub restart_delay_ms: u64,
 }
 
+/// What the recorder takes and where it serves it (`launch::recorder`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RecordingConfig {
+    /// Serve the run live over the Foxglove WebSocket protocol (`swarm run --live`).
+    pub live: bool,
+    /// Where the live server listens, `host:port`.
+    pub live_address: String,
+    /// The followers that publish their reconstructions for the recording
+    /// (`--record-follower K`); each costs a 4 kB image per decoded frame on the bus.
+    pub follower_images: Vec<usize>,
+    /// The recorder finishes its chunk and flushes `run.mcap` this often (ms): what a
+    /// SIGKILL can lose.
+    pub flush_ms: u64,
+}
+
 /// The whole configuration.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -436,6 +452,7 @@ pub struct SwarmConfig {
     pub controller: ControllerConfig,
     pub safety: SafetyConfig,
     pub launch: LaunchConfig,
+    pub recording: RecordingConfig,
 }
 
 /// The shipped defaults, compiled in so tests and tools need no file.
@@ -792,6 +809,25 @@ impl SwarmConfig {
             ));
         }
         non_negative("safety.sidestep", sf.sidestep)?;
+        let r = &self.recording;
+        if r.live_address.parse::<std::net::SocketAddr>().is_err() {
+            return Err(invalid(
+                "recording.live_address",
+                format!(
+                    "must be an IP address and port such as 127.0.0.1:8765, got {:?}",
+                    r.live_address
+                ),
+            ));
+        }
+        if let Some(k) = r.follower_images.iter().find(|&&k| k >= MAX_FOLLOWERS) {
+            return Err(invalid(
+                "recording.follower_images",
+                format!("follower {k} is beyond the wire limit of {MAX_FOLLOWERS}"),
+            ));
+        }
+        if r.flush_ms < 10 {
+            return Err(invalid("recording.flush_ms", "must be >= 10"));
+        }
         Ok(())
     }
 

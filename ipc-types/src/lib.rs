@@ -16,8 +16,8 @@
 //! - [`config`]: `config/default.toml` as typed, validated structs.
 //! - [`process`]: the arguments every process takes, one log file per process, the
 //!   termination flag and the exit status.
-//! - [`image_log`]: the file of images the leader encoded or a follower decoded, which the
-//!   launcher exports to the run's MCAP recording.
+//! - [`image_frame`]: the images the leader encoded and a follower decoded, on the bus for
+//!   the recorder.
 //!
 //! Invariant: nothing here knows about physics, rendering or control; it only fixes what
 //! two processes must agree on.
@@ -27,7 +27,7 @@ pub mod config;
 pub mod digital;
 pub mod follower_action;
 pub mod footprint;
-pub mod image_log;
+pub mod image_frame;
 pub mod limits;
 pub mod peer_message;
 pub mod process;

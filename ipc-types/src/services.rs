@@ -14,6 +14,7 @@ pub type PublisherId = iceoryx2::identifiers::UniquePublisherId;
 
 use crate::broadcast::BroadcastHeader;
 use crate::follower_action::FollowerAction;
+use crate::image_frame::ImageFrame;
 use crate::limits::{MAX_BROADCAST_BYTES, MAX_FOLLOWERS, SPARE_PORTS};
 use crate::peer_message::PeerMessage;
 use crate::world_state::WorldState;
@@ -142,6 +143,14 @@ pub mod topic {
     pub const PEER_MESSAGE: &str = "followers/message";
     /// Wake-ups for new peer messages.
     pub const PEER_MESSAGE_EVENT: &str = "followers/message-event";
+    /// The leader's semantic images, [`crate::image_frame::ImageFrame`] (for the recorder).
+    pub const LEADER_IMAGE: &str = "leader/image";
+    /// Wake-ups for new leader images.
+    pub const LEADER_IMAGE_EVENT: &str = "leader/image-event";
+    /// Reconstructions of the followers that publish them, [`crate::image_frame::ImageFrame`].
+    pub const FOLLOWER_IMAGE: &str = "followers/image";
+    /// Wake-ups for new reconstructions.
+    pub const FOLLOWER_IMAGE_EVENT: &str = "followers/image-event";
 }
 
 /// Node name of follower `id`.
@@ -494,6 +503,26 @@ impl SwarmNode {
     /// it drops: it keeps its own message itself).
     pub fn peer_message_inbox(&self) -> Result<Inbox<PeerMessage>, IpcError> {
         self.inbox(topic::PEER_MESSAGE, topic::PEER_MESSAGE_EVENT, 0)
+    }
+
+    /// The leader's semantic-image sender (`leader/image`).
+    pub fn leader_image_outbox(&self) -> Result<Outbox<ImageFrame>, IpcError> {
+        self.outbox(topic::LEADER_IMAGE, topic::LEADER_IMAGE_EVENT, 0)
+    }
+
+    /// The recorder's receiver of the leader's images.
+    pub fn leader_image_inbox(&self) -> Result<Inbox<ImageFrame>, IpcError> {
+        self.inbox(topic::LEADER_IMAGE, topic::LEADER_IMAGE_EVENT, 0)
+    }
+
+    /// A follower's reconstruction sender (`followers/image`).
+    pub fn follower_image_outbox(&self) -> Result<Outbox<ImageFrame>, IpcError> {
+        self.outbox(topic::FOLLOWER_IMAGE, topic::FOLLOWER_IMAGE_EVENT, 0)
+    }
+
+    /// The recorder's receiver of the followers' reconstructions.
+    pub fn follower_image_inbox(&self) -> Result<Inbox<ImageFrame>, IpcError> {
+        self.inbox(topic::FOLLOWER_IMAGE, topic::FOLLOWER_IMAGE_EVENT, 0)
     }
 
     /// The leader's frame sender.

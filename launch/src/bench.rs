@@ -98,7 +98,7 @@ pub async fn lockstep(
                 max_ticks: Some(ticks),
                 progress: false,
                 // The benchmark times the lockstep, not the recording.
-                record_images: false,
+                record: false,
                 ..base.clone()
             };
             eprintln!("bench: {label}, {n} followers, {ticks} ticks ...");

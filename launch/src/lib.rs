@@ -12,7 +12,8 @@
 //! - [`host`]: one real machine's share of a swarm spanning hosts (`swarm host`).
 //! - [`link`]: the delaying and dropping IP link between simulated hosts.
 //! - [`bench`]: the lockstep benchmark (real processes per swarm size).
-//! - [`recording`]: `run.mcap`, the run directory exported for Foxglove.
+//! - [`recording`]: the run's messages for Foxglove (the recorder's and `swarm export mcap`'s).
+//! - [`recorder`]: the recorder process: the bus into `run.mcap` and the live server.
 //!
 //! The offline commands (`swarm train`, `swarm eval`, `swarm bench codec|policy`,
 //! `swarm render`) live in the `lab` crate; the binary only dispatches into it.
@@ -26,6 +27,7 @@ pub mod hosts;
 pub mod link;
 pub mod monitor;
 pub mod preflight;
+pub mod recorder;
 pub mod recording;
 pub mod report;
 pub mod restart;

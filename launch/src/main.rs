@@ -97,6 +97,8 @@ enum Cmd {
         #[command(flatten)]
         restart: RestartArgs,
         #[command(flatten)]
+        record: RecordArgs,
+        #[command(flatten)]
         hosts: HostArgs,
     },
     /// This machine's share of a swarm spanning real hosts (world and leader, followers, or
@@ -117,6 +119,8 @@ enum Cmd {
         bin_dir: Option<PathBuf>,
         #[command(flatten)]
         restart: RestartArgs,
+        #[command(flatten)]
+        record: RecordArgs,
     },
     /// Make simulated hosts (network + mount namespaces, as `run --hosts`; root) and keep
     /// them until Ctrl-C: prints per host its address and the `nsenter` prefix that runs a
@@ -213,10 +217,14 @@ enum ConfigCmd {
 
 #[derive(Subcommand)]
 enum ExportCmd {
-    /// Write `<run-dir>/run.mcap` (Foxglove) from the run's record, image logs and logs.
+    /// Rebuild a recording (Foxglove) from a run's record and logs, beside the recorder's
+    /// `run.mcap` (which it never replaces): `<run-dir>/export.mcap` unless --out says.
     Mcap {
         /// The run directory (`runs/<run-id>`).
         run_dir: PathBuf,
+        /// Where to write it.
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
 }
 
@@ -420,7 +428,7 @@ fn base_spec(
         max_ticks: None,
         leader: true,
         progress: true,
-        record_images: false,
+        record: false,
         hosts: None,
         part: None,
     })
@@ -463,14 +471,7 @@ fn finish_run(
     let mut report = RunReport::new(&rec, outcome);
     report.broadcast_delivery = launch::report::read_delivery(run_dir, followers);
     // The recording is a view of the run: its failure is reported, not fatal.
-    let recording = launch::recording::export_mcap_of(run_dir, &rec);
-    match &recording {
-        Ok(export) => tracing::info!("recording written: {}", export.text()),
-        Err(e) => {
-            tracing::error!(error = %e, "run.mcap not written");
-            report.recording_error = Some(e.to_string());
-        }
-    }
+    report.recording_error = outcome.recording_error.clone();
     std::fs::write(
         run_dir.join("summary.json"),
         serde_json::to_string_pretty(&report)?,
@@ -483,16 +484,16 @@ fn finish_run(
         run_dir.join("trajectory.png").display(),
         run_dir.join("logs").display()
     );
-    if let Ok(export) = &recording {
-        println!(
-            "  recording: {} ({} messages, {:.1} MB; open it in Foxglove)",
-            export.path.display(),
-            export.topics.iter().map(|t| t.messages).sum::<u64>(),
-            export.bytes as f64 / 1e6
-        );
-        for n in &export.notes {
-            println!("    note: {n}");
+    match (&outcome.recording, &outcome.recording_error) {
+        (Some(path), None) => {
+            let mb = std::fs::metadata(path).map_or(0.0, |m| m.len() as f64 / 1e6);
+            println!(
+                "  recording: {} ({mb:.1} MB, written while the run flew; open it in Foxglove)",
+                path.display()
+            );
         }
+        (Some(path), Some(e)) => println!("  recording: {} FAILED: {e}", path.display()),
+        (None, _) => {}
     }
     exit_with(report.exit_code(outcome.interrupted), host_set)
 }
@@ -652,6 +653,18 @@ fn hosts_spec(
     })
 }
 
+/// Where to watch a live run, for the first lines (empty without `recording.live`).
+fn live_line(cfg: &ipc_types::SwarmConfig) -> String {
+    if cfg.recording.live {
+        format!(
+            "\n  live: in Foxglove, Open connection > ws://{} (docs/recording.md)",
+            cfg.recording.live_address
+        )
+    } else {
+        String::new()
+    }
+}
+
 /// Followers that come back: `launch.restart_dead` and `launch.restart_delay_ms` from the
 /// command line.
 #[derive(Args)]
@@ -689,6 +702,54 @@ impl RestartArgs {
     }
 }
 
+/// What the recorder takes and serves: the `recording` keys from the command line.
+#[derive(Args)]
+struct RecordArgs {
+    /// Watch the run live in Foxglove ("Open connection", ws://localhost:8765): the
+    /// recorder serves it over the Foxglove WebSocket protocol at ADDR (default
+    /// `recording.live_address`, 127.0.0.1:8765); `recording.live`.
+    #[arg(long, value_name = "ADDR")]
+    live: Option<Option<String>>,
+    /// This follower publishes its reconstructions for the recording (repeatable; default
+    /// `recording.follower_images`, follower 0).
+    #[arg(long = "record-follower", value_name = "K")]
+    record_followers: Vec<usize>,
+}
+
+impl RecordArgs {
+    /// Their keys, as options over the configuration's layers.
+    fn apply(&self, layers: &mut ipc_types::config::Layers) -> Result<()> {
+        if let Some(addr) = &self.live {
+            layers.value(
+                "recording.live",
+                toml::Value::Boolean(true),
+                Origin::Option("--live".into()),
+            )?;
+            if let Some(a) = addr {
+                layers.value(
+                    "recording.live_address",
+                    toml::Value::String(a.clone()),
+                    Origin::Option(format!("--live {a}")),
+                )?;
+            }
+        }
+        if !self.record_followers.is_empty() {
+            let ids: Vec<String> = self.record_followers.iter().map(usize::to_string).collect();
+            layers.value(
+                "recording.follower_images",
+                toml::Value::Array(
+                    self.record_followers
+                        .iter()
+                        .map(|&k| toml::Value::Integer(k as i64))
+                        .collect(),
+                ),
+                Origin::Option(format!("--record-follower {}", ids.join(","))),
+            )?;
+        }
+        Ok(())
+    }
+}
+
 async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> {
     match cli.cmd {
         Cmd::Run {
@@ -712,6 +773,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             panic_follower,
             panic_at_tick,
             restart,
+            record,
             hosts,
         } => {
             let run_dir = run_dir.unwrap_or_else(|| {
@@ -746,6 +808,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
                 }
             }
             restart.apply(&mut layers)?;
+            record.apply(&mut layers)?;
             let mut spec = base_spec(
                 layers.finish()?,
                 bin_dir(&common)?,
@@ -757,7 +820,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             spec.seed = seed.unwrap_or(spec.seed);
             spec.max_ticks = max_ticks;
             spec.leader = !no_leader;
-            spec.record_images = true;
+            spec.record = true;
             if let Some(set) = host_set {
                 let h = hosts_spec(&hosts, set, &spec.bin_dir)?;
                 anyhow::ensure!(
@@ -788,16 +851,18 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
                 spec.panic = Some(KillPlan { tick, id });
             }
             let placement = spec.placement();
-            spec.announce = Some(format!(
-                "starting world, leader and {followers} followers (instance {}, logs in {}){}",
-                spec.instance.as_str(),
-                run_dir.join("logs").display(),
-                if placement.len() > 1 {
-                    format!("\n  {}", placement.join("\n  "))
-                } else {
-                    String::new()
-                }
-            ));
+            spec.announce = Some(
+                format!(
+                    "starting world, leader and {followers} followers (instance {}, logs in {}){}",
+                    spec.instance.as_str(),
+                    run_dir.join("logs").display(),
+                    if placement.len() > 1 {
+                        format!("\n  {}", placement.join("\n  "))
+                    } else {
+                        String::new()
+                    }
+                ) + &live_line(&spec.config),
+            );
             let outcome = supervisor::run(&spec).await?;
             finish_run(&spec, &outcome, host_set)
         }
@@ -806,6 +871,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             sets,
             bin_dir: bin,
             restart,
+            record,
         } => {
             let host = launch::host::HostConfig::load(&config)?;
             let run_dir = host.run_dir();
@@ -819,6 +885,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             };
             let mut layers = common.config.layers()?;
             restart.apply(&mut layers)?;
+            record.apply(&mut layers)?;
             let mut spec = base_spec(
                 layers.finish()?,
                 bin_dir(&common)?,
@@ -829,21 +896,27 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             spec.seed = host.seed.unwrap_or(spec.seed);
             spec.max_ticks = host.max_ticks;
             spec.leader = host.leader;
-            spec.record_images = true;
+            spec.record = true;
             spec.part = Some(
                 host.part(&spec.bin_dir)
                     .map_err(|e| anyhow::anyhow!("host file {}: {e}", config.display()))?,
             );
             let ids: Vec<String> = host.follower_ids.iter().map(|k| k.to_string()).collect();
-            spec.announce = Some(format!(
-                "host {}: {}followers [{}] of {} (instance {}, logs in {})",
-                host.name,
-                if host.world { "world, leader, " } else { "" },
-                ids.join(", "),
-                host.followers,
-                spec.instance.as_str(),
-                run_dir.join("logs").display()
-            ));
+            spec.announce = Some(
+                format!(
+                    "host {}: {}followers [{}] of {} (instance {}, logs in {})",
+                    host.name,
+                    if host.world { "world, leader, " } else { "" },
+                    ids.join(", "),
+                    host.followers,
+                    spec.instance.as_str(),
+                    run_dir.join("logs").display()
+                ) + &if host.world {
+                    live_line(&spec.config)
+                } else {
+                    String::new()
+                },
+            );
             let outcome = supervisor::run(&spec).await?;
             if host.world {
                 return finish_run(&spec, &outcome, None);
@@ -926,9 +999,9 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             Ok(())
         }
         Cmd::Export {
-            which: ExportCmd::Mcap { run_dir },
+            which: ExportCmd::Mcap { run_dir, out },
         } => {
-            let export = launch::recording::export_mcap(&run_dir)?;
+            let export = launch::recording::export_mcap(&run_dir, out.as_deref())?;
             println!("{}", export.text());
             Ok(())
         }

@@ -1181,6 +1181,8 @@ mod tests {
             host_returns: Vec::new(),
             restarts: Vec::new(),
             earlier_ends: vec![Vec::new(); n],
+            recording: None,
+            recording_error: None,
             placement: vec!["here: world, leader, 3 followers 0, 1, 2".into()],
         }
     }

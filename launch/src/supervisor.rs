@@ -65,9 +65,9 @@ pub struct SwarmSpec {
     pub progress: bool,
     /// Printed to stdout once every model has loaded, before the first process starts.
     pub announce: Option<String>,
-    /// Have the leader and follower 0 write the images they encoded and decoded to
-    /// `images/leader.bin` and `images/follower-0.bin` in the run directory.
-    pub record_images: bool,
+    /// Start the recorder (`run.mcap` while the run goes; live with `recording.live`)
+    /// where the world runs.
+    pub record: bool,
     /// Simulated hosts (issue 19); `None`: every process on this machine's shared memory,
     /// no tunnel.
     pub hosts: Option<HostsSpec>,
@@ -344,6 +344,10 @@ pub struct SwarmOutcome {
     /// By follower id: how each process that a restart replaced ended, in order (the last
     /// process's end is in `followers`).
     pub earlier_ends: Vec<Vec<ProcessEnd>>,
+    /// The recorder's `run.mcap`, if a recorder ran here.
+    pub recording: Option<PathBuf>,
+    /// Why the recorder failed, if it did (the run's result stands: the recording is a view).
+    pub recording_error: Option<String>,
     /// Where each process ran ([`SwarmSpec::placement`]).
     pub placement: Vec<String>,
 }
@@ -685,11 +689,6 @@ pub fn follower_summary_path(run_dir: &Path, k: usize) -> PathBuf {
     run_dir.join("followers").join(format!("follower-{k}.json"))
 }
 
-/// Where the process `name` (`leader`, `follower-<k>`) of a run writes its image log.
-pub fn image_log_path(run_dir: &Path, name: &str) -> PathBuf {
-    run_dir.join("images").join(format!("{name}.bin"))
-}
-
 /// Where a run's effective configuration is written: the one file its processes read.
 pub fn config_path(run_dir: &Path) -> PathBuf {
     run_dir.join("config.toml")
@@ -824,25 +823,29 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     }
     let mut tunnel_started = vec![std::time::Instant::now(); tunnels.len()];
     let mut tunnel_quick_exits = vec![0u32; tunnels.len()];
+    // The recorder before the world, so that it sees tick 0; beside the world, whose host
+    // has the run directory's logs.
+    let mut recorder = if spec.record && runs_world {
+        let mut a = common(&[]);
+        a.extend(["--run-dir".into(), spec.run_dir.display().to_string()]);
+        Some(spawn(spec, &logs, "recorder", "recorder", &a, Some(0))?)
+    } else {
+        None
+    };
     let mut world = if runs_world {
         Some(spawn(spec, &logs, "world", "world", &world_args, Some(0))?)
     } else {
         None
     };
-    let image_log = |name: &str| -> Vec<String> {
-        if spec.record_images {
-            vec![
-                "--record-images".into(),
-                image_log_path(&spec.run_dir, name).display().to_string(),
-            ]
-        } else {
-            Vec::new()
-        }
-    };
     let mut leader = if spec.leader && runs_world {
-        let mut a = common(&[]);
-        a.extend(image_log("leader"));
-        Some(spawn(spec, &logs, "leader", "leader", &a, Some(0))?)
+        Some(spawn(
+            spec,
+            &logs,
+            "leader",
+            "leader",
+            &common(&[]),
+            Some(0),
+        )?)
     } else {
         None
     };
@@ -851,8 +854,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         path: summaries.display().to_string(),
         source,
     })?;
-    // A restarted follower neither records images (its log would replace the first
-    // process's) nor repeats the first one's planned panic.
+    // A restarted follower does not repeat the first one's planned panic.
     let follower_args = |k: usize, first: bool| -> Vec<String> {
         let mut a = common(&[]);
         a.extend([
@@ -863,11 +865,6 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
                 .display()
                 .to_string(),
         ]);
-        if k == 0 && first {
-            // One follower's reconstructions show what the channel did; all of them would
-            // multiply the disk traffic without showing more.
-            a.extend(image_log("follower-0"));
-        }
         if let Some(p) = spec.panic.filter(|p| p.id == k && first) {
             a.extend(["--fault-panic-at-tick".into(), p.tick.to_string()]);
         }
@@ -1205,6 +1202,11 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         lockstep_started,
         &mut failures,
     );
+    // The recorder after everyone else: their last log lines are in the recording.
+    let recording_error = match recorder.as_mut() {
+        Some(r) => stop_recorder(r).await,
+        None => None,
+    };
     for t in tunnels.iter_mut().chain(links.iter_mut()) {
         t.signal(Signal::SIGTERM, LauncherSignal::Interrupt);
         let _ = tokio::time::timeout(GRACE, t.child.wait()).await;
@@ -1246,8 +1248,45 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         host_returns,
         restarts: restarted,
         earlier_ends,
+        recording: recorder
+            .is_some()
+            .then(|| spec.run_dir.join(crate::recording::MCAP_FILE)),
+        recording_error,
         placement: spec.placement(),
     })
+}
+
+/// Stops the recorder (SIGTERM: it finishes `run.mcap`), SIGKILL after the grace period;
+/// its error line if it failed.
+async fn stop_recorder(r: &mut Proc) -> Option<String> {
+    r.poll(0);
+    let ran_to_the_end = r.running();
+    r.signal(Signal::SIGTERM, LauncherSignal::Interrupt);
+    let status = match tokio::time::timeout(GRACE, r.child.wait()).await {
+        Ok(Ok(s)) => Some(s),
+        _ => {
+            warn!("the recorder did not stop within the grace period: SIGKILL");
+            let _ = r.child.kill().await;
+            r.child.wait().await.ok()
+        }
+    };
+    let ok = status.is_some_and(|s| s.success());
+    if ok {
+        return None;
+    }
+    let why = last_error_line(&r.log).unwrap_or_else(|| {
+        format!(
+            "the recorder {} ({})",
+            if ran_to_the_end {
+                "failed to stop"
+            } else {
+                "ended during the run"
+            },
+            r.log.display()
+        )
+    });
+    warn!(error = %why, "the recording failed");
+    Some(why)
 }
 
 /// Appends the failure of every process that has ended and is not yet listed.

@@ -1,11 +1,11 @@
 //! The leader process: watch ground truth, photograph the arena, extract the semantic
-//! image, encode and broadcast it every `broadcast.every_ticks` ticks; optionally append
-//! each semantic image it encoded to an image log (`--record-images`).
+//! image, encode and broadcast it every `broadcast.every_ticks` ticks, and publish each
+//! semantic image it encoded on `leader/image` for the recorder.
 
 use crate::preprocess::semantic_image;
 use crate::render::{AerialCamera, Disc};
 use crate::scheme::{encoder, BroadcastScheme};
-use ipc_types::image_log::{ImageLogError, ImageLogWriter, ImageRecord, LinkSide};
+use ipc_types::image_frame::{ImageFrame, LinkSide};
 use ipc_types::rejections::Rejections;
 use ipc_types::services::{StateWatch, WatchError};
 use ipc_types::stamp::now_ns;
@@ -34,9 +34,6 @@ pub enum LeaderError {
         scheme: &'static str,
         source: crate::scheme::SchemeError,
     },
-    /// The image log asked for cannot be created.
-    #[error(transparent)]
-    ImageLog(#[from] ImageLogError),
 }
 
 /// What the leader did.
@@ -56,8 +53,8 @@ pub struct LeaderSummary {
     pub rejected_state_kinds: String,
     /// Frames the encoder failed on (skipped).
     pub failed_frames: u64,
-    /// Semantic images appended to the image log.
-    pub recorded_images: u64,
+    /// Semantic images published on `leader/image`.
+    pub published_images: u64,
 }
 
 /// The camera over the configured arena.
@@ -88,12 +85,11 @@ pub fn scene(cfg: &SwarmConfig, s: &WorldState) -> (Vec<Disc>, Vec<Disc>) {
 }
 
 /// Runs the leader until the world says the episode is done, the world goes silent, or
-/// `stop` is raised. With `record_images`, each semantic image it encodes is appended to
-/// that image log; a write failure there is logged and ends the recording, not the leader.
+/// `stop` is raised. Each semantic image it encodes goes out on `leader/image` too, for the
+/// recorder.
 pub fn run(
     cfg: &SwarmConfig,
     instance: &Instance,
-    record_images: Option<&Path>,
     stop: &AtomicBool,
 ) -> Result<LeaderSummary, LeaderError> {
     let scheme_id = SchemeId::from_name(&cfg.broadcast.scheme).unwrap_or(SchemeId::Raw);
@@ -105,7 +101,6 @@ pub fn run(
                 source,
             }
         })?;
-    let mut image_log = record_images.map(ImageLogWriter::create).transpose()?;
     let node = SwarmNode::create(instance, "leader")?;
     let mut states = StateWatch::new(
         node.world_state_inbox()?,
@@ -113,6 +108,7 @@ pub fn run(
         Duration::from_millis(cfg.lockstep.world_timeout_ms),
     );
     let frames = node.frame_outbox()?;
+    let images = node.leader_image_outbox()?;
     let cam = camera(cfg);
     info!(
         instance = instance.as_str(),
@@ -172,18 +168,15 @@ pub fn run(
             reserved: 0,
         };
         frames.send(header, &bytes)?;
-        if let Some(log) = image_log.as_mut() {
-            let record = ImageRecord::from_gray(
-                header.tick,
-                header.frame_id,
-                header.stamp_ns,
-                LinkSide::Leader,
-                &sem,
-            );
-            if let Err(e) = log.append(&record) {
-                warn!(error = %e, "image log failed; recording stops");
-                image_log = None;
-            }
+        if let Some(image) = ImageFrame::from_gray(
+            header.tick,
+            header.frame_id,
+            header.stamp_ns,
+            LinkSide::Leader,
+            &sem,
+        ) {
+            images.send(image)?;
+            summary.published_images += 1;
         }
         summary.frames += 1;
         summary.frame_bytes = bytes.len();
@@ -193,7 +186,6 @@ pub fn run(
         }
     }
     summary.mean_frame_us = frame_time.as_secs_f64() * 1e6 / summary.frames.max(1) as f64;
-    summary.recorded_images = image_log.map_or(0, |log| log.records());
     summary.rejected_states = bad_states.total();
     summary.rejected_state_kinds = bad_states.by_kind();
     Ok(summary)

@@ -33,7 +33,7 @@ pub fn bin_dir() -> PathBuf {
         .and_then(|d| d.parent())
         .expect("target/<profile>/deps/<test>")
         .to_path_buf();
-    for b in ["world", "leader", "follower", "swarm"] {
+    for b in ["world", "leader", "follower", "recorder", "swarm"] {
         assert!(
             dir.join(b).is_file(),
             "{} is missing: run `cargo build --workspace --bins` before the tests",

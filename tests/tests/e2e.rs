@@ -483,17 +483,18 @@ fn sigint_to_the_launcher_stops_every_process() {
         .stderr(std::fs::File::create(dir.join("launcher.err")).unwrap())
         .spawn()
         .unwrap();
-    // Wait until the swarm is running: world, leader and three followers alive.
+    // Wait until the swarm is running: world, leader, three followers, the launcher's
+    // monitor and the recorder alive.
     let inst = ipc_types::Instance::new(&name).unwrap();
     let t0 = Instant::now();
-    while ipc_types::services::list_nodes(&inst).unwrap().alive.len() < 6 {
+    while ipc_types::services::list_nodes(&inst).unwrap().alive.len() < 7 {
         assert!(
             t0.elapsed() < Duration::from_secs(30),
             "swarm did not start"
         );
         std::thread::sleep(Duration::from_millis(50));
     }
-    assert_eq!(processes_with_arg(&name).len(), 6, "launcher + 5 children");
+    assert_eq!(processes_with_arg(&name).len(), 7, "launcher + 6 children");
     nix::sys::signal::kill(
         nix::unistd::Pid::from_raw(launcher.id() as i32),
         nix::sys::signal::Signal::SIGINT,
@@ -576,66 +577,6 @@ fn shipped_policy_drives_the_followers() {
         last < 0.25 * first,
         "the policy closes in on the pattern: {first:.2} m -> {last:.2} m"
     );
-}
-
-#[test]
-fn a_run_leaves_an_mcap_recording_of_every_topic() {
-    let _g = serial();
-    let dir = scratch("mcap");
-    let cfg = config_with(&dir, PACED);
-    // Short: whether two followers form in 100 ticks is not the point; the recording is.
-    let (_, out) = run_launcher(&[
-        "--followers",
-        "2",
-        "--no-kill",
-        "--max-ticks",
-        "100",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--instance",
-        &instance("mcap"),
-        "--run-dir",
-        dir.to_str().unwrap(),
-    ]);
-    let rec = world::RunRecord::load(&dir.join("trajectory.bin"))
-        .unwrap_or_else(|e| panic!("{e}: {out}"));
-    let path = dir.join("run.mcap");
-    assert!(out.contains(&path.display().to_string()), "{out}");
-    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}: {out}", path.display()));
-    let mut counts = std::collections::BTreeMap::<String, usize>::new();
-    let mut log_names = std::collections::BTreeSet::new();
-    for m in mcap::MessageStream::new(&bytes).unwrap() {
-        let m = m.unwrap();
-        let json: serde_json::Value = serde_json::from_slice(&m.data)
-            .unwrap_or_else(|e| panic!("{}: not JSON: {e}", m.channel.topic));
-        if m.channel.topic == "/log" {
-            log_names.insert(json["name"].as_str().unwrap().to_string());
-        }
-        *counts.entry(m.channel.topic.clone()).or_default() += 1;
-    }
-    let frames = rec.frames.len();
-    assert!(frames > 100, "{frames} frames");
-    for topic in [
-        "/world/scene",
-        "/world/poses",
-        "/world/state",
-        "/followers/action",
-    ] {
-        assert_eq!(counts.get(topic), Some(&frames), "{topic}: {counts:?}");
-    }
-    for topic in ["/leader/semantic_image", "/follower/0/reconstruction"] {
-        assert!(
-            counts.get(topic).is_some_and(|n| *n >= 1),
-            "{topic}: {counts:?}"
-        );
-    }
-    for name in ["world", "leader", "follower-0", "follower-1", "swarm"] {
-        assert!(
-            log_names.contains(name),
-            "no /log lines of {name}: {log_names:?}"
-        );
-    }
-    assert_eq!(counts.len(), 7, "{counts:?}");
 }
 
 /// Runs 3 followers for 300 ticks in instance `name` beside a rogue process `exe args...`

@@ -672,7 +672,7 @@ fn a_tunnel_that_cannot_start_ends_the_run_and_the_launcher_exits() {
     let dir = scratch("hosts-bad-tunnel");
     let bins = dir.join("bin");
     std::fs::create_dir_all(&bins).unwrap();
-    for b in ["world", "leader", "follower"] {
+    for b in ["world", "leader", "follower", "recorder"] {
         let link = bins.join(b);
         let _ = std::fs::remove_file(&link);
         std::os::unix::fs::symlink(bin_dir().join(b), &link).unwrap();

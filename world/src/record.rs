@@ -1,5 +1,5 @@
 //! The recorded run: what the world writes at exit (bincode) and the launcher reads to make
-//! the summary, `trajectory.png` and `run.mcap`.
+//! the summary and `trajectory.png` (and `swarm export mcap` a recording).
 
 use crate::scenario::Scenario;
 use crate::sim::SimStats;

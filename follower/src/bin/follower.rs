@@ -26,10 +26,6 @@ struct Cli {
     /// SNR in dB (default: channel.snr_db).
     #[arg(long, allow_negative_numbers = true)]
     snr_db: Option<f64>,
-    /// Append each reconstruction this follower decodes to this image log
-    /// (`ipc_types::image_log`).
-    #[arg(long)]
-    record_images: Option<PathBuf>,
     /// Write the exit summary (counts and CPU per tick by stage) to this JSON file.
     #[arg(long)]
     summary_json: Option<PathBuf>,
@@ -60,7 +56,6 @@ fn run() -> Result<()> {
         anyhow::ensure!(snr.is_finite(), "--snr-db must be finite, got {snr}");
         args.snr_db = snr;
     }
-    args.record_images = cli.record_images;
     args.panic_at_tick = cli.fault_panic_at_tick;
     let stop = ipc_types::process::termination_flag();
     // The whole loop runs on the pool's one thread: the models' parallel kernels then run
@@ -93,7 +88,7 @@ fn run() -> Result<()> {
                     s.safety_correction_sum / s.safety_changed.max(1) as f64
                 ),
                 safety_max_correction = format!("{:.3}", s.safety_correction_max),
-                recorded_images = s.recorded_images,
+                published_images = s.published_images,
                 peer_messages_sent = s.peer_messages_sent,
                 peer_messages_used = %s
                     .peer_messages_used

@@ -2,17 +2,12 @@
 
 use anyhow::Result;
 use clap::Parser;
-use std::path::PathBuf;
 
 #[derive(Parser)]
 #[command(about = "The SemanticBC-DecAF leader: aerial camera and semantic broadcast")]
 struct Cli {
     #[command(flatten)]
     process: ipc_types::process::ProcessArgs,
-    /// Append each semantic image the leader encodes to this image log
-    /// (`ipc_types::image_log`).
-    #[arg(long)]
-    record_images: Option<PathBuf>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -26,9 +21,7 @@ fn run() -> Result<()> {
     nn::set_threads(1)?;
     let stop = ipc_types::process::termination_flag();
     // On the pool's one thread, so the encoder's kernels run inline (see the follower).
-    match nn::install(|| {
-        leader::broadcaster::run(&cfg, &instance, cli.record_images.as_deref(), &stop)
-    }) {
+    match nn::install(|| leader::broadcaster::run(&cfg, &instance, &stop)) {
         Ok(s) => {
             tracing::info!(
                 frames = s.frames,
@@ -38,7 +31,7 @@ fn run() -> Result<()> {
                 rejected_states = s.rejected_states,
                 rejected_state_kinds = %s.rejected_state_kinds,
                 failed_frames = s.failed_frames,
-                recorded_images = s.recorded_images,
+                published_images = s.published_images,
                 "leader summary"
             );
             Ok(())
