@@ -1,12 +1,14 @@
 //! Bad input on the bus: random and adversarial bytes and headers at every validation and
 //! decode path of the wire types (world state, follower action, broadcast header, semantic
-//! frame). Nothing may panic; every rejection names its problem; and each validator accepts
+//! frame, image frame). Nothing may panic; every rejection names its problem; and each validator accepts
 //! exactly what an independent statement of the rules accepts.
 
 use ipc_types::broadcast::{
     unpack_bits, FrameError, SemanticFrame, SemanticFrameError, MAX_LEVEL_BITS,
 };
+use ipc_types::image_frame::{ImageFrame, IMAGE_PIXELS};
 use ipc_types::rejections::RejectionKind;
+use ipc_types::IMAGE_SIDE;
 use ipc_types::{
     BroadcastHeader, FollowerAction, SchemeId, WorldState, FORMAT_VERSION, MAX_BROADCAST_BYTES,
     MAX_FOLLOWERS, MAX_OBSTACLES,
@@ -84,6 +86,22 @@ fn action_from_bytes(bytes: &[u8]) -> FollowerAction {
     };
     assert!(f.0.is_empty(), "every byte of the action read");
     a
+}
+
+fn image_from_bytes(bytes: &[u8]) -> ImageFrame {
+    let mut f = Fields(bytes);
+    let img = ImageFrame {
+        format_version: f.u32(),
+        side: f.u32(),
+        follower_id: f.u32(),
+        width: f.u32(),
+        tick: f.u64(),
+        frame_id: f.u64(),
+        stamp_ns: f.u64(),
+        pixels: f.take(),
+    };
+    assert!(f.0.is_empty(), "every byte of the image read");
+    img
 }
 
 fn header_from_bytes(bytes: &[u8]) -> BroadcastHeader {
@@ -257,6 +275,8 @@ fn names_its_problem(kind: &str, message: &str) -> bool {
         "semantic too short" => "too short",
         "semantic too long" => "too long",
         "semantic bits" => "bits per value",
+        "side" => "not the leader",
+        "width" => "pixels wide",
         _ => return false,
     };
     message.contains(needle)
@@ -264,6 +284,38 @@ fn names_its_problem(kind: &str, message: &str) -> bool {
 
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(2048))]
+
+    /// An image frame from random bytes (its header fields drawn near the limits) is
+    /// accepted exactly when the rules say, and a valid one's pixels are in bounds.
+    #[test]
+    fn image_frames_with_any_header_are_checked(
+        mut bytes in proptest::collection::vec(any::<u8>(), 40 + IMAGE_PIXELS),
+        version in prop_oneof![Just(FORMAT_VERSION), any::<u32>()],
+        side in prop_oneof![0u32..3, any::<u32>()],
+        id in prop_oneof![0u32..70, any::<u32>()],
+        width in prop_oneof![0u32..70, any::<u32>()],
+    ) {
+        bytes[..4].copy_from_slice(&version.to_le_bytes());
+        bytes[4..8].copy_from_slice(&side.to_le_bytes());
+        bytes[8..12].copy_from_slice(&id.to_le_bytes());
+        bytes[12..16].copy_from_slice(&width.to_le_bytes());
+        let img = image_from_bytes(&bytes);
+        let valid = version == FORMAT_VERSION
+            && side <= 1
+            && (id as usize) < MAX_FOLLOWERS
+            && width >= 1
+            && width as usize <= IMAGE_SIDE;
+        match img.validate() {
+            Ok(()) => {
+                prop_assert!(valid);
+                prop_assert_eq!(img.image().len(), (width * width) as usize);
+            }
+            Err(e) => {
+                prop_assert!(!valid);
+                prop_assert!(names_its_problem(e.kind(), &e.to_string()), "{}", e);
+            }
+        }
+    }
 
     #[test]
     fn random_bytes_as_a_world_state_never_panic(bytes in proptest::collection::vec(any::<u8>(), STATE_BYTES)) {

@@ -707,7 +707,9 @@ impl RestartArgs {
 struct RecordArgs {
     /// Watch the run live in Foxglove ("Open connection", ws://localhost:8765): the
     /// recorder serves it over the Foxglove WebSocket protocol at ADDR (default
-    /// `recording.live_address`, 127.0.0.1:8765); `recording.live`.
+    /// `recording.live_address`, 127.0.0.1:8765); `recording.live`. Unless a file or
+    /// --set paces the world, it then flies at real time (`lockstep.pace_hz` = 1 /
+    /// `physics.dt`), so there is something to watch.
     #[arg(long, value_name = "ADDR")]
     live: Option<Option<String>>,
     /// This follower publishes its reconstructions for the recording (repeatable; default
@@ -730,6 +732,14 @@ impl RecordArgs {
                     "recording.live_address",
                     toml::Value::String(a.clone()),
                     Origin::Option(format!("--live {a}")),
+                )?;
+            }
+            let probe = layers.clone().finish()?;
+            if probe.origin("lockstep.pace_hz") == Some(&Origin::Default) {
+                layers.value(
+                    "lockstep.pace_hz",
+                    toml::Value::Float(1.0 / probe.physics.dt),
+                    Origin::Option("--live (real time: 1 / physics.dt)".into()),
                 )?;
             }
         }

@@ -62,12 +62,22 @@ const LOG_POLL: Duration = Duration::from_millis(100);
 /// How long one wait for the next state lasts.
 const WAIT: Duration = Duration::from_millis(20);
 
+/// What the recorder wrote, and what it lost.
+#[derive(Debug, Clone)]
+pub struct Recorded {
+    /// The file and its messages per topic.
+    pub file: McapExport,
+    /// Ticks whose state was overwritten in the recorder's subscriber buffer before it read
+    /// them (it fell more than 8 states behind); every other tick is in the file once.
+    pub missed_states: u64,
+}
+
 /// Records until SIGTERM (`stop`) or the end of the run; returns what it wrote.
 pub fn run(
     cfg: &SwarmConfig,
     args: &RecorderArgs,
     stop: &AtomicBool,
-) -> Result<McapExport, RecorderError> {
+) -> Result<Recorded, RecorderError> {
     let path = args.run_dir.join(MCAP_FILE);
     let mcap_error = |source| RecorderError::Mcap {
         path: path.display().to_string(),
@@ -112,6 +122,7 @@ pub fn run(
     let started = Instant::now();
     let mut last_state: Option<Instant> = None;
     let mut done = false;
+    let mut missed_states = 0u64;
     let flush_every = Duration::from_millis(cfg.recording.flush_ms);
     let silence = Duration::from_millis(cfg.lockstep.world_timeout_ms);
     let startup = Duration::from_millis(cfg.lockstep.startup_timeout_ms);
@@ -127,6 +138,11 @@ pub fn run(
             // The heartbeat re-publishes a tick: once in the recording.
             if last_tick == Some(s.tick) && !s.is_done() {
                 continue;
+            }
+            // A recorder that fell more than a subscriber buffer behind (a loaded machine)
+            // lost the oldest states: counted, never waited for.
+            if let Some(p) = last_tick {
+                missed_states += s.tick.saturating_sub(p + 1);
             }
             last_tick = Some(s.tick);
             channels.tick(&Snapshot::of_state(&s), now_ns());
@@ -188,11 +204,20 @@ pub fn run(
     if bad.total() > 0 {
         info!(by_kind = %bad.by_kind(), "refused bus messages");
     }
+    if missed_states > 0 {
+        warn!(
+            missed_states,
+            "world states overwritten before the recorder read them (it fell behind)"
+        );
+    }
     let bytes = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
-    Ok(McapExport {
-        path,
-        bytes,
-        topics,
-        notes: Vec::new(),
+    Ok(Recorded {
+        file: McapExport {
+            path,
+            bytes,
+            topics,
+            notes: Vec::new(),
+        },
+        missed_states,
     })
 }

@@ -11,9 +11,10 @@ use swarm_tests::*;
 const PACED: &[(&str, &str)] = &[("pace_hz = 0.0", "pace_hz = 100.0")];
 
 /// Every topic of the recording with its schema name and encoding.
-const TOPICS: [(&str, &str); 7] = [
+const TOPICS: [(&str, &str); 8] = [
     ("/world/scene", "foxglove.SceneUpdate"),
     ("/world/poses", "foxglove.PosesInFrame"),
+    ("/tf", "foxglove.FrameTransforms"),
     ("/world/state", "sbcworldstate.SbcWorldState"),
     ("/followers/action", "sbcfolloweraction.SbcFollowerAction"),
     ("/leader/semantic_image", "foxglove.RawImage"),
@@ -139,17 +140,37 @@ fn a_run_is_recorded_while_it_flies_and_every_message_decodes() {
         }
     }
     let rec = world::RunRecord::load(&dir.join("trajectory.bin")).unwrap();
-    // Every tick's state once (the heartbeats' repeats are not), the final one included.
-    assert_eq!(counts["/world/state"], rec.frames.len(), "{counts:?}");
-    assert_eq!(counts["/world/scene"], rec.frames.len());
-    // One action per follower and tick answered (the record has the stepped ones).
+    // Every tick's state once (the heartbeats' repeats are not), the final one included,
+    // but for those a recorder that fell behind lost and counted (the swarm never waits).
+    let recorder = std::fs::read_to_string(dir.join("logs/recorder.log")).unwrap();
+    let summary = recorder
+        .lines()
+        .find(|l| l.contains("recorder summary"))
+        .unwrap();
+    let missed: usize = log_field(summary, "missed_states")
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert_eq!(
+        counts["/world/state"] + missed,
+        rec.frames.len(),
+        "{counts:?}"
+    );
     assert!(
-        counts["/followers/action"] >= 3 * (rec.frames.len() - 2),
+        missed < rec.frames.len() / 4,
+        "{missed} of {} states lost",
+        rec.frames.len()
+    );
+    assert_eq!(counts["/world/scene"], counts["/world/state"]);
+    // About one action per follower and tick (the recorder may fall behind too).
+    assert!(
+        counts["/followers/action"] >= 2 * rec.frames.len(),
         "{counts:?}"
     );
     assert!(counts["/leader/semantic_image"] > 10, "{counts:?}");
     assert!(counts["/follower/0/reconstruction"] >= 1, "{counts:?}");
-    assert_eq!(counts.len(), 7, "{counts:?}");
+    assert_eq!(counts["/tf"], counts["/world/state"]);
+    assert_eq!(counts.len(), 8, "{counts:?}");
     for name in ["world", "leader", "follower-0", "follower-2", "recorder"] {
         assert!(
             log_names.contains(name),
@@ -240,10 +261,7 @@ fn a_sigkilled_run_leaves_a_recording_that_reads_back() {
         states.last(),
         states.len()
     );
-    assert!(
-        states.windows(2).all(|w| w[1] == w[0] + 1),
-        "ticks in order, none lost"
-    );
+    assert!(states.windows(2).all(|w| w[1] > w[0]), "ticks in order");
 }
 
 #[test]

@@ -44,12 +44,14 @@ fn run() -> Result<()> {
         live,
     };
     let stop = ipc_types::process::termination_flag();
-    let written = launch::recorder::run(&cfg, &args, &stop)?;
+    let recorded = launch::recorder::run(&cfg, &args, &stop)?;
+    let written = &recorded.file;
     tracing::info!(
         file = %written.path.display(),
         bytes = written.bytes,
         messages = written.topics.iter().map(|t| t.2).sum::<u64>(),
         topics = written.topics.len(),
+        missed_states = recorded.missed_states,
         "recorder summary"
     );
     Ok(())

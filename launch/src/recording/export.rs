@@ -262,8 +262,8 @@ mod tests {
             .unwrap()
             .map(|m| m.unwrap().log_time)
             .collect();
-        // Scene, poses and state per frame, the actions, the log line.
-        assert_eq!(times.len(), 4 * 3 + 10 + 1);
+        // Scene, poses, transform and state per frame, the actions, the log line.
+        assert_eq!(times.len(), 4 * 4 + 10 + 1);
         assert!(times.windows(2).all(|w| w[0] <= w[1]));
         assert!(!dir.join("export.mcap.part").exists());
         std::fs::remove_dir_all(&dir).unwrap();

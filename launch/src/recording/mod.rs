@@ -20,9 +20,9 @@ use world::physics::Obstacle;
 
 pub use export::{export_mcap, McapExport, RecordingError};
 use foxglove::messages::{
-    Color, CubePrimitive, CylinderPrimitive, KeyValuePair, Log, Pose, PosesInFrame, Quaternion,
-    RawImage, SceneEntity, SceneEntityDeletion, SceneUpdate, SpherePrimitive, TextPrimitive,
-    Timestamp, Vector3,
+    Color, CubePrimitive, CylinderPrimitive, FrameTransform, FrameTransforms, KeyValuePair, Log,
+    Pose, PosesInFrame, Quaternion, RawImage, SceneEntity, SceneEntityDeletion, SceneUpdate,
+    SpherePrimitive, TextPrimitive, Timestamp, Vector3,
 };
 use foxglove::{Channel, Context, PartialMetadata};
 
@@ -41,6 +41,9 @@ pub const TOPIC_ACTIONS: &str = "/followers/action";
 pub const TOPIC_LEADER_IMAGE: &str = "/leader/semantic_image";
 /// Every process's log lines (`foxglove.Log`).
 pub const TOPIC_LOG: &str = "/log";
+/// Where the leader's camera is in the world frame (`foxglove.FrameTransforms`, per tick:
+/// a client that connects late gets it at once).
+pub const TOPIC_TF: &str = "/tf";
 
 /// The schema names of our two messages.
 pub const SCHEMA_STATE: &str = "sbcworldstate.SbcWorldState";
@@ -55,6 +58,9 @@ pub fn follower_image_topic(k: u32) -> String {
 const WORLD_FRAME: &str = "world";
 /// The frame of the image topics: the leader's downward camera.
 const CAMERA_FRAME: &str = "leader_camera";
+/// Where the 3-D view draws the leader's camera, looking straight down at the arena's centre
+/// (m; the world is flat and the camera's footprint is the arena, so this is for the eye).
+const CAMERA_ALTITUDE: f64 = 8.0;
 /// Height of an obstacle's cylinder (m): the world is flat; this makes it visible in 3-D.
 const OBSTACLE_HEIGHT: f64 = 0.4;
 /// Side of a pattern slot's marker (m).
@@ -270,6 +276,25 @@ pub fn scene_update(cfg: &SwarmConfig, s: &Snapshot) -> SceneUpdate {
     }
 }
 
+/// The leader's camera frame in the world: above the arena's centre, looking down (z of
+/// the camera along -z of the world: half a turn about x).
+pub fn camera_transform(s: &Snapshot) -> FrameTransforms {
+    FrameTransforms {
+        transforms: vec![FrameTransform {
+            timestamp: timestamp(s.stamp_ns),
+            parent_frame_id: WORLD_FRAME.into(),
+            child_frame_id: CAMERA_FRAME.into(),
+            translation: v3(0.0, 0.0, CAMERA_ALTITUDE),
+            rotation: Some(Quaternion {
+                x: 1.0,
+                y: 0.0,
+                z: 0.0,
+                w: 0.0,
+            }),
+        }],
+    }
+}
+
 /// Every follower's position on the ground plane (dead ones where they died).
 pub fn poses(s: &Snapshot) -> PosesInFrame {
     PosesInFrame {
@@ -348,6 +373,7 @@ pub struct Channels {
     cfg: SwarmConfig,
     scene: Channel<SceneUpdate>,
     poses: Channel<PosesInFrame>,
+    tf: Channel<FrameTransforms>,
     state: Channel<SbcWorldState>,
     actions: Channel<SbcFollowerAction>,
     leader_image: Channel<RawImage>,
@@ -364,6 +390,7 @@ impl Channels {
             cfg: cfg.clone(),
             scene: ctx.channel_builder(TOPIC_SCENE).build(),
             poses: ctx.channel_builder(TOPIC_POSES).build(),
+            tf: ctx.channel_builder(TOPIC_TF).build(),
             state: ctx.channel_builder(TOPIC_STATE).build(),
             actions: ctx.channel_builder(TOPIC_ACTIONS).build(),
             leader_image: ctx.channel_builder(TOPIC_LEADER_IMAGE).build(),
@@ -380,14 +407,16 @@ impl Channels {
             .1 += 1;
     }
 
-    /// Scene, poses and state of one tick, logged at `log_time` (ns since the epoch).
+    /// Scene, poses, the camera's transform and state of one tick, logged at `log_time` (ns since the epoch).
     pub fn tick(&mut self, s: &Snapshot, log_time: u64) {
         let at = PartialMetadata::with_log_time(log_time);
         self.scene.log_with_meta(&scene_update(&self.cfg, s), at);
         self.poses.log_with_meta(&poses(s), at);
+        self.tf.log_with_meta(&camera_transform(s), at);
         self.state.log_with_meta(&world_state(&self.cfg, s), at);
         self.count(TOPIC_SCENE, "foxglove.SceneUpdate");
         self.count(TOPIC_POSES, "foxglove.PosesInFrame");
+        self.count(TOPIC_TF, "foxglove.FrameTransforms");
         self.count(TOPIC_STATE, SCHEMA_STATE);
     }
 
