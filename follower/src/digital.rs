@@ -10,10 +10,10 @@
 //! Only the frame's preamble, which does not cross the channel, can make it malformed.
 
 use crate::channel::Channel;
-use crate::scheme::{DecodeError, Decoded, ReceiveScheme, Received};
+use crate::receive::{DecodeError, Decoded, ReceiveScheme, Received};
 use image_webp::WebPDecoder;
 use ipc_types::config::SwarmConfig;
-use ipc_types::digital::{unpack_bitstream, ChainId, DigitalFrame, ObstacleList};
+use ipc_types::digital::{unpack_bitstream, DigitalFrame, ObstacleList};
 use ipc_types::{GrayImage, SchemeId, IMAGE_SIDE};
 use phy::{Budget, FrameCodec, Pair, PhyError};
 use std::io::Cursor;
@@ -116,7 +116,7 @@ impl DigitalReceiver {
             DigitalFrame::from_bytes(payload).map_err(|e| DecodeError::Malformed(e.to_string()))?;
         let c = &frame.chain;
         let pair = self.codec.pair();
-        if *c != ChainId::of(&self.codec) || frame.coded.len() != self.codec.coded_bits() {
+        if *c != self.codec.chain_id() || frame.coded.len() != self.codec.coded_bits() {
             return Err(DecodeError::Malformed(format!(
                 "frame of the chain {c:?} with {} coded bits; this follower decodes {} in {} \
                  ({} coded bits)",
@@ -206,7 +206,7 @@ mod tests {
         };
         let bits = list.to_bits(IMAGE_SIDE, rx.codec().payload_bits());
         let frame = DigitalFrame {
-            chain: ChainId::of(rx.codec()),
+            chain: rx.codec().chain_id(),
             coded: rx.codec().encode_bits(&bits).unwrap(),
         }
         .to_bytes();
@@ -252,7 +252,7 @@ mod tests {
         let garbage: Vec<u8> = (0..30).map(|i| (i * 91 % 256) as u8).collect();
         let bits = pack_bitstream(&garbage, rx.codec().payload_bits()).unwrap();
         let frame = DigitalFrame {
-            chain: ChainId::of(rx.codec()),
+            chain: rx.codec().chain_id(),
             coded: rx.codec().encode_bits(&bits).unwrap(),
         }
         .to_bytes();

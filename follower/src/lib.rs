@@ -9,6 +9,8 @@
 //! - [`scheme`]: the receive side of each broadcast scheme (`raw`; `semantic` around
 //!   [`codec`]'s decoder; `digital`, `digital-list` around [`digital`]).
 //! - [`digital`]: the digital chain's receiver (QAM, LDPC, CRC through `phy`; WebP).
+//! - [`receive`]: what every receiver is and yields ([`receive::ReceiveScheme`]), shared by
+//!   `scheme` and `digital` without either depending on the other's module.
 //! - [`extract`]: connected components -> obstacle positions (the classical baseline).
 //! - [`controller`]: the classical formation + obstacle-avoidance controller.
 //! - [`observation`]: the formation policy's input vector.
@@ -35,6 +37,7 @@ pub mod masia;
 pub mod observation;
 pub mod peers;
 pub mod policy;
+pub mod receive;
 pub mod route;
 pub mod safety;
 pub mod scheme;

@@ -69,7 +69,7 @@ fn digital_frame(scheme: SchemeId, seed: u64) -> Vec<u8> {
     let rx = follower::digital::DigitalReceiver::from_config(&config(), scheme).unwrap();
     let codec = rx.codec();
     DigitalFrame {
-        chain: ipc_types::digital::ChainId::of(codec),
+        chain: codec.chain_id(),
         coded: (0..codec.coded_bits())
             .map(|k| (seed.rotate_left(k as u32 % 64) & 1) as u8)
             .collect(),

@@ -7,7 +7,8 @@
 //!   (bits per QAM symbol, code rate, budget) and the number of coded bits, then the
 //!   rate-matched coded bits packed most significant bit first. These are the bits the
 //!   leader's transmitter puts on the air; each follower maps them to QAM symbols, passes
-//!   them through its own channel and decodes (`phy::FrameCodec`).
+//!   them through its own channel and decodes (`phy::FrameCodec`; this crate does not depend
+//!   on the physical layer: `phy` names its chains as [`ChainId`]).
 //! - The information bits inside the chain (bits as `u8` 0/1, as `phy` takes them), of
 //!   exactly the chain's payload length: [`pack_bitstream`] (a 16-bit byte count, then the
 //!   image codec's bytes, then zeros) or [`ObstacleList`] (a 5-bit count, then per obstacle
@@ -39,17 +40,20 @@ pub struct ChainId {
 }
 
 impl ChainId {
-    /// The chain `codec` runs, as the wire names it (the leader writes it into each frame,
-    /// each follower checks it against its own codec).
-    pub fn of(codec: &phy::FrameCodec) -> Self {
-        let (num, den) = codec.pair().rate.fraction();
-        let (budget_kind, budget) = match codec.budget() {
-            phy::Budget::ChannelUses(u) => (BudgetKind::ChannelUses, u),
-            phy::Budget::PaperCodewords(c) => (BudgetKind::Codewords, c),
-        };
+    /// The chain of `bits_per_symbol`, code rate `rate` (numerator, denominator) and
+    /// `budget` of `budget_kind`, as the wire holds it (`phy::FrameCodec::chain_id` names a
+    /// codec's: the leader writes it into each frame, each follower checks it against its
+    /// own codec). Values beyond the fields saturate.
+    pub fn new(
+        bits_per_symbol: usize,
+        rate: (usize, usize),
+        budget_kind: BudgetKind,
+        budget: usize,
+    ) -> Self {
+        let byte = |v: usize| v.min(u8::MAX as usize) as u8;
         Self {
-            bits_per_symbol: codec.pair().modulation.bits_per_symbol() as u8,
-            rate: (num as u8, den as u8),
+            bits_per_symbol: byte(bits_per_symbol),
+            rate: (byte(rate.0), byte(rate.1)),
             budget_kind,
             budget: budget.min(u16::MAX as usize) as u16,
         }

@@ -821,8 +821,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     for (t, host) in &tunnel_launches {
         tunnels.push(spawn_tunnel(spec, t, &logs, *host)?);
     }
-    let mut tunnel_started = vec![std::time::Instant::now(); tunnels.len()];
-    let mut tunnel_quick_exits = vec![0u32; tunnels.len()];
+    let mut tunnels = Tunnels::new(tunnels, tunnel_launches);
     // The recorder before the world, so that it sees tick 0; beside the world, whose host
     // has the run directory's logs.
     let mut recorder = if spec.record && runs_world {
@@ -882,17 +881,11 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
             follower_host(k),
         )?);
     }
-    let launch_cfg = &spec.config.launch;
-    let mut restarts = launch_cfg.restart_dead.then(|| {
-        crate::restart::Restarts::new(
-            local_ids.len(),
-            Duration::from_millis(launch_cfg.restart_delay_ms),
-            std::time::Instant::now(),
-        )
-    });
-    let mut restarted: Vec<crate::restart::FollowerRestart> = Vec::new();
-    let mut earlier_ends: Vec<Vec<ProcessEnd>> = vec![Vec::new(); spec.followers];
-    let mut host_returns: Vec<HostKillPlan> = Vec::new();
+    let mut comebacks = spec
+        .config
+        .launch
+        .restart_dead
+        .then(|| Comebacks::new(spec, local_ids.len()));
     // When the world last moved on (without the world here, its silence ends restarts).
     let (mut seen_tick, mut tick_moved) = (0u64, std::time::Instant::now());
     let world_gone_after = Duration::from_millis(2 * spec.config.lockstep.world_timeout_ms);
@@ -901,9 +894,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
     use tokio::signal::unix::{signal, SignalKind};
     let mut sigint = signal(SignalKind::interrupt()).ok();
     let mut sigterm = signal(SignalKind::terminate()).ok();
-    let mut killed = None;
-    let (mut host_killed, mut tunnel_killed, mut tunnel_restarts) = (None, false, Vec::new());
-    let mut host_lost_at = None;
+    let mut faults = Faults::default();
     let mut interrupted = false;
     let (mut failures, mut lockstep_started, mut stopped_at_startup) = (Vec::new(), false, false);
     let mut last_report = 0u64;
@@ -920,29 +911,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         }
         let p: Progress = *progress.borrow_and_update();
         lockstep_started |= p.started && p.tick >= 1;
-        if let (Some(plan), None) = (spec.kill, killed) {
-            if p.started && p.tick >= plan.tick {
-                if let Some(f) = local_ids
-                    .iter()
-                    .position(|&k| k == plan.id)
-                    .map(|i| &mut followers[i])
-                {
-                    f.signal(Signal::SIGKILL, LauncherSignal::FaultInjection);
-                    warn!(
-                        agent = plan.id,
-                        tick = p.tick,
-                        "fault injection: SIGKILL sent to follower"
-                    );
-                    if spec.progress {
-                        println!("tick {:>4}: SIGKILL follower {}", p.tick, plan.id);
-                    }
-                    killed = Some(KillEvent {
-                        id: plan.id,
-                        tick: p.tick,
-                    });
-                }
-            }
-        }
+        faults.inject(spec, &p, &local_ids, &mut followers, &mut tunnels.procs);
         if spec.progress && p.started && p.tick >= last_report + 50 {
             last_report = p.tick - p.tick % 50;
             println!(
@@ -950,115 +919,9 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
                 p.tick, p.formation_size, p.formation_error
             );
         }
-        if let Some(h) = &spec.hosts {
-            if let (Some(plan), None) = (h.kill_host, host_killed) {
-                if p.started && p.tick >= plan.tick {
-                    warn!(
-                        host = plan.host,
-                        tick = p.tick,
-                        "fault injection: SIGKILL to every process of the host"
-                    );
-                    if spec.progress {
-                        println!(
-                            "tick {:>4}: SIGKILL host {} (its tunnel and followers)",
-                            p.tick, plan.host
-                        );
-                    }
-                    if let Some(t) = tunnels.get_mut(plan.host) {
-                        t.signal(Signal::SIGKILL, LauncherSignal::FaultInjection);
-                    }
-                    for (&k, f) in local_ids.iter().zip(followers.iter_mut()) {
-                        if h.host_of_follower(k) == plan.host {
-                            f.signal(Signal::SIGKILL, LauncherSignal::FaultInjection);
-                        }
-                    }
-                    host_killed = Some(HostKillPlan {
-                        tick: p.tick,
-                        host: plan.host,
-                    });
-                    host_lost_at = Some(std::time::Instant::now());
-                }
-            }
-            if let (Some(plan), false) = (h.kill_tunnel, tunnel_killed) {
-                if p.started && p.tick >= plan.tick {
-                    warn!(
-                        host = plan.host,
-                        tick = p.tick,
-                        "fault injection: SIGKILL to the host's tunnel"
-                    );
-                    if spec.progress {
-                        println!("tick {:>4}: SIGKILL host {}'s tunnel", p.tick, plan.host);
-                    }
-                    if let Some(t) = tunnels.get_mut(plan.host) {
-                        t.signal(Signal::SIGKILL, LauncherSignal::FaultInjection);
-                    }
-                    tunnel_killed = true;
-                }
-            }
-        }
-        for (k, (t, (launch, host))) in tunnels.iter_mut().zip(&tunnel_launches).enumerate() {
-            t.poll(p.tick);
-            // A lost host stays down, unless followers come back: then it returns (its
-            // tunnel first, its followers after) a restart delay after the loss.
-            let lost_with_host = host_killed.is_some_and(|d| d.host == k);
-            let host_returns_now = lost_with_host
-                && restarts.is_some()
-                && !host_returns.iter().any(|r: &HostKillPlan| r.host == k)
-                && host_lost_at.is_some_and(|t: std::time::Instant| {
-                    t.elapsed() >= Duration::from_millis(spec.config.launch.restart_delay_ms)
-                });
-            if !t.running() && host_returns_now {
-                let _ = t.child.wait().await;
-                warn!(host = %launch.host, tick = p.tick, "the lost host returns: restarting its tunnel");
-                if spec.progress {
-                    println!(
-                        "tick {:>4}: {} returns (tunnel restarted)",
-                        p.tick, launch.host
-                    );
-                }
-                *t = spawn_tunnel(spec, launch, &logs, *host)?;
-                tunnel_started[k] = std::time::Instant::now();
-                host_returns.push(HostKillPlan {
-                    tick: p.tick,
-                    host: k,
-                });
-                continue;
-            }
-            if !t.running() && !lost_with_host {
-                // Reaped: wait on it so the restart below does not leave a zombie.
-                let _ = t.child.wait().await;
-                // A tunnel that cannot start (bad endpoint, certificate, configuration)
-                // would be restarted for ever: the third exit in a row within its first
-                // seconds ends the run.
-                if tunnel_started[k].elapsed() < TUNNEL_QUICK_EXIT {
-                    tunnel_quick_exits[k] += 1;
-                } else {
-                    tunnel_quick_exits[k] = 0;
-                }
-                if tunnel_quick_exits[k] >= 3 {
-                    return Err(SuperviseError::TunnelFails {
-                        host: launch.host.clone(),
-                        log: logs
-                            .join(format!("tunnel-{}.log", launch.host))
-                            .display()
-                            .to_string(),
-                    });
-                }
-                warn!(host = %launch.host, tick = p.tick, status = ?t.end.status, "tunnel exited: restarting it");
-                if spec.progress {
-                    println!(
-                        "tick {:>4}: {}'s tunnel exited, restarted",
-                        p.tick, launch.host
-                    );
-                }
-                *t = spawn_tunnel(spec, launch, &logs, *host)?;
-                tunnel_started[k] = std::time::Instant::now();
-                tunnel_restarts.push(HostKillPlan {
-                    tick: p.tick,
-                    host: k,
-                });
-            }
-        }
+        tunnels
+            .keep(spec, &logs, &p, &faults, comebacks.is_some())
+            .await?;
         if let Some(w) = world.as_mut() {
             w.poll(p.tick);
         }
@@ -1092,62 +955,19 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
                 Some(w) => w.running(),
                 None => tick_moved.elapsed() < world_gone_after,
             };
-        if let (Some(r), true) = (restarts.as_mut(), lockstep_started && world_flies) {
-            for (i, f) in followers.iter_mut().enumerate() {
-                let k = local_ids[i];
-                // Only an abnormal end (one that finished its episode exits 0), and a lost
-                // host's followers only once their host has returned.
-                let host = follower_host(k);
-                let host_down = host.is_some_and(|h| {
-                    host_killed.is_some_and(|d| d.host == h)
-                        && !host_returns.iter().any(|r| r.host == h)
-                });
-                if f.running() || f.end.success() {
-                    continue;
-                }
-                // (Asked even while the host is down: the delay runs from the exit.)
-                let next = r.next(i, std::time::Instant::now());
-                if host_down {
-                    continue;
-                }
-                match next {
-                    crate::restart::Next::Wait | crate::restart::Next::Down => continue,
-                    crate::restart::Next::GiveUp => {
-                        warn!(
-                            agent = k,
-                            "follower ends right after every start: not restarting it again"
-                        );
-                        if spec.progress {
-                            println!(
-                                "tick {:>4}: follower {k} ends at every start, left down",
-                                p.tick
-                            );
-                        }
-                        continue;
-                    }
-                    crate::restart::Next::Restart => {}
-                }
-                let previous = crate::report::describe_end(&f.end, &format!("follower-{k}"));
-                earlier_ends[k].push(f.end);
-                *f = spawn(
-                    spec,
-                    &logs,
-                    &format!("follower-{k}"),
-                    "follower",
-                    &follower_args(k, false),
-                    host,
-                )?;
-                r.restarted(i, std::time::Instant::now());
-                warn!(agent = k, tick = p.tick, %previous, "follower restarted");
-                if spec.progress {
-                    println!("tick {:>4}: follower {k} restarted", p.tick);
-                }
-                restarted.push(crate::restart::FollowerRestart {
-                    id: k,
-                    tick: p.tick,
-                    previous,
-                });
-            }
+        if let (Some(c), true) = (comebacks.as_mut(), lockstep_started && world_flies) {
+            let host_down = |k: usize| {
+                follower_host(k).is_some_and(|h| faults.host_lost(h) && !tunnels.returned(h))
+            };
+            c.restart_due(
+                spec,
+                &logs,
+                &p,
+                &local_ids,
+                &mut followers,
+                &follower_args,
+                host_down,
+            )?;
         }
         // The episode ends with the world; on a host without it, when the followers here
         // have all exited (on the world's final state or its silence).
@@ -1207,7 +1027,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         Some(r) => stop_recorder(r).await,
         None => None,
     };
-    for t in tunnels.iter_mut().chain(links.iter_mut()) {
+    for t in tunnels.procs.iter_mut().chain(links.iter_mut()) {
         t.signal(Signal::SIGTERM, LauncherSignal::Interrupt);
         let _ = tokio::time::timeout(GRACE, t.child.wait()).await;
         let _ = t.child.kill().await;
@@ -1239,21 +1059,318 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
         world: world.map_or(elsewhere, |w| w.end),
         leader: leader.map(|l| l.end),
         followers: follower_ends,
-        killed,
+        killed: faults.killed,
         interrupted,
         record_path,
         monitor_rejected_states,
-        host_killed,
-        tunnel_restarts,
-        host_returns,
-        restarts: restarted,
-        earlier_ends,
+        host_killed: faults.host_killed,
+        tunnel_restarts: tunnels.restarts,
+        host_returns: tunnels.host_returns,
+        restarts: comebacks
+            .as_ref()
+            .map_or_else(Vec::new, |c| c.restarted.clone()),
+        earlier_ends: comebacks
+            .map_or_else(|| vec![Vec::new(); spec.followers], |c| c.earlier_ends),
         recording: recorder
             .is_some()
             .then(|| spec.run_dir.join(crate::recording::MCAP_FILE)),
         recording_error,
         placement: spec.placement(),
     })
+}
+
+/// The launcher's own faults (`SwarmSpec::kill`, `HostsSpec::kill_host`, `kill_tunnel`) and
+/// what it has done of them.
+#[derive(Debug, Default)]
+struct Faults {
+    killed: Option<KillEvent>,
+    host_killed: Option<HostKillPlan>,
+    host_lost_at: Option<std::time::Instant>,
+    tunnel_killed: bool,
+}
+
+impl Faults {
+    /// Sends every fault that is due at the world's tick `p.tick`: the follower's SIGKILL, a
+    /// host's (its tunnel and followers), a tunnel's.
+    fn inject(
+        &mut self,
+        spec: &SwarmSpec,
+        p: &Progress,
+        local_ids: &[usize],
+        followers: &mut [Proc],
+        tunnels: &mut [Proc],
+    ) {
+        let due = |tick: u64| p.started && p.tick >= tick;
+        if let (Some(plan), None) = (spec.kill, self.killed) {
+            if due(plan.tick) {
+                if let Some(f) = local_ids
+                    .iter()
+                    .position(|&k| k == plan.id)
+                    .map(|i| &mut followers[i])
+                {
+                    f.signal(Signal::SIGKILL, LauncherSignal::FaultInjection);
+                    warn!(
+                        agent = plan.id,
+                        tick = p.tick,
+                        "fault injection: SIGKILL sent to follower"
+                    );
+                    if spec.progress {
+                        println!("tick {:>4}: SIGKILL follower {}", p.tick, plan.id);
+                    }
+                    self.killed = Some(KillEvent {
+                        id: plan.id,
+                        tick: p.tick,
+                    });
+                }
+            }
+        }
+        let Some(h) = &spec.hosts else {
+            return;
+        };
+        if let (Some(plan), None) = (h.kill_host, self.host_killed) {
+            if due(plan.tick) {
+                warn!(
+                    host = plan.host,
+                    tick = p.tick,
+                    "fault injection: SIGKILL to every process of the host"
+                );
+                if spec.progress {
+                    println!(
+                        "tick {:>4}: SIGKILL host {} (its tunnel and followers)",
+                        p.tick, plan.host
+                    );
+                }
+                if let Some(t) = tunnels.get_mut(plan.host) {
+                    t.signal(Signal::SIGKILL, LauncherSignal::FaultInjection);
+                }
+                for (&k, f) in local_ids.iter().zip(followers.iter_mut()) {
+                    if h.host_of_follower(k) == plan.host {
+                        f.signal(Signal::SIGKILL, LauncherSignal::FaultInjection);
+                    }
+                }
+                self.host_killed = Some(HostKillPlan {
+                    tick: p.tick,
+                    host: plan.host,
+                });
+                self.host_lost_at = Some(std::time::Instant::now());
+            }
+        }
+        if let (Some(plan), false) = (h.kill_tunnel, self.tunnel_killed) {
+            if due(plan.tick) {
+                warn!(
+                    host = plan.host,
+                    tick = p.tick,
+                    "fault injection: SIGKILL to the host's tunnel"
+                );
+                if spec.progress {
+                    println!("tick {:>4}: SIGKILL host {}'s tunnel", p.tick, plan.host);
+                }
+                if let Some(t) = tunnels.get_mut(plan.host) {
+                    t.signal(Signal::SIGKILL, LauncherSignal::FaultInjection);
+                }
+                self.tunnel_killed = true;
+            }
+        }
+    }
+
+    /// Whether host `h` was lost to the fault injection.
+    fn host_lost(&self, h: usize) -> bool {
+        self.host_killed.is_some_and(|d| d.host == h)
+    }
+}
+
+/// Every tunnel this launcher runs (the index is the simulated host's), restarted when it
+/// exits, given up after three exits right after their starts; a lost host's tunnel comes
+/// back only when followers do (`launch.restart_dead`), a restart delay after the loss.
+struct Tunnels {
+    procs: Vec<Proc>,
+    launches: Vec<(TunnelLaunch, Option<usize>)>,
+    started: Vec<std::time::Instant>,
+    quick_exits: Vec<u32>,
+    restarts: Vec<HostKillPlan>,
+    host_returns: Vec<HostKillPlan>,
+}
+
+impl Tunnels {
+    fn new(procs: Vec<Proc>, launches: Vec<(TunnelLaunch, Option<usize>)>) -> Self {
+        let n = procs.len();
+        Self {
+            procs,
+            launches,
+            started: vec![std::time::Instant::now(); n],
+            quick_exits: vec![0; n],
+            restarts: Vec::new(),
+            host_returns: Vec::new(),
+        }
+    }
+
+    /// Whether lost host `h` has returned.
+    fn returned(&self, h: usize) -> bool {
+        self.host_returns.iter().any(|r| r.host == h)
+    }
+
+    /// Notes exits at `p.tick` and restarts what is due.
+    async fn keep(
+        &mut self,
+        spec: &SwarmSpec,
+        logs: &Path,
+        p: &Progress,
+        faults: &Faults,
+        hosts_return: bool,
+    ) -> Result<(), SuperviseError> {
+        let delay = Duration::from_millis(spec.config.launch.restart_delay_ms);
+        for k in 0..self.procs.len() {
+            let t = &mut self.procs[k];
+            t.poll(p.tick);
+            if t.running() {
+                continue;
+            }
+            let (launch, host) = &self.launches[k];
+            // Once returned, a lost host's tunnel is one like any other.
+            if faults.host_lost(k) && !self.host_returns.iter().any(|r| r.host == k) {
+                let back_now =
+                    hosts_return && faults.host_lost_at.is_some_and(|at| at.elapsed() >= delay);
+                if !back_now {
+                    continue;
+                }
+                let _ = t.child.wait().await;
+                warn!(host = %launch.host, tick = p.tick, "the lost host returns: restarting its tunnel");
+                if spec.progress {
+                    println!(
+                        "tick {:>4}: {} returns (tunnel restarted)",
+                        p.tick, launch.host
+                    );
+                }
+                *t = spawn_tunnel(spec, launch, logs, *host)?;
+                self.started[k] = std::time::Instant::now();
+                self.host_returns.push(HostKillPlan {
+                    tick: p.tick,
+                    host: k,
+                });
+                continue;
+            }
+            // Reaped: wait on it so the restart below does not leave a zombie.
+            let _ = t.child.wait().await;
+            // A tunnel that cannot start (bad endpoint, certificate, configuration) would be
+            // restarted for ever: the third exit in a row within its first seconds ends the
+            // run.
+            if self.started[k].elapsed() < TUNNEL_QUICK_EXIT {
+                self.quick_exits[k] += 1;
+            } else {
+                self.quick_exits[k] = 0;
+            }
+            if self.quick_exits[k] >= 3 {
+                return Err(SuperviseError::TunnelFails {
+                    host: launch.host.clone(),
+                    log: logs
+                        .join(format!("tunnel-{}.log", launch.host))
+                        .display()
+                        .to_string(),
+                });
+            }
+            warn!(host = %launch.host, tick = p.tick, status = ?t.end.status, "tunnel exited: restarting it");
+            if spec.progress {
+                println!(
+                    "tick {:>4}: {}'s tunnel exited, restarted",
+                    p.tick, launch.host
+                );
+            }
+            *t = spawn_tunnel(spec, launch, logs, *host)?;
+            self.started[k] = std::time::Instant::now();
+            self.restarts.push(HostKillPlan {
+                tick: p.tick,
+                host: k,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Followers that come back (`launch.restart_dead`): when each is due
+/// ([`crate::restart::Restarts`]), every restart, and how each replaced process ended.
+struct Comebacks {
+    rule: crate::restart::Restarts,
+    restarted: Vec<crate::restart::FollowerRestart>,
+    /// By follower id.
+    earlier_ends: Vec<Vec<ProcessEnd>>,
+}
+
+impl Comebacks {
+    fn new(spec: &SwarmSpec, local_followers: usize) -> Self {
+        Self {
+            rule: crate::restart::Restarts::new(
+                local_followers,
+                Duration::from_millis(spec.config.launch.restart_delay_ms),
+                std::time::Instant::now(),
+            ),
+            restarted: Vec::new(),
+            earlier_ends: vec![Vec::new(); spec.followers],
+        }
+    }
+
+    /// Starts again every follower whose process ended abnormally and whose restart is due
+    /// (one that finished its episode exits 0; a lost host's followers wait for their host,
+    /// `host_down`), with `args_of(k, false)`.
+    #[allow(clippy::too_many_arguments)]
+    fn restart_due(
+        &mut self,
+        spec: &SwarmSpec,
+        logs: &Path,
+        p: &Progress,
+        local_ids: &[usize],
+        followers: &mut [Proc],
+        args_of: &dyn Fn(usize, bool) -> Vec<String>,
+        host_down: impl Fn(usize) -> bool,
+    ) -> Result<(), SuperviseError> {
+        use crate::restart::Next;
+        for (i, f) in followers.iter_mut().enumerate() {
+            let k = local_ids[i];
+            if f.running() || f.end.success() {
+                continue;
+            }
+            // (Asked even while the host is down: the delay runs from the exit.)
+            match self.rule.next(i, std::time::Instant::now()) {
+                _ if host_down(k) => continue,
+                Next::Wait | Next::Down => continue,
+                Next::GiveUp => {
+                    warn!(
+                        agent = k,
+                        "follower ends right after every start: not restarting it again"
+                    );
+                    if spec.progress {
+                        println!(
+                            "tick {:>4}: follower {k} ends at every start, left down",
+                            p.tick
+                        );
+                    }
+                    continue;
+                }
+                Next::Restart => {}
+            }
+            let previous = crate::report::describe_end(&f.end, &format!("follower-{k}"));
+            self.earlier_ends[k].push(f.end);
+            let host = spec.hosts.as_ref().map(|h| h.host_of_follower(k));
+            *f = spawn(
+                spec,
+                logs,
+                &format!("follower-{k}"),
+                "follower",
+                &args_of(k, false),
+                host,
+            )?;
+            self.rule.restarted(i, std::time::Instant::now());
+            warn!(agent = k, tick = p.tick, %previous, "follower restarted");
+            if spec.progress {
+                println!("tick {:>4}: follower {k} restarted", p.tick);
+            }
+            self.restarted.push(crate::restart::FollowerRestart {
+                id: k,
+                tick: p.tick,
+                previous,
+            });
+        }
+        Ok(())
+    }
 }
 
 /// Stops the recorder (SIGTERM: it finishes `run.mcap`), SIGKILL after the grace period;

@@ -16,7 +16,6 @@
 //! `round(length / diameter)` obstacles of the configured radius spaced evenly along that
 //! axis (the leader knows the obstacles' size, as it knows the arena's).
 
-use crate::scheme::EncodeError;
 use image_webp::{ColorType, EncoderParams, WebPEncoder};
 use ipc_types::digital::{
     bitstream_capacity, pack_bitstream, ChainId, DigitalFrame, ListedObstacle, ObstacleList,
@@ -241,7 +240,7 @@ impl DigitalScheme {
             } else {
                 SchemeId::Digital
             },
-            chain: ChainId::of(&codec),
+            chain: codec.chain_id(),
             codec,
             content: match list {
                 Some(disc_radius_px) => Content::List { disc_radius_px },
@@ -318,6 +317,11 @@ impl DigitalScheme {
         }
     }
 
+    /// Which scheme this is (`digital` or `digital-list`).
+    pub fn id(&self) -> SchemeId {
+        self.id
+    }
+
     /// The frame bytes for `image`.
     pub fn frame(&mut self, image: &GrayImage) -> Result<Vec<u8>, DigitalError> {
         let payload = self.payload(image)?;
@@ -331,16 +335,6 @@ impl DigitalScheme {
             coded: self.codec.encode_bits(payload)?,
         }
         .to_bytes())
-    }
-}
-
-impl crate::scheme::BroadcastScheme for DigitalScheme {
-    fn id(&self) -> SchemeId {
-        self.id
-    }
-
-    fn encode(&mut self, image: &GrayImage) -> Result<Vec<u8>, EncodeError> {
-        Ok(self.frame(image)?)
     }
 }
 
@@ -447,7 +441,7 @@ mod tests {
             let bytes = s.frame(&img).unwrap();
             let frame = DigitalFrame::from_bytes(&bytes).unwrap();
             assert_eq!(frame.coded.len(), s.codec().coded_bits());
-            assert_eq!(frame.chain, ChainId::of(s.codec()));
+            assert_eq!(frame.chain, s.codec().chain_id());
         }
     }
 }

@@ -57,6 +57,17 @@ impl BroadcastScheme for RawScheme {
     }
 }
 
+// The digital chain knows nothing of this trait (no module cycle): its frames are its own.
+impl BroadcastScheme for crate::digital::DigitalScheme {
+    fn id(&self) -> SchemeId {
+        crate::digital::DigitalScheme::id(self)
+    }
+
+    fn encode(&mut self, image: &GrayImage) -> Result<Vec<u8>, EncodeError> {
+        Ok(self.frame(image)?)
+    }
+}
+
 impl BroadcastScheme for SemanticScheme {
     fn id(&self) -> SchemeId {
         SchemeId::Semantic

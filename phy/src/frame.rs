@@ -244,6 +244,22 @@ impl FrameCodec {
         self.budget
     }
 
+    /// This chain as the digital frames' preamble names it (the wire type lives in
+    /// `ipc_types`, which knows nothing of the physical layer).
+    pub fn chain_id(&self) -> ipc_types::digital::ChainId {
+        use ipc_types::digital::{BudgetKind, ChainId};
+        let (kind, budget) = match self.budget {
+            Budget::ChannelUses(u) => (BudgetKind::ChannelUses, u),
+            Budget::PaperCodewords(c) => (BudgetKind::Codewords, c),
+        };
+        ChainId::new(
+            self.pair.modulation.bits_per_symbol(),
+            self.pair.rate.fraction(),
+            kind,
+            budget,
+        )
+    }
+
     /// Payload bits a frame carries (what [`Self::encode`] takes).
     pub fn payload_bits(&self) -> usize {
         self.blocks * self.payload_per_block

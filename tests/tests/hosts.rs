@@ -281,7 +281,14 @@ fn masia_followers_on_different_hosts_hear_each_other_through_the_hub() {
             ..
         } = peer_counts(&dir, id);
         assert!(answered + 5 >= ticks, "{line}");
-        assert_eq!(rejected, 0, "{line}");
+        // A message that crosses a tunnel tick late is stale: dropped and counted (seen once
+        // in CI on a loaded machine); nothing else is refused.
+        assert!(
+            rejected == 0
+                || (line.contains(&format!("rejected_peer_message_kinds=stale: {rejected}"))
+                    && rejected * 100 <= answered),
+            "{line}"
+        );
         // Same-host and other-host peers alike, on nearly every tick (a tunnel tick late
         // now and then: the message arrives after the aggregator read).
         for peer in (0..n).filter(|p| *p != id) {

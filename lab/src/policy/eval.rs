@@ -2,7 +2,7 @@
 //! in-process episodes, deterministic actions.
 
 use super::env::{EnvSpec, VecEnv};
-use super::train::source_from_name;
+use super::source_from_name;
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use follower::observation::OBS_DIM;

@@ -10,3 +10,22 @@ pub mod hover;
 pub mod mappo;
 pub mod masia;
 pub mod train;
+
+use follower::observation::ObstacleSource;
+
+/// The obstacle source's name in paths and on the command line (`semantic`: the broadcast,
+/// SemanticBC-DecAF; `decaf`: local sensing only). Here, not in `train`, so that `eval`
+/// does not reach into `train` while `train` calls `eval`.
+pub fn source_name(s: ObstacleSource) -> &'static str {
+    match s {
+        ObstacleSource::Local => "decaf",
+        ObstacleSource::Broadcast => "semantic",
+    }
+}
+
+/// The source of a name given by [`source_name`] (CLI values).
+pub fn source_from_name(name: &str) -> Option<ObstacleSource> {
+    [ObstacleSource::Broadcast, ObstacleSource::Local]
+        .into_iter()
+        .find(|s| source_name(*s) == name)
+}

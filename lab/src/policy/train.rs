@@ -9,6 +9,7 @@ use super::env::{self, EnvSpec, VecEnv};
 use super::eval::{evaluate, EvalStats};
 use super::hover::HoverLoss;
 use super::mappo::{self, Learner, PpoConfig, Stage, UpdateStats};
+use super::{source_from_name, source_name};
 use crate::csv::{append_row, Fixed};
 use crate::progress::Progress;
 use anyhow::{Context, Result};
@@ -108,21 +109,6 @@ pub struct IterationRow {
     /// Update statistics.
     #[serde(flatten)]
     pub update: UpdateStats,
-}
-
-/// The source of a name given by [`source_name`] (CLI values).
-pub fn source_from_name(name: &str) -> Option<ObstacleSource> {
-    [ObstacleSource::Broadcast, ObstacleSource::Local]
-        .into_iter()
-        .find(|s| source_name(*s) == name)
-}
-
-/// Source name used in paths.
-pub fn source_name(s: ObstacleSource) -> &'static str {
-    match s {
-        ObstacleSource::Local => "decaf",
-        ObstacleSource::Broadcast => "semantic",
-    }
 }
 
 fn episode_row(
