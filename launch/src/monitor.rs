@@ -22,6 +22,9 @@ pub struct Progress {
     pub done: bool,
     /// At least one state was seen.
     pub started: bool,
+    /// Bit k: follower k is alive in the newest state (the world's view, so a restart
+    /// waits until the world has declared the old process dead).
+    pub alive: u64,
 }
 
 /// Starts the monitor; it ends when the episode is done or `stop` is raised, with the number
@@ -59,6 +62,7 @@ pub fn spawn(
                 formation_error: world::formation::formation_error(&live, target, shape),
                 done: s.is_done(),
                 started: true,
+                alive: s.alive_ids().fold(0u64, |m, i| m | 1u64 << i),
             };
             let _ = tx.send(p);
             if p.done {

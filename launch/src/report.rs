@@ -316,6 +316,11 @@ pub(crate) fn describe_end(end: &ProcessEnd, name: &str) -> String {
 /// Ticks within which a formation size replaced by the next death is not required to form.
 const SUPERSEDED_WITHIN_TICKS: u64 = 3;
 
+/// Ticks within which a size that a return ends is not required to form: the swarm was
+/// re-forming (3-10 ticks after a death at the measured rates) when the missing vehicle
+/// came back, and the larger size must form instead.
+const RETURN_SUPERSEDES_WITHIN_TICKS: u64 = 20;
+
 /// The phase a death at `tick` started (deaths of one tick share it).
 fn phase_after(phases: &[Phase], tick: u64) -> Option<&Phase> {
     phases.iter().find(|p| p.start_tick == tick)
@@ -418,8 +423,11 @@ impl RunReport {
         // the size after the last of those deaths is the one that must form.
         let last = phases.len().saturating_sub(1);
         for (_, p) in phases.iter().enumerate().filter(|&(i, p)| {
-            let superseded =
-                i < last && p.end_tick.saturating_sub(p.start_tick) < SUPERSEDED_WITHIN_TICKS;
+            let lasted = p.end_tick.saturating_sub(p.start_tick);
+            let ended_by_return = phases.get(i + 1).is_some_and(|next| next.size > p.size);
+            let superseded = i < last
+                && (lasted < SUPERSEDED_WITHIN_TICKS
+                    || (ended_by_return && lasted < RETURN_SUPERSEDES_WITHIN_TICKS));
             p.formed_tick.is_none() && !superseded
         }) {
             failures.push(match p.size {
@@ -1249,6 +1257,15 @@ mod tests {
                 && text.contains("formed for 3 in 7 ticks"),
             "{text}"
         );
+        // A size the return ended 5 ticks after the death had no time to form: no failure.
+        let mut quick = run(3, 40, vec![death(1, 10)], leader_joined(), 5, Some(10));
+        for f in quick.frames.iter_mut().filter(|f| f.tick >= 15) {
+            f.alive[1] = true;
+            f.formation_error = if f.tick >= 25 { 0.05 } else { 1.0 };
+        }
+        let r = RunReport::new(&quick, &outcome);
+        assert!(r.success, "{:?}", r.failures);
+        assert_eq!(r.deaths[0].ticks_to_reform, None);
         // A return whose pattern never forms fails the run, naming the size.
         for f in rec.frames.iter_mut().filter(|f| f.tick >= 16) {
             f.formation_error = 1.0;

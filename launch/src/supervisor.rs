@@ -1328,9 +1328,15 @@ impl Comebacks {
             if f.running() || f.end.success() {
                 continue;
             }
-            // (Asked even while the host is down: the delay runs from the exit.)
+            // (Asked even while the host is down: the delay runs from the exit.) A new
+            // process for an id the world still counts alive would find itself flying and
+            // be refused as another process than the bound one: it starts only once the
+            // world has declared the old one dead (across hosts a death takes 1 s of missed
+            // deadlines; on one host a node that iceoryx2 has not yet seen die takes as
+            // long).
+            let world_counts_it_alive = p.alive & (1u64 << k) != 0;
             match self.rule.next(i, std::time::Instant::now()) {
-                _ if host_down(k) => continue,
+                _ if host_down(k) || world_counts_it_alive => continue,
                 Next::Wait | Next::Down => continue,
                 Next::GiveUp => {
                     warn!(
