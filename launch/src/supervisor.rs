@@ -1227,13 +1227,15 @@ impl Tunnels {
             }
             let (launch, host) = &self.launches[k];
             // Once returned, a lost host's tunnel is one like any other.
-            if faults.host_lost(k) && !self.host_returns.iter().any(|r| r.host == k) {
-                let back_now =
-                    hosts_return && faults.host_lost_at.is_some_and(|at| at.elapsed() >= delay);
-                if !back_now {
-                    continue;
-                }
-                let _ = t.child.wait().await;
+            let returning = faults.host_lost(k) && !self.host_returns.iter().any(|r| r.host == k);
+            if returning
+                && !(hosts_return && faults.host_lost_at.is_some_and(|at| at.elapsed() >= delay))
+            {
+                continue;
+            }
+            // Reaped: wait on it so the restart below does not leave a zombie.
+            let _ = t.child.wait().await;
+            let done = if returning {
                 warn!(host = %launch.host, tick = p.tick, "the lost host returns: restarting its tunnel");
                 if spec.progress {
                     println!(
@@ -1241,43 +1243,37 @@ impl Tunnels {
                         p.tick, launch.host
                     );
                 }
-                *t = spawn_tunnel(spec, launch, logs, *host)?;
-                self.started[k] = std::time::Instant::now();
-                self.host_returns.push(HostKillPlan {
-                    tick: p.tick,
-                    host: k,
-                });
-                continue;
-            }
-            // Reaped: wait on it so the restart below does not leave a zombie.
-            let _ = t.child.wait().await;
-            // A tunnel that cannot start (bad endpoint, certificate, configuration) would be
-            // restarted for ever: the third exit in a row within its first seconds ends the
-            // run.
-            if self.started[k].elapsed() < TUNNEL_QUICK_EXIT {
-                self.quick_exits[k] += 1;
+                &mut self.host_returns
             } else {
-                self.quick_exits[k] = 0;
-            }
-            if self.quick_exits[k] >= 3 {
-                return Err(SuperviseError::TunnelFails {
-                    host: launch.host.clone(),
-                    log: logs
-                        .join(format!("tunnel-{}.log", launch.host))
-                        .display()
-                        .to_string(),
-                });
-            }
-            warn!(host = %launch.host, tick = p.tick, status = ?t.end.status, "tunnel exited: restarting it");
-            if spec.progress {
-                println!(
-                    "tick {:>4}: {}'s tunnel exited, restarted",
-                    p.tick, launch.host
-                );
-            }
+                // A tunnel that cannot start (bad endpoint, certificate, configuration)
+                // would be restarted for ever: the third exit in a row within its first
+                // seconds ends the run.
+                if self.started[k].elapsed() < TUNNEL_QUICK_EXIT {
+                    self.quick_exits[k] += 1;
+                } else {
+                    self.quick_exits[k] = 0;
+                }
+                if self.quick_exits[k] >= 3 {
+                    return Err(SuperviseError::TunnelFails {
+                        host: launch.host.clone(),
+                        log: logs
+                            .join(format!("tunnel-{}.log", launch.host))
+                            .display()
+                            .to_string(),
+                    });
+                }
+                warn!(host = %launch.host, tick = p.tick, status = ?t.end.status, "tunnel exited: restarting it");
+                if spec.progress {
+                    println!(
+                        "tick {:>4}: {}'s tunnel exited, restarted",
+                        p.tick, launch.host
+                    );
+                }
+                &mut self.restarts
+            };
             *t = spawn_tunnel(spec, launch, logs, *host)?;
             self.started[k] = std::time::Instant::now();
-            self.restarts.push(HostKillPlan {
+            done.push(HostKillPlan {
                 tick: p.tick,
                 host: k,
             });

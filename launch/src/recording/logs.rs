@@ -21,6 +21,19 @@ pub struct LogEntry {
     pub line: u32,
 }
 
+/// A log file's process (its stem) and its path relative to the run directory.
+fn names(path: &Path) -> (String, String) {
+    let name = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let file = format!(
+        "logs/{}",
+        path.file_name().unwrap_or_default().to_string_lossy()
+    );
+    (name, file)
+}
+
 impl LogEntry {
     /// As Foxglove's log message.
     pub fn message(&self) -> Log {
@@ -88,14 +101,7 @@ impl LogTail {
                 tail.offset += fresh.len() as u64;
             }
             tail.partial.extend_from_slice(&fresh);
-            let name = path
-                .file_stem()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            let file = format!(
-                "logs/{}",
-                path.file_name().unwrap_or_default().to_string_lossy()
-            );
+            let (name, file) = names(&path);
             while let Some(nl) = tail.partial.iter().position(|b| *b == b'\n') {
                 let line: Vec<u8> = tail.partial.drain(..=nl).collect();
                 let line = String::from_utf8_lossy(&line[..nl]).into_owned();
@@ -163,14 +169,7 @@ pub fn read_logs(dir: &Path) -> Result<Vec<LogEntry>, RecordingError> {
     let mut entries = Vec::new();
     for path in files {
         let bytes = std::fs::read(&path).map_err(log_error(&path))?;
-        let name = path
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let file = format!(
-            "logs/{}",
-            path.file_name().unwrap_or_default().to_string_lossy()
-        );
+        let (name, file) = names(&path);
         // A file with no timestamp at all (e.g. only a panic on stderr) is placed at its
         // modification time.
         let modified_ns = std::fs::metadata(&path)
