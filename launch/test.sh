@@ -9,8 +9,27 @@ for c in rustfmt clippy; do
         rustup component add "$c"
     fi
 done
+# The paper's BPG source coder is built and tested (cargo feature `bpg`): x265 and libde265
+# from Debian, libclang for the x265 bindings.
+bpg_packages=(libx265-dev libde265-dev libclang-dev pkg-config)
+missing=()
+for p in "${bpg_packages[@]}"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if ((${#missing[@]})); then
+    if [[ $(id -u) == 0 ]] && command -v apt-get >/dev/null; then
+        apt-get update -qq && apt-get install -y -qq "${missing[@]}"
+    else
+        echo "test.sh: the bpg feature needs ${missing[*]} (apt-get install ${missing[*]})" >&2
+        exit 2
+    fi
+fi
+features=(--features launch/bpg)
 cargo fmt --all -- --check
-cargo clippy --workspace --all-targets -- -D warnings
+cargo clippy --workspace --all-targets "${features[@]}" -- -D warnings
+# The default build has no x265 (GPL): it must build, lint and say what BPG needs.
+cargo clippy -p leader -p follower -p lab --all-targets -- -D warnings
+cargo test -p leader -p follower --lib bpg
 # The zenoh tunnel between simulated hosts is a workspace of its own (tunnel/Cargo.toml
 # says why); the cross-host tests (tests/tests/hosts.rs) run it.
 cargo fmt --manifest-path tunnel/Cargo.toml -- --check
@@ -21,7 +40,7 @@ cargo build --release --manifest-path tunnel/Cargo.toml --target-dir "${CARGO_TA
 if [[ "${SBC_PRUNE_TUNNEL_BUILD:-0}" == 1 ]]; then
     rm -rf "${CARGO_TARGET_DIR:-target}/tunnel/release/deps" "${CARGO_TARGET_DIR:-target}/tunnel/release/build"
 fi
-cargo build --workspace --bins
+cargo build --workspace --bins "${features[@]}"
 # Tests that cannot run on this machine (no root, no network namespaces) say so here; under
 # CI (CI=true) they fail instead (tests/src/lib.rs, skip_unless_ci). Tests run in their
 # crate's directory, so the list's path is absolute.
@@ -38,4 +57,4 @@ report_skips() {
     fi
 }
 trap report_skips EXIT
-cargo test --workspace
+cargo test --workspace "${features[@]}"

@@ -1,6 +1,7 @@
 //! The digital schemes' receiver (issue 18): coded bits -> this follower's QAM symbols ->
-//! its channel -> max-log LLRs -> 5G NR LDPC decoding -> CRC -> a WebP bitstream
-//! (`digital`) or the leader's obstacle list (`digital-list`).
+//! its channel -> max-log LLRs -> 5G NR LDPC decoding -> CRC -> a BPG file or a WebP
+//! bitstream (`digital`: BPG's magic tells which, [`decode_source`]) or the leader's obstacle
+//! list (`digital-list`).
 //!
 //! Failure rule: a frame with a block that fails its syndrome or CRC is dropped
 //! ([`DecodeError::Dropped`]): the follower keeps what it believed, as for a lost frame,
@@ -32,6 +33,51 @@ fn riff(vp8: &[u8]) -> Vec<u8> {
     out
 }
 
+/// Decodes the image the leader's source coder sent, BPG (by its magic) or WebP, and scales
+/// it to `side` pixels.
+pub fn decode_source(bytes: &[u8], side: usize) -> Result<GrayImage, DecodeError> {
+    if ipc_types::bpg::is_bpg(bytes) {
+        decode_bpg(bytes, side)
+    } else {
+        decode_webp(bytes, side)
+    }
+}
+
+/// Decodes a BPG file the leader sent and scales it to `side` pixels.
+pub fn decode_bpg(bytes: &[u8], side: usize) -> Result<GrayImage, DecodeError> {
+    let picture = crate::bpg::decode(bytes).map_err(|e| match e {
+        e @ crate::bpg::BpgDecodeError::Unavailable => DecodeError::Malformed(e.to_string()),
+        e => DecodeError::Malformed(format!("BPG file: {e}")),
+    })?;
+    let (w, h) = (picture.width, picture.height);
+    if w != h || w > side {
+        return Err(DecodeError::Malformed(format!(
+            "BPG file: a {w}x{h} image, not square within {side} px"
+        )));
+    }
+    gray_at_side(picture.samples, w, side)
+}
+
+/// Grey samples of a `w` px square scaled to `side` (the scaler the leader reduces with).
+fn gray_at_side(grey: Vec<u8>, w: usize, side: usize) -> Result<GrayImage, DecodeError> {
+    let buf = image::ImageBuffer::<image::Luma<u8>, _>::from_raw(w as u32, w as u32, grey)
+        .ok_or_else(|| DecodeError::Malformed("decoded buffer of the wrong size".into()))?;
+    let full = if w == side {
+        buf
+    } else {
+        image::imageops::resize(
+            &buf,
+            side as u32,
+            side as u32,
+            image::imageops::FilterType::Triangle,
+        )
+    };
+    Ok(GrayImage {
+        side,
+        pixels: full.into_raw().iter().map(|&v| v as f32 / 255.0).collect(),
+    })
+}
+
 /// Decodes a VP8 bitstream the leader sent and scales it to `side` pixels.
 pub fn decode_webp(vp8: &[u8], side: usize) -> Result<GrayImage, DecodeError> {
     let bad = |e: String| DecodeError::Malformed(format!("WebP bitstream: {e}"));
@@ -53,22 +99,7 @@ pub fn decode_webp(vp8: &[u8], side: usize) -> Result<GrayImage, DecodeError> {
         .chunks_exact(channels)
         .map(|p| (p.iter().map(|&v| v as u32).sum::<u32>() / channels as u32) as u8)
         .collect();
-    let buf = image::ImageBuffer::<image::Luma<u8>, _>::from_raw(w, h, grey)
-        .ok_or_else(|| bad("decoded buffer of the wrong size".into()))?;
-    let full = if w as usize == side {
-        buf
-    } else {
-        image::imageops::resize(
-            &buf,
-            side as u32,
-            side as u32,
-            image::imageops::FilterType::Triangle,
-        )
-    };
-    Ok(GrayImage {
-        side,
-        pixels: full.into_raw().iter().map(|&v| v as f32 / 255.0).collect(),
-    })
+    gray_at_side(grey, w as usize, side)
 }
 
 /// The receiver of `digital` or `digital-list`.
@@ -176,8 +207,15 @@ impl ReceiveScheme for DigitalReceiver {
                     .obstacles,
             )),
             _ => {
-                let vp8 = unpack_bitstream(&bits).map_err(|e| undetected(e.to_string()))?;
-                let image = decode_webp(&vp8, IMAGE_SIDE).map_err(|e| undetected(e.to_string()))?;
+                let coded = unpack_bitstream(&bits).map_err(|e| undetected(e.to_string()))?;
+                let image = match decode_source(&coded, IMAGE_SIDE) {
+                    Ok(image) => image,
+                    // Not the channel's doing: this build cannot read what the leader sends.
+                    Err(e) if !crate::bpg::AVAILABLE && ipc_types::bpg::is_bpg(&coded) => {
+                        return Err(e)
+                    }
+                    Err(e) => return Err(undetected(e.to_string())),
+                };
                 Ok(Decoded::Image(image))
             }
         }

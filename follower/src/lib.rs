@@ -8,7 +8,9 @@
 //! - [`codec`]: the semantic decoder network and its local loss.
 //! - [`scheme`]: the receive side of each broadcast scheme (`raw`; `semantic` around
 //!   [`codec`]'s decoder; `digital`, `digital-list` around [`digital`]).
-//! - [`digital`]: the digital chain's receiver (QAM, LDPC, CRC through `phy`; WebP).
+//! - [`digital`]: the digital chain's receiver (QAM, LDPC, CRC through `phy`; BPG or WebP).
+//! - [`bpg`]: BPG decoding (the container, the rebuilt VPS/SPS, libde265 with the cargo
+//!   feature `bpg`).
 //! - [`receive`]: what every receiver is and yields ([`receive::ReceiveScheme`]), shared by
 //!   `scheme` and `digital` without either depending on the other's module.
 //! - [`extract`]: connected components -> obstacle positions (the classical baseline).
@@ -26,6 +28,7 @@
 //! world's ground truth enters only through [`sensor`].
 
 pub mod agent;
+pub mod bpg;
 pub mod channel;
 pub mod codec;
 pub mod controller;

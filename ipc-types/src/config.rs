@@ -283,6 +283,9 @@ pub struct BroadcastConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct DigitalConfig {
+    /// The source coder of `digital`: "bpg" (the paper's), "webp", or "auto": BPG in a build
+    /// with the `bpg` feature, WebP otherwise (`leader::digital::configured_source`).
+    pub source: String,
     /// QAM order of `digital`: 4 or 16.
     pub qam: u32,
     /// LDPC code rate of `digital`: "1/3" or "2/3".
@@ -296,6 +299,47 @@ pub struct DigitalConfig {
     pub list_rate: String,
     /// Complex channel uses of a `digital-list` frame.
     pub list_channel_uses: u32,
+}
+
+/// The image codec of the `digital` scheme.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Hash)]
+#[serde(rename_all = "lowercase")]
+pub enum DigitalSource {
+    /// BPG: HEVC intra (x265) in BPG's container, the paper's codec (cargo feature `bpg`).
+    Bpg,
+    /// Lossy WebP (VP8 intra), pure Rust.
+    Webp,
+}
+
+impl DigitalSource {
+    /// The source `broadcast.digital.source` names; `None` for "auto" (the build's choice).
+    pub fn configured(d: &DigitalConfig) -> Option<Self> {
+        Self::from_name(&d.source)
+    }
+
+    /// Both, the paper's first.
+    pub const ALL: [DigitalSource; 2] = [DigitalSource::Bpg, DigitalSource::Webp];
+
+    /// The name in configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            DigitalSource::Bpg => "bpg",
+            DigitalSource::Webp => "webp",
+        }
+    }
+
+    /// The source of `name`.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|s| s.name() == name)
+    }
+
+    /// What it is called in tables and figures.
+    pub fn label(self) -> &'static str {
+        match self {
+            DigitalSource::Bpg => "BPG",
+            DigitalSource::Webp => "WebP",
+        }
+    }
 }
 
 /// The code rates the digital chains know.
@@ -701,6 +745,15 @@ impl SwarmConfig {
                     format!("code rate {rate:?}: known {DIGITAL_RATES:?}"),
                 ));
             }
+        }
+        if d.source != "auto" && DigitalSource::from_name(&d.source).is_none() {
+            return Err(invalid(
+                "broadcast.digital.source",
+                format!(
+                    "source coder {:?}: known \"auto\", \"bpg\", \"webp\"",
+                    d.source
+                ),
+            ));
         }
         if !DIGITAL_BUDGETS.contains(&d.budget.as_str()) {
             return Err(invalid(

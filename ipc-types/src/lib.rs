@@ -16,12 +16,15 @@
 //! - [`config`]: `config/default.toml` as typed, validated structs.
 //! - [`process`]: the arguments every process takes, one log file per process, the
 //!   termination flag and the exit status.
+//! - [`bpg`]: BPG's container, the `digital` scheme's BPG bitstream on the link, with the
+//!   bit-level tools for HEVC headers.
 //! - [`image_frame`]: the images the leader encoded and a follower decoded, on the bus for
 //!   the recorder.
 //!
 //! Invariant: nothing here knows about physics, rendering or control; it only fixes what
 //! two processes must agree on.
 
+pub mod bpg;
 pub mod broadcast;
 pub mod config;
 pub mod digital;

@@ -1287,33 +1287,50 @@ pub struct FormationEvalArgs {
     /// Instead of the paper's evaluation: time to formation vs SNR of the
     /// SemanticBC-DecAF policy over each of these broadcast schemes (issue 18), with DecAF
     /// as the reference, into `--out/schemes.{csv,png}` per layout. A scheme is `semantic`,
-    /// `raw`, `digital-list`, `digital` (the chain of `broadcast.digital`) or
-    /// `digital:<qam>:<rate>:<budget>` (e.g. `digital:4:1/3:paper`).
+    /// `raw`, `digital-list`, `digital` (the chain of `broadcast.digital`),
+    /// `digital:<source>` (`bpg` or `webp`) or `digital:<qam>:<rate>:<budget>[:<source>]`
+    /// (e.g. `digital:4:1/3:paper:bpg`).
     #[arg(long, value_delimiter = ',')]
     pub schemes: Vec<String>,
 }
 
 /// A broadcast scheme of `--schemes` applied to a configuration: the scheme and, for
-/// `digital:<qam>:<rate>:<budget>`, its chain.
+/// `digital:<qam>:<rate>:<budget>[:<source>]` or `digital:<source>`, its chain and source
+/// coder (one this build lacks is an error that names the feature).
 pub fn scheme_config(cfg: &SwarmConfig, spec: &str) -> Result<SwarmConfig> {
     let mut c = cfg.clone();
     let mut parts = spec.split(':');
     let name = parts.next().unwrap_or_default();
     c.broadcast.scheme = name.to_string();
     let rest: Vec<&str> = parts.collect();
+    let source = |s: &str| {
+        ipc_types::config::DigitalSource::from_name(s)
+            .with_context(|| format!("--schemes {spec:?}: source coder {s:?} (known: bpg, webp)"))
+    };
     if !rest.is_empty() {
         anyhow::ensure!(
-            name == "digital" && rest.len() == 3,
-            "--schemes {spec:?}: only digital takes a chain, as digital:<qam>:<rate>:<budget>"
+            name == "digital" && matches!(rest.len(), 1 | 3 | 4),
+            "--schemes {spec:?}: only digital takes a chain, as \
+             digital:<qam>:<rate>:<budget>[:<source>] or digital:<source>"
         );
-        c.broadcast.digital.qam = rest[0]
-            .parse()
-            .with_context(|| format!("--schemes {spec:?}: QAM order {:?}", rest[0]))?;
-        c.broadcast.digital.rate = rest[1].to_string();
-        c.broadcast.digital.budget = rest[2].to_string();
+        if rest.len() == 1 {
+            c.broadcast.digital.source = source(rest[0])?.name().to_string();
+        } else {
+            c.broadcast.digital.qam = rest[0]
+                .parse()
+                .with_context(|| format!("--schemes {spec:?}: QAM order {:?}", rest[0]))?;
+            c.broadcast.digital.rate = rest[1].to_string();
+            c.broadcast.digital.budget = rest[2].to_string();
+            if let Some(s) = rest.get(3) {
+                c.broadcast.digital.source = source(s)?.name().to_string();
+            }
+        }
     }
     c.validate()
         .with_context(|| format!("--schemes {spec:?}"))?;
+    if name == "digital" {
+        leader::digital::configured_source(&c).with_context(|| format!("--schemes {spec:?}"))?;
+    }
     Ok(c)
 }
 

@@ -28,6 +28,8 @@ struct Common {
     bin_dir: Option<PathBuf>,
 }
 
+// Parsed once per process: the size of its largest variant (`run`'s options) costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Cmd {
     /// Start world, leader and followers; kill one follower mid-run; summarise and plot.
@@ -79,6 +81,10 @@ enum Cmd {
         /// equal-bandwidth or paper.
         #[arg(long)]
         digital_budget: Option<String>,
+        /// Source coder of the digital scheme, overriding `broadcast.digital.source`: bpg
+        /// (the paper's; needs a build with the cargo feature `bpg`) or webp.
+        #[arg(long)]
+        digital_source: Option<String>,
         /// How followers find obstacles, overriding `extraction.method`: detector or
         /// components.
         #[arg(long)]
@@ -415,6 +421,10 @@ fn base_spec(
     run_dir: PathBuf,
 ) -> Result<SwarmSpec> {
     config.check_followers(followers)?;
+    // A source coder this build lacks is refused here, before any process starts.
+    if config.broadcast.scheme == "digital" {
+        leader::digital::configured_source(&config).context("broadcast.digital.source")?;
+    }
     Ok(SwarmSpec {
         bin_dir,
         seed: config.launch.seed,
@@ -778,6 +788,7 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             digital_qam,
             digital_rate,
             digital_budget,
+            digital_source,
             extraction,
             controller,
             panic_follower,
@@ -808,6 +819,11 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
                     "--digital-budget",
                     "broadcast.digital.budget",
                     string(digital_budget),
+                ),
+                (
+                    "--digital-source",
+                    "broadcast.digital.source",
+                    string(digital_source),
                 ),
                 ("--extraction", "extraction.method", string(extraction)),
                 ("--controller", "controller.kind", string(controller)),

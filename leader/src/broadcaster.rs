@@ -110,9 +110,17 @@ pub fn run(
     let frames = node.frame_outbox()?;
     let images = node.leader_image_outbox()?;
     let cam = camera(cfg);
+    // The digital scheme's source coder is part of what was flown (BPG or WebP).
+    let source = match scheme_id {
+        SchemeId::Digital => crate::digital::configured_source(cfg)
+            .map(|s| s.name())
+            .unwrap_or("none"),
+        _ => "-",
+    };
     info!(
         instance = instance.as_str(),
         scheme = scheme_id.name(),
+        source,
         "leader up"
     );
 

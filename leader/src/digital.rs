@@ -2,13 +2,15 @@
 //! baseline (the semantic image through an image codec, CRC, 5G NR LDPC and QAM), and
 //! `digital-list`, the leader's obstacle list through the same chain.
 //!
-//! Source coding: lossy WebP (VP8 intra, `image-webp`), the nearest crate-only relative of
-//! the paper's BPG. The leader sends the VP8 bitstream without its 20-byte RIFF container
-//! (the receiver rebuilds it from the length), and picks the largest image that fits the
-//! frame's information bits: full resolution first, then 32 and 16 pixels a side (the
-//! receiver scales back up), each at the highest quality that fits by bisection on the
-//! quality. A frame no image fits is an error ([`DigitalError::NoImageFits`]), never an
-//! invented frame.
+//! Source coding (`broadcast.digital.source`): the paper's BPG (HEVC intra by x265 in BPG's
+//! container, [`crate::bpg`], cargo feature `bpg`) or lossy WebP (VP8 intra, `image-webp`,
+//! pure Rust). WebP goes without its 20-byte RIFF container (the receiver rebuilds it from
+//! the length); a BPG file goes whole (its magic tells the receiver which decoder to use).
+//! The leader picks the largest image that fits the frame's information bits: full
+//! resolution first, then 32 and 16 pixels a side (the receiver scales back up), each at the
+//! best setting that fits, by bisection: the highest WebP quality, the lowest BPG QP. A
+//! frame no image fits is an error ([`DigitalError::NoImageFits`]), never an invented
+//! frame.
 //!
 //! The obstacle list: the 8-connected components of the leader's noise-free semantic
 //! image. Obstacles of a wall touch (0.05 m gaps are under a pixel) and merge into one
@@ -16,7 +18,9 @@
 //! `round(length / diameter)` obstacles of the configured radius spaced evenly along that
 //! axis (the leader knows the obstacles' size, as it knows the arena's).
 
+use crate::bpg::{BpgEncodeError, MAX_QP};
 use image_webp::{ColorType, EncoderParams, WebPEncoder};
+use ipc_types::config::DigitalSource;
 use ipc_types::digital::{
     bitstream_capacity, pack_bitstream, ChainId, DigitalFrame, ListedObstacle, ObstacleList,
 };
@@ -34,7 +38,8 @@ pub const RIFF_HEADER_BYTES: usize = 20;
 pub enum DigitalError {
     /// Even the smallest image at the lowest quality is larger than the frame holds.
     #[error(
-        "no image fits {capacity} bytes: the smallest ({side} px, quality 0) takes {smallest}"
+        "no image fits {capacity} bytes: the smallest ({side} px, coarsest setting) takes \
+         {smallest}"
     )]
     NoImageFits {
         /// Bitstream bytes the frame holds.
@@ -47,6 +52,12 @@ pub enum DigitalError {
     /// The WebP encoder refused the image.
     #[error("WebP encoder: {0}")]
     Webp(String),
+    /// The BPG encoder refused the image, or this build has none.
+    #[error(transparent)]
+    Bpg(#[from] BpgEncodeError),
+    /// A coded image larger than the frame (a source coder broke its budget).
+    #[error("bitstream does not fit its frame: {0}")]
+    Unfit(String),
     /// The chain refused the payload.
     #[error(transparent)]
     Phy(#[from] PhyError),
@@ -55,12 +66,35 @@ pub enum DigitalError {
 /// One image as the source coder sent it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SourceCoded {
-    /// The VP8 bitstream.
+    /// The VP8 bitstream or the BPG file.
     pub bytes: Vec<u8>,
     /// Side of the coded image.
     pub side: usize,
-    /// WebP quality, 0..=100.
+    /// WebP quality 0..=100 (higher is finer) or BPG QP 0..=51 (lower is finer).
     pub quality: u8,
+}
+
+/// The source coder `cfg` names, or this build's default (BPG with the `bpg` feature, WebP
+/// without); BPG in a build without the feature is an error that names it.
+pub fn configured_source(cfg: &SwarmConfig) -> Result<DigitalSource, BpgEncodeError> {
+    match DigitalSource::configured(&cfg.broadcast.digital) {
+        Some(DigitalSource::Bpg) if !crate::bpg::AVAILABLE => Err(BpgEncodeError::Unavailable),
+        Some(s) => Ok(s),
+        None if crate::bpg::AVAILABLE => Ok(DigitalSource::Bpg),
+        None => Ok(DigitalSource::Webp),
+    }
+}
+
+/// The best image of `source` that fits `capacity` bytes.
+pub fn fit_source(
+    source: DigitalSource,
+    image: &GrayImage,
+    capacity: usize,
+) -> Result<SourceCoded, DigitalError> {
+    match source {
+        DigitalSource::Bpg => fit_bpg(image, capacity),
+        DigitalSource::Webp => fit_webp(image, capacity),
+    }
 }
 
 fn to_u8(image: &GrayImage, side: usize) -> Vec<u8> {
@@ -151,6 +185,53 @@ pub fn fit_webp(image: &GrayImage, capacity: usize) -> Result<SourceCoded, Digit
     })
 }
 
+/// The BPG file of `image` scaled to `side`, at `qp`.
+pub fn encode_bpg(image: &GrayImage, side: usize, qp: u8) -> Result<Vec<u8>, DigitalError> {
+    Ok(crate::bpg::encode(&to_u8(image, side), side, qp)?.bytes)
+}
+
+/// The largest, then finest, BPG image that fits `capacity` bytes ([`SOURCE_SIDES`], the
+/// QP by bisection; the size falls with the QP but not strictly, so the answer is the lowest
+/// QP that was seen to fit).
+pub fn fit_bpg(image: &GrayImage, capacity: usize) -> Result<SourceCoded, DigitalError> {
+    let mut smallest = (0, usize::MAX);
+    for side in SOURCE_SIDES.into_iter().filter(|s| *s <= image.side) {
+        let floor = encode_bpg(image, side, MAX_QP)?;
+        if floor.len() > capacity {
+            smallest = (side, floor.len());
+            continue;
+        }
+        let mut best = SourceCoded {
+            bytes: floor,
+            side,
+            quality: MAX_QP,
+        };
+        let (mut lo, mut hi) = (0i32, MAX_QP as i32 - 1);
+        while lo <= hi {
+            let qp = lo + (hi - lo) / 2;
+            let bytes = encode_bpg(image, side, qp as u8)?;
+            if bytes.len() <= capacity {
+                if (qp as u8) < best.quality {
+                    best = SourceCoded {
+                        bytes,
+                        side,
+                        quality: qp as u8,
+                    };
+                }
+                hi = qp - 1;
+            } else {
+                lo = qp + 1;
+            }
+        }
+        return Ok(best);
+    }
+    Err(DigitalError::NoImageFits {
+        capacity,
+        side: smallest.0,
+        smallest: smallest.1,
+    })
+}
+
 /// The obstacles of a noise-free semantic image (module docs): centre and radius in pixels,
 /// in raster order of each component's first pixel.
 pub fn list_obstacles(image: &GrayImage, disc_radius_px: f64) -> Vec<ListedObstacle> {
@@ -205,8 +286,8 @@ pub fn list_obstacles(image: &GrayImage, disc_radius_px: f64) -> Vec<ListedObsta
 /// What a digital frame carries.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Content {
-    /// A WebP bitstream of the semantic image.
-    Image,
+    /// The semantic image through a source coder.
+    Image(DigitalSource),
     /// The obstacle list, objects of `disc_radius_px`.
     List { disc_radius_px: f64 },
 }
@@ -227,12 +308,21 @@ pub struct DigitalScheme {
     chain: ChainId,
     content: Content,
     stats: DigitalStats,
+    /// The last image coded and its payload: the coders are deterministic, and the leader's
+    /// semantic image of a still arena is the same frame after frame (a BPG fit is several
+    /// x265 runs).
+    last: Option<(Vec<f32>, Vec<u8>)>,
 }
 
 impl DigitalScheme {
-    /// The transmitter of `pair` within `budget`: an image codec's bitstream (`list` false)
-    /// or the obstacle list of objects `disc_radius_px` in radius.
-    pub fn new(pair: Pair, budget: Budget, list: Option<f64>) -> Result<Self, PhyError> {
+    /// The transmitter of `pair` within `budget`: `source`'s bitstream of the image (`list`
+    /// `None`) or the obstacle list of objects `disc_radius_px` in radius.
+    pub fn new(
+        pair: Pair,
+        budget: Budget,
+        list: Option<f64>,
+        source: DigitalSource,
+    ) -> Result<Self, PhyError> {
         let codec = FrameCodec::new(pair, budget)?;
         Ok(Self {
             id: if list.is_some() {
@@ -244,29 +334,40 @@ impl DigitalScheme {
             codec,
             content: match list {
                 Some(disc_radius_px) => Content::List { disc_radius_px },
-                None => Content::Image,
+                None => Content::Image(source),
             },
             stats: DigitalStats::default(),
+            last: None,
         })
     }
 
     /// The configured transmitter of `id` (`digital` or `digital-list`).
-    pub fn from_config(cfg: &SwarmConfig, id: SchemeId) -> Result<Self, PhyError> {
+    pub fn from_config(cfg: &SwarmConfig, id: SchemeId) -> Result<Self, DigitalError> {
         let d = &cfg.broadcast.digital;
-        match id {
+        Ok(match id {
             SchemeId::DigitalList => {
                 let mpp = 2.0 * cfg.arena.half_size / ipc_types::IMAGE_SIDE as f64;
                 Self::new(
                     Pair::from_config(d.list_qam, &d.list_rate)?,
                     Budget::ChannelUses(d.list_channel_uses as usize),
                     Some(cfg.scenario.obstacle_radius / mpp),
-                )
+                    DigitalSource::Webp,
+                )?
             }
             _ => Self::new(
                 Pair::from_config(d.qam, &d.rate)?,
                 Budget::from_config(&d.budget)?,
                 None,
-            ),
+                configured_source(cfg)?,
+            )?,
+        })
+    }
+
+    /// The source coder of the image (`None` for the obstacle list).
+    pub fn source(&self) -> Option<DigitalSource> {
+        match self.content {
+            Content::Image(s) => Some(s),
+            Content::List { .. } => None,
         }
     }
 
@@ -284,12 +385,18 @@ impl DigitalScheme {
     pub fn payload(&mut self, image: &GrayImage) -> Result<Vec<u8>, DigitalError> {
         let bits = self.codec.payload_bits();
         match self.content {
-            Content::Image => {
-                let coded = fit_webp(image, bitstream_capacity(bits))?;
+            Content::Image(source) => {
+                if let Some((pixels, payload)) = &self.last {
+                    if *pixels == image.pixels {
+                        return Ok(payload.clone());
+                    }
+                }
+                let coded = fit_source(source, image, bitstream_capacity(bits))?;
                 self.stats.last_image = Some((coded.side, coded.quality, coded.bytes.len()));
-                Ok(pack_bitstream(&coded.bytes, bits).map_err(|e| {
-                    DigitalError::Webp(format!("bitstream does not fit its frame: {e}"))
-                })?)
+                let payload = pack_bitstream(&coded.bytes, bits)
+                    .map_err(|e| DigitalError::Unfit(e.to_string()))?;
+                self.last = Some((image.pixels.clone(), payload.clone()));
+                Ok(payload)
             }
             Content::List { disc_radius_px } => {
                 let list = ObstacleList {
@@ -395,6 +502,42 @@ mod tests {
     }
 
     #[test]
+    fn the_configured_source_is_the_builds_and_bpg_without_the_feature_is_refused() {
+        let mut cfg = SwarmConfig::default_config();
+        cfg.broadcast.digital.source = "auto".into();
+        let default = configured_source(&cfg).unwrap();
+        cfg.broadcast.digital.source = "bpg".into();
+        let bpg = configured_source(&cfg);
+        if crate::bpg::AVAILABLE {
+            assert_eq!(default, DigitalSource::Bpg);
+            assert_eq!(bpg, Ok(DigitalSource::Bpg));
+        } else {
+            assert_eq!(default, DigitalSource::Webp);
+            let e = bpg.unwrap_err().to_string();
+            assert!(e.contains("feature `bpg`"), "{e}");
+        }
+        cfg.broadcast.digital.source = "webp".into();
+        assert_eq!(configured_source(&cfg), Ok(DigitalSource::Webp));
+    }
+
+    #[test]
+    fn a_repeated_image_reuses_its_frame_and_a_new_one_is_coded() {
+        let pair = Pair::from_config(16, "2/3").unwrap();
+        let mut s =
+            DigitalScheme::new(pair, Budget::EQUAL_BANDWIDTH, None, DigitalSource::Webp).unwrap();
+        let (a, b) = (scene(&wall()), scene(&[[1.0, 1.0]]));
+        let first = s.payload(&a).unwrap();
+        assert_eq!(s.payload(&a).unwrap(), first);
+        let other = s.payload(&b).unwrap();
+        assert_ne!(other, first);
+        let fresh = DigitalScheme::new(pair, Budget::EQUAL_BANDWIDTH, None, DigitalSource::Webp)
+            .unwrap()
+            .payload(&b)
+            .unwrap();
+        assert_eq!(other, fresh);
+    }
+
+    #[test]
     fn the_list_finds_scattered_obstacles_and_splits_walls() {
         let f = Footprint::new(Vector2::zeros(), 4.0);
         let r_px = 0.25 / f.metres_per_pixel();
@@ -437,7 +580,7 @@ mod tests {
                 Some(2.0),
             ),
         ] {
-            let mut s = DigitalScheme::new(pair, budget, list).unwrap();
+            let mut s = DigitalScheme::new(pair, budget, list, DigitalSource::Webp).unwrap();
             let bytes = s.frame(&img).unwrap();
             let frame = DigitalFrame::from_bytes(&bytes).unwrap();
             assert_eq!(frame.coded.len(), s.codec().coded_bits());

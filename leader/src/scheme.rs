@@ -18,9 +18,10 @@ pub enum SchemeError {
     /// The semantic codec's files are missing or unusable.
     #[error(transparent)]
     Store(#[from] StoreError),
-    /// The digital chain's configuration is unusable.
+    /// The digital chain's configuration is unusable (or names a source coder this build
+    /// has not).
     #[error(transparent)]
-    Phy(#[from] phy::PhyError),
+    Digital(#[from] crate::digital::DigitalError),
 }
 
 /// Why one frame could not be encoded (the frame is skipped).

@@ -79,9 +79,15 @@ pub fn codec(cfg: &ipc_types::SwarmConfig, codec_dir: &Path, frames: usize) -> R
         rows.into_iter().map(|(n, r)| (n.to_string(), r)).collect();
     for c in crate::codec::digital_configs(cfg)? {
         let (id, pair, budget, list) = (c.id, c.pair, c.budget, c.list_radius_px);
-        let mut tx = leader::digital::DigitalScheme::new(pair, budget, list)?;
+        let mut tx = leader::digital::DigitalScheme::new(pair, budget, list, c.source)?;
         let mut rx = follower::digital::DigitalReceiver::new(id, pair, budget)?;
-        let name = format!("{} {} {}", id.name(), pair.label(), budget.name());
+        let name = format!(
+            "{} ({}) {} {}",
+            id.name(),
+            c.what(),
+            pair.label(),
+            budget.name()
+        );
         // The 4-QAM 1/3 frame at 256 uses holds no image: its source coder fails at once.
         let Ok(frames_of) = images
             .iter()

@@ -196,16 +196,11 @@ fn digital_setups(cfg: &SwarmConfig, originals: &[GrayImage]) -> Result<Vec<Digi
     let mut out = Vec::new();
     for c in crate::codec::digital_configs(cfg)? {
         let (id, pair, budget, list) = (c.id, c.pair, c.budget, c.list_radius_px);
-        let mut tx = DigitalScheme::new(pair, budget, list)?;
+        let mut tx = DigitalScheme::new(pair, budget, list, c.source)?;
         let rx = follower::digital::DigitalReceiver::new(id, pair, budget)?;
         let uses = tx.codec().channel_uses();
-        let slug = pair.label().replace("-QAM ", "qam-").replace('/', "of");
-        let name = format!("{}-{slug}-{}", id.name(), budget.name());
-        let what = if list.is_some() {
-            "obstacle list".to_string()
-        } else {
-            "WebP".to_string()
-        };
+        let name = c.name();
+        let what = c.what();
         let label = format!(
             "{what} + LDPC {}, {} uses (BW x{:.1})",
             pair.label(),
@@ -241,8 +236,8 @@ fn digital_setups(cfg: &SwarmConfig, originals: &[GrayImage]) -> Result<Vec<Digi
                             {
                                 sides[k] += 1;
                             }
-                            let vp8 = ipc_types::digital::unpack_bitstream(&payload)?;
-                            follower::digital::decode_webp(&vp8, IMAGE_SIDE)?
+                            let coded = ipc_types::digital::unpack_bitstream(&payload)?;
+                            follower::digital::decode_source(&coded, IMAGE_SIDE)?
                         }
                     };
                     ssim += score(img, &quantise8(&alone))?.0;
