@@ -4,7 +4,8 @@
 //!
 //! libde265 (Debian's `libde265-dev` 1.0.11, LGPL, through the MIT-licensed `libde265-rs`) is
 //! linked only in a build with the cargo feature `bpg`; without it [`decode`] says so
-//! ([`BpgDecodeError::Unavailable`]).
+//! ([`BpgDecodeError::Unavailable`]). Each thread keeps one decoder, reset per picture and
+//! replaced after any failure.
 //!
 //! What is refused, by name, and never a panic: a container that does not parse, a decoder
 //! that reports an error or a warning (a damaged slice: libde265 conceals it and warns; the
@@ -199,20 +200,45 @@ fn sps(pic: &BpgPicture) -> Vec<u8> {
 
 #[cfg(feature = "bpg")]
 mod de265 {
-    //! One libde265 decoder per picture (no state carried from a damaged frame to the next),
-    //! on the calling thread.
+    //! libde265 on the calling thread. Making a decoder costs 1.3 ms (measured: more than
+    //! decoding a 64 px picture), so each thread keeps one, reset before every picture and
+    //! thrown away after any error or warning: no state of a damaged frame reaches the next.
     use super::{BpgDecodeError, Picture};
-    use libde265_rs::{Channel, ChromaFormat, DecodeResult};
+    use libde265_rs::{Channel, ChromaFormat, DecodeResult, DecoderInput, DecoderOutput};
+    use std::cell::RefCell;
 
     /// Enough calls to decode one intra picture; more means the stream never completes.
     const MAX_DECODE_CALLS: usize = 64;
+
+    thread_local! {
+        static DECODER: RefCell<Option<(DecoderInput, DecoderOutput)>> = const { RefCell::new(None) };
+    }
 
     pub fn decode(stream: &[u8]) -> Result<Picture, BpgDecodeError> {
         static QUIET: std::sync::Once = std::sync::Once::new();
         // libde265 would print its warnings to stderr; they are read and reported instead.
         QUIET.call_once(libde265_rs::disable_logging);
+        let kept = DECODER.with(|d| d.borrow_mut().take());
+        let (mut input, mut output) = match kept {
+            Some(mut d) => {
+                d.0.reset();
+                d
+            }
+            None => {
+                libde265_rs::new_decoder().map_err(|e| BpgDecodeError::Decoder(e.to_string()))?
+            }
+        };
+        let picture = decode_with(&mut input, &mut output, stream)?;
+        DECODER.with(|d| *d.borrow_mut() = Some((input, output)));
+        Ok(picture)
+    }
+
+    fn decode_with(
+        input: &mut DecoderInput,
+        output: &mut DecoderOutput,
+        stream: &[u8],
+    ) -> Result<Picture, BpgDecodeError> {
         let err = |e: libde265_rs::DeError| BpgDecodeError::Decoder(e.to_string());
-        let (mut input, mut output) = libde265_rs::new_decoder().map_err(err)?;
         input.push_data(stream, 0, 0).map_err(err)?;
         input.flush_data().map_err(err)?;
         let mut picture = None;
@@ -257,6 +283,11 @@ mod de265 {
             return Err(BpgDecodeError::Decoder(format!(
                 "damaged stream ({warning})"
             )));
+        }
+        // A second picture would be left in the queue for the next frame: none is expected
+        // from one intra picture, and a stream that holds more is refused.
+        if output.next_picture().is_some() {
+            return Err(BpgDecodeError::Picture("more than one picture".into()));
         }
         picture.ok_or_else(|| BpgDecodeError::Decoder("the stream holds no picture".into()))
     }

@@ -11,8 +11,12 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// The tables README.md holds, and the files each is drawn from.
-pub const TABLES: [(&str, &[&str]); 6] = [
+pub const TABLES: [(&str, &[&str]); 7] = [
     ("codec", &["results/codec/sweep.csv"]),
+    (
+        "digital",
+        &["results/codec/source.csv", "results/codec/sweep.csv"],
+    ),
     ("detector", &["results/detector/comparison.csv"]),
     (
         "formation",
@@ -92,6 +96,7 @@ pub fn render(root: &Path, name: &str) -> Result<Vec<String>> {
     match name {
         "codec" => codec(root),
         "detector" => detector(root),
+        "digital" => digital(root),
         "formation" => formation(root),
         "masia" => masia(root),
         "masia-reform" => masia_reform(root),
@@ -126,6 +131,107 @@ fn codec(root: &Path) -> Result<Vec<String>> {
             }
             out.push(format!("| {name}, {label} | {} |", cells.join(" | ")));
         }
+    }
+    Ok(out)
+}
+
+/// The digital baseline per source coder and chain (`swarm eval codec`): what a frame
+/// carries, the codec alone, the AWGN SNR from which the sweep loses at most 10% of frames,
+/// Rayleigh SSIM at 0 and 10 dB.
+fn digital(root: &Path) -> Result<Vec<String>> {
+    let (source_file, sweep_file) = ("results/codec/source.csv", "results/codec/sweep.csv");
+    let sources = rows(&root.join(source_file))?;
+    let sweep = rows(&root.join(sweep_file))?;
+    let mut out = vec![
+        "| source coder + chain (channel uses, x semantic) | what one frame carries | SSIM, no channel | AWGN: <= 10% frames lost from | Rayleigh SSIM 0 / 10 dB |".to_string(),
+        "|---|---|---:|---:|---:|".to_string(),
+    ];
+    for r in &sources {
+        let get = |col: &str| {
+            r.get(col)
+                .with_context(|| format!("{source_file}: no column {col}"))
+        };
+        let scheme = get("scheme")?;
+        let num = |col: &str| -> Result<f64> {
+            get(col)?
+                .parse::<f64>()
+                .with_context(|| format!("{source_file}: {scheme} {col}"))
+        };
+        let what = if scheme.starts_with("digital-list") {
+            "obstacle list"
+        } else if scheme.starts_with("digital-bpg") {
+            "BPG"
+        } else {
+            "WebP"
+        };
+        let name = format!(
+            "{what} + {} ({}, x{:.1})",
+            get("pair")?,
+            num("channel_uses")?,
+            num("bandwidth_ratio")?
+        );
+        let fitted = num("images_fitted")?;
+        if fitted == 0.0 {
+            out.push(format!(
+                "| {name} | nothing: {} | - | - | - |",
+                get("note")?
+            ));
+            continue;
+        }
+        let carries = if what == "obstacle list" {
+            format!(
+                "23 bits per obstacle in {} information bits",
+                get("payload_bits")?
+            )
+        } else {
+            let n = num("images")?;
+            let sides: Vec<String> = [("side64", 64), ("side32", 32), ("side16", 16)]
+                .iter()
+                .filter_map(|(col, px)| {
+                    let k = num(col).ok()?;
+                    (k > 0.0).then(|| format!("{px} px {:.0}%", 100.0 * k / n))
+                })
+                .collect();
+            let setting = if what == "BPG" { "QP" } else { "quality" };
+            format!(
+                "{}; {setting} {:.1}, {:.1} bytes",
+                sides.join(", "),
+                num("mean_quality")?,
+                num("mean_bytes")?
+            )
+        };
+        let at = |channel: &str, snr: &str, col: &str| {
+            value(
+                &sweep,
+                &[("scheme", scheme), ("channel", channel), ("snr_db", snr)],
+                col,
+                sweep_file,
+            )
+        };
+        // The lowest swept SNR from which every higher one loses at most 10% of frames.
+        let mut kept_from = None;
+        let snrs: Vec<String> = sweep
+            .iter()
+            .filter(|x| {
+                x.get("scheme") == Some(scheme)
+                    && x.get("channel").map(String::as_str) == Some("awgn")
+            })
+            .filter_map(|x| x.get("snr_db").cloned())
+            .collect();
+        for snr in snrs.iter().rev() {
+            if at("awgn", snr, "frame_loss")? <= 0.1 {
+                kept_from = Some(snr.clone());
+            } else {
+                break;
+            }
+        }
+        out.push(format!(
+            "| {name} | {carries} | {:.3} | {} | {:.3} / {:.3} |",
+            num("ssim_codec_alone")?,
+            kept_from.map_or("never".to_string(), |s| format!("{s} dB")),
+            at("rayleigh", "0", "ssim_mean")?,
+            at("rayleigh", "10", "ssim_mean")?,
+        ));
     }
     Ok(out)
 }

@@ -173,6 +173,7 @@ fn truncated_corrupted_and_oversized_bpg_frames_are_dropped_never_a_panic() {
     // What the leader sends fills the frame; a coarser file leaves room to oversize.
     let sent = ipc_types::digital::unpack_bitstream(&tx.payload(image).unwrap()).unwrap();
     assert!(ipc_types::bpg::is_bpg(&sent));
+    let want = follower::digital::decode_source(&sent, ipc_types::IMAGE_SIDE).unwrap();
     let mut clean = Channel::new(ChannelKind::Awgn, 30.0, 1);
     assert!(rx.decode(&frame_of(&rx, &sent), &mut clean).is_ok());
     let good = leader::bpg::encode(&samples(image, 64), 64, 45)
@@ -213,5 +214,11 @@ fn truncated_corrupted_and_oversized_bpg_frames_are_dropped_never_a_panic() {
             Ok(d) => assert_eq!(d.into_image().side, ipc_types::IMAGE_SIDE),
             Err(e) => assert!(e.is_drop(), "{e}"),
         }
+    }
+    // After all of them the thread's decoder (kept between pictures) still decodes the good
+    // file exactly.
+    match rx.decode(&frame_of(&rx, &sent), &mut clean) {
+        Ok(d) => assert_eq!(d.into_image(), want),
+        other => panic!("{other:?}"),
     }
 }

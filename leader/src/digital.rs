@@ -145,44 +145,10 @@ pub fn encode_webp(image: &GrayImage, side: usize, quality: u8) -> Result<Vec<u8
     Ok(out[RIFF_HEADER_BYTES..end].to_vec())
 }
 
-/// The largest, then best, image that fits `capacity` bytes ([`SOURCE_SIDES`], quality by
-/// bisection; the size grows with the quality but not strictly, so the answer is the best
-/// quality that was seen to fit).
+/// The largest, then best, WebP image that fits `capacity` bytes ([`fit_by_bisection`] over
+/// the quality, 0 the coarsest, 100 the finest).
 pub fn fit_webp(image: &GrayImage, capacity: usize) -> Result<SourceCoded, DigitalError> {
-    let mut smallest = (0, usize::MAX);
-    for side in SOURCE_SIDES.into_iter().filter(|s| *s <= image.side) {
-        let floor = encode_webp(image, side, 0)?;
-        if floor.len() > capacity {
-            smallest = (side, floor.len());
-            continue;
-        }
-        let mut best = SourceCoded {
-            bytes: floor,
-            side,
-            quality: 0,
-        };
-        let (mut lo, mut hi) = (1u8, 100u8);
-        while lo <= hi {
-            let q = lo + (hi - lo) / 2;
-            let bytes = encode_webp(image, side, q)?;
-            if bytes.len() <= capacity {
-                best = SourceCoded {
-                    bytes,
-                    side,
-                    quality: q,
-                };
-                lo = q + 1;
-            } else {
-                hi = q - 1;
-            }
-        }
-        return Ok(best);
-    }
-    Err(DigitalError::NoImageFits {
-        capacity,
-        side: smallest.0,
-        smallest: smallest.1,
-    })
+    fit_by_bisection(image, capacity, (0, 100), encode_webp)
 }
 
 /// The BPG file of `image` scaled to `side`, at `qp`.
@@ -190,40 +156,57 @@ pub fn encode_bpg(image: &GrayImage, side: usize, qp: u8) -> Result<Vec<u8>, Dig
     Ok(crate::bpg::encode(&to_u8(image, side), side, qp)?.bytes)
 }
 
-/// The largest, then finest, BPG image that fits `capacity` bytes ([`SOURCE_SIDES`], the
-/// QP by bisection; the size falls with the QP but not strictly, so the answer is the lowest
-/// QP that was seen to fit).
+/// The largest, then finest, BPG image that fits `capacity` bytes ([`fit_by_bisection`] over
+/// the QP, 51 the coarsest, 0 the finest).
 pub fn fit_bpg(image: &GrayImage, capacity: usize) -> Result<SourceCoded, DigitalError> {
+    fit_by_bisection(image, capacity, (MAX_QP, 0), encode_bpg)
+}
+
+/// The largest side of [`SOURCE_SIDES`] whose coarsest setting fits `capacity`, at the
+/// finest setting found to fit by bisection between `settings` = (coarsest, finest); the
+/// size grows towards the finest but not strictly, so the answer is the finest that was seen
+/// to fit.
+fn fit_by_bisection(
+    image: &GrayImage,
+    capacity: usize,
+    (coarsest, finest): (u8, u8),
+    encode: impl Fn(&GrayImage, usize, u8) -> Result<Vec<u8>, DigitalError>,
+) -> Result<SourceCoded, DigitalError> {
+    // Step t of 0..=span is the setting t steps from the coarsest towards the finest.
+    let span = coarsest.abs_diff(finest) as i32;
+    let setting = |t: i32| {
+        if finest > coarsest {
+            coarsest + t as u8
+        } else {
+            coarsest - t as u8
+        }
+    };
     let mut smallest = (0, usize::MAX);
     for side in SOURCE_SIDES.into_iter().filter(|s| *s <= image.side) {
-        let floor = encode_bpg(image, side, MAX_QP)?;
+        let floor = encode(image, side, coarsest)?;
         if floor.len() > capacity {
             smallest = (side, floor.len());
             continue;
         }
-        let mut best = SourceCoded {
-            bytes: floor,
-            side,
-            quality: MAX_QP,
-        };
-        let (mut lo, mut hi) = (0i32, MAX_QP as i32 - 1);
+        let mut best = (0, floor);
+        let (mut lo, mut hi) = (1, span);
         while lo <= hi {
-            let qp = lo + (hi - lo) / 2;
-            let bytes = encode_bpg(image, side, qp as u8)?;
+            let t = lo + (hi - lo) / 2;
+            let bytes = encode(image, side, setting(t))?;
             if bytes.len() <= capacity {
-                if (qp as u8) < best.quality {
-                    best = SourceCoded {
-                        bytes,
-                        side,
-                        quality: qp as u8,
-                    };
+                if t > best.0 {
+                    best = (t, bytes);
                 }
-                hi = qp - 1;
+                lo = t + 1;
             } else {
-                lo = qp + 1;
+                hi = t - 1;
             }
         }
-        return Ok(best);
+        return Ok(SourceCoded {
+            bytes: best.1,
+            side,
+            quality: setting(best.0),
+        });
     }
     Err(DigitalError::NoImageFits {
         capacity,

@@ -729,23 +729,53 @@ fn run_scheme(
 ) -> (serde_json::Value, String, std::path::PathBuf) {
     let dir = scratch(tag);
     let cfg = config_with(&dir, &[("snr_db = 5.0", &format!("snr_db = {snr_db}"))]);
-    let (status, out) = run_launcher(&[
+    let args = scheme_args(tag, scheme, followers, ticks, &cfg, &dir);
+    let (status, out) = run_launcher(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(status.success(), "{out}");
+    (summary(&dir), out, dir)
+}
+
+/// The launcher's arguments for `scheme` (its name, then any options of its own, e.g.
+/// `digital --digital-source webp`).
+fn scheme_args(
+    tag: &str,
+    scheme: &str,
+    followers: &str,
+    ticks: &str,
+    cfg: &std::path::Path,
+    dir: &std::path::Path,
+) -> Vec<String> {
+    let mut args: Vec<String> = [
         "--followers",
         followers,
         "--no-kill",
         "--max-ticks",
         ticks,
-        "--scheme",
-        scheme,
         "--config",
         cfg.to_str().unwrap(),
         "--instance",
         &instance(tag),
         "--run-dir",
         dir.to_str().unwrap(),
-    ]);
-    assert!(status.success(), "{out}");
-    (summary(&dir), out, dir)
+        "--scheme",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    args.extend(scheme.split_whitespace().map(str::to_string));
+    args
+}
+
+/// The source coder the leader said it flies (`leader up ... source=`).
+fn leader_source(dir: &std::path::Path) -> String {
+    let log = std::fs::read_to_string(dir.join("logs/leader.log")).unwrap();
+    let line = log
+        .lines()
+        .find(|l| l.contains("leader up"))
+        .unwrap_or_else(|| panic!("no `leader up` line:\n{log}"));
+    log_field(line, "source")
+        .unwrap_or_else(|| panic!("no source in {line}"))
+        .to_string()
 }
 
 /// The followers' summary lines' `field`, per follower.
@@ -778,15 +808,48 @@ fn the_digital_schemes_run_end_to_end_and_count_what_the_channel_drops() {
         "{out}"
     );
 
-    // The paper's baseline (WebP + 16-QAM 2/3 at the semantic scheme's bandwidth) at 20 dB:
-    // above its cliff, frames decode and none is dropped.
+    // The paper's baseline (16-QAM 2/3 at the semantic scheme's bandwidth) at 20 dB, with
+    // the build's source coder (BPG in a build with the `bpg` feature, as CI's) and with
+    // WebP: above its cliff, frames decode and none is dropped.
     let (s, out, dir) = run_scheme("dclear", "digital", "20.0", "3", "300");
-    assert_eq!(s["success"], true, "{out}");
-    assert_eq!(s["follower_dropped_frames_total"], 0, "{out}");
-    assert!(
-        follower_counts(&dir, 3, "frames").iter().all(|&f| f > 0),
-        "{out}"
-    );
+    let auto = leader_source(&dir);
+    if std::env::var_os("CI").is_some() {
+        assert_eq!(auto, "bpg", "CI builds with the bpg feature: {out}");
+    }
+    for (tag, scheme, want) in [
+        ("dclear", "digital", auto.as_str()),
+        ("dwebp", "digital --digital-source webp", "webp"),
+    ] {
+        let (s, out, dir) = if tag == "dclear" {
+            (s.clone(), out.clone(), dir.clone())
+        } else {
+            run_scheme(tag, scheme, "20.0", "3", "300")
+        };
+        assert_eq!(leader_source(&dir), want, "{out}");
+        assert_eq!(s["success"], true, "{out}");
+        assert_eq!(s["follower_dropped_frames_total"], 0, "{out}");
+        assert_eq!(s["follower_rejected_frames_total"], 0, "{out}");
+        assert!(
+            follower_counts(&dir, 3, "frames").iter().all(|&f| f > 0),
+            "{scheme}: {out}"
+        );
+    }
+    if auto == "webp" {
+        // A build without the feature refuses BPG before any process starts, naming it.
+        let dir = scratch("dnobpg");
+        let cfg = config_with(&dir, &[]);
+        let args = scheme_args(
+            "dnobpg",
+            "digital --digital-source bpg",
+            "3",
+            "100",
+            &cfg,
+            &dir,
+        );
+        let (status, out) = run_launcher(&args.iter().map(String::as_str).collect::<Vec<_>>());
+        assert!(!status.success(), "{out}");
+        assert!(out.contains("feature `bpg`"), "{out}");
+    }
 
     // At 3 dB, below it: every frame fails its CRC, is dropped and counted as a drop (not as
     // a malformed frame), the followers fall back to local sensing, and the swarm still forms.
