@@ -27,9 +27,9 @@ fi
 features=(--features launch/bpg)
 cargo fmt --all -- --check
 cargo clippy --workspace --all-targets "${features[@]}" -- -D warnings
-# The default build has no x265 (GPL): it must build, lint and say what BPG needs.
-cargo clippy -p leader -p follower -p lab --all-targets -- -D warnings
-cargo test -p leader -p follower --lib bpg
+# The default build has no x265 (GPL): it must build and lint too (the whole workspace, so
+# that every dependency keeps the features of the build above and is not checked again).
+cargo clippy --workspace --all-targets -- -D warnings
 # The zenoh tunnel between simulated hosts is a workspace of its own (tunnel/Cargo.toml
 # says why); the cross-host tests (tests/tests/hosts.rs) run it.
 cargo fmt --manifest-path tunnel/Cargo.toml -- --check

@@ -355,11 +355,14 @@ mod tests {
         assert!(stream.ends_with(&[0, 0, 0, 1, 0x44, 0x01]));
     }
 
-    #[cfg(not(feature = "bpg"))]
     #[test]
     fn without_the_feature_a_bpg_frame_names_it() {
-        let e = decode(&[0x42, 0x50, 0x47, 0xfb]).unwrap_err();
-        assert!(e.to_string().contains("feature `bpg`"), "{e}");
+        let e = BpgDecodeError::Unavailable.to_string();
+        assert!(e.contains("feature `bpg`"), "{e}");
+        if !AVAILABLE {
+            let got = decode(&[0x42, 0x50, 0x47, 0xfb]);
+            assert_eq!(got, Err(BpgDecodeError::Unavailable));
+        }
     }
 
     #[cfg(feature = "bpg")]

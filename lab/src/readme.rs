@@ -172,10 +172,8 @@ fn digital(root: &Path) -> Result<Vec<String>> {
         );
         let fitted = num("images_fitted")?;
         if fitted == 0.0 {
-            out.push(format!(
-                "| {name} | nothing: {} | - | - | - |",
-                get("note")?
-            ));
+            // The note says why: "no image fits: the smallest takes N bytes".
+            out.push(format!("| {name} | {} | - | - | - |", get("note")?));
             continue;
         }
         let carries = if what == "obstacle list" {

@@ -460,12 +460,13 @@ mod tests {
         ));
     }
 
-    #[cfg(not(feature = "bpg"))]
     #[test]
     fn without_the_feature_the_encoder_names_it() {
-        let e = encode(&[0; 64], 8, 30).unwrap_err();
-        assert_eq!(e, BpgEncodeError::Unavailable);
-        assert!(e.to_string().contains("feature `bpg`"), "{e}");
+        let e = BpgEncodeError::Unavailable.to_string();
+        assert!(e.contains("feature `bpg`"), "{e}");
+        if !AVAILABLE {
+            assert_eq!(encode(&[0; 64], 8, 30), Err(BpgEncodeError::Unavailable));
+        }
     }
 
     #[cfg(feature = "bpg")]

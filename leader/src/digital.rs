@@ -77,10 +77,15 @@ pub struct SourceCoded {
 /// The source coder `cfg` names, or this build's default (BPG with the `bpg` feature, WebP
 /// without); BPG in a build without the feature is an error that names it.
 pub fn configured_source(cfg: &SwarmConfig) -> Result<DigitalSource, BpgEncodeError> {
+    source_in_build(cfg, crate::bpg::AVAILABLE)
+}
+
+/// [`configured_source`] in a build that has BPG (`bpg_built`) or not.
+fn source_in_build(cfg: &SwarmConfig, bpg_built: bool) -> Result<DigitalSource, BpgEncodeError> {
     match DigitalSource::configured(&cfg.broadcast.digital) {
-        Some(DigitalSource::Bpg) if !crate::bpg::AVAILABLE => Err(BpgEncodeError::Unavailable),
+        Some(DigitalSource::Bpg) if !bpg_built => Err(BpgEncodeError::Unavailable),
         Some(s) => Ok(s),
-        None if crate::bpg::AVAILABLE => Ok(DigitalSource::Bpg),
+        None if bpg_built => Ok(DigitalSource::Bpg),
         None => Ok(DigitalSource::Webp),
     }
 }
@@ -487,20 +492,24 @@ mod tests {
     #[test]
     fn the_configured_source_is_the_builds_and_bpg_without_the_feature_is_refused() {
         let mut cfg = SwarmConfig::default_config();
-        cfg.broadcast.digital.source = "auto".into();
-        let default = configured_source(&cfg).unwrap();
-        cfg.broadcast.digital.source = "bpg".into();
-        let bpg = configured_source(&cfg);
-        if crate::bpg::AVAILABLE {
-            assert_eq!(default, DigitalSource::Bpg);
-            assert_eq!(bpg, Ok(DigitalSource::Bpg));
-        } else {
-            assert_eq!(default, DigitalSource::Webp);
-            let e = bpg.unwrap_err().to_string();
-            assert!(e.contains("feature `bpg`"), "{e}");
+        for (source, with, without) in [
+            ("auto", Ok(DigitalSource::Bpg), Ok(DigitalSource::Webp)),
+            (
+                "bpg",
+                Ok(DigitalSource::Bpg),
+                Err(BpgEncodeError::Unavailable),
+            ),
+            ("webp", Ok(DigitalSource::Webp), Ok(DigitalSource::Webp)),
+        ] {
+            cfg.broadcast.digital.source = source.into();
+            assert_eq!(source_in_build(&cfg, true), with, "{source}");
+            assert_eq!(source_in_build(&cfg, false), without, "{source}");
         }
-        cfg.broadcast.digital.source = "webp".into();
-        assert_eq!(configured_source(&cfg), Ok(DigitalSource::Webp));
+        let e = BpgEncodeError::Unavailable.to_string();
+        assert!(e.contains("feature `bpg`") && e.contains("webp"), "{e}");
+        cfg.broadcast.digital.source = "auto".into();
+        let this_build = configured_source(&cfg).unwrap();
+        assert_eq!(this_build == DigitalSource::Bpg, crate::bpg::AVAILABLE);
     }
 
     #[test]
