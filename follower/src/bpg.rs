@@ -309,16 +309,8 @@ mod tests {
 
     fn header() -> HevcHeader {
         HevcHeader {
-            log2_min_cb_minus3: 0,
-            log2_diff_max_min_cb: 3,
-            log2_min_tb_minus2: 0,
-            log2_diff_max_min_tb: 3,
-            max_transform_hierarchy_depth_intra: 3,
-            sao: true,
-            pcm: None,
             strong_intra_smoothing: false,
-            sps_extension: false,
-            range_extension: None,
+            ..HevcHeader::FULL_RANGE_INTRA
         }
     }
 

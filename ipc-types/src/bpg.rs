@@ -103,6 +103,22 @@ pub struct HevcHeader {
 }
 
 impl HevcHeader {
+    /// HEVC's full block range for an intra picture: coding blocks 8 to 64, transforms 4 to
+    /// 32, transform depth 3, SAO on, no PCM, no SPS extension (what x265's slower presets
+    /// write).
+    pub const FULL_RANGE_INTRA: HevcHeader = HevcHeader {
+        log2_min_cb_minus3: 0,
+        log2_diff_max_min_cb: 3,
+        log2_min_tb_minus2: 0,
+        log2_diff_max_min_tb: 3,
+        max_transform_hierarchy_depth_intra: 3,
+        sao: true,
+        pcm: None,
+        strong_intra_smoothing: true,
+        sps_extension: false,
+        range_extension: None,
+    };
+
     /// The luma coding block size the picture is padded to.
     pub fn min_cb_size(&self) -> u32 {
         1 << (self.log2_min_cb_minus3 + 3).min(16)
@@ -586,18 +602,7 @@ mod tests {
     use super::*;
 
     fn header() -> HevcHeader {
-        HevcHeader {
-            log2_min_cb_minus3: 0,
-            log2_diff_max_min_cb: 3,
-            log2_min_tb_minus2: 0,
-            log2_diff_max_min_tb: 3,
-            max_transform_hierarchy_depth_intra: 3,
-            sao: true,
-            pcm: None,
-            strong_intra_smoothing: true,
-            sps_extension: false,
-            range_extension: None,
-        }
+        HevcHeader::FULL_RANGE_INTRA
     }
 
     #[test]
