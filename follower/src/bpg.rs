@@ -173,27 +173,13 @@ fn sps(pic: &BpgPicture) -> Vec<u8> {
     w.flag(false); // scaling_list_enabled_flag
     w.flag(true); // amp_enabled_flag
     w.flag(h.sao);
-    w.flag(h.pcm.is_some());
-    if let Some(p) = h.pcm {
-        w.put(p.bit_depth_luma_minus1 as u32, 4);
-        w.put(p.bit_depth_chroma_minus1 as u32, 4);
-        w.ue(p.log2_min_size_minus3);
-        w.ue(p.log2_diff_max_min_size);
-        w.flag(p.loop_filter_disabled);
-    }
+    h.write_pcm(&mut w);
     w.ue(0); // num_short_term_ref_pic_sets
     w.flag(false); // long_term_ref_pics_present_flag
     w.flag(true); // sps_temporal_mvp_enabled_flag
     w.flag(h.strong_intra_smoothing);
     w.flag(false); // vui_parameters_present_flag
-    w.flag(h.sps_extension);
-    if h.sps_extension {
-        w.flag(h.range_extension.is_some());
-        w.put(0, 7); // multilayer, 3d, scc, 4 bits
-        if let Some(flags) = h.range_extension {
-            w.put(flags as u32 & 0x1ff, 9);
-        }
-    }
+    h.write_sps_extension(&mut w);
     w.rbsp_trailing_bits();
     w.into_bytes()
 }

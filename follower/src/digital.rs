@@ -45,10 +45,8 @@ pub fn decode_source(bytes: &[u8], side: usize) -> Result<GrayImage, DecodeError
 
 /// Decodes a BPG file the leader sent and scales it to `side` pixels.
 pub fn decode_bpg(bytes: &[u8], side: usize) -> Result<GrayImage, DecodeError> {
-    let picture = crate::bpg::decode(bytes).map_err(|e| match e {
-        e @ crate::bpg::BpgDecodeError::Unavailable => DecodeError::Malformed(e.to_string()),
-        e => DecodeError::Malformed(format!("BPG file: {e}")),
-    })?;
+    let picture =
+        crate::bpg::decode(bytes).map_err(|e| DecodeError::Malformed(format!("BPG file: {e}")))?;
     let (w, h) = (picture.width, picture.height);
     if w != h || w > side {
         return Err(DecodeError::Malformed(format!(
@@ -208,14 +206,13 @@ impl ReceiveScheme for DigitalReceiver {
             )),
             _ => {
                 let coded = unpack_bitstream(&bits).map_err(|e| undetected(e.to_string()))?;
-                let image = match decode_source(&coded, IMAGE_SIDE) {
-                    Ok(image) => image,
-                    // Not the channel's doing: this build cannot read what the leader sends.
-                    Err(e) if !crate::bpg::AVAILABLE && ipc_types::bpg::is_bpg(&coded) => {
-                        return Err(e)
-                    }
-                    Err(e) => return Err(undetected(e.to_string())),
-                };
+                // Not the channel's doing: this build cannot read what the leader sends.
+                if ipc_types::bpg::is_bpg(&coded) && !crate::bpg::AVAILABLE {
+                    let e = crate::bpg::BpgDecodeError::Unavailable;
+                    return Err(DecodeError::Malformed(e.to_string()));
+                }
+                let image =
+                    decode_source(&coded, IMAGE_SIDE).map_err(|e| undetected(e.to_string()))?;
                 Ok(Decoded::Image(image))
             }
         }

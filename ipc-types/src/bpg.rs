@@ -131,6 +131,14 @@ impl HevcHeader {
         w.ue(self.log2_diff_max_min_tb);
         w.ue(self.max_transform_hierarchy_depth_intra);
         w.flag(self.sao);
+        self.write_pcm(w);
+        w.flag(self.strong_intra_smoothing);
+        self.write_sps_extension(w);
+    }
+
+    /// `pcm_enabled_flag` and, when set, the PCM fields: the same syntax in the SPS and in
+    /// this header.
+    pub fn write_pcm(&self, w: &mut bits::BitWriter) {
         w.flag(self.pcm.is_some());
         if let Some(p) = self.pcm {
             w.put(p.bit_depth_luma_minus1 as u32, 4);
@@ -139,7 +147,12 @@ impl HevcHeader {
             w.ue(p.log2_diff_max_min_size);
             w.flag(p.loop_filter_disabled);
         }
-        w.flag(self.strong_intra_smoothing);
+    }
+
+    /// `sps_extension_present_flag`, then the range-extension flag, seven zero bits (the
+    /// SPS's multilayer, 3D, SCC and 4 reserved bits) and the nine range-extension flags:
+    /// the same syntax in the SPS and in this header.
+    pub fn write_sps_extension(&self, w: &mut bits::BitWriter) {
         w.flag(self.sps_extension);
         if self.sps_extension {
             w.flag(self.range_extension.is_some());
@@ -148,6 +161,34 @@ impl HevcHeader {
                 w.put(flags as u32 & 0x1ff, 9);
             }
         }
+    }
+
+    /// Reads what [`Self::write_pcm`] writes.
+    pub fn read_pcm(r: &mut bits::BitReader) -> Result<Option<PcmFields>, bits::OutOfBits> {
+        if !r.flag()? {
+            return Ok(None);
+        }
+        Ok(Some(PcmFields {
+            bit_depth_luma_minus1: r.get(4)? as u8,
+            bit_depth_chroma_minus1: r.get(4)? as u8,
+            log2_min_size_minus3: r.ue()?,
+            log2_diff_max_min_size: r.ue()?,
+            loop_filter_disabled: r.flag()?,
+        }))
+    }
+
+    /// Reads what [`Self::write_sps_extension`] writes: (`sps_extension`,
+    /// `range_extension`, the seven bits after the range flag, which must be zero).
+    pub fn read_sps_extension(
+        r: &mut bits::BitReader,
+    ) -> Result<(bool, Option<u16>, u32), bits::OutOfBits> {
+        if !r.flag()? {
+            return Ok((false, None, 0));
+        }
+        let range = r.flag()?;
+        let seven = r.get(7)?;
+        let flags = if range { Some(r.get(9)? as u16) } else { None };
+        Ok((true, flags, seven))
     }
 
     fn read(r: &mut bits::BitReader) -> Result<Self, BpgError> {
@@ -181,33 +222,15 @@ impl HevcHeader {
             });
         }
         let sao = r.flag().map_err(t)?;
-        let pcm = if r.flag().map_err(t)? {
-            Some(PcmFields {
-                bit_depth_luma_minus1: r.get(4).map_err(t)? as u8,
-                bit_depth_chroma_minus1: r.get(4).map_err(t)? as u8,
-                log2_min_size_minus3: r.ue().map_err(t)?,
-                log2_diff_max_min_size: r.ue().map_err(t)?,
-                loop_filter_disabled: r.flag().map_err(t)?,
-            })
-        } else {
-            None
-        };
+        let pcm = Self::read_pcm(r).map_err(t)?;
         let strong_intra_smoothing = r.flag().map_err(t)?;
-        let sps_extension = r.flag().map_err(t)?;
-        let mut range_extension = None;
-        if sps_extension {
-            let range = r.flag().map_err(t)?;
-            let seven = r.get(7).map_err(t)?;
-            if seven != 0 {
-                return Err(BpgError::Unsupported {
-                    field: "sps_extension_7bits",
-                    value: seven as u64,
-                    why: "only the range extension is defined",
-                });
-            }
-            if range {
-                range_extension = Some(r.get(9).map_err(t)? as u16);
-            }
+        let (sps_extension, range_extension, seven) = Self::read_sps_extension(r).map_err(t)?;
+        if seven != 0 {
+            return Err(BpgError::Unsupported {
+                field: "sps_extension_7bits",
+                value: seven as u64,
+                why: "only the range extension is defined",
+            });
         }
         Ok(Self {
             log2_min_cb_minus3,

@@ -19,23 +19,9 @@ fn images(n: u64) -> Vec<GrayImage> {
         .collect()
 }
 
+/// What the leader's source coder codes of `image` at `side`.
 fn samples(image: &GrayImage, side: usize) -> Vec<u8> {
-    // A box reduction to `side` (any samples will do: the test is the codec, not the scaler).
-    let step = image.side / side;
-    (0..side * side)
-        .map(|i| {
-            let (r, c) = (i / side, i % side);
-            let mut sum = 0.0;
-            for dr in 0..step {
-                for dc in 0..step {
-                    sum += image.pixels[(r * step + dr) * image.side + c * step + dc];
-                }
-            }
-            (sum / (step * step) as f32 * 255.0)
-                .round()
-                .clamp(0.0, 255.0) as u8
-        })
-        .collect()
+    leader::digital::samples_at(image, side)
 }
 
 #[test]

@@ -19,7 +19,7 @@
 //! ([`BpgEncodeError::Sps`]), never a file that decodes to another picture. The remaining NAL
 //! units follow without the first start code.
 
-use ipc_types::bpg::{bits::BitReader, BpgPicture, HevcHeader, PcmFields};
+use ipc_types::bpg::{bits::BitReader, BpgPicture, HevcHeader};
 
 /// Whether this build can encode BPG (cargo feature `bpg`).
 pub const AVAILABLE: bool = cfg!(feature = "bpg");
@@ -190,17 +190,7 @@ fn sps_fields(r: &mut BitReader, side: u32) -> Result<HevcHeader, SpsError> {
     want("scaling_list_enabled_flag", r.flag()? as u32, 0)?;
     want("amp_enabled_flag", r.flag()? as u32, 1)?;
     let sao = r.flag()?;
-    let pcm = if r.flag()? {
-        Some(PcmFields {
-            bit_depth_luma_minus1: r.get(4)? as u8,
-            bit_depth_chroma_minus1: r.get(4)? as u8,
-            log2_min_size_minus3: r.ue()?,
-            log2_diff_max_min_size: r.ue()?,
-            loop_filter_disabled: r.flag()?,
-        })
-    } else {
-        None
-    };
+    let pcm = HevcHeader::read_pcm(r)?;
     want("num_short_term_ref_pic_sets", r.ue()?, 0)?;
     want("long_term_ref_pics_present_flag", r.flag()? as u32, 0)?;
     want("sps_temporal_mvp_enabled_flag", r.flag()? as u32, 1)?;
@@ -208,15 +198,8 @@ fn sps_fields(r: &mut BitReader, side: u32) -> Result<HevcHeader, SpsError> {
     if r.flag()? {
         skip_vui(r)?;
     }
-    let sps_extension = r.flag()?;
-    let mut range_extension = None;
-    if sps_extension {
-        let range = r.flag()?;
-        want("sps_multilayer/3d/scc/4bits", r.get(7)?, 0)?;
-        if range {
-            range_extension = Some(r.get(9)? as u16);
-        }
-    }
+    let (sps_extension, range_extension, seven) = HevcHeader::read_sps_extension(r)?;
+    want("sps_multilayer/3d/scc/4bits", seven, 0)?;
     Ok(HevcHeader {
         log2_min_cb_minus3,
         log2_diff_max_min_cb,

@@ -102,7 +102,9 @@ pub fn fit_source(
     }
 }
 
-fn to_u8(image: &GrayImage, side: usize) -> Vec<u8> {
+/// The 8-bit samples of `image` scaled to `side` (area filter), row by row: what the source
+/// coders code.
+pub fn samples_at(image: &GrayImage, side: usize) -> Vec<u8> {
     let full: Vec<u8> = image
         .pixels
         .iter()
@@ -130,7 +132,7 @@ fn to_u8(image: &GrayImage, side: usize) -> Vec<u8> {
 
 /// The VP8 bitstream of `image` scaled to `side`, at `quality`.
 pub fn encode_webp(image: &GrayImage, side: usize, quality: u8) -> Result<Vec<u8>, DigitalError> {
-    let pixels = to_u8(image, side);
+    let pixels = samples_at(image, side);
     let mut out = Vec::new();
     let mut encoder = WebPEncoder::new(&mut out);
     let mut params = EncoderParams::default();
@@ -158,7 +160,7 @@ pub fn fit_webp(image: &GrayImage, capacity: usize) -> Result<SourceCoded, Digit
 
 /// The BPG file of `image` scaled to `side`, at `qp`.
 pub fn encode_bpg(image: &GrayImage, side: usize, qp: u8) -> Result<Vec<u8>, DigitalError> {
-    Ok(crate::bpg::encode(&to_u8(image, side), side, qp)?.bytes)
+    Ok(crate::bpg::encode(&samples_at(image, side), side, qp)?.bytes)
 }
 
 /// The largest, then finest, BPG image that fits `capacity` bytes ([`fit_by_bisection`] over
