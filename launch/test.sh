@@ -33,8 +33,9 @@ cargo clippy --workspace --all-targets -- -D warnings
 # The zenoh tunnel between simulated hosts is a workspace of its own (tunnel/Cargo.toml
 # says why); the cross-host tests (tests/tests/hosts.rs) run it.
 cargo fmt --manifest-path tunnel/Cargo.toml -- --check
-cargo clippy --release --manifest-path tunnel/Cargo.toml --target-dir "${CARGO_TARGET_DIR:-target}/tunnel" -- -D warnings
+cargo clippy --release --manifest-path tunnel/Cargo.toml --target-dir "${CARGO_TARGET_DIR:-target}/tunnel" --all-targets -- -D warnings
 cargo build --release --manifest-path tunnel/Cargo.toml --target-dir "${CARGO_TARGET_DIR:-target}/tunnel"
+cargo test --release --manifest-path tunnel/Cargo.toml --target-dir "${CARGO_TARGET_DIR:-target}/tunnel"
 # .ci/run sets this: the tunnel's intermediate files (1.2 GB) are not needed once its binary
 # is built, and a CI machine's disk is small (the next build rebuilds them).
 if [[ "${SBC_PRUNE_TUNNEL_BUILD:-0}" == 1 ]]; then

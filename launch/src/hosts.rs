@@ -181,6 +181,22 @@ impl HostSet {
                 &["-n", &ns, "addr", "add", &addr, "dev", "eth0"],
             )?;
             run(&what, "ip", &["-n", &ns, "link", "set", "eth0", "up"])?;
+            // Each end's route to the other, with the links' TCP options.
+            for (netns, dev, to, from) in [
+                (
+                    &hub,
+                    link.as_str(),
+                    Self::address(k, 0),
+                    Self::address(0, k),
+                ),
+                (&ns, "eth0", Self::address(0, k), Self::address(k, 0)),
+            ] {
+                let mut args = vec![
+                    "-n", netns, "route", "replace", &to, "dev", dev, "src", &from,
+                ];
+                args.extend(ROUTE_OPTIONS);
+                run(&what, "ip", &args)?;
+            }
         }
         for k in 0..count {
             let ns = set.netns(k);
@@ -311,6 +327,20 @@ fn remove_leftovers(prefix: &str) {
         let _ = run("removing a host", "ip", &["netns", "delete", ns]);
     }
 }
+
+/// The TCP congestion control on the routes between the hosts (their tunnels' zenoh
+/// sessions): CUBIC. A new network namespace takes the machine's default, here BBR, and
+/// BBR suits the swarm's traffic badly: a few kB per tick is an application-limited flow,
+/// so BBR's bandwidth estimate is low and it paces each tick's burst at it (about 3 ms for
+/// the 5 kB of a tick's state and broadcast over a 20 ms link), and every 10 s its
+/// PROBE_RTT phase cuts the window to 4 segments for 200 ms, holding those ticks' states
+/// one or two round trips (the 80-120 ms round trips). Measured (`swarm bench lockstep
+/// --hosts 3 --followers 8 --link-delay-ms 20`, docs/experiments/performance.md): p99 51-55
+/// ms with BBR, 46.6-47.8 ms with CUBIC. Set per route (`congctl`): a namespace's own
+/// default cannot be changed here (the kernel refuses the write outside the first
+/// namespace). A real deployment chooses the same for its tunnels' links (`ip route ...
+/// congctl cubic`, or the `net.ipv4.tcp_congestion_control` sysctl).
+pub const ROUTE_OPTIONS: [&str; 2] = ["congctl", "cubic"];
 
 /// Where the tunnel binary is: next to the other binaries, or where `launch/swarm.sh`
 /// builds it (`target/tunnel/release/`, the tunnel's own workspace, see tunnel/Cargo.toml).

@@ -271,14 +271,24 @@ pub async fn run(
     // 200-tick run in 14, and the world declared that host's followers dead). Linear
     // timeouts for thin streams and a 100 ms floor on the link's routes (2.5 times its
     // round trip at 20 ms each way; 50 ms retransmitted spuriously and raised the median
-    // round trip from 90 to 112 ms) keep a stall to a few hundred milliseconds.
+    // round trip from 90 to 112 ms) keep a stall to a few hundred milliseconds. CUBIC, not
+    // the machine's BBR: `crate::hosts::ROUTE_OPTIONS` says why.
     const RTO_MIN: &str = "100ms";
+    let options = crate::hosts::ROUTE_OPTIONS;
     ip(&[
-        "route", "replace", &b, "dev", &dev, "src", &a, "rto_min", RTO_MIN,
-    ])?;
+        &[
+            "route", "replace", &b, "dev", &dev, "src", &a, "rto_min", RTO_MIN,
+        ][..],
+        &options,
+    ]
+    .concat())?;
     ip(&[
-        "-n", netns, "route", "replace", &a, "dev", &dev, "src", &b, "rto_min", RTO_MIN,
-    ])?;
+        &[
+            "-n", netns, "route", "replace", &a, "dev", &dev, "src", &b, "rto_min", RTO_MIN,
+        ][..],
+        &options,
+    ]
+    .concat())?;
     let thin = "/proc/sys/net/ipv4/tcp_thin_linear_timeouts";
     std::fs::write(thin, "1")?;
     in_netns(netns, || std::fs::write(thin, "1"))??;

@@ -2,21 +2,22 @@
 //! other hosts over zenoh, and theirs to this one (issue 19). One process per host; the
 //! swarm's own processes do not know it exists.
 //!
-//! The loop: every `--propagate-ms` the tunnel moves what arrived (local samples and events
-//! out, remote ones in); every `--discover-ms` it looks for new services, locally and over
-//! zenoh. Discovery is the expensive part (`../shared/notes/cross-host.md`: with both every
-//! millisecond the CLI tunnel took 85 % of a core), so it runs on its own, slower period.
+//! The loop (`serve`): the tunnel moves what arrived (local samples and events out, remote
+//! ones in) the moment something arrives (`waking`: a backend of our own that says so),
+//! and at the latest every `--propagate-ms`; every `--discover-ms` it looks for new
+//! services, over zenoh always, on this host when its service directory changed.
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
 use iceoryx2::prelude::*;
-use iceoryx2_integrations_zenoh_tunnel_backend::ZenohBackend;
-use iceoryx2_services_tunnel::{Config as TunnelConfig, Tunnel};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tracing::{info, info_span, warn};
+use tracing::{info, info_span};
+
+mod serve;
+mod waking;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -81,7 +82,9 @@ struct Args {
     /// The endpoints must then be `tls/...`.
     #[arg(long)]
     tls_dir: Option<PathBuf>,
-    /// Period of propagation (ms).
+    /// The longest the tunnel goes without propagating (ms). It propagates at once when a
+    /// remote sample or event arrives or a local service notifies; this backstop moves what
+    /// comes without a notification.
     #[arg(long, default_value_t = 1)]
     propagate_ms: u64,
     /// Period of service discovery (ms).
@@ -331,12 +334,11 @@ fn run(args: &Args) -> Result<()> {
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, Arc::clone(&stop)).context("signal handler")?;
     }
-    let mut tunnel = Tunnel::<ipc::Service, ZenohBackend<ipc::Service>>::create(
-        &TunnelConfig::default(),
-        &iceoryx,
-        &zenoh,
-    )
-    .map_err(|e| anyhow::anyhow!("creating the tunnel: {e:?}"))?;
+    let periods = serve::Periods {
+        backstop: Duration::from_millis(args.propagate_ms),
+        discovery: Duration::from_millis(args.discover_ms),
+    };
+    let mut tunnel = serve::Tunnel::create(&iceoryx, zenoh)?;
     info!(
         instance = args.instance,
         listen = ?args.listen,
@@ -346,40 +348,8 @@ fn run(args: &Args) -> Result<()> {
         mode = args.mode.as_str(),
         "tunnel up"
     );
-    let (period, discover_every) = (
-        Duration::from_millis(args.propagate_ms),
-        Duration::from_millis(args.discover_ms),
-    );
     let started = Instant::now();
-    let (mut propagations, mut propagate_errors, mut discover_errors) = (0u64, 0u64, 0u64);
-    let mut last_discovery: Option<Instant> = None;
-    let mut services = 0;
-    while !stop.load(Ordering::Relaxed) {
-        let now = Instant::now();
-        if last_discovery.is_none_or(|t| now - t >= discover_every) {
-            last_discovery = Some(now);
-            if let Err(e) = tunnel.discover() {
-                discover_errors += 1;
-                warn!(error = ?e, "discovery failed");
-            }
-            let tunneled = tunnel.tunneled_services().len();
-            if tunneled != services {
-                info!(services = tunneled, "tunneled services changed");
-                services = tunneled;
-            }
-        }
-        // Twice: a sample published between the first pass's publish-subscribe step and its
-        // event step (its event then leaves first) goes out with the second, microseconds
-        // later instead of a period later.
-        for _ in 0..2 {
-            if let Err(e) = tunnel.propagate() {
-                propagate_errors += 1;
-                warn!(error = ?e, "propagation failed");
-            }
-        }
-        propagations += 1;
-        std::thread::sleep(period.saturating_sub(now.elapsed()));
-    }
+    let report = tunnel.serve(periods, &stop)?;
     let seconds = started.elapsed().as_secs_f64();
     let cpu = own_cpu_seconds();
     info!(
@@ -389,10 +359,17 @@ fn run(args: &Args) -> Result<()> {
             "{:.3}",
             c / seconds.max(1e-9)
         )),
-        propagations,
-        propagate_errors,
-        discover_errors,
-        services,
+        wakeups = report.wakeups,
+        backstops = report.backstops,
+        propagation = %report.propagation,
+        local_discovery = %report.local_discovery,
+        remote_discovery = %report.remote_discovery,
+        propagate_errors = report.propagate_errors,
+        discover_errors = report.discover_errors,
+        dropped = report.dropped,
+        malformed = report.malformed,
+        unwoken_services = report.unwoken_services,
+        services = report.services,
         "summary: tunnel stopped"
     );
     Ok(())

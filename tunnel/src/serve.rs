@@ -1,0 +1,422 @@
+//! The tunnel's loop: iceoryx2's `Tunnel` over the waking backend, propagating when woken,
+//! discovering on its own period. Apart from `main` so that the tests can run two tunnels
+//! (two "hosts": two iceoryx2 prefixes, two zenoh sessions) in one process.
+
+use crate::waking::{self, Stats, WakingConfig, WakingZenoh, Wiring};
+use anyhow::{bail, Context, Result};
+use iceoryx2::prelude::*;
+use iceoryx2_services_tunnel::Config as TunnelConfig;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tracing::{info, warn};
+
+/// How often the loop propagates without being woken, and discovers.
+#[derive(Debug, Clone, Copy)]
+pub struct Periods {
+    pub backstop: Duration,
+    pub discovery: Duration,
+}
+
+/// One host's tunnel and the poll its backend wakes.
+pub struct Tunnel {
+    inner: iceoryx2_services_tunnel::Tunnel<ipc::Service, WakingZenoh>,
+    poll: mio::Poll,
+    wiring: Wiring,
+    local_services: ServiceDirectory,
+}
+
+impl Tunnel {
+    pub fn create(iceoryx: &iceoryx2::config::Config, zenoh: zenoh::Config) -> Result<Self> {
+        let poll = mio::Poll::new().context("creating the tunnel's poll")?;
+        let wiring = Wiring {
+            iceoryx: iceoryx.clone(),
+            registry: Arc::new(poll.registry().try_clone().context("the poll's registry")?),
+            waker: Arc::new(
+                mio::Waker::new(poll.registry(), waking::WAKER).context("the poll's waker")?,
+            ),
+            stats: Arc::new(Stats::default()),
+            passes: Arc::new(AtomicU64::new(0)),
+        };
+        let inner = iceoryx2_services_tunnel::Tunnel::<ipc::Service, WakingZenoh>::create(
+            &TunnelConfig::default(),
+            iceoryx,
+            &WakingConfig {
+                zenoh,
+                wiring: Some(wiring.clone()),
+            },
+        )
+        .map_err(|e| anyhow::anyhow!("creating the tunnel: {e:?}"))?;
+        Ok(Self {
+            inner,
+            poll,
+            wiring,
+            local_services: ServiceDirectory::new(iceoryx),
+        })
+    }
+
+    /// Runs until `stop` is raised; what the loop did.
+    pub fn serve(&mut self, periods: Periods, stop: &AtomicBool) -> Result<Report> {
+        let mut report = Report::default();
+        let mut last_discovery: Option<Instant> = None;
+        let mut events = mio::Events::with_capacity(64);
+        while !stop.load(Ordering::Relaxed) {
+            if last_discovery.is_none_or(|t| t.elapsed() >= periods.discovery) {
+                last_discovery = Some(Instant::now());
+                self.discover(&mut report);
+            }
+            let began = Instant::now();
+            self.wiring.passes.fetch_add(1, Ordering::AcqRel);
+            if let Err(e) = self.inner.propagate() {
+                report.propagate_errors += 1;
+                warn!(error = ?e, "propagation failed");
+            }
+            report.propagation.add(began.elapsed());
+            // Until something arrives (a remote sample or event, a local notification), the
+            // backstop or the next discovery, whichever is first. A signal ends the wait too.
+            let until_discovery = last_discovery.map_or(Duration::ZERO, |t| {
+                periods.discovery.saturating_sub(t.elapsed())
+            });
+            match self
+                .poll
+                .poll(&mut events, Some(periods.backstop.min(until_discovery)))
+            {
+                Ok(()) if events.is_empty() => report.backstops += 1,
+                Ok(()) => report.wakeups += 1,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => bail!("waiting for the tunnel's poll: {e}"),
+            }
+        }
+        let stats = &self.wiring.stats;
+        report.dropped = stats.dropped.load(Ordering::Relaxed);
+        report.malformed = stats.malformed.load(Ordering::Relaxed);
+        report.unwoken_services = stats.unwoken_services.load(Ordering::Relaxed);
+        Ok(report)
+    }
+
+    fn discover(&mut self, report: &mut Report) {
+        if self.local_services.changed() {
+            let began = Instant::now();
+            if let Err(e) = self.inner.discover_over_iceoryx() {
+                report.discover_errors += 1;
+                warn!(error = ?e, "discovery of this host's services failed");
+            }
+            report.local_discovery.add(began.elapsed());
+        }
+        let began = Instant::now();
+        if let Err(e) = self.inner.discover_over_backend() {
+            report.discover_errors += 1;
+            warn!(error = ?e, "discovery of the other hosts' services failed");
+        }
+        report.remote_discovery.add(began.elapsed());
+        let tunneled = self.inner.tunneled_services().len();
+        if tunneled != report.services {
+            info!(services = tunneled, "tunneled services changed");
+            report.services = tunneled;
+        }
+    }
+}
+
+/// Whether this host's iceoryx2 services may have changed since the last look. iceoryx2's
+/// discovery (`Tracker::sync`) opens and parses every service's static configuration:
+/// measured 4 ms a sync on average and up to 24 ms, every discovery period, the tunnel
+/// moving nothing meanwhile. A service is created or removed as a file in the service
+/// directory, which changes the directory's modification time; so the tunnel syncs when
+/// that time changed, and twice more after: a service caught half-made by a sync is
+/// complete by then (iceoryx2 gives a creation half a second), and a second change within
+/// the first one's timestamp granularity (a jiffy) is seen too. No periodic full sync: each
+/// would hold one tick in about two hundred for milliseconds, and it would find nothing
+/// these rules miss.
+struct ServiceDirectory {
+    path: PathBuf,
+    seen: Option<std::time::SystemTime>,
+    syncs_after_change: u32,
+}
+
+impl ServiceDirectory {
+    const SYNCS_AFTER_CHANGE: u32 = 2;
+
+    fn new(iceoryx: &iceoryx2::config::Config) -> Self {
+        let dir = iceoryx.global.service_dir();
+        Self::at(PathBuf::from(
+            String::from_utf8_lossy(dir.as_bytes()).into_owned(),
+        ))
+    }
+
+    fn at(path: PathBuf) -> Self {
+        Self {
+            path,
+            seen: None,
+            syncs_after_change: 0,
+        }
+    }
+
+    /// True when a sync is due; counts it as done.
+    fn changed(&mut self) -> bool {
+        // No directory yet, or unreadable: look every time (iceoryx2 reports what is wrong).
+        let modified = std::fs::metadata(&self.path)
+            .and_then(|m| m.modified())
+            .ok();
+        let due = modified.is_none()
+            || modified != self.seen
+            || self.syncs_after_change < Self::SYNCS_AFTER_CHANGE;
+        if modified != self.seen {
+            self.seen = modified;
+            self.syncs_after_change = 0;
+        } else if due {
+            self.syncs_after_change += 1;
+        }
+        due
+    }
+}
+
+/// What the loop did, for the summary line.
+#[derive(Debug, Default)]
+pub struct Report {
+    /// Waits ended by a sample, an event or a notification.
+    pub wakeups: u64,
+    /// Waits that ran out (the backstop, or a discovery due).
+    pub backstops: u64,
+    pub propagation: Durations,
+    /// Syncs with this host's iceoryx2 services (only when they may have changed).
+    pub local_discovery: Durations,
+    /// Queries of the other hosts' services.
+    pub remote_discovery: Durations,
+    pub propagate_errors: u64,
+    pub discover_errors: u64,
+    /// The backend's counters (`waking::Stats`).
+    pub dropped: u64,
+    pub malformed: u64,
+    pub unwoken_services: u64,
+    /// Services tunneled at the end.
+    pub services: usize,
+}
+
+/// Count, mean and longest of a repeated step's durations.
+#[derive(Debug, Default)]
+pub struct Durations {
+    count: u64,
+    total: Duration,
+    longest: Duration,
+}
+
+impl Durations {
+    fn add(&mut self, d: Duration) {
+        self.count += 1;
+        self.total += d;
+        self.longest = self.longest.max(d);
+    }
+}
+
+impl std::fmt::Display for Durations {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let mean_us = self.total.as_secs_f64() * 1e6 / self.count.max(1) as f64;
+        write!(
+            f,
+            "{}x mean {mean_us:.0} us longest {:.0} us",
+            self.count,
+            self.longest.as_secs_f64() * 1e6
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use iceoryx2::port::listener::Listener;
+    use iceoryx2::port::subscriber::Subscriber;
+
+    #[test]
+    fn this_hosts_services_are_synced_when_their_directory_changed_and_twice_after() {
+        let dir = std::env::temp_dir().join(format!("swarm-tunnel-dir-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut services = ServiceDirectory::at(dir.clone());
+        // No directory yet: every look syncs.
+        assert!(services.changed() && services.changed());
+        std::fs::create_dir_all(&dir).unwrap();
+        let pattern = |s: &mut ServiceDirectory| (0..5).map(|_| s.changed()).collect::<Vec<_>>();
+        assert_eq!(pattern(&mut services), [true, true, true, false, false]);
+        // A new entry changes the directory's time (a jiffy's granularity: wait one out).
+        std::thread::sleep(Duration::from_millis(20));
+        std::fs::write(dir.join("a.service"), "x").unwrap();
+        assert_eq!(pattern(&mut services), [true, true, true, false, false]);
+        std::thread::sleep(Duration::from_millis(20));
+        std::fs::remove_file(dir.join("a.service")).unwrap();
+        assert_eq!(pattern(&mut services), [true, true, true, false, false]);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    fn host_config(instance: &str) -> iceoryx2::config::Config {
+        crate::iceoryx_config(instance).unwrap()
+    }
+
+    fn zenoh_peer(listen: &[String], connect: &[String]) -> zenoh::Config {
+        let mut cfg = zenoh::Config::default();
+        let list = |l: &[String]| serde_json::to_string(l).unwrap();
+        for (key, value) in [
+            ("mode", r#""peer""#.to_string()),
+            ("listen/endpoints", list(listen)),
+            ("connect/endpoints", list(connect)),
+            ("scouting/multicast/enabled", "false".into()),
+            ("scouting/gossip/enabled", "false".into()),
+        ] {
+            cfg.insert_json5(key, &value).unwrap();
+        }
+        cfg
+    }
+
+    /// Opens host B's copies of the tunneled services once its tunnel made them.
+    fn far_ports(
+        node: &Node<ipc::Service>,
+        deadline: Instant,
+    ) -> (Subscriber<ipc::Service, u64, ()>, Listener<ipc::Service>) {
+        loop {
+            let ports = (|| {
+                let topic = node
+                    .service_builder(&"tt/topic".try_into().ok()?)
+                    .publish_subscribe::<u64>()
+                    .open()
+                    .ok()?;
+                let event = node
+                    .service_builder(&"tt/topic-event".try_into().ok()?)
+                    .event()
+                    .open()
+                    .ok()?;
+                Some((
+                    topic.subscriber_builder().create().ok()?,
+                    event.listener_builder().create().ok()?,
+                ))
+            })();
+            if let Some(p) = ports {
+                return p;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "host B's tunnel never made the services"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Two hosts in one process (two iceoryx2 prefixes, two zenoh sessions on loopback),
+    /// a backstop of 2 s and discovery every 1 s: every sample crosses within 100 ms, so the
+    /// tunnels were woken by it and did not wait for either period; and host B's listener
+    /// never woke before its sample was there. (The race `waking`'s order rules close is
+    /// too narrow to force from here: its rule is tested in `waking`, its effect counted by
+    /// `swarm bench lockstep`'s drains without wake-up.)
+    #[test]
+    fn samples_cross_when_they_arrive_and_never_behind_their_wake_up() {
+        set_log_level(LogLevel::Error);
+        let pid = std::process::id();
+        let (a_cfg, b_cfg) = (
+            host_config(&format!("tt{pid}a")),
+            host_config(&format!("tt{pid}b")),
+        );
+        let endpoint = format!("tcp/127.0.0.1:{}", 20_000 + pid % 20_000);
+        let stop = Arc::new(AtomicBool::new(false));
+        let periods = Periods {
+            backstop: Duration::from_secs(2),
+            discovery: Duration::from_secs(1),
+        };
+        let mut runners = Vec::new();
+        for (cfg, zenoh) in [
+            (
+                a_cfg.clone(),
+                zenoh_peer(std::slice::from_ref(&endpoint), &[]),
+            ),
+            (
+                b_cfg.clone(),
+                zenoh_peer(&[], std::slice::from_ref(&endpoint)),
+            ),
+        ] {
+            let stop = Arc::clone(&stop);
+            runners.push(std::thread::spawn(move || {
+                let mut tunnel = Tunnel::create(&cfg, zenoh).unwrap();
+                tunnel.serve(periods, &stop).unwrap()
+            }));
+        }
+        let a = NodeBuilder::new()
+            .config(&a_cfg)
+            .create::<ipc::Service>()
+            .unwrap();
+        let topic = a
+            .service_builder(&"tt/topic".try_into().unwrap())
+            .publish_subscribe::<u64>()
+            .max_publishers(4)
+            .max_subscribers(4)
+            .create()
+            .unwrap();
+        let event = a
+            .service_builder(&"tt/topic-event".try_into().unwrap())
+            .event()
+            .max_notifiers(4)
+            .max_listeners(4)
+            .create()
+            .unwrap();
+        let (publisher, notifier) = (
+            topic.publisher_builder().create().unwrap(),
+            event.notifier_builder().create().unwrap(),
+        );
+        let b = NodeBuilder::new()
+            .config(&b_cfg)
+            .create::<ipc::Service>()
+            .unwrap();
+        let (subscriber, listener) = far_ports(&b, Instant::now() + Duration::from_secs(20));
+        let send = |value: u64| {
+            publisher.send_copy(value).unwrap();
+            notifier.notify().unwrap();
+        };
+        // Until the first sample crosses: zenoh's subscriptions have to meet first.
+        let warm = Instant::now() + Duration::from_secs(20);
+        'warm: loop {
+            send(0);
+            while let Ok(Some(_)) = listener.timed_wait_one(Duration::from_millis(100)) {
+                if subscriber.receive().unwrap().is_some() {
+                    break 'warm;
+                }
+            }
+            assert!(Instant::now() < warm, "nothing crossed in 20 s");
+        }
+        while subscriber.receive().unwrap().is_some() {}
+        while let Ok(Some(_)) = listener.try_wait_one() {}
+        let (mut latencies, mut woken_to_nothing) = (Vec::new(), 0);
+        for value in 1..=40u64 {
+            std::thread::sleep(Duration::from_millis(5 + value % 7));
+            let sent = Instant::now();
+            send(value);
+            let got = loop {
+                let woke = listener.timed_wait_one(Duration::from_secs(5)).unwrap();
+                assert!(woke.is_some(), "sample {value}: no wake-up in 5 s");
+                match subscriber.receive().unwrap() {
+                    Some(s) => break *s,
+                    None => woken_to_nothing += 1,
+                }
+            };
+            latencies.push(sent.elapsed());
+            assert_eq!(got, value, "samples crossed out of order or were lost");
+            while let Ok(Some(_)) = listener.try_wait_one() {}
+        }
+        stop.store(true, Ordering::Relaxed);
+        let reports: Vec<Report> = runners.into_iter().map(|r| r.join().unwrap()).collect();
+        latencies.sort();
+        let slowest = *latencies.last().unwrap();
+        assert!(
+            slowest < Duration::from_millis(100),
+            "slowest crossing {slowest:?} (median {:?}): a tunnel waited for its period",
+            latencies[latencies.len() / 2]
+        );
+        assert_eq!(
+            woken_to_nothing, 0,
+            "host B woke before its sample was there"
+        );
+        for r in &reports {
+            assert_eq!(
+                r.propagate_errors + r.dropped + r.malformed + r.unwoken_services,
+                0,
+                "{r:?}"
+            );
+            assert!(r.wakeups > 0, "{r:?}");
+        }
+    }
+}
