@@ -196,10 +196,10 @@ pub struct Inbox<T: Debug + Copy + ZeroCopySend + 'static> {
 /// `Tunnel::propagate`: every publish-subscribe service, then every event service), so a
 /// sample published between the two steps leaves one period after its event, and the far
 /// side's listener wakes, finds nothing, and would sleep out its whole timeout (100 ms for
-/// the world's actions, 50 ms for a follower's state). `swarm-tunnel` propagates twice per
-/// period, so such a sample follows its event by microseconds, which the first re-check
-/// (0.2 ms) covers; the later ones (0.6, 1.4, 3.0, 6.2, 12.6, 25.4 ms) cover a tunnel that
-/// does not (one period behind, up to 16 ms periods).
+/// the world's actions, 50 ms for a follower's state). `swarm-tunnel` keeps the order (its
+/// backend lets an event through only a pass after the event came, `tunnel/src/waking.rs`);
+/// the re-checks (0.2, 0.6, 1.4, 3.0, 6.2, 12.6, 25.4 ms) cover any tunnel that does not,
+/// iceoryx2's own with periods up to 16 ms.
 const RECHECK_FIRST: Duration = Duration::from_micros(200);
 /// The longest re-check gap; after it the waits are whole again until the next wake-up.
 const RECHECK_LAST: Duration = Duration::from_millis(16);

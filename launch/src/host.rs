@@ -59,7 +59,8 @@ pub struct HostTunnel {
     /// Mutual TLS: the directory `swarm-tunnel certs` wrote (`ca.pem`, `<name>.pem`,
     /// `<name>.key`); the endpoints must then be `tls/...`.
     pub tls_dir: Option<PathBuf>,
-    /// Propagation period (ms).
+    /// The longest the tunnel goes without propagating (ms); it propagates at once when a
+    /// sample or event arrives.
     #[serde(default = "default_propagate_ms")]
     pub propagate_ms: u64,
     /// Service discovery period (ms).

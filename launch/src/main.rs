@@ -583,7 +583,8 @@ struct HostArgs {
     /// Share of IP packets lost on those links, each way (with or without --link-delay-ms).
     #[arg(long)]
     link_loss: Option<f64>,
-    /// The tunnels' propagation period (ms).
+    /// The longest a tunnel goes without propagating (ms); it propagates at once when a
+    /// sample or event arrives.
     #[arg(long, default_value_t = 1)]
     tunnel_propagate_ms: u64,
     /// The tunnels' service discovery period (ms).
