@@ -98,49 +98,29 @@ pub struct Stats {
     pub unwoken_services: AtomicU64,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum CreationError {
+    #[error("the waking backend was given no wiring (poll, waker)")]
     NoWiring,
+    #[error("the zenoh session could not be opened")]
     Session,
+    #[error("zenoh service discovery could not be set up")]
     Discovery,
+    #[error("the backend's iceoryx2 node could not be created")]
     Node,
 }
 
-impl fmt::Display for CreationError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let what = match self {
-            Self::NoWiring => "the waking backend was given no wiring (poll, waker)",
-            Self::Session => "the zenoh session could not be opened",
-            Self::Discovery => "zenoh service discovery could not be set up",
-            Self::Node => "the backend's iceoryx2 node could not be created",
-        };
-        f.write_str(what)
-    }
-}
-
-impl std::error::Error for CreationError {}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum RelayError {
+    #[error("declaring a zenoh publisher failed")]
     PublisherDeclaration,
+    #[error("declaring a zenoh subscriber failed")]
     SubscriberDeclaration,
+    #[error("putting a sample to zenoh failed")]
     Put,
+    #[error("loaning an iceoryx2 sample failed")]
     Loan,
 }
-
-impl fmt::Display for RelayError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let what = match self {
-            Self::PublisherDeclaration => "declaring a zenoh publisher failed",
-            Self::SubscriberDeclaration => "declaring a zenoh subscriber failed",
-            Self::Put => "putting a sample to zenoh failed",
-            Self::Loan => "loaning an iceoryx2 sample failed",
-        };
-        f.write_str(what)
-    }
-}
-
-impl std::error::Error for RelayError {}
 
 pub struct WakingZenoh {
     session: Session,
