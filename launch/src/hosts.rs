@@ -181,22 +181,10 @@ impl HostSet {
                 &["-n", &ns, "addr", "add", &addr, "dev", "eth0"],
             )?;
             run(&what, "ip", &["-n", &ns, "link", "set", "eth0", "up"])?;
-            // Each end's route to the other, with the links' TCP options.
-            for (netns, dev, to, from) in [
-                (
-                    &hub,
-                    link.as_str(),
-                    Self::address(k, 0),
-                    Self::address(0, k),
-                ),
-                (&ns, "eth0", Self::address(0, k), Self::address(k, 0)),
-            ] {
-                let mut args = vec![
-                    "-n", netns, "route", "replace", &to, "dev", dev, "src", &from,
-                ];
-                args.extend(ROUTE_OPTIONS);
-                run(&what, "ip", &args)?;
-            }
+            // Each end's route to the other: a clean link until netem says otherwise.
+            let (near, far) = (Self::address(0, k), Self::address(k, 0));
+            set_link_route(Some(&hub), &link, &far, &near, 0.0, &[])?;
+            set_link_route(Some(&ns), "eth0", &near, &far, 0.0, &[])?;
         }
         for k in 0..count {
             let ns = set.netns(k);
@@ -329,18 +317,56 @@ fn remove_leftovers(prefix: &str) {
 }
 
 /// The TCP congestion control on the routes between the hosts (their tunnels' zenoh
-/// sessions): CUBIC. A new network namespace takes the machine's default, here BBR, and
-/// BBR suits the swarm's traffic badly: a few kB per tick is an application-limited flow,
-/// so BBR's bandwidth estimate is low and it paces each tick's burst at it (about 3 ms for
-/// the 5 kB of a tick's state and broadcast over a 20 ms link), and every 10 s its
-/// PROBE_RTT phase cuts the window to 4 segments for 200 ms, holding those ticks' states
-/// one or two round trips (the 80-120 ms round trips). Measured (`swarm bench lockstep
-/// --hosts 3 --followers 8 --link-delay-ms 20`, docs/experiments/performance.md): p99 51-55
-/// ms with BBR, 46.6-47.8 ms with CUBIC. Set per route (`congctl`): a namespace's own
-/// default cannot be changed here (the kernel refuses the write outside the first
-/// namespace). A real deployment chooses the same for its tunnels' links (`ip route ...
-/// congctl cubic`, or the `net.ipv4.tcp_congestion_control` sysctl).
-pub const ROUTE_OPTIONS: [&str; 2] = ["congctl", "cubic"];
+/// sessions), chosen by the link's loss, as a deployment would choose it for its link.
+///
+/// Loss-free: CUBIC. A new network namespace takes the machine's default, here BBR, and BBR
+/// suits the swarm's clean-link traffic badly: a few kB per tick is an application-limited
+/// flow, so BBR's bandwidth estimate is low and it paces each tick's burst at it (about 3 ms
+/// for the 5 kB of a tick's state and broadcast over a 20 ms link), and every 10 s its
+/// PROBE_RTT phase cuts the window to 4 segments for 200 ms, holding those ticks' states one
+/// or two round trips. `swarm bench lockstep --hosts 3 --followers 8 --link-delay-ms 20`:
+/// p99 51-55 ms with BBR, 46.6-47.8 ms with CUBIC.
+///
+/// Lossy: BBR. CUBIC reads every lost packet as congestion and halves its window: with 5%
+/// loss and 20 ms (`--followers 4 --link-loss 0.05`, 300 ticks) CUBIC gave 6 ticks/s, p50
+/// 148-149 ms, p99 471-579 ms; BBR 8-9 ticks/s, p50 100-103 ms, p99 279-428 ms.
+///
+/// `None` when the kernel lacks the choice (`tcp_available_congestion_control`): the route
+/// keeps the default and the swarm still flies. Set per route (`congctl`): a namespace's own
+/// default cannot be written outside the first namespace (EIO).
+pub fn congestion_control(loss: f64) -> Option<&'static str> {
+    let wanted = if loss > 0.0 { "bbr" } else { "cubic" };
+    let available =
+        std::fs::read_to_string("/proc/sys/net/ipv4/tcp_available_congestion_control").ok()?;
+    available
+        .split_whitespace()
+        .any(|cc| cc == wanted)
+        .then_some(wanted)
+}
+
+/// Sets the route from `netns` (this process's own namespace when `None`; device `dev`,
+/// address `from`) to the far end `to` with the congestion control for `loss` and any
+/// further route options (e.g. `rto_min`).
+pub fn set_link_route(
+    netns: Option<&str>,
+    dev: &str,
+    to: &str,
+    from: &str,
+    loss: f64,
+    extra: &[&str],
+) -> Result<(), HostError> {
+    let mut args = netns.map_or(vec![], |ns| vec!["-n", ns]);
+    args.extend(["route", "replace", to, "dev", dev, "src", from]);
+    args.extend(extra);
+    match congestion_control(loss) {
+        Some(cc) => args.extend(["congctl", cc]),
+        None => tracing::warn!(
+            netns = netns.unwrap_or("this one"),
+            "the kernel lacks the links' congestion control; keeping its default"
+        ),
+    }
+    run("a route between hosts", "ip", &args).map(drop)
+}
 
 /// Where the tunnel binary is: next to the other binaries, or where `launch/swarm.sh`
 /// builds it (`target/tunnel/release/`, the tunnel's own workspace, see tunnel/Cargo.toml).

@@ -100,12 +100,13 @@ pub fn netem_args(dev: &str, imp: Impairment) -> Vec<String> {
 }
 
 /// Impairs the veth between host 0 (`hub`, device `hub_dev`) and host k (`netns`, device
-/// `dev`) with netem, both ways.
+/// `dev`) with netem, both ways, and gives its routes the congestion control for its loss.
 pub fn apply_netem(
     hub: &str,
     hub_dev: &str,
     netns: &str,
     dev: &str,
+    k: usize,
     imp: Impairment,
 ) -> std::io::Result<()> {
     for (ns, d) in [(hub, hub_dev), (netns, dev)] {
@@ -113,6 +114,14 @@ pub fn apply_netem(
         args.extend(netem_args(d, imp));
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         command("netem on a link", "tc", &args)?;
+    }
+    let (near, far) = (
+        crate::hosts::HostSet::address(0, k),
+        crate::hosts::HostSet::address(k, 0),
+    );
+    for (ns, d, to, from) in [(hub, hub_dev, &far, &near), (netns, dev, &near, &far)] {
+        crate::hosts::set_link_route(Some(ns), d, to, from, imp.loss, &[])
+            .map_err(std::io::Error::other)?;
     }
     Ok(())
 }
@@ -271,24 +280,22 @@ pub async fn run(
     // 200-tick run in 14, and the world declared that host's followers dead). Linear
     // timeouts for thin streams and a 100 ms floor on the link's routes (2.5 times its
     // round trip at 20 ms each way; 50 ms retransmitted spuriously and raised the median
-    // round trip from 90 to 112 ms) keep a stall to a few hundred milliseconds. CUBIC, not
-    // the machine's BBR: `crate::hosts::ROUTE_OPTIONS` says why.
+    // round trip from 90 to 112 ms) keep a stall to a few hundred milliseconds. The
+    // congestion control by the loss: `crate::hosts::congestion_control` says why.
     const RTO_MIN: &str = "100ms";
-    let options = crate::hosts::ROUTE_OPTIONS;
-    ip(&[
-        &[
-            "route", "replace", &b, "dev", &dev, "src", &a, "rto_min", RTO_MIN,
-        ][..],
-        &options,
-    ]
-    .concat())?;
-    ip(&[
-        &[
-            "-n", netns, "route", "replace", &a, "dev", &dev, "src", &b, "rto_min", RTO_MIN,
-        ][..],
-        &options,
-    ]
-    .concat())?;
+    let route = |netns: Option<&str>, to: &str, from: &str| {
+        crate::hosts::set_link_route(
+            netns,
+            &dev,
+            to,
+            from,
+            impairment.loss,
+            &["rto_min", RTO_MIN],
+        )
+        .map_err(std::io::Error::other)
+    };
+    route(None, &b, &a)?;
+    route(Some(netns), &a, &b)?;
     let thin = "/proc/sys/net/ipv4/tcp_thin_linear_timeouts";
     std::fs::write(thin, "1")?;
     in_netns(netns, || std::fs::write(thin, "1"))??;

@@ -782,6 +782,7 @@ pub async fn run(spec: &SwarmSpec) -> Result<SwarmOutcome, SuperviseError> {
                     &crate::hosts::HostSet::hub_device(k),
                     &h.netns[k],
                     "eth0",
+                    k,
                     imp,
                 )
                 .map_err(|source| SuperviseError::Spawn {
