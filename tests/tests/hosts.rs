@@ -583,11 +583,13 @@ fn two_host_files_run_one_swarm_with_swarm_host() {
         "instance = \"{name}\"\nfollowers = 4\n[tunnel]\npropagate_ms = 1\ntls_dir = {:?}\n",
         certs.display().to_string()
     );
+    // 600 ticks: a remote service is found within two discovery periods (about 1 s), and the
+    // woken tunnels fly 250 ticks in about a second: the broadcast must cross for most of it.
     let world_host = host_file(
         &dir,
         "host-0",
         &format!(
-            "world = true\nfollower_ids = [0, 1]\nmax_ticks = 250\nrun_dir = {:?}\n{common}listen = [\"tls/10.77.1.1:7447\"]\n",
+            "world = true\nfollower_ids = [0, 1]\nmax_ticks = 600\nrun_dir = {:?}\n{common}listen = [\"tls/10.77.1.1:7447\"]\n",
             dir.join("h0").display().to_string()
         ),
     );
