@@ -92,7 +92,8 @@ pub struct WakingConfig {
 pub struct Stats {
     /// Samples and events dropped because more than `INBOX_CAPACITY` waited in a relay.
     pub dropped: AtomicU64,
-    /// Remote payloads that could not be ingested (shorter than their header).
+    /// Remote payloads that could not be ingested (a sample shorter than its header, an
+    /// event id of the wrong size).
     pub malformed: AtomicU64,
     /// Event services tunneled without a local listener (moved by the backstop only).
     pub unwoken_services: AtomicU64,
