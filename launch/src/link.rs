@@ -26,7 +26,7 @@ use tokio::time::Instant;
 use tracing::{info, warn};
 
 /// What a link did.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct RelayStats {
     /// Packets from host 0 to host k forwarded and dropped.
     pub up_forwarded: u64,
@@ -34,6 +34,65 @@ pub struct RelayStats {
     /// Packets from host k to host 0 forwarded and dropped.
     pub down_forwarded: u64,
     pub down_dropped: u64,
+    /// How much later than due the forwarded packets were written, each way.
+    pub up_late: Lateness,
+    pub down_late: Lateness,
+}
+
+/// A histogram of how late a link wrote its packets (10 us buckets up to 100 ms, the rest
+/// in the last): what the emulated wire added to its delay, which a real one would not.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Lateness {
+    buckets: Vec<u64>,
+    count: u64,
+    max: Duration,
+}
+
+impl Default for Lateness {
+    fn default() -> Self {
+        Self {
+            buckets: vec![0; Self::BUCKETS],
+            count: 0,
+            max: Duration::ZERO,
+        }
+    }
+}
+
+impl Lateness {
+    const BUCKET: Duration = Duration::from_micros(10);
+    const BUCKETS: usize = 10_000;
+
+    pub fn record(&mut self, late: Duration) {
+        let i = (late.as_nanos() / Self::BUCKET.as_nanos()) as usize;
+        self.buckets[i.min(Self::BUCKETS - 1)] += 1;
+        self.count += 1;
+        self.max = self.max.max(late);
+    }
+
+    /// The upper edge of the bucket holding quantile `q`, or the largest when that is less or
+    /// the quantile is in the last bucket (0 when nothing was recorded).
+    pub fn quantile(&self, q: f64) -> Duration {
+        let rank = (q.clamp(0.0, 1.0) * self.count as f64).ceil().max(1.0) as u64;
+        let mut seen = 0;
+        for (i, n) in self.buckets.iter().enumerate() {
+            seen += n;
+            if seen >= rank {
+                return match i {
+                    i if i == Self::BUCKETS - 1 => self.max,
+                    i => (Self::BUCKET * (i as u32 + 1)).min(self.max),
+                };
+            }
+        }
+        Duration::ZERO
+    }
+
+    pub fn max(&self) -> Duration {
+        self.max
+    }
+
+    pub fn count(&self) -> u64 {
+        self.count
+    }
 }
 
 /// The impairment of one link.
@@ -157,6 +216,8 @@ pub struct DelayLine {
     /// Packets taken and dropped.
     pub forwarded: u64,
     pub dropped: u64,
+    /// How late the forwarded ones left.
+    pub late: Lateness,
 }
 
 impl DelayLine {
@@ -168,6 +229,7 @@ impl DelayLine {
             queue: VecDeque::new(),
             forwarded: 0,
             dropped: 0,
+            late: Lateness::default(),
         }
     }
 
@@ -191,7 +253,10 @@ impl DelayLine {
     /// The next packet if it is due at `now`.
     pub fn pop_due(&mut self, now: Instant) -> Option<Vec<u8>> {
         match self.queue.front() {
-            Some((at, _)) if *at <= now => self.queue.pop_front().map(|(_, p)| p),
+            Some((at, _)) if *at <= now => {
+                self.late.record(now - *at);
+                self.queue.pop_front().map(|(_, p)| p)
+            }
             _ => None,
         }
     }
@@ -316,6 +381,7 @@ pub async fn run(
     // each way gave a 42.7 ms UDP round trip on an idle machine): the due packets wait on a
     // timerfd instead, the kernel's high-resolution timer.
     let timer = PreciseTimer::new()?;
+    run_as_a_wire();
     while !stop.load(Ordering::Relaxed) {
         let due = [up.next_due(), down.next_due()].into_iter().flatten().min();
         timer.arm(due)?;
@@ -354,7 +420,25 @@ pub async fn run(
         up_dropped: up.dropped,
         down_forwarded: down.forwarded,
         down_dropped: down.dropped,
+        up_late: up.late,
+        down_late: down.late,
     })
+}
+
+/// A real wire does not wait for a CPU: this process (one thread, the current-thread
+/// runtime) runs at a real-time priority above the swarm's processes. Under the default
+/// policy it queued behind the followers on the same two cores, and its packets left late
+/// by 0.45 ms at p90 and 2.8 ms at p99 (up to 9.6 ms); at `SCHED_FIFO` 0.09 and 0.15 ms.
+/// Without the privilege it keeps the default and says so.
+fn run_as_a_wire() {
+    let param = libc::sched_param { sched_priority: 10 };
+    // SAFETY: sets this thread's policy; `param` is a valid sched_param for the call.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+        warn!(
+            error = %std::io::Error::last_os_error(),
+            "link not at SCHED_FIFO: its packets queue for a CPU behind the swarm's"
+        );
+    }
 }
 
 /// A one-shot monotonic timerfd on the runtime: readable once the armed time has come.
@@ -458,6 +542,23 @@ mod tests {
             b.offer(t0, &i.to_le_bytes());
         }
         assert_eq!(a.dropped, b.dropped);
+    }
+
+    #[test]
+    fn lateness_quantiles_are_bucket_edges_capped_by_the_largest() {
+        let mut late = Lateness::default();
+        assert_eq!(late.quantile(0.99), Duration::ZERO);
+        for us in [5, 12, 12, 47, 300] {
+            late.record(Duration::from_micros(us));
+        }
+        assert_eq!(late.count(), 5);
+        assert_eq!(late.quantile(0.2), Duration::from_micros(10));
+        assert_eq!(late.quantile(0.5), Duration::from_micros(20));
+        assert_eq!(late.quantile(0.8), Duration::from_micros(50));
+        assert_eq!(late.quantile(1.0), Duration::from_micros(300));
+        late.record(Duration::from_secs(3));
+        assert_eq!(late.quantile(1.0), Duration::from_secs(3));
+        assert_eq!(late.max(), Duration::from_secs(3));
     }
 
     #[test]

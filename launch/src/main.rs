@@ -1010,11 +1010,18 @@ async fn run(cli: Cli, host_set: Option<&launch::hosts::HostSet>) -> Result<()> 
             let st = launch::link::run(&netns, host, imp, seed, stop)
                 .await
                 .with_context(|| format!("the link to {netns}"))?;
+            let us = |d: std::time::Duration| d.as_micros() as u64;
             tracing::info!(
                 up_forwarded = st.up_forwarded,
                 up_dropped = st.up_dropped,
                 down_forwarded = st.down_forwarded,
                 down_dropped = st.down_dropped,
+                up_late_us_p50 = us(st.up_late.quantile(0.5)),
+                up_late_us_p99 = us(st.up_late.quantile(0.99)),
+                up_late_us_max = us(st.up_late.max()),
+                down_late_us_p50 = us(st.down_late.quantile(0.5)),
+                down_late_us_p99 = us(st.down_late.quantile(0.99)),
+                down_late_us_max = us(st.down_late.max()),
                 "link summary"
             );
             Ok(())
