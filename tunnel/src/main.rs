@@ -4,8 +4,9 @@
 //!
 //! The loop (`serve`): the tunnel moves what arrived (local samples and events out, remote
 //! ones in) the moment something arrives (`waking`: a backend of our own that says so),
-//! and at the latest every `--propagate-ms`; every `--discover-ms` it looks for new
-//! services, over zenoh always, on this host when its service directory changed.
+//! and at the latest every `--propagate-ms`. It tunnels a new service of this host when
+//! the service directory changed (looked at every 25 ms), another host's when that host
+//! announces it or answers the query sent every `--discover-ms` (`discovery`).
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
@@ -16,6 +17,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tracing::{info, info_span};
 
+mod discovery;
 mod serve;
 mod waking;
 
@@ -87,7 +89,9 @@ struct Args {
     /// comes without a notification.
     #[arg(long, default_value_t = 1)]
     propagate_ms: u64,
-    /// Period of service discovery (ms).
+    /// How often the other hosts are asked for their services (ms); a service they
+    /// announce is tunneled at once, this finds the ones whose announcement did not reach
+    /// this host (it connected later, or its link was down).
     #[arg(long, default_value_t = 500)]
     discover_ms: u64,
     /// Directory of the log file `tunnel-<host>.log` (stderr when not given).
@@ -338,7 +342,7 @@ fn run(args: &Args) -> Result<()> {
         backstop: Duration::from_millis(args.propagate_ms),
         discovery: Duration::from_millis(args.discover_ms),
     };
-    let mut tunnel = serve::Tunnel::create(&iceoryx, zenoh)?;
+    let mut tunnel = serve::Tunnel::create(&iceoryx, zenoh, periods)?;
     info!(
         instance = args.instance,
         listen = ?args.listen,
@@ -349,7 +353,7 @@ fn run(args: &Args) -> Result<()> {
         "tunnel up"
     );
     let started = Instant::now();
-    let report = tunnel.serve(periods, &stop)?;
+    let report = tunnel.serve(&stop)?;
     let seconds = started.elapsed().as_secs_f64();
     let cpu = own_cpu_seconds();
     info!(

@@ -2,33 +2,43 @@
 //! discovering on its own period. Apart from `main` so that the tests can run two tunnels
 //! (two "hosts": two iceoryx2 prefixes, two zenoh sessions) in one process.
 
+use crate::discovery::Heard;
 use crate::waking::{self, Stats, WakingConfig, WakingZenoh, Wiring};
 use anyhow::{bail, Context, Result};
 use iceoryx2::prelude::*;
 use iceoryx2_services_tunnel::Config as TunnelConfig;
+use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tracing::{info, warn};
 
-/// How often the loop propagates without being woken, and discovers.
+/// How often the loop propagates without being woken, and the other hosts are queried for
+/// their services.
 #[derive(Debug, Clone, Copy)]
 pub struct Periods {
     pub backstop: Duration,
     pub discovery: Duration,
 }
 
-/// One host's tunnel and the poll its backend wakes.
+/// One host's tunnel and the poll its backend wakes. It discovers this host's services
+/// when their directory changed (`ServiceDirectory`), the other hosts' when one announces
+/// a service or answers the query sent every discovery period (`crate::discovery`).
 pub struct Tunnel {
     inner: iceoryx2_services_tunnel::Tunnel<ipc::Service, WakingZenoh>,
     poll: mio::Poll,
     wiring: Wiring,
     local_services: ServiceDirectory,
+    backstop: Duration,
 }
 
 impl Tunnel {
-    pub fn create(iceoryx: &iceoryx2::config::Config, zenoh: zenoh::Config) -> Result<Self> {
+    pub fn create(
+        iceoryx: &iceoryx2::config::Config,
+        zenoh: zenoh::Config,
+        periods: Periods,
+    ) -> Result<Self> {
         let poll = mio::Poll::new().context("creating the tunnel's poll")?;
         let wiring = Wiring {
             iceoryx: iceoryx.clone(),
@@ -38,6 +48,8 @@ impl Tunnel {
             ),
             stats: Arc::new(Stats::default()),
             passes: Arc::new(AtomicU64::new(0)),
+            heard: Arc::new(Heard::default()),
+            discovery_period: periods.discovery,
         };
         let inner = iceoryx2_services_tunnel::Tunnel::<ipc::Service, WakingZenoh>::create(
             &TunnelConfig::default(),
@@ -53,18 +65,23 @@ impl Tunnel {
             poll,
             wiring,
             local_services: ServiceDirectory::new(iceoryx),
+            backstop: periods.backstop,
         })
     }
 
     /// Runs until `stop` is raised; what the loop did.
-    pub fn serve(&mut self, periods: Periods, stop: &AtomicBool) -> Result<Report> {
+    pub fn serve(&mut self, stop: &AtomicBool) -> Result<Report> {
         let mut report = Report::default();
-        let mut last_discovery: Option<Instant> = None;
+        let mut last_look: Option<Instant> = None;
         let mut events = mio::Events::with_capacity(64);
         while !stop.load(Ordering::Relaxed) {
-            if last_discovery.is_none_or(|t| t.elapsed() >= periods.discovery) {
-                last_discovery = Some(Instant::now());
-                self.discover(&mut report);
+            if last_look.is_none_or(|t| t.elapsed() >= ServiceDirectory::LOOK) {
+                last_look = Some(Instant::now());
+                self.discover_local(&mut report);
+            }
+            if self.wiring.heard.pending.load(Ordering::Acquire) {
+                // Another host announced a service, or answered a query: tunnel it now.
+                self.discover_remote(&mut report);
             }
             let began = Instant::now();
             self.wiring.passes.fetch_add(1, Ordering::AcqRel);
@@ -73,15 +90,14 @@ impl Tunnel {
                 warn!(error = ?e, "propagation failed");
             }
             report.propagation.add(began.elapsed());
-            // Until something arrives (a remote sample or event, a local notification), the
-            // backstop or the next discovery, whichever is first. A signal ends the wait too.
-            let until_discovery = last_discovery.map_or(Duration::ZERO, |t| {
-                periods.discovery.saturating_sub(t.elapsed())
+            // Until something arrives (a remote sample, event or service, a local
+            // notification), the backstop or the next look, whichever is first. A signal
+            // ends the wait too.
+            let until_look = last_look.map_or(Duration::ZERO, |t| {
+                ServiceDirectory::LOOK.saturating_sub(t.elapsed())
             });
-            match self
-                .poll
-                .poll(&mut events, Some(periods.backstop.min(until_discovery)))
-            {
+            let wait = self.backstop.min(until_look);
+            match self.poll.poll(&mut events, Some(wait)) {
                 Ok(()) if events.is_empty() => report.backstops += 1,
                 Ok(()) => report.wakeups += 1,
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
@@ -95,21 +111,29 @@ impl Tunnel {
         Ok(report)
     }
 
-    fn discover(&mut self, report: &mut Report) {
-        if self.local_services.changed() {
+    fn discover_local(&mut self, report: &mut Report) {
+        if self.local_services.sync_due(Instant::now()) {
             let began = Instant::now();
             if let Err(e) = self.inner.discover_over_iceoryx() {
                 report.discover_errors += 1;
                 warn!(error = ?e, "discovery of this host's services failed");
             }
             report.local_discovery.add(began.elapsed());
+            self.note_services(report);
         }
+    }
+
+    fn discover_remote(&mut self, report: &mut Report) {
         let began = Instant::now();
         if let Err(e) = self.inner.discover_over_backend() {
             report.discover_errors += 1;
             warn!(error = ?e, "discovery of the other hosts' services failed");
         }
         report.remote_discovery.add(began.elapsed());
+        self.note_services(report);
+    }
+
+    fn note_services(&self, report: &mut Report) {
         let tunneled = self.inner.tunneled_services().len();
         if tunneled != report.services {
             info!(services = tunneled, "tunneled services changed");
@@ -122,20 +146,23 @@ impl Tunnel {
 /// discovery (`Tracker::sync`) opens and parses every service's static configuration:
 /// measured 4 ms a sync on average and up to 24 ms, every discovery period, the tunnel
 /// moving nothing meanwhile. A service is created or removed as a file in the service
-/// directory, which changes the directory's modification time; so the tunnel syncs when
-/// that time changed, and twice more after: a service caught half-made by a sync is
-/// complete by then (iceoryx2 gives a creation half a second), and a second change within
-/// the first one's timestamp granularity (a jiffy) is seen too. No periodic full sync: each
-/// would hold one tick in about two hundred for milliseconds, and it would find nothing
-/// these rules miss.
+/// directory, which changes the directory's modification time; so the loop looks at that
+/// time often (`LOOK`, a `stat`) and syncs when it changed, and twice more `SETTLE` and
+/// twice `SETTLE` after: a service caught half-made by a sync is complete by then (iceoryx2
+/// gives a creation half a second), and a second change within the first one's timestamp
+/// granularity (a jiffy) is seen too. No periodic full sync: each would hold one tick in
+/// about two hundred for milliseconds, and it would find nothing these rules miss.
 struct ServiceDirectory {
     path: PathBuf,
     seen: Option<std::time::SystemTime>,
-    syncs_after_change: u32,
+    /// When the syncs after the last change are due, the first first.
+    resyncs: VecDeque<Instant>,
 }
 
 impl ServiceDirectory {
-    const SYNCS_AFTER_CHANGE: u32 = 2;
+    /// How often the directory's time is looked at.
+    const LOOK: Duration = Duration::from_millis(25);
+    const SETTLE: Duration = Duration::from_millis(500);
 
     fn new(iceoryx: &iceoryx2::config::Config) -> Self {
         let dir = iceoryx.global.service_dir();
@@ -148,26 +175,27 @@ impl ServiceDirectory {
         Self {
             path,
             seen: None,
-            syncs_after_change: 0,
+            resyncs: VecDeque::new(),
         }
     }
 
-    /// True when a sync is due; counts it as done.
-    fn changed(&mut self) -> bool {
-        // No directory yet, or unreadable: look every time (iceoryx2 reports what is wrong).
-        let modified = std::fs::metadata(&self.path)
-            .and_then(|m| m.modified())
-            .ok();
-        let due = modified.is_none()
-            || modified != self.seen
-            || self.syncs_after_change < Self::SYNCS_AFTER_CHANGE;
-        if modified != self.seen {
-            self.seen = modified;
-            self.syncs_after_change = 0;
-        } else if due {
-            self.syncs_after_change += 1;
+    /// True when a sync is due at `now`; counts it as done.
+    fn sync_due(&mut self, now: Instant) -> bool {
+        // No directory yet, or unreadable: sync at every look (iceoryx2 reports what is
+        // wrong).
+        let Ok(modified) = std::fs::metadata(&self.path).and_then(|m| m.modified()) else {
+            return true;
+        };
+        if self.seen != Some(modified) {
+            self.seen = Some(modified);
+            self.resyncs = [now + Self::SETTLE, now + 2 * Self::SETTLE].into();
+            return true;
         }
-        due
+        if self.resyncs.front().is_some_and(|at| *at <= now) {
+            self.resyncs.pop_front();
+            return true;
+        }
+        false
     }
 }
 
@@ -181,7 +209,7 @@ pub struct Report {
     pub propagation: Durations,
     /// Syncs with this host's iceoryx2 services (only when they may have changed).
     pub local_discovery: Durations,
-    /// Queries of the other hosts' services.
+    /// Discoveries of the other hosts' services (a period's query, or an announcement).
     pub remote_discovery: Durations,
     pub propagate_errors: u64,
     pub discover_errors: u64,
@@ -232,18 +260,33 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("swarm-tunnel-dir-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let mut services = ServiceDirectory::at(dir.clone());
+        let t0 = Instant::now();
         // No directory yet: every look syncs.
-        assert!(services.changed() && services.changed());
+        assert!(services.sync_due(t0) && services.sync_due(t0));
         std::fs::create_dir_all(&dir).unwrap();
-        let pattern = |s: &mut ServiceDirectory| (0..5).map(|_| s.changed()).collect::<Vec<_>>();
-        assert_eq!(pattern(&mut services), [true, true, true, false, false]);
+        let settle = ServiceDirectory::SETTLE;
+        // Looks at these offsets from a change: at once, then after one and two settles.
+        let offsets = [
+            Duration::ZERO,
+            Duration::from_millis(1),
+            settle - Duration::from_millis(1),
+            settle,
+            settle + Duration::from_millis(1),
+            2 * settle,
+            3 * settle,
+            10 * settle,
+        ];
+        let expected = [true, false, false, true, false, true, false, false];
+        let pattern = |s: &mut ServiceDirectory, at: Instant| offsets.map(|o| s.sync_due(at + o));
+        assert_eq!(pattern(&mut services, t0), expected);
         // A new entry changes the directory's time (a jiffy's granularity: wait one out).
         std::thread::sleep(Duration::from_millis(20));
         std::fs::write(dir.join("a.service"), "x").unwrap();
-        assert_eq!(pattern(&mut services), [true, true, true, false, false]);
+        let t1 = t0 + 20 * settle;
+        assert_eq!(pattern(&mut services, t1), expected);
         std::thread::sleep(Duration::from_millis(20));
         std::fs::remove_file(dir.join("a.service")).unwrap();
-        assert_eq!(pattern(&mut services), [true, true, true, false, false]);
+        assert_eq!(pattern(&mut services, t1 + 20 * settle), expected);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
@@ -319,23 +362,7 @@ mod tests {
             backstop: Duration::from_secs(2),
             discovery: Duration::from_secs(1),
         };
-        let mut runners = Vec::new();
-        for (cfg, zenoh) in [
-            (
-                a_cfg.clone(),
-                zenoh_peer(std::slice::from_ref(&endpoint), &[]),
-            ),
-            (
-                b_cfg.clone(),
-                zenoh_peer(&[], std::slice::from_ref(&endpoint)),
-            ),
-        ] {
-            let stop = Arc::clone(&stop);
-            runners.push(std::thread::spawn(move || {
-                let mut tunnel = Tunnel::create(&cfg, zenoh).unwrap();
-                tunnel.serve(periods, &stop).unwrap()
-            }));
-        }
+        let runners = two_tunnels(&a_cfg, &b_cfg, &endpoint, periods, &stop);
         let a = NodeBuilder::new()
             .config(&a_cfg)
             .create::<ipc::Service>()
@@ -417,6 +444,108 @@ mod tests {
                 "{r:?}"
             );
             assert!(r.wakeups > 0, "{r:?}");
+        }
+    }
+
+    /// Host A's and B's tunnels, A listening on `endpoint` and B connecting to it, in
+    /// threads until `stop`.
+    fn two_tunnels(
+        a_cfg: &iceoryx2::config::Config,
+        b_cfg: &iceoryx2::config::Config,
+        endpoint: &str,
+        periods: Periods,
+        stop: &Arc<AtomicBool>,
+    ) -> Vec<std::thread::JoinHandle<Report>> {
+        let endpoint = endpoint.to_string();
+        [
+            (
+                a_cfg.clone(),
+                zenoh_peer(std::slice::from_ref(&endpoint), &[]),
+            ),
+            (
+                b_cfg.clone(),
+                zenoh_peer(&[], std::slice::from_ref(&endpoint)),
+            ),
+        ]
+        .into_iter()
+        .map(|(cfg, zenoh)| {
+            let stop = Arc::clone(stop);
+            std::thread::spawn(move || {
+                let mut tunnel = Tunnel::create(&cfg, zenoh, periods).unwrap();
+                tunnel.serve(&stop).unwrap()
+            })
+        })
+        .collect()
+    }
+
+    /// How long until host B's tunnel has made its copy of service `name` (none: `limit`).
+    fn made_on_b_within(b: &Node<ipc::Service>, name: &str, limit: Duration) -> Option<Duration> {
+        let began = Instant::now();
+        let name: ServiceName = name.try_into().unwrap();
+        while began.elapsed() < limit {
+            if b.service_builder(&name)
+                .publish_subscribe::<u64>()
+                .open()
+                .is_ok()
+            {
+                return Some(began.elapsed());
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        None
+    }
+
+    /// A service made on host A while both tunnels run is tunneled to host B at once: A's
+    /// tunnel sees its service directory change within a look, announces it, and B's hears
+    /// the announcement, all under a discovery period of 4 s (before: A found it at its next
+    /// period, B at its next query after that, 4-8 s here, 0.5-1 s at the default period).
+    #[test]
+    fn a_service_made_later_is_tunneled_on_its_announcement_not_a_period_later() {
+        set_log_level(LogLevel::Error);
+        let pid = std::process::id();
+        let (a_cfg, b_cfg) = (
+            host_config(&format!("td{pid}a")),
+            host_config(&format!("td{pid}b")),
+        );
+        let endpoint = format!("tcp/127.0.0.1:{}", 20_000 + (pid + 10_007) % 20_000);
+        let stop = Arc::new(AtomicBool::new(false));
+        let periods = Periods {
+            backstop: Duration::from_millis(1),
+            discovery: Duration::from_secs(4),
+        };
+        let a = NodeBuilder::new()
+            .config(&a_cfg)
+            .create::<ipc::Service>()
+            .unwrap();
+        let b = NodeBuilder::new()
+            .config(&b_cfg)
+            .create::<ipc::Service>()
+            .unwrap();
+        let make = |name: &str| {
+            a.service_builder(&name.try_into().unwrap())
+                .publish_subscribe::<u64>()
+                .create()
+                .unwrap()
+        };
+        // Made before the tunnels run: found by a query (the first, or the next period's
+        // when B's first went out before the two were connected). It proves them connected.
+        let _first = make("td/first");
+        let runners = two_tunnels(&a_cfg, &b_cfg, &endpoint, periods, &stop);
+        assert!(
+            made_on_b_within(&b, "td/first", Duration::from_secs(20)).is_some(),
+            "the first service never reached host B"
+        );
+        let _second = make("td/second");
+        let took = made_on_b_within(&b, "td/second", Duration::from_secs(3));
+        stop.store(true, Ordering::Relaxed);
+        let reports: Vec<Report> = runners.into_iter().map(|r| r.join().unwrap()).collect();
+        let took = took.expect("the second service took over 3 s: a tunnel waited for its period");
+        assert!(
+            took < Duration::from_millis(1500),
+            "the second service reached host B after {took:?}"
+        );
+        for r in &reports {
+            assert_eq!(r.discover_errors, 0, "{r:?}");
         }
     }
 }

@@ -4,14 +4,14 @@
 //! into zenoh FIFO channels that the tunnel drains by polling (`try_recv` in every
 //! `Tunnel::propagate`), and it offers nothing to wait on: each hop waited for the tunnel's
 //! next period, up to 1 ms, four hops a cross-host round trip. This backend moves the same
-//! bytes under the same zenoh keys (its `keys` and `discovery` are reused as they are), with
-//! two differences:
+//! bytes under the same zenoh keys (its `keys` are reused as they are), with three
+//! differences:
 //! - its zenoh subscribers are callbacks that queue the sample and wake the tunnel's `mio`
 //!   poll (`Wiring::waker`), so a remote sample is propagated the moment it arrives;
 //! - for every event service it tunnels it holds a listener of its own on this host, its
 //!   socket registered in the same poll, so a local notification (every swarm publisher
-//!   notifies after it publishes, `ipc_types::services`) wakes the tunnel too.
-//!
+//!   notifies after it publishes, `ipc_types::services`) wakes the tunnel too;
+//! - its discovery hears the other hosts' announcements (`crate::discovery`).
 //!
 //! Order. iceoryx2 publishers here publish, then notify; a listener woken by the
 //! notification expects the sample to be there. The tunnel's `propagate` moves every
@@ -29,11 +29,12 @@
 //! What cannot be woken for (a listener that could not be opened, a publisher that never
 //! notifies) is still moved by the tunnel's backstop period (`--propagate-ms`).
 
+use crate::discovery::{Heard, HearingDiscovery};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::CustomHeaderMarker;
 use iceoryx2::service::static_config::StaticConfig;
-use iceoryx2_integrations_zenoh_tunnel_backend::{discovery::Discovery, keys};
+use iceoryx2_integrations_zenoh_tunnel_backend::keys;
 use iceoryx2_services_tunnel_backend::traits::{
     Backend, EventRelay, PublishSubscribeRelay, RelayBuilder, RelayFactory,
 };
@@ -44,6 +45,7 @@ use std::collections::VecDeque;
 use std::fmt;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 use tracing::warn;
 use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::Reliability;
@@ -71,6 +73,10 @@ pub struct Wiring {
     pub stats: Arc<Stats>,
     /// The tunnel's propagation passes so far: the loop adds one before each `propagate`.
     pub passes: Arc<AtomicU64>,
+    /// Services announced by the other hosts or found by a query, not yet discovered.
+    pub heard: Arc<Heard>,
+    /// How often the other hosts are queried for their services.
+    pub discovery_period: Duration,
 }
 
 impl Wiring {
@@ -125,7 +131,7 @@ pub enum RelayError {
 
 pub struct WakingZenoh {
     session: Session,
-    discovery: Discovery,
+    discovery: HearingDiscovery,
     node: Node<Svc>,
     wiring: Wiring,
     next_token: AtomicUsize,
@@ -142,7 +148,7 @@ impl fmt::Debug for WakingZenoh {
 impl Backend<Svc> for WakingZenoh {
     type Config = WakingConfig;
     type CreationError = CreationError;
-    type Discovery = Discovery;
+    type Discovery = HearingDiscovery;
     type PublishSubscribeRelay = PubSubRelay;
     type EventRelay = WakingEventRelay;
     type RelayFactory<'b> = Factory<'b>;
@@ -153,7 +159,11 @@ impl Backend<Svc> for WakingZenoh {
             warn!(error = %e, "zenoh session");
             CreationError::Session
         })?;
-        let discovery = Discovery::create(&session).map_err(|_| CreationError::Discovery)?;
+        let discovery = HearingDiscovery::create(&session, &wiring, wiring.discovery_period)
+            .map_err(|e| {
+                warn!(error = %e, "zenoh discovery");
+                CreationError::Discovery
+            })?;
         let node = NodeBuilder::new()
             .config(&wiring.iceoryx)
             .create::<Svc>()
