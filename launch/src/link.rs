@@ -428,7 +428,8 @@ pub async fn run(
 /// A real wire does not wait for a CPU: this process (one thread, the current-thread
 /// runtime) runs at a real-time priority above the swarm's processes. Under the default
 /// policy it queued behind the followers on the same two cores, and its packets left late
-/// by 0.45 ms at p90 and 2.8 ms at p99 (up to 9.6 ms); at `SCHED_FIFO` 0.09 and 0.15 ms.
+/// by 0.45 ms at p90 and 2.8 ms at p99 (up to 9.6 ms); at `SCHED_FIFO` 0.08-0.11 and
+/// 0.14-0.19 ms.
 /// Without the privilege it keeps the default and says so.
 fn run_as_a_wire() {
     let param = libc::sched_param { sched_priority: 10 };
