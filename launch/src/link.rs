@@ -44,7 +44,6 @@ pub struct RelayStats {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Lateness {
     buckets: Vec<u64>,
-    count: u64,
     max: Duration,
 }
 
@@ -52,7 +51,6 @@ impl Default for Lateness {
     fn default() -> Self {
         Self {
             buckets: vec![0; Self::BUCKETS],
-            count: 0,
             max: Duration::ZERO,
         }
     }
@@ -65,14 +63,13 @@ impl Lateness {
     pub fn record(&mut self, late: Duration) {
         let i = (late.as_nanos() / Self::BUCKET.as_nanos()) as usize;
         self.buckets[i.min(Self::BUCKETS - 1)] += 1;
-        self.count += 1;
         self.max = self.max.max(late);
     }
 
     /// The upper edge of the bucket holding quantile `q`, or the largest when that is less or
     /// the quantile is in the last bucket (0 when nothing was recorded).
     pub fn quantile(&self, q: f64) -> Duration {
-        let rank = (q.clamp(0.0, 1.0) * self.count as f64).ceil().max(1.0) as u64;
+        let rank = (q.clamp(0.0, 1.0) * self.count() as f64).ceil().max(1.0) as u64;
         let mut seen = 0;
         for (i, n) in self.buckets.iter().enumerate() {
             seen += n;
@@ -91,7 +88,7 @@ impl Lateness {
     }
 
     pub fn count(&self) -> u64 {
-        self.count
+        self.buckets.iter().sum()
     }
 }
 

@@ -583,8 +583,8 @@ fn two_host_files_run_one_swarm_with_swarm_host() {
         "instance = \"{name}\"\nfollowers = 4\n[tunnel]\npropagate_ms = 1\ntls_dir = {:?}\n",
         certs.display().to_string()
     );
-    // 600 ticks: a remote service is found within two discovery periods (about 1 s), and the
-    // woken tunnels fly 250 ticks in about a second: the broadcast must cross for most of it.
+    // 600 ticks: the woken tunnels fly 250 ticks in about a second, and the broadcast must
+    // cross for most of the run whatever its start-up costs.
     let world_host = host_file(
         &dir,
         "host-0",

@@ -27,7 +27,6 @@ use std::collections::{HashSet, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
 use tracing::warn;
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::Locality;
@@ -105,12 +104,10 @@ impl std::fmt::Debug for HearingDiscovery {
 }
 
 impl HearingDiscovery {
-    /// Hears the other hosts' announcements, and queries them now and every `period`.
-    pub fn create(
-        session: &Session,
-        wiring: &Wiring,
-        period: Duration,
-    ) -> Result<Self, CreationError> {
+    /// Hears the other hosts' announcements, and queries them now and every
+    /// `wiring.discovery_period`.
+    pub fn create(session: &Session, wiring: &Wiring) -> Result<Self, CreationError> {
+        let period = wiring.discovery_period;
         let heard = Arc::clone(&wiring.heard);
         let hear = {
             let (into, waker) = (Arc::clone(&heard), Arc::clone(&wiring.waker));
@@ -136,6 +133,7 @@ impl HearingDiscovery {
             .wait()
             .map_err(|_| CreationError::Querier)?;
         let (querying, stopped) = mpsc::channel::<()>();
+        let own_session = session.clone();
         std::thread::Builder::new()
             .name("tunnel-query".into())
             .spawn(move || loop {
@@ -147,8 +145,11 @@ impl HearingDiscovery {
                         Err(e) => warn!(error = ?e.payload().try_to_string(), "discovery reply with an error"),
                     })
                     .wait();
-                if let Err(e) = sent {
-                    warn!(error = %e, "discovery query not sent (again next period)");
+                match sent {
+                    Ok(()) => {}
+                    // The tunnel is stopping: its session closes before this is dropped.
+                    Err(_) if own_session.is_closed() => break,
+                    Err(e) => warn!(error = %e, "discovery query not sent (again next period)"),
                 }
                 match stopped.recv_timeout(period) {
                     Err(RecvTimeoutError::Timeout) => {}

@@ -1,5 +1,6 @@
 //! The tunnel's loop: iceoryx2's `Tunnel` over the waking backend, propagating when woken,
-//! discovering on its own period. Apart from `main` so that the tests can run two tunnels
+//! discovering when this host's service directory changed or another host told of a
+//! service. Apart from `main` so that the tests can run two tunnels
 //! (two "hosts": two iceoryx2 prefixes, two zenoh sessions) in one process.
 
 use crate::discovery::Heard;
@@ -147,8 +148,8 @@ impl Tunnel {
 /// measured 4 ms a sync on average and up to 24 ms, every discovery period, the tunnel
 /// moving nothing meanwhile. A service is created or removed as a file in the service
 /// directory, which changes the directory's modification time; so the loop looks at that
-/// time often (`LOOK`, a `stat`) and syncs when it changed, and twice more `SETTLE` and
-/// twice `SETTLE` after: a service caught half-made by a sync is complete by then (iceoryx2
+/// time often (`LOOK`, a `stat`) and syncs when it changed, and again `SETTLE` and twice
+/// `SETTLE` after: a service caught half-made by a sync is complete by then (iceoryx2
 /// gives a creation half a second), and a second change within the first one's timestamp
 /// granularity (a jiffy) is seen too. No periodic full sync: each would hold one tick in
 /// about two hundred for milliseconds, and it would find nothing these rules miss.

@@ -159,11 +159,10 @@ impl Backend<Svc> for WakingZenoh {
             warn!(error = %e, "zenoh session");
             CreationError::Session
         })?;
-        let discovery = HearingDiscovery::create(&session, &wiring, wiring.discovery_period)
-            .map_err(|e| {
-                warn!(error = %e, "zenoh discovery");
-                CreationError::Discovery
-            })?;
+        let discovery = HearingDiscovery::create(&session, &wiring).map_err(|e| {
+            warn!(error = %e, "zenoh discovery");
+            CreationError::Discovery
+        })?;
         let node = NodeBuilder::new()
             .config(&wiring.iceoryx)
             .create::<Svc>()
