@@ -640,145 +640,216 @@ pub fn run(
     args: &FollowerArgs,
     stop: &AtomicBool,
 ) -> Result<FollowerSummary, FollowerError> {
-    let id = args.id;
-    // Loaded before joining the swarm: a bad weight file fails fast and alone.
-    let Models {
-        receiver,
-        mut controller,
-        finder,
-    } = Models::load(cfg, id)?;
-    let node = SwarmNode::create(&args.instance, &follower_node_name(id))?;
-    let mut states = StateWatch::new(
-        node.world_state_inbox()?,
-        Duration::from_millis(cfg.lockstep.startup_timeout_ms),
-        Duration::from_millis(cfg.lockstep.world_timeout_ms),
-    );
-    let actions = node.action_outbox()?;
-    let mut peers = if controller.is_masia() {
-        if id >= crate::masia::MAX_SLOTS {
-            return Err(FollowerError::NoMasiaSlot {
-                id,
-                slots: crate::masia::MAX_SLOTS,
-            });
-        }
-        let wait = Duration::from_millis(cfg.controller.masia_peer_wait_ms);
-        Some(PeerLink::open(&node, id, wait)?)
-    } else {
-        None
-    };
-    info!(finder = finder.name(), "obstacle finder ready");
-    let mut broadcast = BroadcastSide {
-        receiver,
-        finder,
-        frames: node.frame_inbox()?,
-        channel: Channel::new(args.channel, args.snr_db, args.channel_seed),
-        footprint: Footprint::new(Vector2::zeros(), cfg.arena.half_size),
-        images: if cfg.recording.follower_images.contains(&id) {
-            Some(node.follower_image_outbox()?)
-        } else {
-            None
-        },
-        published_images: 0,
-        bad_frames: Rejections::new("broadcast frame"),
-        belief: None,
-        last_frame_id: None,
-        in_fallback: false,
-        tracks: BroadcastTracks::default(),
-        gate: DecodeGate::from_config(cfg, id),
-        delivery: Delivery::default(),
-        decode_time: Duration::ZERO,
-        decodes: !controller.is_masia(),
-    };
-    let safety = SafetyLayer::from_config(cfg);
-    let incarnation = draw_incarnation();
-    let mut admission = Admission {
-        flown: false,
-        asking_since: None,
-        timeout: Duration::from_millis(cfg.lockstep.startup_timeout_ms),
-    };
-    info!(agent = id, instance = args.instance.as_str(), channel = ?args.channel, snr_db = args.snr_db, process = format_args!("{incarnation:08x}"), "follower up");
-
-    let mut s = FollowerSummary::default();
-    let mut bad_states = Rejections::new("world state");
-    let mut last: Option<(u64, FollowerAction)> = None;
-    let mut memory = ObstacleMemory::default();
-    let mut act_time = Duration::ZERO;
-    let mut clock = StageClock::new();
+    let mut flight = Flight::start(cfg, args)?;
     loop {
         if stop.load(Ordering::Relaxed) {
-            info!(agent = id, "termination requested");
+            info!(agent = args.id, "termination requested");
             break;
         }
-        let Some(state) = states.poll().map_err(|e| match e {
-            WatchError::Ipc(e) => FollowerError::Ipc(e),
-            WatchError::Silent(s) => FollowerError::WorldSilent(s),
-        })?
-        else {
+        let Some(state) = flight.next_state()? else {
             continue;
         };
-        if let Err(e) = state.validate() {
-            bad_states.record(&e);
-            continue;
-        }
         if state.is_done() {
-            info!(agent = id, tick = state.tick, "world finished the episode");
+            info!(
+                agent = args.id,
+                tick = state.tick,
+                "world finished the episode"
+            );
             break;
         }
-        if id >= state.n_followers as usize {
+        flight.check(&state, args)?;
+        if !flight.answered_again(&state)? {
+            flight.answer(cfg, &state)?;
+        }
+    }
+    Ok(flight.finish())
+}
+
+/// A follower in the air: its ports, models and what it has counted so far. The ports come
+/// before the node so that they are dropped first.
+struct Flight {
+    id: usize,
+    states: StateWatch,
+    actions: ipc_types::services::Outbox<FollowerAction>,
+    peers: Option<PeerLink>,
+    broadcast: BroadcastSide,
+    _node: SwarmNode,
+    controller: Controller,
+    safety: SafetyLayer,
+    incarnation: u32,
+    admission: Admission,
+    summary: FollowerSummary,
+    bad_states: Rejections,
+    /// The last tick answered and the answer (sent again for a re-published state).
+    last: Option<(u64, FollowerAction)>,
+    memory: ObstacleMemory,
+    act_time: Duration,
+    clock: StageClock,
+}
+
+impl Flight {
+    /// Loads the models (a bad weight file fails fast and alone, before joining the swarm),
+    /// then opens the ports.
+    fn start(cfg: &SwarmConfig, args: &FollowerArgs) -> Result<Self, FollowerError> {
+        let id = args.id;
+        let Models {
+            receiver,
+            controller,
+            finder,
+        } = Models::load(cfg, id)?;
+        let node = SwarmNode::create(&args.instance, &follower_node_name(id))?;
+        let states = StateWatch::new(
+            node.world_state_inbox()?,
+            Duration::from_millis(cfg.lockstep.startup_timeout_ms),
+            Duration::from_millis(cfg.lockstep.world_timeout_ms),
+        );
+        let actions = node.action_outbox()?;
+        let peers = if controller.is_masia() {
+            if id >= crate::masia::MAX_SLOTS {
+                return Err(FollowerError::NoMasiaSlot {
+                    id,
+                    slots: crate::masia::MAX_SLOTS,
+                });
+            }
+            let wait = Duration::from_millis(cfg.controller.masia_peer_wait_ms);
+            Some(PeerLink::open(&node, id, wait)?)
+        } else {
+            None
+        };
+        info!(finder = finder.name(), "obstacle finder ready");
+        let broadcast = BroadcastSide {
+            receiver,
+            finder,
+            frames: node.frame_inbox()?,
+            channel: Channel::new(args.channel, args.snr_db, args.channel_seed),
+            footprint: Footprint::new(Vector2::zeros(), cfg.arena.half_size),
+            images: if cfg.recording.follower_images.contains(&id) {
+                Some(node.follower_image_outbox()?)
+            } else {
+                None
+            },
+            published_images: 0,
+            bad_frames: Rejections::new("broadcast frame"),
+            belief: None,
+            last_frame_id: None,
+            in_fallback: false,
+            tracks: BroadcastTracks::default(),
+            gate: DecodeGate::from_config(cfg, id),
+            delivery: Delivery::default(),
+            decode_time: Duration::ZERO,
+            decodes: !controller.is_masia(),
+        };
+        let incarnation = draw_incarnation();
+        info!(agent = id, instance = args.instance.as_str(), channel = ?args.channel, snr_db = args.snr_db, process = format_args!("{incarnation:08x}"), "follower up");
+        Ok(Self {
+            id,
+            states,
+            actions,
+            peers,
+            broadcast,
+            _node: node,
+            controller,
+            safety: SafetyLayer::from_config(cfg),
+            incarnation,
+            admission: Admission {
+                flown: false,
+                asking_since: None,
+                timeout: Duration::from_millis(cfg.lockstep.startup_timeout_ms),
+            },
+            summary: FollowerSummary::default(),
+            bad_states: Rejections::new("world state"),
+            last: None,
+            memory: ObstacleMemory::default(),
+            act_time: Duration::ZERO,
+            clock: StageClock::new(),
+        })
+    }
+
+    /// The newest world state that passes validation; `None` when none came within the
+    /// poll (or it was malformed: counted by kind).
+    fn next_state(&mut self) -> Result<Option<WorldState>, FollowerError> {
+        let state = self.states.poll().map_err(|e| match e {
+            WatchError::Ipc(e) => FollowerError::Ipc(e),
+            WatchError::Silent(s) => FollowerError::WorldSilent(s),
+        })?;
+        Ok(state.filter(|state| match state.validate() {
+            Ok(()) => true,
+            Err(e) => {
+                self.bad_states.record(&e);
+                false
+            }
+        }))
+    }
+
+    /// A state this follower cannot fly in is an error (its id beyond the swarm's size);
+    /// the fault injection of `--fault-panic-at-tick` fires here.
+    fn check(&self, state: &WorldState, args: &FollowerArgs) -> Result<(), FollowerError> {
+        if self.id >= state.n_followers as usize {
             return Err(FollowerError::UnknownId {
-                id,
+                id: self.id,
                 n_followers: state.n_followers,
             });
         }
-        let tick = state.tick;
-        if args.panic_at_tick.is_some_and(|t| tick >= t) {
-            panic!("fault injection: follower {id} panics at tick {tick} (--fault-panic-at-tick)");
+        if args.panic_at_tick.is_some_and(|t| state.tick >= t) {
+            panic!(
+                "fault injection: follower {} panics at tick {} (--fault-panic-at-tick)",
+                self.id, state.tick
+            );
         }
-        if let Some((t, action)) = last {
-            if t == tick {
-                // Heartbeat re-publish of a state we already answered: answer again in case
-                // our action was lost (tunnels drop samples).
-                actions.send(action)?;
-                continue;
+        Ok(())
+    }
+
+    /// A heartbeat re-publish of a state already answered: answers again in case the action
+    /// was lost (tunnels drop samples). True when it did.
+    fn answered_again(&self, state: &WorldState) -> Result<bool, FollowerError> {
+        match self.last {
+            Some((tick, action)) if tick == state.tick => {
+                self.actions.send(action)?;
+                Ok(true)
             }
+            _ => Ok(false),
         }
+    }
+
+    /// Answers the state of a new tick: a request to fly again while our id is dead in the
+    /// world, else observe, take the broadcast, decide, pass the safety layer and send.
+    fn answer(&mut self, cfg: &SwarmConfig, state: &WorldState) -> Result<(), FollowerError> {
+        let (id, tick) = (self.id, state.tick);
         let _span = info_span!("tick", tick, agent = id).entered();
-        clock.lap(Stage::Ipc);
-        let obs = match observe(cfg, &state, id) {
+        self.clock.lap(Stage::Ipc);
+        let obs = match observe(cfg, state, id) {
             Ok(o) => o,
             Err(SensorError::NotAlive { .. }) => {
-                let request = admission.request(id, tick, incarnation)?;
-                actions.send(request)?;
-                last = Some((tick, request));
-                continue;
+                let request = self.admission.request(id, tick, self.incarnation)?;
+                self.actions.send(request)?;
+                self.last = Some((tick, request));
+                return Ok(());
             }
             Err(e) => {
                 warn!(error = %e, "cannot observe");
-                continue;
+                return Ok(());
             }
         };
-        admission.flying(id, tick);
-        clock.lap(Stage::Fuse);
-        broadcast.listen(cfg, id, tick, &mut s, &mut clock)?;
-        let (obstacles, stale) = broadcast.obstacles(cfg, &obs, tick, &mut s);
-        clock.lap(Stage::Fuse);
+        self.admission.flying(id, tick);
+        self.clock.lap(Stage::Fuse);
+        let s = &mut self.summary;
+        self.broadcast.listen(cfg, id, tick, s, &mut self.clock)?;
+        let (obstacles, stale) = self.broadcast.obstacles(cfg, &obs, tick, s);
+        self.clock.lap(Stage::Fuse);
         let t0 = Instant::now();
-        let turn = peers.as_mut().map(|link| PeerTurn {
-            link,
-            state: &state,
-        });
-        let Decision { accel, mut mode } = controller.act(
+        let turn = self.peers.as_mut().map(|link| PeerTurn { link, state });
+        let Decision { accel, mut mode } = self.controller.act(
             &obs,
             &obstacles,
             turn,
-            &mut memory,
+            &mut self.memory,
             cfg.extraction.fusion_distance,
-            &mut clock,
+            &mut self.clock,
         )?;
         // Whatever decided, the action passes the safety layer before it leaves.
-        let (a, correction) = make_safe(&safety, &obs, accel, &mut mode, &mut s);
-        act_time += t0.elapsed();
-        clock.lap(Stage::Safety);
+        let (a, correction) = make_safe(&self.safety, &obs, accel, &mut mode, s);
+        self.act_time += t0.elapsed();
+        self.clock.lap(Stage::Safety);
         if stale {
             mode |= ActionMode::FALLBACK;
             s.fallback_ticks += 1;
@@ -788,25 +859,32 @@ pub fn run(
         action.safety_correction = correction as f32;
         // Cumulative, so the world's record (and the run summary) has it even when an
         // action is lost; the kinds stay in this process's summary line.
-        action.rejected_frames = u32::try_from(broadcast.bad_frames.total()).unwrap_or(u32::MAX);
+        action.rejected_frames =
+            u32::try_from(self.broadcast.bad_frames.total()).unwrap_or(u32::MAX);
         action.dropped_frames = u32::try_from(s.dropped_frames).unwrap_or(u32::MAX);
-        action.incarnation = incarnation;
-        actions.send(action)?;
-        last = Some((tick, action));
+        action.incarnation = self.incarnation;
+        self.actions.send(action)?;
+        self.last = Some((tick, action));
         s.ticks += 1;
+        Ok(())
     }
-    s.mean_act_us = act_time.as_secs_f64() * 1e6 / s.ticks.max(1) as f64;
-    s.cpu_us = clock.per_tick(s.ticks);
-    broadcast.summarise(&mut s);
-    s.rejected_states = bad_states.total();
-    s.states_without_wakeup = states.found_without_wakeup();
-    s.rejected_state_kinds = bad_states.by_kind();
-    if let Some(p) = peers {
-        s.peer_messages_sent = p.sent();
-        s.peer_messages_used = p.used();
-        s.peer_messages_missed = p.missed();
-        s.peer_wait_us = p.mean_wait_us();
-        (s.rejected_peer_messages, s.rejected_peer_message_kinds) = p.rejected();
+
+    /// The summary line's numbers.
+    fn finish(self) -> FollowerSummary {
+        let mut s = self.summary;
+        s.mean_act_us = self.act_time.as_secs_f64() * 1e6 / s.ticks.max(1) as f64;
+        s.cpu_us = self.clock.per_tick(s.ticks);
+        self.broadcast.summarise(&mut s);
+        s.rejected_states = self.bad_states.total();
+        s.states_without_wakeup = self.states.found_without_wakeup();
+        s.rejected_state_kinds = self.bad_states.by_kind();
+        if let Some(p) = self.peers {
+            s.peer_messages_sent = p.sent();
+            s.peer_messages_used = p.used();
+            s.peer_messages_missed = p.missed();
+            s.peer_wait_us = p.mean_wait_us();
+            (s.rejected_peer_messages, s.rejected_peer_message_kinds) = p.rejected();
+        }
+        s
     }
-    Ok(s)
 }
