@@ -205,7 +205,7 @@ impl ServiceDirectory {
 pub struct Report {
     /// Waits ended by a sample, an event or a notification.
     pub wakeups: u64,
-    /// Waits that ran out (the backstop, or a discovery due).
+    /// Waits that ran out (the backstop, or a look at the service directory due).
     pub backstops: u64,
     pub propagation: Durations,
     /// Syncs with this host's iceoryx2 services (only when they may have changed).
@@ -352,12 +352,7 @@ mod tests {
     #[test]
     fn samples_cross_when_they_arrive_and_never_behind_their_wake_up() {
         set_log_level(LogLevel::Error);
-        let pid = std::process::id();
-        let (a_cfg, b_cfg) = (
-            host_config(&format!("tt{pid}a")),
-            host_config(&format!("tt{pid}b")),
-        );
-        let endpoint = format!("tcp/127.0.0.1:{}", 20_000 + pid % 20_000);
+        let (a_cfg, b_cfg, endpoint) = two_hosts("tt", 0);
         let stop = Arc::new(AtomicBool::new(false));
         let periods = Periods {
             backstop: Duration::from_secs(2),
@@ -448,6 +443,21 @@ mod tests {
         }
     }
 
+    /// Two hosts' iceoryx2 configurations (prefixes `<tag><pid>a` and `b`: tests running at
+    /// once do not meet) and a loopback endpoint for their zenoh link, its port offset by
+    /// `port_salt` so that the tests get different ones.
+    fn two_hosts(
+        tag: &str,
+        port_salt: u32,
+    ) -> (iceoryx2::config::Config, iceoryx2::config::Config, String) {
+        let pid = std::process::id();
+        (
+            host_config(&format!("{tag}{pid}a")),
+            host_config(&format!("{tag}{pid}b")),
+            format!("tcp/127.0.0.1:{}", 20_000 + (pid + port_salt) % 20_000),
+        )
+    }
+
     /// Host A's and B's tunnels, A listening on `endpoint` and B connecting to it, in
     /// threads until `stop`.
     fn two_tunnels(
@@ -503,12 +513,7 @@ mod tests {
     #[test]
     fn a_service_made_later_is_tunneled_on_its_announcement_not_a_period_later() {
         set_log_level(LogLevel::Error);
-        let pid = std::process::id();
-        let (a_cfg, b_cfg) = (
-            host_config(&format!("td{pid}a")),
-            host_config(&format!("td{pid}b")),
-        );
-        let endpoint = format!("tcp/127.0.0.1:{}", 20_000 + (pid + 10_007) % 20_000);
+        let (a_cfg, b_cfg, endpoint) = two_hosts("td", 10_007);
         let stop = Arc::new(AtomicBool::new(false));
         let periods = Periods {
             backstop: Duration::from_millis(1),
