@@ -658,7 +658,9 @@ pub fn run(
             break;
         }
         flight.check(&state, args)?;
-        if !flight.answered_again(&state)? {
+        if state.is_roll_call() {
+            flight.ready(&state)?;
+        } else if !flight.answered_again(&state)? {
             flight.answer(cfg, &state)?;
         }
     }
@@ -703,7 +705,6 @@ impl Flight {
             Duration::from_millis(cfg.lockstep.startup_timeout_ms),
             Duration::from_millis(cfg.lockstep.world_timeout_ms),
         );
-        let actions = node.action_outbox()?;
         let peers = if controller.is_masia() {
             if id >= crate::masia::MAX_SLOTS {
                 return Err(FollowerError::NoMasiaSlot {
@@ -739,6 +740,9 @@ impl Flight {
             decode_time: Duration::ZERO,
             decodes: !controller.is_masia(),
         };
+        // Opened last: the world hears this follower's roll-call answer only once every
+        // subscriber above exists.
+        let actions = node.action_outbox()?;
         let incarnation = draw_incarnation();
         info!(agent = id, instance = args.instance.as_str(), channel = ?args.channel, snr_db = args.snr_db, process = format_args!("{incarnation:08x}"), "follower up");
         Ok(Self {
@@ -796,6 +800,16 @@ impl Flight {
                 self.id, state.tick
             );
         }
+        Ok(())
+    }
+
+    /// Answers the roll call: every port is open (the action outbox last). Not remembered
+    /// as an answer: the first real state 0 follows.
+    fn ready(&self, state: &WorldState) -> Result<(), FollowerError> {
+        let mut ready =
+            FollowerAction::new(self.id as u32, state.tick, [0.0, 0.0], ActionMode::READY);
+        ready.incarnation = self.incarnation;
+        self.actions.send(ready)?;
         Ok(())
     }
 

@@ -24,9 +24,12 @@ impl ActionMode {
     /// or replacement vehicle); the world admits it under its identity rules
     /// (`world::speakers`). The acceleration is not stepped with.
     pub const JOIN: u32 = 64;
+    /// The answer to the world's roll call (a state flagged `STATE_FLAG_ROLL_CALL`): this
+    /// process listens on every service it will use. Not an action of any tick.
+    pub const READY: u32 = 128;
 
     /// Every flag with its name in recordings.
-    pub const NAMED: [(u32, &'static str); 7] = [
+    pub const NAMED: [(u32, &'static str); 8] = [
         (Self::FALLBACK, "fallback"),
         (Self::CLASSICAL, "classical"),
         (Self::POLICY, "policy"),
@@ -34,6 +37,7 @@ impl ActionMode {
         (Self::SAFETY_INFEASIBLE, "safety_infeasible"),
         (Self::MASIA, "masia"),
         (Self::JOIN, "join"),
+        (Self::READY, "ready"),
     ];
 
     /// Whether `flag` is set.

@@ -5,8 +5,9 @@
 /// follower action's last field (format 2's zero `reserved`) is its count of rejected
 /// broadcast frames; 4: digital schemes (scheme ids 3, 4) and the follower action's count of
 /// dropped digital frames; 5: the follower action's last word (format 4's zero `reserved`)
-/// is the sender's incarnation, and its mode may ask to rejoin.
-pub const FORMAT_VERSION: u32 = 5;
+/// is the sender's incarnation, and its mode may ask to rejoin; 6: the roll call (a state
+/// flagged `STATE_FLAG_ROLL_CALL`, answered in mode `READY`) before the first tick.
+pub const FORMAT_VERSION: u32 = 6;
 
 /// Largest swarm a world can host (followers, not counting the leader).
 pub const MAX_FOLLOWERS: usize = 64;

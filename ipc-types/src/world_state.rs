@@ -6,6 +6,12 @@ use iceoryx2::prelude::ZeroCopySend;
 
 /// The episode is over: every process exits after seeing this flag.
 pub const STATE_FLAG_DONE: u32 = 1;
+/// The roll call before the first tick: state 0 as it will be, answered by every follower
+/// in mode `ActionMode::READY` once it listens on every service it uses. The world then
+/// publishes state 0 unflagged, which every follower receives (a publisher reaches only
+/// the subscribers that exist when it sends: without the roll call a follower that started
+/// first took state 0 and sent its peer message of tick 0 before its peers could hear it).
+pub const STATE_FLAG_ROLL_CALL: u32 = 2;
 
 /// The world's ground truth at the start of tick `tick` (before the actions of that tick).
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
@@ -200,6 +206,12 @@ impl WorldState {
     /// Whether this is the final state of the episode.
     pub fn is_done(&self) -> bool {
         self.flags & STATE_FLAG_DONE != 0
+    }
+
+    /// Whether this is the roll call before the first tick (answered in mode `READY`, not
+    /// flown).
+    pub fn is_roll_call(&self) -> bool {
+        self.flags & STATE_FLAG_ROLL_CALL != 0
     }
 }
 

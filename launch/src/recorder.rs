@@ -19,7 +19,7 @@ use crate::recording::{Channels, Snapshot, MCAP_FILE};
 use foxglove::Context;
 use ipc_types::rejections::Rejections;
 use ipc_types::stamp::now_ns;
-use ipc_types::{Instance, IpcError, SwarmConfig, SwarmNode};
+use ipc_types::{ActionMode, Instance, IpcError, SwarmConfig, SwarmNode};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -135,6 +135,10 @@ pub fn run(
             }
             last_state = Some(Instant::now());
             done |= s.is_done();
+            // The roll call comes before the first tick: not part of the run.
+            if s.is_roll_call() {
+                continue;
+            }
             // The heartbeat re-publishes a tick: once in the recording.
             if last_tick == Some(s.tick) && !s.is_done() {
                 continue;
@@ -150,6 +154,9 @@ pub fn run(
         for a in actions.drain()? {
             if let Err(e) = a.validate(ipc_types::MAX_FOLLOWERS as u32) {
                 bad.record(&e);
+                continue;
+            }
+            if ActionMode(a.mode).has(ActionMode::READY) {
                 continue;
             }
             let seen = &mut answered[a.id as usize];

@@ -148,6 +148,11 @@ pub fn run(
             info!(tick = state.tick, "world finished the episode");
             break;
         }
+        // The roll call is not a tick: frame 0 goes out with state 0 itself, when every
+        // follower listens.
+        if state.is_roll_call() {
+            continue;
+        }
         if last_tick == Some(state.tick) || state.tick % cfg.broadcast.every_ticks != 0 {
             last_tick = Some(state.tick);
             continue;

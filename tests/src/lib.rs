@@ -131,6 +131,31 @@ impl Swarm {
         max_ticks: u64,
         leader: bool,
     ) -> Self {
+        Self::start_staggered(
+            instance,
+            dir,
+            config,
+            n,
+            seed,
+            max_ticks,
+            leader,
+            Duration::ZERO,
+        )
+    }
+
+    /// [`Swarm::start`] with follower 0 started `ahead` before the others (a start-up race
+    /// made wide).
+    #[allow(clippy::too_many_arguments)]
+    pub fn start_staggered(
+        instance: &str,
+        dir: &Path,
+        config: &Path,
+        n: usize,
+        seed: u64,
+        max_ticks: u64,
+        leader: bool,
+        ahead: Duration,
+    ) -> Self {
         let logs = dir.join("logs");
         std::fs::create_dir_all(&logs).unwrap();
         let common = |extra: Vec<String>| -> Vec<String> {
@@ -172,6 +197,9 @@ impl Swarm {
         let leader = leader.then(|| spawn("leader", &common(vec![]), &logs.join("leader.log")));
         let followers = (0..n)
             .map(|k| {
+                if k == 1 {
+                    std::thread::sleep(ahead);
+                }
                 Some(spawn(
                     "follower",
                     &common(vec!["--id".into(), k.to_string()]),

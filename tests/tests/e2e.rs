@@ -978,6 +978,57 @@ fn masia_same_tick_followers_hear_this_ticks_messages() {
 }
 
 #[test]
+fn masia_same_tick_first_tick_heard_when_one_follower_starts_early() {
+    // Follower 0 up 1.5 s before its peers: without the world's roll call it took state 0
+    // alone and sent its message of tick 0 before the others could hear it (the flake
+    // this test makes certain).
+    let _g = serial();
+    let dir = scratch("masia-early");
+    let cfg = config_with(
+        &dir,
+        &[
+            ("kind = \"policy\"", "kind = \"masia\""),
+            (
+                "masia_policy = \"models/policy/masia/masia\"",
+                "masia_policy = \"models/policy/masia-same-tick/masia\"",
+            ),
+        ],
+    );
+    let (n, ticks) = (3usize, 60u64);
+    let mut swarm = Swarm::start_staggered(
+        &instance("masia-early"),
+        &dir,
+        &cfg,
+        n,
+        4,
+        ticks,
+        true,
+        Duration::from_millis(1500),
+    );
+    let (world, _, followers) = swarm.wait_all(Duration::from_secs(90));
+    assert!(world.is_some_and(|s| s.success()), "{}", swarm.log("world"));
+    for (id, status) in followers.iter().enumerate() {
+        assert!(
+            status.is_some_and(|s| s.success()),
+            "follower {id}: {}",
+            swarm.log(&format!("follower-{id}"))
+        );
+        let c = peer_counts(&dir, id);
+        let line = &c.line;
+        assert_eq!(c.ticks, ticks, "{line}");
+        for peer in (0..n).filter(|p| *p != id) {
+            assert_eq!(c.used[peer], ticks, "follower {id}, peer {peer}: {line}");
+        }
+        assert_eq!(c.missed, 0, "{line}");
+    }
+    let world_log = swarm.log("world");
+    assert!(
+        world_log.contains("every follower answered the roll call"),
+        "{world_log}"
+    );
+}
+
+#[test]
 fn masia_followers_hear_every_live_peer_and_reform_after_a_kill() {
     let _g = serial();
     let dir = scratch("masia");

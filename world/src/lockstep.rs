@@ -21,7 +21,7 @@ use crate::speakers::{Speaker, Speakers, Verdict};
 use ipc_types::rejections::Rejections;
 use ipc_types::services::{follower_node_name, list_nodes, PublisherId};
 use ipc_types::stamp::now_ns;
-use ipc_types::world_state::STATE_FLAG_DONE;
+use ipc_types::world_state::{STATE_FLAG_DONE, STATE_FLAG_ROLL_CALL};
 use ipc_types::{
     ActionMode, FollowerAction, Instance, IpcError, SwarmConfig, SwarmNode, WorldState,
     FORMAT_VERSION, MAX_FOLLOWERS, MAX_OBSTACLES,
@@ -190,9 +190,17 @@ impl Bookkeeping {
     }
 
     /// Takes one action off the bus for the tick being collected: validated, its speaker
-    /// judged, its counts kept; a live follower's answer completes its part of the tick, a
-    /// dead id's request to return is noted.
-    fn take(&mut self, origin: PublisherId, a: FollowerAction, tick: u64, now: &mut TickActions) {
+    /// judged, its counts kept; a live follower's answer completes its part of the tick
+    /// (during the roll call its `READY`, after it only a real answer), a dead id's request
+    /// to return is noted.
+    fn take(
+        &mut self,
+        origin: PublisherId,
+        a: FollowerAction,
+        tick: u64,
+        roll_call: bool,
+        now: &mut TickActions,
+    ) {
         if let Err(e) = a.validate(self.n as u32) {
             self.bad_actions.record(&e);
             return;
@@ -241,6 +249,15 @@ impl Bookkeeping {
             self.follower_dropped_frames[id].max(u64::from(a.dropped_frames));
         if a.tick != tick {
             debug!(agent = id, got = a.tick, "stale action ignored");
+            return;
+        }
+        if ActionMode(a.mode).has(ActionMode::READY) != roll_call {
+            // A roll-call answer re-sent after the roll call ended, or an action before it.
+            debug!(agent = id, roll_call, "answer of the other phase ignored");
+            return;
+        }
+        if roll_call {
+            now.pending.remove(&id);
             return;
         }
         if now.pending.remove(&id) {
@@ -379,12 +396,16 @@ pub fn run(
     let started = Instant::now();
     let mut loop_start = None;
     let end;
+    // State 0 goes out twice: first as the roll call, then, once every follower answered
+    // it, as the first tick (see `STATE_FLAG_ROLL_CALL`).
+    let mut roll_call = true;
 
     'episode: loop {
         let tick = sim.tick;
-        let _span = info_span!("tick", tick).entered();
+        let _span = info_span!("tick", tick, roll_call).entered();
         let published = Instant::now();
-        let state = wire_state(&sim, 0);
+        let flags = if roll_call { STATE_FLAG_ROLL_CALL } else { 0 };
+        let state = wire_state(&sim, flags);
         let stamp_ns = state.stamp_ns;
         states.send(state)?;
         let mut now = TickActions {
@@ -403,7 +424,7 @@ pub fn run(
             // (The inbox never hands the listener a zero timeout.)
             actions.wait(left)?;
             for (origin, a) in actions.drain_with_origin()? {
-                book.take(origin, a, tick, &mut now);
+                book.take(origin, a, tick, roll_call, &mut now);
             }
             if now.pending.is_empty() || window.elapsed() < deadline {
                 continue;
@@ -441,9 +462,17 @@ pub fn run(
             }
             if !now.pending.is_empty() {
                 debug!(waiting_for = ?now.pending, "deadline missed; re-publishing state");
-                states.send(wire_state(&sim, 0))?;
+                states.send(wire_state(&sim, flags))?;
             }
             window = Instant::now();
+        }
+        if roll_call {
+            info!(
+                elapsed_ms = started.elapsed().as_millis() as u64,
+                "every follower answered the roll call; state 0 follows"
+            );
+            roll_call = false;
+            continue;
         }
         if tick == 0 {
             info!(
