@@ -121,32 +121,10 @@ fn spawn(bin: &str, args: &[String], log: &Path) -> Child {
 }
 
 impl Swarm {
-    /// Starts world, leader (optional) and `n` followers with `config`.
-    pub fn start(
-        instance: &str,
-        dir: &Path,
-        config: &Path,
-        n: usize,
-        seed: u64,
-        max_ticks: u64,
-        leader: bool,
-    ) -> Self {
-        Self::start_staggered(
-            instance,
-            dir,
-            config,
-            n,
-            seed,
-            max_ticks,
-            leader,
-            Duration::ZERO,
-        )
-    }
-
-    /// [`Swarm::start`] with follower 0 started `ahead` before the others (a start-up race
-    /// made wide).
+    /// Starts world, leader (optional) and `n` followers with `config`, follower 0
+    /// `ahead` before the others (zero, or a start-up race made wide).
     #[allow(clippy::too_many_arguments)]
-    pub fn start_staggered(
+    pub fn start(
         instance: &str,
         dir: &Path,
         config: &Path,

@@ -171,7 +171,16 @@ fn killed_leader_makes_followers_fall_back_and_still_form() {
     let _g = serial();
     let dir = scratch("leader");
     let cfg = config_with(&dir, PACED);
-    let mut swarm = Swarm::start(&instance("leader"), &dir, &cfg, 3, 2, 400, true);
+    let mut swarm = Swarm::start(
+        &instance("leader"),
+        &dir,
+        &cfg,
+        3,
+        2,
+        400,
+        true,
+        Duration::ZERO,
+    );
     swarm.wait_tick(20, Duration::from_secs(30));
     Swarm::sigkill(&mut swarm.leader);
     let (w, _, f) = swarm.wait_all(Duration::from_secs(30));
@@ -221,7 +230,16 @@ fn killed_world_makes_every_other_process_exit_nonzero_within_two_seconds() {
     let _g = serial();
     let dir = scratch("world");
     let cfg = config_with(&dir, PACED);
-    let mut swarm = Swarm::start(&instance("world"), &dir, &cfg, 3, 3, 2000, true);
+    let mut swarm = Swarm::start(
+        &instance("world"),
+        &dir,
+        &cfg,
+        3,
+        3,
+        2000,
+        true,
+        Duration::ZERO,
+    );
     swarm.wait_tick(20, Duration::from_secs(30));
     let t0 = Instant::now();
     Swarm::sigkill(&mut swarm.world);
@@ -299,7 +317,7 @@ fn relaunch_after_everything_was_sigkilled_works() {
     let dir = scratch("relaunch");
     let cfg = config_with(&dir, PACED);
     let name = instance("relaunch");
-    let swarm = Swarm::start(&name, &dir, &cfg, 3, 6, 2000, true);
+    let swarm = Swarm::start(&name, &dir, &cfg, 3, 6, 2000, true, Duration::ZERO);
     swarm.wait_tick(20, Duration::from_secs(30));
     swarm.abandon();
     // Every process died without cleaning up: its node is left behind as dead.
@@ -312,7 +330,7 @@ fn relaunch_after_everything_was_sigkilled_works() {
         );
     }
     let dir2 = scratch("relaunch2");
-    let mut swarm = Swarm::start(&name, &dir2, &cfg, 3, 6, 300, true);
+    let mut swarm = Swarm::start(&name, &dir2, &cfg, 3, 6, 300, true, Duration::ZERO);
     let (w, l, f) = swarm.wait_all(Duration::from_secs(60));
     assert!(w.expect("world exited").success(), "{}", swarm.log("world"));
     assert!(l.is_some_and(|s| s.success()));
@@ -995,7 +1013,7 @@ fn masia_same_tick_first_tick_heard_when_one_follower_starts_early() {
         ],
     );
     let (n, ticks) = (3usize, 60u64);
-    let mut swarm = Swarm::start_staggered(
+    let mut swarm = Swarm::start(
         &instance("masia-early"),
         &dir,
         &cfg,
