@@ -1002,16 +1002,8 @@ fn masia_same_tick_first_tick_heard_when_one_follower_starts_early() {
     // this test makes certain).
     let _g = serial();
     let dir = scratch("masia-early");
-    let cfg = config_with(
-        &dir,
-        &[
-            ("kind = \"policy\"", "kind = \"masia\""),
-            (
-                "masia_policy = \"models/policy/masia/masia\"",
-                "masia_policy = \"models/policy/masia-same-tick/masia\"",
-            ),
-        ],
-    );
+    // The shipped same-tick configuration, merged over the defaults as every process does.
+    let cfg = workspace_root().join("config/masia-same-tick.toml");
     let (n, ticks) = (3usize, 60u64);
     let mut swarm = Swarm::start(
         &instance("masia-early"),
