@@ -22,8 +22,9 @@ pub const IMAGE_SIDE: usize = 64;
 /// schemes send far less. Room is left for schemes that send more (e.g. f32 symbols).
 pub const MAX_BROADCAST_BYTES: usize = 64 * 1024;
 
-/// Extra ports and nodes every service admits beyond the swarm's own: one per host for
-/// iceoryx2's zenoh tunnel (see ARCHITECTURE.md, "Spanning hosts") plus the launcher's monitor.
+/// Extra ports and nodes every service admits beyond the swarm's own: on each host the
+/// zenoh tunnel's and its backend's (which delivers remote samples and events with ports of
+/// its own, see ARCHITECTURE.md, "Spanning hosts"), plus the launcher's monitor.
 pub const SPARE_PORTS: usize = 4;
 
 /// Features of a MASIA peer message: the follower policy's observation length (the

@@ -373,6 +373,9 @@ fn run(args: &Args) -> Result<()> {
         dropped = report.dropped,
         malformed = report.malformed,
         unwoken_services = report.unwoken_services,
+        sent = report.sent,
+        delivered = report.delivered,
+        undelivered = report.undelivered,
         services = report.services,
         "summary: tunnel stopped"
     );

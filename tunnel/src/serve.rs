@@ -109,6 +109,9 @@ impl Tunnel {
         report.dropped = stats.dropped.load(Ordering::Relaxed);
         report.malformed = stats.malformed.load(Ordering::Relaxed);
         report.unwoken_services = stats.unwoken_services.load(Ordering::Relaxed);
+        report.delivered = stats.delivered.load(Ordering::Relaxed);
+        report.undelivered = stats.undelivered.load(Ordering::Relaxed);
+        report.sent = stats.sent.load(Ordering::Relaxed);
         Ok(report)
     }
 
@@ -218,6 +221,9 @@ pub struct Report {
     pub dropped: u64,
     pub malformed: u64,
     pub unwoken_services: u64,
+    pub delivered: u64,
+    pub undelivered: u64,
+    pub sent: u64,
     /// Services tunneled at the end.
     pub services: usize,
 }
@@ -254,7 +260,10 @@ impl std::fmt::Display for Durations {
 mod tests {
     use super::*;
     use iceoryx2::port::listener::Listener;
+    use iceoryx2::port::notifier::Notifier;
+    use iceoryx2::port::publisher::Publisher;
     use iceoryx2::port::subscriber::Subscriber;
+    use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
     #[test]
     fn this_hosts_services_are_synced_when_their_directory_changed_and_twice_after() {
@@ -343,54 +352,57 @@ mod tests {
         }
     }
 
-    /// Two hosts in one process (two iceoryx2 prefixes, two zenoh sessions on loopback),
-    /// a backstop of 2 s and discovery every 1 s: every sample crosses within 100 ms, so the
-    /// tunnels were woken by it and did not wait for either period; and host B's listener
-    /// never woke before its sample was there. (The race `waking`'s order rules close is
-    /// too narrow to force from here: its rule is tested in `waking`, its effect counted by
-    /// `swarm bench lockstep`'s drains without wake-up.)
-    #[test]
-    fn samples_cross_when_they_arrive_and_never_behind_their_wake_up() {
-        set_log_level(LogLevel::Error);
-        let (a_cfg, b_cfg, endpoint) = two_hosts("tt", 0);
-        let stop = Arc::new(AtomicBool::new(false));
-        let periods = Periods {
-            backstop: Duration::from_secs(2),
-            discovery: Duration::from_secs(1),
-        };
-        let runners = two_tunnels(&a_cfg, &b_cfg, &endpoint, periods, &stop);
-        let a = NodeBuilder::new()
-            .config(&a_cfg)
-            .create::<ipc::Service>()
-            .unwrap();
-        let topic = a
-            .service_builder(&"tt/topic".try_into().unwrap())
-            .publish_subscribe::<u64>()
-            .max_publishers(4)
-            .max_subscribers(4)
-            .create()
-            .unwrap();
-        let event = a
-            .service_builder(&"tt/topic-event".try_into().unwrap())
-            .event()
-            .max_notifiers(4)
-            .max_listeners(4)
-            .create()
-            .unwrap();
-        let (publisher, notifier) = (
-            topic.publisher_builder().create().unwrap(),
-            event.notifier_builder().create().unwrap(),
-        );
-        let b = NodeBuilder::new()
-            .config(&b_cfg)
-            .create::<ipc::Service>()
-            .unwrap();
-        let (subscriber, listener) = far_ports(&b, Instant::now() + Duration::from_secs(20));
-        let send = |value: u64| {
-            publisher.send_copy(value).unwrap();
-            notifier.notify().unwrap();
-        };
-        // Until the first sample crosses: zenoh's subscriptions have to meet first.
+    /// Host A's ports of the two test services, made with room for the tunnel's and its
+    /// backend's ports beside the test's.
+    struct HostA {
+        topic: PortFactory<ipc::Service, u64, ()>,
+        publisher: Publisher<ipc::Service, u64, ()>,
+        notifier: Notifier<ipc::Service>,
+        _node: Node<ipc::Service>,
+    }
+
+    impl HostA {
+        fn new(cfg: &iceoryx2::config::Config) -> Self {
+            let node = NodeBuilder::new()
+                .config(cfg)
+                .create::<ipc::Service>()
+                .unwrap();
+            let topic = node
+                .service_builder(&"tt/topic".try_into().unwrap())
+                .publish_subscribe::<u64>()
+                .max_publishers(4)
+                .max_subscribers(4)
+                .create()
+                .unwrap();
+            let event = node
+                .service_builder(&"tt/topic-event".try_into().unwrap())
+                .event()
+                .max_notifiers(4)
+                .max_listeners(4)
+                .create()
+                .unwrap();
+            Self {
+                publisher: topic.publisher_builder().create().unwrap(),
+                notifier: event.notifier_builder().create().unwrap(),
+                topic,
+                _node: node,
+            }
+        }
+
+        /// Publishes, then notifies, as every swarm publisher does.
+        fn send(&self, value: u64) {
+            self.publisher.send_copy(value).unwrap();
+            self.notifier.notify().unwrap();
+        }
+    }
+
+    /// Sends until a sample has crossed to host B (zenoh's subscriptions have to meet
+    /// first), then empties B's ports.
+    fn warm_up(
+        send: &dyn Fn(u64),
+        subscriber: &Subscriber<ipc::Service, u64, ()>,
+        listener: &Listener<ipc::Service>,
+    ) {
         let warm = Instant::now() + Duration::from_secs(20);
         'warm: loop {
             send(0);
@@ -403,6 +415,38 @@ mod tests {
         }
         while subscriber.receive().unwrap().is_some() {}
         while let Ok(Some(_)) = listener.try_wait_one() {}
+    }
+
+    /// Two hosts in one process (two iceoryx2 prefixes, two zenoh sessions on loopback),
+    /// a backstop of 2 s and discovery every 1 s: every sample crosses within 100 ms, so the
+    /// tunnels were woken by it and did not wait for either period; and host B's listener
+    /// never woke before its sample was there. (The race `waking`'s order rules close is
+    /// too narrow to force from here: its rule is tested in `waking`, its effect counted by
+    /// `swarm bench lockstep`'s drains without wake-up.) Nothing comes back: host B, which
+    /// publishes nothing, sends nothing, and host A's own subscriber gets each sample once.
+    #[test]
+    fn samples_cross_when_they_arrive_and_never_behind_their_wake_up() {
+        set_log_level(LogLevel::Error);
+        let (a_cfg, b_cfg, endpoint) = two_hosts("tt", 0);
+        let stop = Arc::new(AtomicBool::new(false));
+        let periods = Periods {
+            backstop: Duration::from_secs(2),
+            discovery: Duration::from_secs(1),
+        };
+        let runners = two_tunnels(&a_cfg, &b_cfg, &endpoint, periods, [&stop, &stop]);
+        let a = HostA::new(&a_cfg);
+        let on_a = a.topic.subscriber_builder().create().unwrap();
+        let b = NodeBuilder::new()
+            .config(&b_cfg)
+            .create::<ipc::Service>()
+            .unwrap();
+        let (subscriber, listener) = far_ports(&b, Instant::now() + Duration::from_secs(20));
+        let (sent_by_a, mut seen_on_a) = (std::cell::Cell::new(0), 0);
+        let send = |value: u64| {
+            a.send(value);
+            sent_by_a.set(sent_by_a.get() + 1);
+        };
+        warm_up(&send, &subscriber, &listener);
         let (mut latencies, mut woken_to_nothing) = (Vec::new(), 0);
         for value in 1..=40u64 {
             std::thread::sleep(Duration::from_millis(5 + value % 7));
@@ -419,9 +463,17 @@ mod tests {
             latencies.push(sent.elapsed());
             assert_eq!(got, value, "samples crossed out of order or were lost");
             while let Ok(Some(_)) = listener.try_wait_one() {}
+            while on_a.receive().unwrap().is_some() {
+                seen_on_a += 1;
+            }
+        }
+        // Time for an echo to come back, were there one.
+        std::thread::sleep(Duration::from_millis(200));
+        while on_a.receive().unwrap().is_some() {
+            seen_on_a += 1;
         }
         stop.store(true, Ordering::Relaxed);
-        let reports: Vec<Report> = runners.into_iter().map(|r| r.join().unwrap()).collect();
+        let reports: Vec<Report> = runners.into_iter().map(|r| r.join()).collect();
         latencies.sort();
         let slowest = *latencies.last().unwrap();
         assert!(
@@ -441,6 +493,63 @@ mod tests {
             );
             assert!(r.wakeups > 0, "{r:?}");
         }
+        assert_eq!(
+            seen_on_a,
+            sent_by_a.get(),
+            "host A's subscriber got a sample other than once"
+        );
+        let (a_report, b_report) = (&reports[0], &reports[1]);
+        assert_eq!(
+            b_report.sent, 0,
+            "host B sent back what it got: {b_report:?}"
+        );
+        assert!(a_report.sent >= 80, "{a_report:?}");
+        assert!(b_report.delivered >= 80, "{b_report:?}");
+    }
+
+    /// Host B's loop stopped (its tunnel kept): samples and events from host A still reach
+    /// B's subscriber and listener, in order, as zenoh's receive thread delivers them.
+    #[test]
+    fn remote_samples_are_delivered_without_the_far_loop() {
+        set_log_level(LogLevel::Error);
+        let (a_cfg, b_cfg, endpoint) = two_hosts("tw", 5_003);
+        let (stop_a, stop_b) = (
+            Arc::new(AtomicBool::new(false)),
+            Arc::new(AtomicBool::new(false)),
+        );
+        let periods = Periods {
+            backstop: Duration::from_millis(1),
+            discovery: Duration::from_secs(1),
+        };
+        let a = HostA::new(&a_cfg);
+        let runners = two_tunnels(&a_cfg, &b_cfg, &endpoint, periods, [&stop_a, &stop_b]);
+        let b = NodeBuilder::new()
+            .config(&b_cfg)
+            .create::<ipc::Service>()
+            .unwrap();
+        let (subscriber, listener) = far_ports(&b, Instant::now() + Duration::from_secs(20));
+        warm_up(&|value| a.send(value), &subscriber, &listener);
+        stop_b.store(true, Ordering::Relaxed);
+        while !runners[1].loop_ended.load(Ordering::Acquire) {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        while subscriber.receive().unwrap().is_some() {}
+        while let Ok(Some(_)) = listener.try_wait_one() {}
+        for value in 1..=20u64 {
+            std::thread::sleep(Duration::from_millis(5));
+            a.send(value);
+            let woke = listener.timed_wait_one(Duration::from_secs(2)).unwrap();
+            assert!(
+                woke.is_some(),
+                "sample {value}: no wake-up with B's loop stopped"
+            );
+            let got = subscriber.receive().unwrap().map(|s| *s);
+            assert_eq!(got, Some(value), "B woke to the wrong sample, or to none");
+            while let Ok(Some(_)) = listener.try_wait_one() {}
+        }
+        stop_a.store(true, Ordering::Relaxed);
+        let reports: Vec<Report> = runners.into_iter().map(|r| r.join()).collect();
+        assert!(reports[0].sent >= 40, "{:?}", reports[0]);
     }
 
     /// Two hosts' iceoryx2 configurations (prefixes `<tag><pid>a` and `b`: tests running at
@@ -458,15 +567,28 @@ mod tests {
         )
     }
 
+    /// A tunnel's thread: its loop runs until its stop, the tunnel lives until both loops
+    /// ended (so that host B's can be stopped with its tunnel kept).
+    struct Runner {
+        thread: std::thread::JoinHandle<Report>,
+        loop_ended: Arc<AtomicBool>,
+    }
+
+    impl Runner {
+        fn join(self) -> Report {
+            self.thread.join().unwrap()
+        }
+    }
+
     /// Host A's and B's tunnels, A listening on `endpoint` and B connecting to it, in
-    /// threads until `stop`.
+    /// threads, each loop until its stop (`stops[0]` A's, `stops[1]` B's).
     fn two_tunnels(
         a_cfg: &iceoryx2::config::Config,
         b_cfg: &iceoryx2::config::Config,
         endpoint: &str,
         periods: Periods,
-        stop: &Arc<AtomicBool>,
-    ) -> Vec<std::thread::JoinHandle<Report>> {
+        stops: [&Arc<AtomicBool>; 2],
+    ) -> Vec<Runner> {
         let endpoint = endpoint.to_string();
         [
             (
@@ -479,12 +601,21 @@ mod tests {
             ),
         ]
         .into_iter()
-        .map(|(cfg, zenoh)| {
-            let stop = Arc::clone(stop);
-            std::thread::spawn(move || {
+        .zip(stops)
+        .map(|((cfg, zenoh), stop)| {
+            let (stop, all) = (Arc::clone(stop), stops.map(Arc::clone));
+            let loop_ended = Arc::new(AtomicBool::new(false));
+            let ended = Arc::clone(&loop_ended);
+            let thread = std::thread::spawn(move || {
                 let mut tunnel = Tunnel::create(&cfg, zenoh, periods).unwrap();
-                tunnel.serve(&stop).unwrap()
-            })
+                let report = tunnel.serve(&stop).unwrap();
+                ended.store(true, Ordering::Release);
+                while !all.iter().all(|s| s.load(Ordering::Relaxed)) {
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+                report
+            });
+            Runner { thread, loop_ended }
         })
         .collect()
     }
@@ -536,7 +667,7 @@ mod tests {
         // Made before the tunnels run: found by a query (the first, or the next period's
         // when B's first went out before the two were connected). It proves them connected.
         let _first = make("td/first");
-        let runners = two_tunnels(&a_cfg, &b_cfg, &endpoint, periods, &stop);
+        let runners = two_tunnels(&a_cfg, &b_cfg, &endpoint, periods, [&stop, &stop]);
         assert!(
             made_on_b_within(&b, "td/first", Duration::from_secs(20)).is_some(),
             "the first service never reached host B"
@@ -544,7 +675,7 @@ mod tests {
         let _second = make("td/second");
         let took = made_on_b_within(&b, "td/second", Duration::from_secs(3));
         stop.store(true, Ordering::Relaxed);
-        let reports: Vec<Report> = runners.into_iter().map(|r| r.join().unwrap()).collect();
+        let reports: Vec<Report> = runners.into_iter().map(|r| r.join()).collect();
         let took = took.expect("the second service took over 3 s: a tunnel waited for its period");
         assert!(
             took < Duration::from_millis(1500),

@@ -4,46 +4,67 @@
 //! into zenoh FIFO channels that the tunnel drains by polling (`try_recv` in every
 //! `Tunnel::propagate`), and it offers nothing to wait on: each hop waited for the tunnel's
 //! next period, up to 1 ms, four hops a cross-host round trip. This backend moves the same
-//! bytes under the same zenoh keys (its `keys` are reused as they are), with three
+//! bytes under the same zenoh keys (its `keys` are reused as they are), with four
 //! differences:
-//! - its zenoh subscribers are callbacks that queue the sample and wake the tunnel's `mio`
-//!   poll (`Wiring::waker`), so a remote sample is propagated the moment it arrives;
+//! - a remote sample or event is delivered on zenoh's receive thread the moment it arrives:
+//!   the callback publishes the sample (or notifies the event) with ports of the backend's
+//!   own node (`Deliver`), so no other thread has to wake for it (handed to the tunnel's loop
+//!   instead, a remote event waited 75-80 us at p50 and 1.8-2.1 ms at p99 on the follower
+//!   hosts of a 20 ms-link run, and all through the loop's service syncs;
+//!   docs/experiments/performance.md, "a sixth look");
+//! - what cannot be delivered there (the backend's own port could not be made) is queued
+//!   and wakes the tunnel's `mio` poll (`Wiring::waker`), so the loop propagates it at once;
 //! - for every event service it tunnels it holds a listener of its own on this host, its
 //!   socket registered in the same poll, so a local notification (every swarm publisher
 //!   notifies after it publishes, `ipc_types::services`) wakes the tunnel too;
 //! - its discovery hears the other hosts' announcements (`crate::discovery`).
 //!
+//! Loopback. The tunnel's own ports ignore what the tunnel's node publishes, not what this
+//! backend's node does: a delivered sample reaches the tunnel's subscriber like a local one,
+//! and `PubSubRelay::send` drops it by its node id. A delivered event carries no origin, so
+//! an event relay that delivers reads this host's events from its own listener, on the same
+//! node as its notifier (which skips that node's listeners), and ignores what the tunnel's
+//! listener hands it.
+//!
 //! Order. iceoryx2 publishers here publish, then notify; a listener woken by the
-//! notification expects the sample to be there. The tunnel's `propagate` moves every
-//! publish-subscribe service first and every event service after, so a sample that arrives
-//! between those two steps would leave (or be ingested) after its event, and the far side's
-//! listener would wake to nothing (the race of docs/experiments/performance.md). This
-//! backend counts the tunnel's passes (`Wiring::passes`, advanced before each
-//! `propagate`) and lets an event through only in a pass that began after the event
-//! arrived: a remote event waits for the next pass when it arrived during this one (its
-//! sample, before it on the same zenoh link, has then been ingested by that pass's
-//! publish-subscribe step), and a local event is sent one pass after it was read (that pass
-//! has sent the sample published before the notification). A held event wakes the loop, so
-//! the next pass follows at once.
+//! notification expects the sample to be there.
+//! - Remote, delivered: zenoh hands a link's messages over in the order they came, so a
+//!   sample is published before the event sent after it is notified.
+//! - Through the loop: the tunnel's `propagate` moves every publish-subscribe service first
+//!   and every event service after, so a sample that arrives between those two steps would
+//!   leave (or be ingested) after its event, and the far listener would wake to nothing (the
+//!   race of docs/experiments/performance.md). This backend counts the tunnel's passes
+//!   (`Wiring::passes`, advanced before each `propagate`) and lets an event through only in
+//!   a pass that began after it arrived: a local event is sent one pass after it was read
+//!   (that pass has sent the sample published before the notification), and a remote event
+//!   queued for the loop waits for the pass after the one it came in (its sample, before it
+//!   on the link, has been ingested by then). Once any relay's samples have to go through
+//!   the loop, every remote event does too (`WakingZenoh::through_loop`), so that none is
+//!   notified ahead of its sample. A held event wakes the loop: the next pass follows at once.
 //!
 //! What cannot be woken for (a listener that could not be opened, a publisher that never
 //! notifies) is still moved by the tunnel's backstop period (`--propagate-ms`).
 
 use crate::discovery::{Heard, HearingDiscovery};
+use iceoryx2::identifiers::UniqueNodeId;
 use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::CustomHeaderMarker;
+use iceoryx2::service::static_config::message_type_details::TypeVariant;
 use iceoryx2::service::static_config::StaticConfig;
 use iceoryx2_integrations_zenoh_tunnel_backend::keys;
 use iceoryx2_services_tunnel_backend::traits::{
     Backend, EventRelay, PublishSubscribeRelay, RelayBuilder, RelayFactory,
 };
-use iceoryx2_services_tunnel_backend::types::publish_subscribe::{LoanFn, Sample, SampleMut};
+use iceoryx2_services_tunnel_backend::types::publish_subscribe::{
+    Header, LoanFn, Payload, Sample, SampleMut, SampleMutUninit,
+};
 use mio::unix::SourceFd;
 use mio::{Interest, Registry, Token, Waker};
 use std::collections::VecDeque;
 use std::fmt;
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tracing::warn;
@@ -53,6 +74,9 @@ use zenoh::sample::Locality;
 use zenoh::{Session, Wait};
 
 type Svc = ipc::Service;
+/// The backend's own ports: thread-safe, as zenoh's receive threads deliver with them. The
+/// same shared memory as `ipc` (the two differ only in how a port guards itself in-process).
+type Direct = ipc_threadsafe::Service;
 
 /// The poll token of the waker; local listeners get the tokens after it.
 pub const WAKER: Token = Token(0);
@@ -103,6 +127,13 @@ pub struct Stats {
     pub malformed: AtomicU64,
     /// Event services tunneled without a local listener (moved by the backstop only).
     pub unwoken_services: AtomicU64,
+    /// Remote samples and events delivered on zenoh's receive thread.
+    pub delivered: AtomicU64,
+    /// Remote samples and events that could not be delivered (a loan, send or notification
+    /// failed): lost, as on a lossy link.
+    pub undelivered: AtomicU64,
+    /// Samples and events put to zenoh.
+    pub sent: AtomicU64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
@@ -132,9 +163,14 @@ pub enum RelayError {
 pub struct WakingZenoh {
     session: Session,
     discovery: HearingDiscovery,
-    node: Node<Svc>,
+    /// The node of the backend's own ports (listeners, delivering publishers and notifiers).
+    node: Node<Direct>,
+    node_id: UniqueNodeId,
     wiring: Wiring,
     next_token: AtomicUsize,
+    /// Raised when a publish-subscribe relay could not make its delivering publisher: its
+    /// samples then go through the loop, and so do all remote events from then on.
+    through_loop: Arc<AtomicBool>,
 }
 
 impl fmt::Debug for WakingZenoh {
@@ -165,14 +201,16 @@ impl Backend<Svc> for WakingZenoh {
         })?;
         let node = NodeBuilder::new()
             .config(&wiring.iceoryx)
-            .create::<Svc>()
+            .create::<Direct>()
             .map_err(|_| CreationError::Node)?;
         Ok(Self {
             session,
             discovery,
+            node_id: *node.id(),
             node,
             wiring,
             next_token: AtomicUsize::new(WAKER.0 + 1),
+            through_loop: Arc::new(AtomicBool::new(false)),
         })
     }
 
@@ -280,6 +318,13 @@ impl<T> Held<T> {
     }
 }
 
+/// Where a remote payload goes on zenoh's receive thread, the moment it arrives.
+trait Deliver: Send + Sync {
+    /// Whether the payload was dealt with here (delivered, or counted as malformed or
+    /// undelivered); false: it is queued for the tunnel's loop.
+    fn deliver(&self, payload: &[u8]) -> bool;
+}
+
 /// The zenoh publisher and callback subscriber of one key: what both relays share.
 struct Link {
     service: String,
@@ -290,7 +335,12 @@ struct Link {
 }
 
 impl Link {
-    fn declare(backend: &WakingZenoh, key: String, service: String) -> Result<Self, RelayError> {
+    fn declare(
+        backend: &WakingZenoh,
+        key: String,
+        service: String,
+        deliver: Option<Arc<dyn Deliver>>,
+    ) -> Result<Self, RelayError> {
         let publisher = backend
             .session
             .declare_publisher(key.clone())
@@ -304,6 +354,11 @@ impl Link {
             .session
             .declare_subscriber(key)
             .callback(move |sample| {
+                if let Some(deliver) = &deliver {
+                    if deliver.deliver(&sample.payload().to_bytes()) {
+                        return;
+                    }
+                }
                 if into.push(wiring.pass(), sample) {
                     wiring.stats.dropped.fetch_add(1, Ordering::Relaxed);
                 }
@@ -324,6 +379,56 @@ impl Link {
     }
 }
 
+impl Link {
+    fn put(&self, bytes: impl Into<zenoh::bytes::ZBytes>) -> Result<(), RelayError> {
+        self.publisher
+            .put(bytes)
+            .wait()
+            .map_err(|_| RelayError::Put)?;
+        self.wiring.stats.sent.fetch_add(1, Ordering::Relaxed);
+        Ok(())
+    }
+}
+
+/// A remote sample's header (the service's user header, whole) and payload written into a
+/// loaned sample; none when the loan has no room for the payload.
+fn fill<S: iceoryx2::service::Service>(
+    mut sample: SampleMutUninit<S>,
+    header: &[u8],
+    payload: &[u8],
+) -> Option<SampleMut<S>> {
+    if sample.payload_mut().len() < payload.len() {
+        return None;
+    }
+    // SAFETY: the loaned sample has room for the service's header (`header` is exactly its
+    // size: both callers split at it) and at least `payload.len()` payload bytes (checked
+    // above); both are written whole before `assume_init`.
+    unsafe {
+        std::ptr::copy_nonoverlapping(
+            header.as_ptr(),
+            sample.user_header_mut() as *mut CustomHeaderMarker as *mut u8,
+            header.len(),
+        );
+        std::ptr::copy_nonoverlapping(
+            payload.as_ptr(),
+            sample.payload_mut().as_mut_ptr().cast::<u8>(),
+            payload.len(),
+        );
+        Some(sample.assume_init())
+    }
+}
+
+/// Warns of the first delivery that failed; the rest are counted (`Stats::undelivered`).
+fn undelivered(stats: &Stats, service: &str, error: &dyn fmt::Debug) {
+    if stats.undelivered.fetch_add(1, Ordering::Relaxed) == 0 {
+        warn!(
+            service,
+            ?error,
+            "a remote sample or event could not be delivered (the first; the rest are counted)"
+        );
+    }
+}
+
 impl fmt::Debug for Link {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("Link")
@@ -336,6 +441,99 @@ impl fmt::Debug for Link {
 pub struct PubSubRelay {
     link: Link,
     header_size: usize,
+    /// The backend's node: what it delivered comes back from the tunnel's subscriber.
+    own_node: UniqueNodeId,
+}
+
+/// Publishes remote samples into this host's copy of a service, on zenoh's thread.
+struct SampleDelivery {
+    service: String,
+    publisher: iceoryx2::port::publisher::Publisher<Direct, Payload, Header>,
+    header_size: usize,
+    payload: iceoryx2::service::static_config::message_type_details::TypeDetail,
+    stats: Arc<Stats>,
+}
+
+impl SampleDelivery {
+    fn open(backend: &WakingZenoh, static_config: &StaticConfig) -> Option<Self> {
+        let details = static_config.publish_subscribe().message_type_details();
+        let name = static_config.name();
+        // SAFETY: the type details are the service's own (its static configuration), so the
+        // custom header and payload markers stand for the types the service was made with.
+        let service = unsafe {
+            backend
+                .node
+                .service_builder(name)
+                .publish_subscribe::<Payload>()
+                .user_header::<Header>()
+                .__internal_set_user_header_type_details(&details.user_header)
+                .__internal_set_payload_type_details(&details.payload)
+                .open()
+        }
+        .inspect_err(|e| warn!(service = %name, error = ?e, "samples through the loop: opening the service failed"))
+        .ok()?;
+        // A subscriber with a full buffer (a service without safe overflow) loses the sample
+        // rather than block zenoh's receive thread, and with it every service of the link.
+        let publisher = service
+            .publisher_builder()
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .inspect_err(|e| warn!(service = %name, error = ?e, "samples through the loop: creating a publisher failed"))
+            .ok()?;
+        Some(Self {
+            service: name.to_string(),
+            publisher,
+            header_size: details.user_header.size(),
+            payload: details.payload,
+            stats: Arc::clone(&backend.wiring.stats),
+        })
+    }
+
+    /// The slice length a payload of `bytes` bytes is, if it is a whole number of elements.
+    fn elements(&self, bytes: usize) -> Option<usize> {
+        match self.payload.variant() {
+            TypeVariant::FixedSize => (bytes == self.payload.size()).then_some(1),
+            TypeVariant::Dynamic => {
+                let size = self.payload.size().max(1);
+                bytes.is_multiple_of(size).then_some(bytes / size)
+            }
+        }
+    }
+
+    fn publish(&self, header: &[u8], payload: &[u8], elements: usize) -> Result<(), String> {
+        // SAFETY: `elements` is 1 for a fixed-size payload and the slice length for a
+        // dynamic one (`elements`), as the loan requires.
+        let sample = unsafe { self.publisher.loan_custom_payload(elements) }
+            .map_err(|e| format!("loan: {e:?}"))?;
+        let sample = fill(sample, header, payload)
+            .ok_or_else(|| format!("loan: too small for a {}-byte payload", payload.len()))?;
+        sample
+            .send()
+            .map(|_| ())
+            .map_err(|e| format!("send: {e:?}"))
+    }
+}
+
+impl Deliver for SampleDelivery {
+    fn deliver(&self, bytes: &[u8]) -> bool {
+        let elements = bytes
+            .len()
+            .checked_sub(self.header_size)
+            .and_then(|len| self.elements(len));
+        let Some(elements) = elements else {
+            self.stats.malformed.fetch_add(1, Ordering::Relaxed);
+            return true;
+        };
+        let (header, payload) = bytes.split_at(self.header_size);
+        match self.publish(header, payload, elements) {
+            Ok(()) => {
+                self.stats.delivered.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(e) => undelivered(&self.stats, &self.service, &e),
+        }
+        true
+    }
 }
 
 impl RelayBuilder for PubSubBuilder<'_> {
@@ -352,13 +550,20 @@ impl RelayBuilder for PubSubBuilder<'_> {
             .message_type_details()
             .user_header
             .size();
+        let delivery = SampleDelivery::open(backend, static_config);
+        if delivery.is_none() {
+            // Its samples wait for the loop: so must every remote event (see "Order").
+            backend.through_loop.store(true, Ordering::Release);
+        }
         Ok(PubSubRelay {
             link: Link::declare(
                 backend,
                 keys::publish_subscribe(static_config.service_hash()),
                 static_config.name().to_string(),
+                delivery.map(|d| Arc::new(d) as Arc<dyn Deliver>),
             )?,
             header_size,
+            own_node: backend.node_id,
         })
     }
 }
@@ -369,6 +574,10 @@ impl PublishSubscribeRelay<Svc> for PubSubRelay {
 
     /// The user header's bytes, then the payload's: the layout of upstream's backend.
     fn send(&self, sample: Sample<Svc>) -> Result<(), RelayError> {
+        if sample.header().node_id() == self.own_node {
+            // Delivered here from another host (see "Loopback").
+            return Ok(());
+        }
         let header = sample.user_header() as *const CustomHeaderMarker as *const u8;
         // SAFETY: the header is `header_size` bytes of the service's user header type and
         // the payload `len()` bytes, both borrowed from the sample for this call.
@@ -384,11 +593,7 @@ impl PublishSubscribeRelay<Svc> for PubSubRelay {
         let mut bytes = Vec::with_capacity(header.len() + payload.len());
         bytes.extend_from_slice(header);
         bytes.extend_from_slice(payload);
-        self.link
-            .publisher
-            .put(bytes)
-            .wait()
-            .map_err(|_| RelayError::Put)
+        self.link.put(bytes)
     }
 
     fn receive<LoanError>(
@@ -411,49 +616,30 @@ impl PublishSubscribeRelay<Svc> for PubSubRelay {
                 continue;
             }
             let (header, payload) = bytes.split_at(self.header_size);
-            let mut sample = loan(payload.len()).map_err(|_| RelayError::Loan)?;
-            if sample.payload_mut().len() < payload.len() {
-                return Err(RelayError::Loan);
-            }
-            // SAFETY: the loaned sample has room for the service's header and at least
-            // `payload.len()` payload bytes (checked above); both are written whole before
-            // `assume_init`.
-            unsafe {
-                std::ptr::copy_nonoverlapping(
-                    header.as_ptr(),
-                    sample.user_header_mut() as *mut CustomHeaderMarker as *mut u8,
-                    header.len(),
-                );
-                std::ptr::copy_nonoverlapping(
-                    payload.as_ptr(),
-                    sample.payload_mut().as_mut_ptr().cast::<u8>(),
-                    payload.len(),
-                );
-                return Ok(Some(sample.assume_init()));
-            }
+            let sample = loan(payload.len()).map_err(|_| RelayError::Loan)?;
+            return fill(sample, header, payload)
+                .map(Some)
+                .ok_or(RelayError::Loan);
         }
     }
 }
 
 /// This host's own listener of a tunneled event service, registered in the tunnel's poll.
 struct LocalWake {
-    listener: Listener<Svc>,
+    listener: Listener<Direct>,
     registry: Arc<Registry>,
 }
 
 impl LocalWake {
-    fn open(backend: &WakingZenoh, static_config: &StaticConfig) -> Option<Self> {
-        let service = backend
-            .node
-            .service_builder(static_config.name())
-            .event()
-            .open()
-            .inspect_err(|e| warn!(service = %static_config.name(), error = ?e, "no local wake-up: opening the event service failed"))
-            .ok()?;
+    fn open(
+        backend: &WakingZenoh,
+        service: &iceoryx2::service::port_factory::event::PortFactory<Direct>,
+    ) -> Option<Self> {
+        let name = service.name();
         let listener = service
             .listener_builder()
             .create()
-            .inspect_err(|e| warn!(service = %static_config.name(), error = ?e, "no local wake-up: creating a listener failed"))
+            .inspect_err(|e| warn!(service = %name, error = ?e, "no local wake-up: creating a listener failed"))
             .ok()?;
         let token = Token(backend.next_token.fetch_add(1, Ordering::Relaxed));
         let fd = raw_fd(&listener);
@@ -461,7 +647,7 @@ impl LocalWake {
             .wiring
             .registry
             .register(&mut SourceFd(&fd), token, Interest::READABLE)
-            .inspect_err(|e| warn!(service = %static_config.name(), error = %e, "no local wake-up: registering the listener failed"))
+            .inspect_err(|e| warn!(service = %name, error = %e, "no local wake-up: registering the listener failed"))
             .ok()?;
         Some(Self {
             listener,
@@ -469,15 +655,15 @@ impl LocalWake {
         })
     }
 
-    /// Empties the listener's socket: the poll is edge-triggered, and a full socket would
-    /// make the swarm's notifiers fail.
-    fn drain(&self) {
-        let _ = self.listener.try_wait_all(|_| {});
+    /// Empties the listener's socket (the poll is edge-triggered, and a full socket would
+    /// make the swarm's notifiers fail), handing each event id to `each`.
+    fn drain(&self, each: impl FnMut(EventId)) {
+        let _ = self.listener.try_wait_all(each);
     }
 }
 
 /// The listener's socket, for the poll to watch.
-fn raw_fd(listener: &Listener<Svc>) -> i32 {
+fn raw_fd(listener: &Listener<Direct>) -> i32 {
     // SAFETY: the number is only registered with (and removed from) the poll; the socket
     // is neither closed nor read here, and the registration is removed before the
     // listener is dropped (`LocalWake::drop`).
@@ -491,9 +677,57 @@ impl Drop for LocalWake {
     }
 }
 
+/// Notifies remote events to this host's listeners, on zenoh's thread (or the loop's, for
+/// those queued while samples go through the loop).
+struct EventDelivery {
+    service: String,
+    notifier: Notifier<Direct>,
+    through_loop: Arc<AtomicBool>,
+    stats: Arc<Stats>,
+}
+
+impl EventDelivery {
+    /// The event id's native-endian bytes: upstream's layout.
+    fn event_id(&self, bytes: &[u8]) -> Option<EventId> {
+        let id = <[u8; std::mem::size_of::<usize>()]>::try_from(bytes);
+        if id.is_err() {
+            self.stats.malformed.fetch_add(1, Ordering::Relaxed);
+        }
+        id.ok().map(|id| EventId::new(usize::from_ne_bytes(id)))
+    }
+
+    fn notify(&self, id: EventId) {
+        // Skipping this node's own listener (`LocalWake`): what it hears is sent to the
+        // other hosts, and this event came from them. (`__internal_notify` is what the
+        // tunnel's own ports use for the same reason; iceoryx2 is pinned at 0.9.3.)
+        match self.notifier.__internal_notify(id, true) {
+            Ok(_) => {
+                self.stats.delivered.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(e) => undelivered(&self.stats, &self.service, &e),
+        }
+    }
+}
+
+impl Deliver for EventDelivery {
+    fn deliver(&self, bytes: &[u8]) -> bool {
+        if self.through_loop.load(Ordering::Acquire) {
+            return false;
+        }
+        if let Some(id) = self.event_id(bytes) {
+            self.notify(id);
+        }
+        true
+    }
+}
+
 pub struct WakingEventRelay {
     link: Link,
     local: Option<LocalWake>,
+    /// With a local listener and a notifier of the backend's node: remote events are
+    /// notified by it and this host's events read from `local` (see "Loopback"), none pass
+    /// the tunnel's own ports.
+    delivery: Option<Arc<EventDelivery>>,
     /// Local events read, each with the pass that read it, to be sent a pass later.
     outbox: Held<EventId>,
 }
@@ -503,6 +737,7 @@ impl fmt::Debug for WakingEventRelay {
         f.debug_struct("WakingEventRelay")
             .field("link", &self.link)
             .field("local_wake", &self.local.is_some())
+            .field("delivers", &self.delivery.is_some())
             .finish()
     }
 }
@@ -516,12 +751,31 @@ impl RelayBuilder for EventBuilder<'_> {
             backend,
             static_config,
         } = self.0;
-        let link = Link::declare(
-            backend,
-            keys::event(static_config.service_hash()),
-            static_config.name().to_string(),
-        )?;
-        let local = LocalWake::open(backend, static_config);
+        let name = static_config.name();
+        let service = backend
+            .node
+            .service_builder(name)
+            .event()
+            .open()
+            .inspect_err(|e| warn!(service = %name, error = ?e, "no local wake-up: opening the event service failed"))
+            .ok();
+        let local = service.as_ref().and_then(|s| LocalWake::open(backend, s));
+        let delivery = match (&service, &local) {
+            (Some(service), Some(_)) => service
+                .notifier_builder()
+                .create()
+                .inspect_err(|e| warn!(service = %name, error = ?e, "events through the loop: creating a notifier failed"))
+                .ok()
+                .map(|notifier| {
+                    Arc::new(EventDelivery {
+                        service: name.to_string(),
+                        notifier,
+                        through_loop: Arc::clone(&backend.through_loop),
+                        stats: Arc::clone(&backend.wiring.stats),
+                    })
+                }),
+            _ => None,
+        };
         if local.is_none() {
             backend
                 .wiring
@@ -529,11 +783,30 @@ impl RelayBuilder for EventBuilder<'_> {
                 .unwoken_services
                 .fetch_add(1, Ordering::Relaxed);
         }
+        let link = Link::declare(
+            backend,
+            keys::event(static_config.service_hash()),
+            name.to_string(),
+            delivery.clone().map(|d| d as Arc<dyn Deliver>),
+        )?;
         Ok(WakingEventRelay {
             link,
             local,
+            delivery,
             outbox: Held::default(),
         })
+    }
+}
+
+impl WakingEventRelay {
+    fn hold_for_next_pass(&self, pass: u64, event_id: EventId) {
+        if self.outbox.push(pass, event_id) {
+            self.link
+                .wiring
+                .stats
+                .dropped
+                .fetch_add(1, Ordering::Relaxed);
+        }
     }
 }
 
@@ -541,49 +814,62 @@ impl EventRelay<Svc> for WakingEventRelay {
     type SendError = RelayError;
     type ReceiveError = RelayError;
 
-    /// Held for the next pass (see the module's "Order"), which is asked for at once.
+    /// Held for the next pass (see the module's "Order"), which is asked for at once. A
+    /// relay that delivers reads this host's events itself (`receive`): what the tunnel's
+    /// listener hands it may be its own deliveries.
     fn send(&self, event_id: EventId) -> Result<(), RelayError> {
-        if self.outbox.push(self.link.wiring.pass(), event_id) {
-            self.link
-                .wiring
-                .stats
-                .dropped
-                .fetch_add(1, Ordering::Relaxed);
+        if self.delivery.is_some() {
+            return Ok(());
         }
+        self.hold_for_next_pass(self.link.wiring.pass(), event_id);
         let _ = self.link.wiring.waker.wake();
         Ok(())
     }
 
     /// Sends the local events read in earlier passes (the event id's native-endian bytes,
-    /// upstream's layout), then hands over a remote event that arrived before this pass.
+    /// upstream's layout), then hands over (or notifies) a remote event that arrived before
+    /// this pass.
     fn receive(&self) -> Result<Option<EventId>, RelayError> {
-        if let Some(local) = &self.local {
-            local.drain();
-        }
         let pass = self.link.wiring.pass();
-        while let Some(id) = self.outbox.pop_before(pass) {
-            self.link
-                .publisher
-                .put(id.as_value().to_ne_bytes())
-                .wait()
-                .map_err(|_| RelayError::Put)?;
-        }
-        loop {
-            let Some(remote) = self.link.inbox.pop_before(pass) else {
-                return Ok(None);
-            };
-            let bytes = remote.payload().to_bytes();
-            match <[u8; std::mem::size_of::<usize>()]>::try_from(&bytes[..]) {
-                Ok(id) => return Ok(Some(EventId::new(usize::from_ne_bytes(id)))),
-                Err(_) => {
-                    self.link
-                        .wiring
-                        .stats
-                        .malformed
-                        .fetch_add(1, Ordering::Relaxed);
+        if let Some(local) = &self.local {
+            if self.delivery.is_some() {
+                let mut read = false;
+                local.drain(|id| {
+                    self.hold_for_next_pass(pass, id);
+                    read = true;
+                });
+                if read {
+                    let _ = self.link.wiring.waker.wake();
                 }
+            } else {
+                local.drain(|_| {});
             }
         }
+        while let Some(id) = self.outbox.pop_before(pass) {
+            self.link.put(id.as_value().to_ne_bytes())?;
+        }
+        while let Some(remote) = self.link.inbox.pop_before(pass) {
+            let bytes = remote.payload().to_bytes();
+            match &self.delivery {
+                // Queued while samples went through the loop: notified here, in order.
+                Some(delivery) => {
+                    if let Some(id) = delivery.event_id(&bytes) {
+                        delivery.notify(id);
+                    }
+                }
+                None => match <[u8; std::mem::size_of::<usize>()]>::try_from(&bytes[..]) {
+                    Ok(id) => return Ok(Some(EventId::new(usize::from_ne_bytes(id)))),
+                    Err(_) => {
+                        self.link
+                            .wiring
+                            .stats
+                            .malformed
+                            .fetch_add(1, Ordering::Relaxed);
+                    }
+                },
+            }
+        }
+        Ok(None)
     }
 }
 
