@@ -390,6 +390,22 @@ impl Link {
     }
 }
 
+/// The slice length a payload of `bytes` bytes is for a service's payload type: 1 for a
+/// fixed-size type of exactly that size, the number of elements for a slice of whole ones;
+/// none for anything else (a malformed sample).
+fn slice_len(
+    payload: &iceoryx2::service::static_config::message_type_details::TypeDetail,
+    bytes: usize,
+) -> Option<usize> {
+    match payload.variant() {
+        TypeVariant::FixedSize => (bytes == payload.size()).then_some(1),
+        TypeVariant::Dynamic => {
+            let size = payload.size().max(1);
+            bytes.is_multiple_of(size).then_some(bytes / size)
+        }
+    }
+}
+
 /// A remote sample's header (the service's user header, whole) and payload written into a
 /// loaned sample; none when the loan has no room for the payload.
 fn fill<S: iceoryx2::service::Service>(
@@ -490,17 +506,6 @@ impl SampleDelivery {
         })
     }
 
-    /// The slice length a payload of `bytes` bytes is, if it is a whole number of elements.
-    fn elements(&self, bytes: usize) -> Option<usize> {
-        match self.payload.variant() {
-            TypeVariant::FixedSize => (bytes == self.payload.size()).then_some(1),
-            TypeVariant::Dynamic => {
-                let size = self.payload.size().max(1);
-                bytes.is_multiple_of(size).then_some(bytes / size)
-            }
-        }
-    }
-
     fn publish(&self, header: &[u8], payload: &[u8], elements: usize) -> Result<(), String> {
         // SAFETY: `elements` is 1 for a fixed-size payload and the slice length for a
         // dynamic one (`elements`), as the loan requires.
@@ -520,7 +525,7 @@ impl Deliver for SampleDelivery {
         let elements = bytes
             .len()
             .checked_sub(self.header_size)
-            .and_then(|len| self.elements(len));
+            .and_then(|len| slice_len(&self.payload, len));
         let Some(elements) = elements else {
             self.stats.malformed.fetch_add(1, Ordering::Relaxed);
             return true;
@@ -890,6 +895,19 @@ mod tests {
         assert_eq!(held.pop_before(6), None);
         assert_eq!(held.pop_before(7), Some("later"));
         assert_eq!(held.pop_before(u64::MAX), None);
+    }
+
+    #[test]
+    fn a_remote_payload_is_a_whole_number_of_the_services_elements_or_malformed() {
+        use iceoryx2::service::static_config::message_type_details::TypeDetail;
+        let fixed = TypeDetail::new::<u64>(TypeVariant::FixedSize);
+        assert_eq!(slice_len(&fixed, 8), Some(1));
+        assert_eq!(slice_len(&fixed, 7), None);
+        assert_eq!(slice_len(&fixed, 16), None);
+        let slice = TypeDetail::new::<u32>(TypeVariant::Dynamic);
+        assert_eq!(slice_len(&slice, 0), Some(0));
+        assert_eq!(slice_len(&slice, 12), Some(3));
+        assert_eq!(slice_len(&slice, 13), None);
     }
 
     #[test]
