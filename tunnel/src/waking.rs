@@ -682,6 +682,16 @@ impl Drop for LocalWake {
     }
 }
 
+/// A remote event's id from its payload, the id's native-endian bytes (upstream's layout);
+/// anything else is counted as malformed.
+fn event_id(bytes: &[u8], stats: &Stats) -> Option<EventId> {
+    let id = <[u8; std::mem::size_of::<usize>()]>::try_from(bytes);
+    if id.is_err() {
+        stats.malformed.fetch_add(1, Ordering::Relaxed);
+    }
+    id.ok().map(|id| EventId::new(usize::from_ne_bytes(id)))
+}
+
 /// Notifies remote events to this host's listeners, on zenoh's thread (or the loop's, for
 /// those queued while samples go through the loop).
 struct EventDelivery {
@@ -692,15 +702,6 @@ struct EventDelivery {
 }
 
 impl EventDelivery {
-    /// The event id's native-endian bytes: upstream's layout.
-    fn event_id(&self, bytes: &[u8]) -> Option<EventId> {
-        let id = <[u8; std::mem::size_of::<usize>()]>::try_from(bytes);
-        if id.is_err() {
-            self.stats.malformed.fetch_add(1, Ordering::Relaxed);
-        }
-        id.ok().map(|id| EventId::new(usize::from_ne_bytes(id)))
-    }
-
     fn notify(&self, id: EventId) {
         // Skipping this node's own listener (`LocalWake`): what it hears is sent to the
         // other hosts, and this event came from them. (`__internal_notify` is what the
@@ -719,7 +720,7 @@ impl Deliver for EventDelivery {
         if self.through_loop.load(Ordering::Acquire) {
             return false;
         }
-        if let Some(id) = self.event_id(bytes) {
+        if let Some(id) = event_id(bytes, &self.stats) {
             self.notify(id);
         }
         true
@@ -854,24 +855,13 @@ impl EventRelay<Svc> for WakingEventRelay {
             self.link.put(id.as_value().to_ne_bytes())?;
         }
         while let Some(remote) = self.link.inbox.pop_before(pass) {
-            let bytes = remote.payload().to_bytes();
+            let Some(id) = event_id(&remote.payload().to_bytes(), &self.link.wiring.stats) else {
+                continue;
+            };
             match &self.delivery {
                 // Queued while samples went through the loop: notified here, in order.
-                Some(delivery) => {
-                    if let Some(id) = delivery.event_id(&bytes) {
-                        delivery.notify(id);
-                    }
-                }
-                None => match <[u8; std::mem::size_of::<usize>()]>::try_from(&bytes[..]) {
-                    Ok(id) => return Ok(Some(EventId::new(usize::from_ne_bytes(id)))),
-                    Err(_) => {
-                        self.link
-                            .wiring
-                            .stats
-                            .malformed
-                            .fetch_add(1, Ordering::Relaxed);
-                    }
-                },
+                Some(delivery) => delivery.notify(id),
+                None => return Ok(Some(id)),
             }
         }
         Ok(None)
